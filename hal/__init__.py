@@ -1,0 +1,1 @@
+"""Hardware abstraction layer: CAN bus opening, DBC-compiled codecs, device classes."""

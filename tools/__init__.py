@@ -1,0 +1,1 @@
+"""The twip command line: thin commands over the packages."""
