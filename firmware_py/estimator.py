@@ -1,0 +1,46 @@
+"""State estimate from the robot's sensors: IMU pitch, gyros and the two wheel encoders.
+
+The encoders measure each wheel's angle relative to the body, phi_rel = phi_wheel - ths, so the
+forward velocity is x' = r (phi_rel_R' + phi_rel_L') / 2 + r ths'. The slope is unknown to the
+controller: ths' is taken as the gyro pitch rate theta' (they differ by alpha' only while the
+slope changes). The encoder difference and the gyro term pass the same low-pass, so they carry
+the same lag.
+"""
+from __future__ import annotations
+
+from .filters import LowPass
+
+
+class StateEstimator:
+    __slots__ = ("r", "inv_dt", "v_filter", "prev_r", "prev_l", "primed",
+                 "theta_rad", "theta_rate_rps", "yaw_rate_rps", "v_mps", "x_m")
+
+    def __init__(self, r_wheel_m: float, dt_s: float, velocity_cutoff_hz: float) -> None:
+        self.r = r_wheel_m
+        self.inv_dt = 1.0 / dt_s
+        self.v_filter = LowPass(velocity_cutoff_hz, dt_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self.v_filter.reset(0.0, primed=True)
+        self.prev_r = self.prev_l = 0.0
+        self.primed = False
+        self.theta_rad = self.theta_rate_rps = self.yaw_rate_rps = 0.0
+        self.v_mps = 0.0
+        self.x_m = 0.0
+
+    def update(self, pitch_rad: float, pitch_rate_rps: float, yaw_rate_rps: float,
+               wheel_r_rad: float, wheel_l_rad: float) -> None:
+        """Angles in rad (wheel angles relative to the body, unwrapped), rates in rad/s."""
+        if self.primed:
+            wheel_rate = (wheel_r_rad - self.prev_r + wheel_l_rad - self.prev_l) * 0.5 * self.inv_dt
+        else:
+            wheel_rate = -pitch_rate_rps  # first sample: assume the wheels roll with the body
+            self.primed = True
+        self.prev_r = wheel_r_rad
+        self.prev_l = wheel_l_rad
+        self.theta_rad = pitch_rad
+        self.theta_rate_rps = pitch_rate_rps
+        self.yaw_rate_rps = yaw_rate_rps
+        self.v_mps = self.v_filter.update(self.r * (wheel_rate + pitch_rate_rps))
+        self.x_m = self.r * ((wheel_r_rad + wheel_l_rad) * 0.5 + pitch_rad)

@@ -1,0 +1,182 @@
+"""Robot parameters, gains and limits of the controller: frozen, validated at construction.
+
+Sign conventions are those of ../MODEL.md (stated once, in README "Conventions"):
+x forward along the heading, theta pitch from the gravity vertical (positive: top leaning
+forward), psi yaw counter-clockwise about the ground normal, tau = [T_R, T_L] torque applied to
+each wheel by its motor (reaction on the body); the right wheel sits at -d/2 along the axle.
+
+The longitudinal loops use the state-feedback sign: the wheel torque sum grows with
+(measured - reference). A TWIP is non-minimum-phase in velocity: to go faster it first has to
+lean forward, so the torque responds to a velocity *excess* with more forward torque. An LQR on
+[x, x', theta, theta'] with u = -K x is exactly this PID with ki_vel = -K[0], kp_vel = -K[1],
+kp_pitch = -K[2], kd_pitch = -K[3] (``tools/gains.py``; the velocity integral is the position).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+MODES = ("pid", "ndob", "ndob-pitchref")
+OBSERVERS = ("aux", "filtered")
+
+
+class ParamError(ValueError):
+    """A parameter is outside its allowed range; the message names the field."""
+
+
+def _check(obj, spec: dict) -> None:
+    """Validate every field of ``obj`` against ``spec``: name -> (low, high, unit).
+
+    Bounds are inclusive; ``None`` means unbounded. Non-finite values are always rejected.
+    """
+    cls = type(obj).__name__
+    for f in fields(obj):
+        if f.name not in spec:
+            continue
+        lo, hi, unit = spec[f.name]
+        v = getattr(obj, f.name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ParamError(f"{cls}.{f.name}: must be a number in {unit}, got {v!r}")
+        if not math.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
+            rng = f"[{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]"
+            raise ParamError(f"{cls}.{f.name}: must be in {rng} {unit}, got {v!r}")
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """The controller's nominal model of the robot (seed Table 2). May differ from the truth."""
+
+    m_body_kg: float = 17.6  # mass of the inverted pendulum body, in kg
+    m_wheel_kg: float = 2.2  # mass of each wheel, in kg
+    l_com_m: float = 0.15  # axle to body centre of gravity, in m
+    d_track_m: float = 0.47  # distance between the wheels, in m
+    r_wheel_m: float = 0.127  # wheel radius, in m
+    i1_kgm2: float = 0.4032  # body moment of inertia about its roll axis, in kg m^2
+    i2_kgm2: float = 0.3297  # body moment of inertia about the axle (pitch), in kg m^2
+    i3_kgm2: float = 0.1907  # body moment of inertia about its vertical axis (yaw), in kg m^2
+    k_wheel_kgm2: float = 0.010  # wheel moment of inertia about a diameter, in kg m^2
+    j_wheel_kgm2: float = 0.018  # wheel moment of inertia about the axle (spin), in kg m^2
+    g_mps2: float = 9.81  # gravitational acceleration, in m/s^2
+
+    def __post_init__(self) -> None:
+        _check(self, {
+            "m_body_kg": (0.1, 1000.0, "kg"),
+            "m_wheel_kg": (0.01, 100.0, "kg"),
+            "l_com_m": (0.001, 5.0, "m"),
+            "d_track_m": (0.01, 5.0, "m"),
+            "r_wheel_m": (0.005, 2.0, "m"),
+            "i1_kgm2": (1e-6, 1000.0, "kg m^2"),
+            "i2_kgm2": (1e-6, 1000.0, "kg m^2"),
+            "i3_kgm2": (1e-6, 1000.0, "kg m^2"),
+            "k_wheel_kgm2": (1e-7, 100.0, "kg m^2"),
+            "j_wheel_kgm2": (1e-7, 100.0, "kg m^2"),
+            "g_mps2": (0.1, 30.0, "m/s^2"),
+        })
+
+    def theta_eq_rad(self, slope_rad: float) -> float:
+        """Eq. 3: static equilibrium pitch from vertical on a slope (point contact)."""
+        arg = (self.m_body_kg + 2.0 * self.m_wheel_kg) * self.r_wheel_m / (
+            self.m_body_kg * self.l_com_m) * math.sin(slope_rad)
+        if abs(arg) > 1.0:
+            raise ParamError(f"no static equilibrium on a slope of {math.degrees(slope_rad):.1f} deg")
+        return math.asin(arg)
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Gains, filters and limits of the controller. Defaults: the flat-ground tuning.
+
+    The nominal loops are one PID set shared by all three modes (seed Section 4: tuned for flat
+    ground with more weight on the upright posture: LQR with Q = diag(3, 30, 300, 1), R = 1 on
+    [x, x', theta, theta'], see ``twip gains``); only the disturbance compensation differs.
+    Closed-loop poles of the linear model: -9.35 +- 3.26j, -1.02, -0.33 rad/s; the slow pair is
+    what makes PID alone recover slowly on a ramp.
+    """
+
+    mode: str = "ndob-pitchref"  # pid | ndob (conventional, Eq. 6) | ndob-pitchref (proposed, Eq. 10-12)
+    observer: str = "aux"  # aux: Chen's auxiliary-variable NDOB (no acceleration); filtered: Eq. 4
+    rate_hz: float = 500.0  # control rate, in Hz
+
+    # Velocity loop: torque sum += kp*(v - v_ref) + ki*integral(v - v_ref) + kd*d/dt(v - v_ref)
+    kp_vel_nms_per_m: float = 7.2502  # in N m per m/s
+    ki_vel_nm_per_m: float = 1.7321  # in N m per m (integral of the velocity error is a distance)
+    kd_vel_nms2_per_m: float = 0.0  # in N m per m/s^2
+    i_vel_limit_nm: float = 12.0  # clamp of the velocity integrator's torque, in N m
+    accel_limit_mps2: float = 0.75  # rate limit of the velocity reference, in m/s^2
+
+    # Pitch loop: torque sum += kp*(theta - theta_ref) + kd*theta_rate + ki*integral(theta - theta_ref)
+    kp_pitch_nm_per_rad: float = 43.4475  # in N m/rad
+    kd_pitch_nms_per_rad: float = 6.0752  # in N m s/rad
+    # A pitch integrator against a fixed reference fights the velocity integrator on a slope
+    # (theta must settle at theta_eq there), so it is off by default.
+    ki_pitch_nm_per_rads: float = 0.0  # in N m/(rad s)
+    i_pitch_limit_nm: float = 5.0  # clamp of the pitch integrator's torque, in N m
+
+    # Yaw-rate loop: torque difference T_R - T_L = kp*(r_ref - r) + ki*integral(r_ref - r) + kd*d/dt
+    kp_yaw_nms_per_rad: float = 3.0  # in N m per rad/s
+    ki_yaw_nm_per_rad: float = 6.0  # in N m per rad
+    kd_yaw_nms2_per_rad: float = 0.0  # in N m per rad/s^2
+    i_yaw_limit_nm: float = 4.0  # clamp of the yaw integrator's torque, in N m
+
+    derivative_cutoff_hz: float = 30.0  # first-order filter on differentiated errors, in Hz
+    velocity_cutoff_hz: float = 25.0  # filter on the encoder-differenced wheel velocity, in Hz
+    torque_limit_nm: float = 12.0  # saturation of each wheel's torque command, in N m
+
+    # Disturbance observer
+    observer_bandwidth_radps: float = 10.0  # y of Y = y M(0) (aux) or the Q cutoff (filtered), in rad/s
+    accel_cutoff_hz: float = 20.0  # filtered-derivative accelerations of Eq. 4, in Hz
+
+    # Real-time pitch reference (Eq. 12)
+    theta_ref_rate_limit_rps: float = 3.0  # in rad/s
+    theta_ref_limit_rad: float = 0.6  # |theta_ref| bound; the asin argument is clamped to sin of it, in rad
+
+    tip_over_rad: float = 0.8  # |pitch| beyond this is a fall: torque off, in rad
+    encoder_counts_per_rev: int = 16384  # encoder resolution (for reference; inputs are in rad)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ParamError(f"ControllerParams.mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.observer not in OBSERVERS:
+            raise ParamError(
+                f"ControllerParams.observer: must be one of {', '.join(OBSERVERS)}, got {self.observer!r}")
+        _check(self, {
+            "rate_hz": (10.0, 10000.0, "Hz"),
+            "kp_vel_nms_per_m": (0.0, 1000.0, "N m s/m"),
+            "ki_vel_nm_per_m": (0.0, 1000.0, "N m/m"),
+            "kd_vel_nms2_per_m": (0.0, 100.0, "N m s^2/m"),
+            "i_vel_limit_nm": (0.0, 1000.0, "N m"),
+            "accel_limit_mps2": (0.01, 50.0, "m/s^2"),
+            "kp_pitch_nm_per_rad": (0.0, 10000.0, "N m/rad"),
+            "kd_pitch_nms_per_rad": (0.0, 1000.0, "N m s/rad"),
+            "ki_pitch_nm_per_rads": (0.0, 10000.0, "N m/(rad s)"),
+            "i_pitch_limit_nm": (0.0, 1000.0, "N m"),
+            "kp_yaw_nms_per_rad": (0.0, 1000.0, "N m s/rad"),
+            "ki_yaw_nm_per_rad": (0.0, 1000.0, "N m/rad"),
+            "kd_yaw_nms2_per_rad": (0.0, 100.0, "N m s^2/rad"),
+            "i_yaw_limit_nm": (0.0, 1000.0, "N m"),
+            "derivative_cutoff_hz": (0.1, None, "Hz"),
+            "velocity_cutoff_hz": (0.1, None, "Hz"),
+            "torque_limit_nm": (0.01, 1000.0, "N m"),
+            "observer_bandwidth_radps": (0.1, 1000.0, "rad/s"),
+            "accel_cutoff_hz": (0.1, None, "Hz"),
+            "theta_ref_rate_limit_rps": (0.001, 100.0, "rad/s"),
+            "theta_ref_limit_rad": (0.0, 1.3, "rad"),
+            "tip_over_rad": (0.05, 1.5, "rad"),
+            "encoder_counts_per_rev": (1, 1 << 24, "counts"),
+        })
+        # Filters are discretised at the control rate: keep their cutoffs below Nyquist.
+        nyq = self.rate_hz / 2.0
+        for name in ("derivative_cutoff_hz", "velocity_cutoff_hz", "accel_cutoff_hz"):
+            if getattr(self, name) >= nyq:
+                raise ParamError(
+                    f"ControllerParams.{name}: must be below the Nyquist rate {nyq:g} Hz at rate_hz="
+                    f"{self.rate_hz:g}, got {getattr(self, name)!r}")
+        if self.observer_bandwidth_radps / self.rate_hz > 0.5:
+            raise ParamError(
+                f"ControllerParams.observer_bandwidth_radps: must be at most rate_hz/2 = {self.rate_hz / 2:g}"
+                f" rad/s for the fixed-step observer to be stable, got {self.observer_bandwidth_radps!r}")
+
+    @property
+    def dt_s(self) -> float:
+        """Control period, in s."""
+        return 1.0 / self.rate_hz

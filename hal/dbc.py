@@ -1,0 +1,52 @@
+"""Load the project's CAN database (``dbc/twip.dbc``), the single source of truth for every frame.
+
+``load_database()`` returns a :class:`cantools.database.can.Database` loaded with ``strict=True``
+(overlapping signals, signals outside the frame and the like are errors). Any failure to read or
+parse the file raises :class:`DbcError` naming the path and cantools' own message (which names the
+line and column for syntax errors).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cantools
+from cantools.database.can import Database
+
+__all__ = ["DBC_PATH", "DbcError", "load_database"]
+
+#: The repository's DBC file, located relative to this package (works from a checkout or an
+#: editable install).
+DBC_PATH: Path = Path(__file__).resolve().parent.parent / "dbc" / "twip.dbc"
+
+
+class DbcError(Exception):
+    """The DBC file is missing, unreadable or invalid. ``.path`` is the file, ``.reason`` the cause."""
+
+    def __init__(self, path: os.PathLike | str, reason: str) -> None:
+        self.path = Path(path)
+        self.reason = reason
+        super().__init__(f"cannot load CAN database {self.path}: {reason}")
+
+
+def load_database(path: os.PathLike | str = DBC_PATH) -> Database:
+    """Load and validate a DBC file with cantools (``strict=True``).
+
+    :raises DbcError: the file is missing or unreadable, or cantools rejects it.
+    """
+    p = Path(path)
+    try:
+        db = cantools.database.load_file(str(p), database_format="dbc", strict=True)
+    except FileNotFoundError:
+        raise DbcError(p, "file not found") from None
+    except OSError as exc:  # permission denied, is a directory, ...
+        raise DbcError(p, exc.strerror or str(exc)) from None
+    except UnicodeDecodeError as exc:
+        raise DbcError(p, f"not a text file ({exc.reason} at byte {exc.start})") from None
+    except (cantools.database.Error, ValueError, KeyError, TypeError) as exc:
+        # cantools' parse errors read like 'DBC: "Invalid syntax at line 17, column 26: ..."'.
+        raise DbcError(p, str(exc) or type(exc).__name__) from None
+    if not isinstance(db, Database):  # pragma: no cover - database_format="dbc" guarantees it
+        raise DbcError(p, f"not a CAN database ({type(db).__name__})")
+    return db

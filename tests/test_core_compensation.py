@@ -1,0 +1,87 @@
+"""Compensation (Eq. 6, 10-12): signs checked against MODEL.md's worked example and numpy."""
+import math
+
+import numpy as np
+import pytest
+
+from firmware_py.compensation import ConventionalCompensation, ModulatedCompensation
+from firmware_py.params import RobotParams
+
+P = RobotParams()
+MT = P.m_body_kg + 2 * P.m_wheel_kg
+
+
+def b_matrix():
+    r, d = P.r_wheel_m, P.d_track_m
+    return np.array([[1 / r, 1 / r], [-1, -1], [d / (2 * r), -d / (2 * r)]])
+
+
+def b_tilde():
+    r, d = P.r_wheel_m, P.d_track_m
+    return np.array([[1 / r, 1 / r, 0], [-1, -1, 1], [d / (2 * r), -d / (2 * r), 0]])
+
+
+def settle(comp, d, n=2000):
+    for _ in range(n):
+        comp.update(*d)
+    return comp
+
+
+def test_ramp_worked_check_gives_eq3():
+    # GIVEN the steady ramp disturbance of MODEL.md: d1 = -Mt g sin(10 deg), d2 = d3 = 0
+    d1 = -MT * P.g_mps2 * math.sin(math.radians(10.0))
+    assert d1 == pytest.approx(-37.48, abs=0.01)
+    # WHEN the modulated compensation has settled (theta_ref is rate limited)
+    c = settle(ModulatedCompensation(P, 0.6, 1.0, 0.002), (d1, 0.0, 0.0))
+    # THEN each wheel gets +2.38 N m and theta_ref is Eq. 3's 10.59 deg
+    assert c.tau_r == pytest.approx(2.38, abs=0.005)
+    assert c.tau_l == pytest.approx(2.38, abs=0.005)
+    assert math.degrees(c.theta_ref) == pytest.approx(10.590, abs=0.005)
+    assert math.degrees(c.theta_ref) == pytest.approx(math.degrees(P.theta_eq_rad(math.radians(10))), abs=1e-6)
+    assert c.clamp_count == 0
+
+
+@pytest.mark.parametrize("d", [(12.0, -3.0, 0.7), (-5.0, 1.5, -2.0), (0.0, 0.0, 1.0)])
+def test_modulated_input_cancels_the_estimate(d):
+    # B~ u_c = -D^ with u_c = [tau_R, tau_L, mB g l sin(theta_ref)]
+    c = settle(ModulatedCompensation(P, 1.2, 100.0, 0.002), d, n=10)
+    u = np.array([c.tau_r, c.tau_l, P.m_body_kg * P.g_mps2 * P.l_com_m * math.sin(c.theta_ref)])
+    np.testing.assert_allclose(b_tilde() @ u, -np.array(d), atol=1e-9)
+
+
+@pytest.mark.parametrize("d", [(12.0, -3.0, 0.7), (-37.48, 0.0, 0.0), (0.0, 2.0, 0.0)])
+def test_conventional_is_minus_pseudoinverse(d):
+    c = ConventionalCompensation(P)
+    c.update(*d)
+    expect = -np.linalg.pinv(b_matrix()) @ np.array(d)
+    np.testing.assert_allclose([c.tau_r, c.tau_l], expect, atol=1e-9)
+
+
+def test_conventional_leaves_unmatched_residual():
+    # Eq. 7: D - B B+ D^ != 0 for the ramp disturbance, which is unmatched
+    d = np.array([-37.48, 0.0, 0.0])
+    c = ConventionalCompensation(P)
+    c.update(*d)
+    residual = d + b_matrix() @ np.array([c.tau_r, c.tau_l])
+    assert np.linalg.norm(residual) > 0.5
+    # while the modulated one cancels it exactly (B~ square and invertible)
+    assert abs(np.linalg.det(b_tilde())) > 1e-6
+
+
+def test_asin_argument_clamped_and_counted():
+    c = ModulatedCompensation(P, 0.5, 1000.0, 0.002)
+    c.update(-1000.0, 0.0, 0.0)  # demands asin of > 1
+    assert c.clamp_count == 1
+    assert c.theta_ref_target == pytest.approx(0.5)
+    c.update(1000.0, 0.0, 0.0)
+    assert c.clamp_count == 2
+    assert c.theta_ref_target == pytest.approx(-0.5)
+
+
+def test_theta_ref_rate_limited():
+    c = ModulatedCompensation(P, 0.6, 1.0, 0.002)
+    c.update(-37.48, 0.0, 0.0)
+    assert c.theta_ref == pytest.approx(0.002)  # 1 rad/s * 2 ms
+    for _ in range(49):
+        c.update(-37.48, 0.0, 0.0)
+    assert c.theta_ref == pytest.approx(0.1)

@@ -1,0 +1,47 @@
+"""``twip``: the command line. Each subcommand is a thin module over the packages.
+
+Exit codes: 0 success, 1 a run failed or a check did not hold, 2 bad usage or bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from . import cmd_compare, cmd_scenarios
+
+COMMANDS = (cmd_scenarios, cmd_compare)
+
+
+class UsageError(Exception):
+    """Bad input from the user: printed as one line, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="twip",
+        description="TWIP balancing controller (Kim & Kwon 2022): run the seed's scenarios, compare "
+                    "the PID, conventional NDOB and proposed NDOB + pitch reference controllers.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for mod in COMMANDS:
+        mod.add_subparser(sub)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as e:
+        print(f"twip {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:  # parameter and scenario validation errors name the field
+        print(f"twip {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"twip {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

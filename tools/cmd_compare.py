@@ -1,0 +1,78 @@
+"""``twip compare`` and ``twip demo``: the three controllers on the seed's scenarios."""
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+from firmware_py.params import MODES
+from sim_bus.scenarios import BUILDERS, build
+
+from . import inprocess
+from .compare import compare, format_table
+
+
+def _scenario_options(p) -> None:
+    p.add_argument("--slope", type=float, metavar="DEG", help="override the ramp's slope (negative: downhill)")
+    p.add_argument("--speed", type=float, metavar="MPS", help="override the driving speed, in m/s")
+    p.add_argument("--payload", type=float, metavar="KG", help="override the payload mass, in kg")
+    p.add_argument("--no-friction", action="store_true",
+                   help="switch the plant's axle friction and rolling resistance off (point contact)")
+    p.add_argument("--seed", type=int, metavar="N", help="seed of the sensor noise (default: 0)")
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser("compare", help="run the three controllers on a scenario and print the table",
+                       description="Run pid, ndob and ndob-pitchref on SCENARIO and print their metrics.")
+    p.add_argument("scenario", choices=list(BUILDERS), metavar="SCENARIO",
+                   help="one of: " + ", ".join(BUILDERS))
+    _scenario_options(p)
+    p.add_argument("--controllers", default=",".join(MODES),
+                   help="comma-separated subset of " + ",".join(MODES))
+    p.add_argument("--plot", metavar="DIR", help="write the scenario's figure (PNG) into DIR")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=_do_compare)
+
+    d = sub.add_parser("demo", help="every scenario, three controllers: tables and figures",
+                       description="Run every scenario with the three controllers, print the tables, "
+                                   "write one PNG per scenario.")
+    d.add_argument("--plot", metavar="DIR", default="out", help="directory for the PNGs (default: out)")
+    d.add_argument("--json", metavar="FILE", help="also write all results as JSON to FILE")
+    d.set_defaults(func=_do_demo)
+
+
+def _modes(text: str) -> tuple:
+    modes = tuple(m.strip() for m in text.split(",") if m.strip())
+    bad = [m for m in modes if m not in MODES]
+    if bad or not modes:
+        from .cli import UsageError
+        raise UsageError(f"--controllers: unknown {', '.join(bad) or '(none)'}; choose from {', '.join(MODES)}")
+    return modes
+
+
+def _do_compare(args) -> int:
+    sc = build(args.scenario, slope_deg=args.slope, speed_mps=args.speed, payload_kg=args.payload,
+               friction=False if args.no_friction else None, seed=args.seed)
+    res = compare(sc, inprocess.run, _modes(args.controllers), plot_dir=args.plot)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(format_table(res))
+        if args.plot:
+            print(f"figures in {args.plot}/")
+    return 0
+
+
+def _do_demo(args) -> int:
+    results = []
+    for name in BUILDERS:
+        t0 = time.perf_counter()
+        res = compare(build(name), inprocess.run, MODES, plot_dir=args.plot)
+        results.append(res)
+        print(format_table(res))
+        print(f"({time.perf_counter() - t0:.1f} s)\n", flush=True)
+    print(f"figures in {args.plot}/")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+    return 0

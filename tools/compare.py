@@ -1,0 +1,92 @@
+"""Run the three controllers on a scenario and tabulate the metrics."""
+from __future__ import annotations
+
+from typing import Callable
+
+from firmware_py.params import MODES
+from sim_bus.scenarios import Scenario, variant
+
+from . import metrics as M
+from .record import Record
+
+Runner = Callable[[Scenario, str], Record]
+
+COLUMNS = (
+    # (metric key, header, format)
+    ("velocity_rmse_mps", "v RMSE m/s", "{:.3f}"),
+    ("max_velocity_drop_mps", "v drop m/s", "{:.3f}"),
+    ("recovery_time_s", "recover s", "{:.2f}"),
+    ("standstill_drift_m", "drift m", "{:.3f}"),
+    ("steady_pitch_deg", "pitch deg", "{:.2f}"),
+    ("steady_theta_ref_deg", "th_ref deg", "{:.2f}"),
+    ("theta_eq_deg", "th_eq deg", "{:.2f}"),
+    ("heading_drift_deg", "heading deg", "{:.2f}"),
+    ("peak_torque_nm", "peak T Nm", "{:.2f}"),
+    ("fell", "fell", "{}"),
+)
+
+
+def run_modes(sc: Scenario, runner: Runner, modes=MODES) -> tuple[dict, dict]:
+    results, records = {}, {}
+    for mode in modes:
+        rec = runner(sc, mode)
+        records[mode] = rec
+        results[mode] = M.compute(rec, sc)
+    return results, records
+
+
+def compare(sc: Scenario, runner: Runner, modes=MODES, plot_dir=None) -> dict:
+    """``{"scenario": name, "results": {mode: metrics}}``; fig3-slopes adds ``"variants"``
+    (one entry per slope) and its ``results`` are those of the scenario's own slope."""
+    from . import plots
+    out = {"scenario": sc.name, "slope_deg": sc.slope_deg, "speed_mps": sc.speed_mps,
+           "friction": sc.friction, "seed": sc.seed}
+    if sc.variants:
+        out["variants"] = []
+        for slope in sc.variants:
+            v = variant(sc, slope)
+            res, recs = run_modes(v, runner, modes)
+            out["variants"].append({"slope_deg": slope, "results": res})
+            if plot_dir is not None:
+                plots.scenario_figure(v, recs, plot_dir, suffix=f"-{slope:g}deg")
+            if slope == sc.slope_deg:
+                out["results"] = res
+        if "results" not in out:
+            out["results"], _ = run_modes(sc, runner, modes)
+    else:
+        out["results"], recs = run_modes(sc, runner, modes)
+        if plot_dir is not None:
+            out["plot"] = str(plots.scenario_figure(sc, recs, plot_dir))
+    return out
+
+
+def _cell(key, fmt, m):
+    v = m.get(key)
+    if v is None:
+        if key == "recovery_time_s" and m.get("recovered") is False:
+            return "never"
+        return "-"
+    return fmt.format(v)
+
+
+def format_table(result: dict) -> str:
+    rows = []
+    if "variants" in result:
+        for var in result["variants"]:
+            for mode, m in var["results"].items():
+                rows.append((f"{var['slope_deg']:g} deg", mode, m))
+    else:
+        for mode, m in result["results"].items():
+            rows.append(("", mode, m))
+    head = ["", "controller"] + [h for _, h, _ in COLUMNS]
+    body = [[a, mode] + [_cell(k, f, m) for k, _, f in COLUMNS] for a, mode, m in rows]
+    widths = [max(len(str(r[i])) for r in [head] + body) for i in range(len(head))]
+    if not any(r[0] for r in body):
+        widths[0] = 0
+    lines = [f"== {result['scenario']} (slope {result['slope_deg']:g} deg, speed {result['speed_mps']:g} m/s, "
+             f"friction {'on' if result['friction'] else 'off'}, seed {result['seed']})"]
+    fmt_row = lambda r: "  ".join(str(c).rjust(w) for c, w in zip(r, widths) if w).rstrip()
+    lines.append(fmt_row(head))
+    lines.append(fmt_row(["-" * w for w in widths]))
+    lines.extend(fmt_row(r) for r in body)
+    return "\n".join(lines)

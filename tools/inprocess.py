@@ -1,0 +1,74 @@
+"""Run a scenario with the controller and the plant in one process (direct calls, no bus).
+
+The reference run the bus runs are compared with. Per control tick k (t = k dt):
+sensors sample the plant at t, the controller steps, its torques act over [t, t + dt].
+"""
+from __future__ import annotations
+
+import math
+
+from firmware_py.controller import Controller
+from firmware_py.params import ControllerParams, RobotParams
+from sim_bus.plant import Payload, Plant, PlantParams
+from sim_bus.scenarios import Scenario
+from sim_bus.sensors import SensorParams, Sensors
+from sim_bus.terrain import Terrain
+
+from .record import Record
+
+
+def make_world(sc: Scenario, physics_rate_hz: float = 2000.0,
+               sensor_params: SensorParams | None = None) -> tuple[Plant, Sensors]:
+    terrain = Terrain.from_segments(sc.terrain)
+    plant = Plant(PlantParams(friction_enabled=sc.friction, physics_rate_hz=physics_rate_hz), terrain)
+    plant.reset()
+    return plant, Sensors(sensor_params or SensorParams(), seed=sc.seed)
+
+
+def payload_of(ev) -> Payload | None:
+    if ev.mass_kg <= 0:
+        return None
+    return Payload(mass_kg=ev.mass_kg, forward_m=ev.forward_m, lateral_m=ev.lateral_m,
+                   height_m=ev.height_m)
+
+
+def run(sc: Scenario, mode: str, params: ControllerParams | None = None,
+        robot: RobotParams | None = None, physics_rate_hz: float = 2000.0,
+        sensor_params: SensorParams | None = None, stop_on_fall: bool = True) -> Record:
+    """Run ``sc`` with the controller in ``mode``; returns the Record of every tick."""
+    from dataclasses import replace
+    params = replace(params or ControllerParams(), mode=mode)
+    ctrl = Controller(params, robot or RobotParams())
+    plant, sensors = make_world(sc, physics_rate_hz, sensor_params)
+    dt = params.dt_s
+    n = int(round(sc.duration_s / dt))
+    rec = Record(n)
+    events = sorted(sc.payload_events, key=lambda e: e.t_s)
+    ev_i = 0
+    cmds = sc.commands
+    cmd_i = 0
+    tip = params.tip_over_rad
+    for k in range(n):
+        t = k * dt
+        while ev_i < len(events) and events[ev_i].t_s <= t + 1e-9:
+            plant.set_payload(payload_of(events[ev_i]))
+            ev_i += 1
+        while cmd_i + 1 < len(cmds) and cmds[cmd_i + 1].t_s <= t + 1e-9:
+            cmd_i += 1
+        cmd = cmds[cmd_i]
+        m = sensors.sample(plant)
+        ctrl.step(m.imu_pitch_rad, m.imu_pitch_rate_rps, m.imu_yaw_rate_rps, m.enc_r_rad, m.enc_l_rad,
+                  cmd.v_ref_mps, cmd.yaw_rate_ref_rps)
+        rec.append(t, plant.s_m, plant.x_m, plant.v_mps, plant.theta_rad, plant.psi_rad, plant.alpha_rad,
+                   cmd.v_ref_mps, ctrl.theta_ref_rad, ctrl.d1, ctrl.d2, ctrl.d3,
+                   ctrl.torque_r_nm, ctrl.torque_l_nm, ctrl.comp_r_nm, ctrl.comp_l_nm)
+        if abs(plant.theta_rad) > tip:
+            rec.fell = True
+            if stop_on_fall:
+                break
+        plant.command_torque(ctrl.torque_r_nm, ctrl.torque_l_nm)
+        plant.advance(dt)
+        if not math.isfinite(plant.theta_rad):
+            rec.fell = True
+            break
+    return rec
