@@ -114,7 +114,9 @@ class ControllerParams:
 
     # Yaw-rate loop: torque difference T_R - T_L = kp*(r_ref - r) + ki*integral(r_ref - r) + kd*d/dt
     kp_yaw_nms_per_rad: float = 3.0  # in N m per rad/s
-    ki_yaw_nm_per_rad: float = 6.0  # in N m per rad
+    # Off by default: the seed's Fig. 13 PID drifts far off the line under a lateral weight, as a
+    # yaw-rate loop without integral does; with ki_yaw = 6 PID alone holds the heading to 0.5 deg.
+    ki_yaw_nm_per_rad: float = 0.0  # in N m per rad
     kd_yaw_nms2_per_rad: float = 0.0  # in N m per rad/s^2
     i_yaw_limit_nm: float = 4.0  # clamp of the yaw integrator's torque, in N m
 

@@ -216,12 +216,12 @@ def _gen_source(name: str, sigs: Sequence[SignalLayout], range_mode: str) -> str
             ]
     if range_mode == "clamp":
         enc += ["    if c:", "        codec.clamps += c"]
-    # unsigned raws are within [raw_min, raw_max] subset of [0, 2^len) after clamp/check
-    word = " | ".join(
-        (f"(r{s.index} & {s.mask:#x})" if s.signed else f"r{s.index}") if not s.start else
-        (f"((r{s.index} & {s.mask:#x}) << {s.start})" if s.signed else f"(r{s.index} << {s.start})")
-        for s in sigs
-    ) or "0"
+    # after a clamp, unsigned raws lie in [raw_min, raw_max], a subset of [0, 2^len): no mask
+    def field_of(s: SignalLayout) -> str:
+        r = f"r{s.index}" if range_mode == "clamp" and not s.signed else f"(r{s.index} & {s.mask:#x})"
+        return f"({r} << {s.start})" if s.start else r
+
+    word = " | ".join(field_of(s) for s in sigs) or "0"
 
     dec: list[str] = []
     raw_dec: list[str] = []

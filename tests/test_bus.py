@@ -221,7 +221,8 @@ def test_udp_echoes_own_frames_and_nodebus_drops_them():
 def test_to_env_reaches_python_can(monkeypatch):
     cfg = unique_udp_channel()
     with open_bus(cfg) as a:
-        monkeypatch.setattr(os, "environ", {**os.environ, **cfg.to_env()})
+        for k, v in cfg.to_env().items():
+            monkeypatch.setenv(k, v)
         loaded = can.util.load_config()
         assert loaded["interface"] == "udp_multicast" and loaded["port"] == cfg.kwargs["port"]
         with open_bus() as b:

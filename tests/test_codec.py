@@ -127,6 +127,9 @@ def test_encode_equals_cantools(frame):
     assert bytes(buf) == ref
     assert DB.encode_message(codec.name, dict(zip(codec.signal_names, raws)), scaling=False, strict=False) == ref
     assert codec.clamps == 0
+    strict_buf = bytearray(8)
+    RAISING[codec.name].encode_into(strict_buf, *phys)  # in range: no error, same bytes
+    assert strict_buf == buf
     # raw path and round trip
     raw_buf = bytearray(8)
     codec.encode_raw_into(raw_buf, *raws)
