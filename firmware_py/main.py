@@ -1,0 +1,133 @@
+"""``twip-fw``: the firmware process. Talks over CAN to two motor drivers and an IMU.
+
+Exit codes: 0 the run ended (ticks done or SIGTERM), 1 the loop ended in FAULT or the devices
+never appeared, 2 bad configuration or a bus that cannot be opened.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from dataclasses import fields, replace
+
+from .controller import Controller
+from .params import MODES, OBSERVERS, ControllerParams, ParamError, RobotParams
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="twip-fw",
+        description="TWIP balancing firmware: a fixed-rate control loop over CAN (frames in dbc/twip.dbc). "
+                    "Sends SYNC, collects the tick's motor feedback and IMU frames, runs the controller, "
+                    "sends the torque commands; status and telemetry every --status-every ticks.",
+        epilog="Bus options follow python-can: without --interface/--channel, CAN_INTERFACE / CAN_CHANNEL / "
+               "CAN_BITRATE and python-can's config files (~/.canrc, can.ini) apply; with none of them, "
+               "socketcan vcan0 where it exists, else udp_multicast on loopback.")
+    b = p.add_argument_group("bus")
+    b.add_argument("--interface", help="python-can interface: socketcan, udp_multicast, virtual, slcan, ...")
+    b.add_argument("--channel", help="channel: can0 / vcan0 (socketcan), a multicast group (udp_multicast), "
+                                     "a serial port (slcan)")
+    b.add_argument("--port", type=int, help="UDP port (udp_multicast only)")
+    b.add_argument("--bitrate", type=int, help="bit rate in bit/s (hardware interfaces)")
+    c = p.add_argument_group("controller")
+    c.add_argument("--controller", choices=MODES, default="ndob-pitchref",
+                   help="compensation mode: pid, ndob (conventional, Eq. 6) or ndob-pitchref (proposed; default)")
+    c.add_argument("--observer", choices=OBSERVERS, help="disturbance observer form (default: aux)")
+    c.add_argument("--config", metavar="FILE",
+                   help="JSON object of ControllerParams overrides, e.g. {\"kp_pitch_nm_per_rad\": 40}")
+    t = p.add_argument_group("loop")
+    t.add_argument("--rate", type=float, default=500.0, help="control rate in Hz (default 500)")
+    t.add_argument("--realtime", action="store_true",
+                   help="wall-clock deadlines (default: lockstep with the simulator)")
+    t.add_argument("--ticks", type=int, default=0, help="stop after N ticks (default 0: run until SIGTERM)")
+    t.add_argument("--status-every", type=int, default=5, help="status and telemetry every N ticks (default 5)")
+    t.add_argument("--lockstep-timeout", type=float, default=1.0,
+                   help="lockstep: seconds to wait for a tick's feedback before FAULT (default 1.0)")
+    t.add_argument("--device-timeout", type=float, default=10.0,
+                   help="seconds to wait for the devices' heartbeats at start-up (default 10)")
+    t.add_argument("--max-missed", type=int, default=5,
+                   help="wall clock: consecutive ticks of missing feedback tolerated (last values held) "
+                        "before FAULT (default 5)")
+    return p
+
+
+def load_params(args) -> ControllerParams:
+    over = {}
+    if args.config:
+        try:
+            with open(args.config) as f:
+                over = json.load(f)
+        except (OSError, json.JSONDecodeError) as e:
+            raise ParamError(f"--config {args.config}: {e}") from None
+        if not isinstance(over, dict):
+            raise ParamError(f"--config {args.config}: must hold a JSON object of ControllerParams fields")
+        known = {f.name for f in fields(ControllerParams)}
+        bad = sorted(set(over) - known)
+        if bad:
+            raise ParamError(f"--config {args.config}: unknown field(s) {', '.join(bad)}")
+    over["mode"] = args.controller
+    over["rate_hz"] = args.rate
+    if args.observer:
+        over["observer"] = args.observer
+    return replace(ControllerParams(), **over)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from hal.bus import BusOpenError, open_node_bus
+    from hal.dbc import DbcError
+    try:
+        params = load_params(args)
+    except (ParamError, TypeError) as e:
+        print(f"twip-fw: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        from hal.codec import CodecSet
+        codecs = CodecSet.from_dbc()
+    except DbcError as e:
+        print(f"twip-fw: error: {e}", file=sys.stderr)
+        return 2
+    extra = {"port": args.port} if args.port else {}
+    try:
+        bus = open_node_bus(None, (), interface=args.interface, channel=args.channel,
+                            bitrate=args.bitrate, **extra)
+    except BusOpenError as e:
+        print(f"twip-fw: error: {e}", file=sys.stderr)
+        return 2
+    from .loop import FirmwareLoop
+    loop = FirmwareLoop(bus, Controller(params, RobotParams()), codecs, rate_hz=args.rate,
+                        realtime=args.realtime, status_every=args.status_every,
+                        lockstep_timeout_s=args.lockstep_timeout, max_missed=args.max_missed)
+
+    def stop(signum, frame):
+        loop.stopped = True
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    rc = 0
+    try:
+        if not loop.wait_devices(args.device_timeout):
+            missing = [n for n in ("DRV_R", "DRV_L", "IMU") if not loop.hb_seen[n]]
+            print(f"twip-fw: error: no heartbeat from {', '.join(missing)} within {args.device_timeout:g} s "
+                  f"on {bus.channel_info}", file=sys.stderr)
+            loop.shutdown_commands(0)
+            return 1
+        status = loop.run(args.ticks)
+        if status["state"] == "FAULT":
+            rc = 1
+    except Exception as e:  # the loop already commanded zero torque and latched FAULT
+        status = loop.status()
+        status["error"] = f"{type(e).__name__}: {e}"
+        rc = 1
+    finally:
+        bus.shutdown()
+    print(json.dumps({"status": status}), flush=True)
+    st = status
+    print(f"twip-fw: {st['ticks']} ticks, state {st['state']} ({st['fault']}), overruns {st['overruns']}, "
+          f"missed feedback {st['missed_feedback']}, lateness p50/p99/max {st['lateness_us']['p50']}/"
+          f"{st['lateness_us']['p99']}/{st['lateness_us']['max']} us, rtf {st['rtf']}", file=sys.stderr)
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

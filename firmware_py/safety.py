@@ -1,0 +1,69 @@
+"""The safety state machine: named states and events; FAULT is latched until an explicit reset.
+
+BOOT -> WAIT_DEVICES (until the heartbeats of both drivers and the IMU are seen) -> READY
+(torque off) -> BALANCING (host enables) ; any fault -> FAULT (zero torque, latched until the
+host sends FaultReset with Enable off); e-stop from the host -> ESTOP (zero torque) until the
+e-stop is released and the host enables again. Values match FwStatus_State / FwStatus_Fault.
+"""
+from __future__ import annotations
+
+BOOT, WAIT_DEVICES, READY, BALANCING, FAULT, ESTOP = range(6)
+STATE_NAMES = ("BOOT", "WAIT_DEVICES", "READY", "BALANCING", "FAULT", "ESTOP")
+
+# Fault codes (FwStatus_Fault)
+F_NONE, F_TIP_OVER, F_FEEDBACK_TIMEOUT, F_IMU_TIMEOUT, F_EXCEPTION, F_NON_FINITE, F_E2E, F_HOST_TIMEOUT = range(8)
+FAULT_NAMES = ("none", "tip-over", "feedback timeout", "imu timeout", "exception", "non-finite input",
+               "e2e error", "host timeout")
+
+
+class SafetyStateMachine:
+    __slots__ = ("state", "fault", "transitions")
+
+    def __init__(self) -> None:
+        self.state = BOOT
+        self.fault = F_NONE
+        self.transitions = 0
+
+    def _go(self, state: int) -> None:
+        if state != self.state:
+            self.state = state
+            self.transitions += 1
+
+    def boot_done(self) -> None:
+        if self.state == BOOT:
+            self._go(WAIT_DEVICES)
+
+    def devices_seen(self) -> None:
+        if self.state == WAIT_DEVICES:
+            self._go(READY)
+
+    def trip(self, fault: int) -> None:
+        """Any fault: zero torque from now on, latched."""
+        if self.state != FAULT:
+            self.fault = fault
+            self._go(FAULT)
+
+    def host(self, enable: bool, estop: bool, fault_reset: bool) -> None:
+        """Apply the host's drive command flags."""
+        s = self.state
+        if estop:
+            if s in (READY, BALANCING):
+                self._go(ESTOP)
+            return
+        if s == ESTOP and not enable:
+            self._go(READY)
+        elif s == FAULT and fault_reset and not enable:
+            self.fault = F_NONE
+            self._go(READY)
+        elif s == READY and enable:
+            self._go(BALANCING)
+        elif s == BALANCING and not enable:
+            self._go(READY)
+
+    @property
+    def torque_allowed(self) -> bool:
+        return self.state == BALANCING
+
+    @property
+    def name(self) -> str:
+        return STATE_NAMES[self.state]

@@ -1,0 +1,139 @@
+"""Device classes: what the controller needs from the motor drivers and the IMU, nothing of CAN.
+
+Each device owns its compiled codecs, its reusable TX message and its E2E state. The loop hands it
+received frame data (``on_*``) and reads plain attributes; the device checks E2E, decodes into
+preallocated fields and never lets a bad frame change them.
+"""
+from __future__ import annotations
+
+import math
+
+from .codec import CodecSet
+from .e2e import E2EChecker, E2EProtector, E2EStatus
+
+_GOOD = (E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.INITIAL)
+_TWO_PI = 2.0 * math.pi
+_INT24 = 1 << 24
+_HALF24 = 1 << 23
+
+
+class MotorDriver:
+    """One wheel's motor driver: torque command out, wheel angle and velocity (relative to the body) in."""
+
+    __slots__ = ("side", "cmd", "cmd_msg", "protector", "fb", "checker", "rad_per_count",
+                 "last_raw", "counts", "position_rad", "velocity_rps", "state", "tick8",
+                 "updates", "rejected", "primed")
+
+    def __init__(self, codecs: CodecSet, side: str, counts_per_rev: int = 16384) -> None:
+        if side not in ("R", "L"):
+            raise ValueError(f"side must be 'R' or 'L', got {side!r}")
+        self.side = side
+        self.cmd = codecs[f"MotorCmd_{side}"]
+        self.cmd_msg = self.cmd.msg
+        self.protector = E2EProtector(self.cmd)
+        self.fb = codecs[f"MotorFb_{side}"]
+        self.checker = E2EChecker(self.fb)
+        self.rad_per_count = _TWO_PI / counts_per_rev
+        self.updates = 0
+        self.rejected = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self.last_raw = 0
+        self.counts = 0
+        self.position_rad = 0.0
+        self.velocity_rps = 0.0
+        self.state = 0
+        self.tick8 = -1
+        self.primed = False
+
+    def command(self, torque_nm: float, tick: int, enabled: bool):
+        """Encode the torque command for ``tick`` (E2E protected); returns the message to send."""
+        self.cmd.encode(0, 0, 1 if enabled else 0, torque_nm if enabled else 0.0, tick & 0xFFFF)
+        self.protector.protect(self.cmd_msg.data)
+        return self.cmd_msg
+
+    def on_feedback(self, data) -> bool:
+        """Take a MotorFb frame; False (and counted) if E2E rejects it."""
+        if self.checker.check(data) not in _GOOD:
+            self.rejected += 1
+            return False
+        v = self.fb.decode(data)  # Crc, Alive, State, Position, Velocity, Tick
+        raw = v[3]
+        if self.primed:
+            d = (raw - self.last_raw) % _INT24
+            if d >= _HALF24:
+                d -= _INT24
+            self.counts += d
+        else:
+            self.counts = raw
+            self.primed = True
+        self.last_raw = raw
+        self.position_rad = self.counts * self.rad_per_count
+        self.velocity_rps = v[4]
+        self.state = v[2]
+        self.tick8 = v[5]
+        self.updates += 1
+        return True
+
+
+class Imu:
+    """The IMU: pitch from the gravity vertical (rad), pitch and yaw rates (rad/s)."""
+
+    __slots__ = ("motion", "checker", "pitch_rad", "pitch_rate_rps", "yaw_rate_rps", "status",
+                 "tick8", "updates", "rejected")
+
+    def __init__(self, codecs: CodecSet) -> None:
+        self.motion = codecs["ImuMotion"]
+        self.checker = E2EChecker(self.motion)
+        self.updates = 0
+        self.rejected = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self.pitch_rad = self.pitch_rate_rps = self.yaw_rate_rps = 0.0
+        self.status = 0
+        self.tick8 = -1
+
+    def on_motion(self, data) -> bool:
+        if self.checker.check(data) not in _GOOD:
+            self.rejected += 1
+            return False
+        v = self.motion.decode(data)  # Crc, Alive, Status, Pitch, PitchRate, YawRate, Tick
+        self.status = v[2]
+        self.pitch_rad = v[3]
+        self.pitch_rate_rps = v[4]
+        self.yaw_rate_rps = v[5]
+        self.tick8 = v[6]
+        self.updates += 1
+        return True
+
+
+class HostLink:
+    """The host's drive command: velocity and yaw-rate references, enable, e-stop, fault reset."""
+
+    __slots__ = ("codec", "checker", "v_ref_mps", "yaw_rate_ref_rps", "mode", "enable", "estop",
+                 "fault_reset", "updates", "rejected")
+
+    def __init__(self, codecs: CodecSet) -> None:
+        self.codec = codecs["DriveCmd"]
+        self.checker = E2EChecker(self.codec)
+        self.v_ref_mps = self.yaw_rate_ref_rps = 0.0
+        self.mode = 0
+        self.enable = self.estop = self.fault_reset = False
+        self.updates = 0
+        self.rejected = 0
+
+    def on_drive(self, data) -> bool:
+        if self.checker.check(data) not in _GOOD:
+            self.rejected += 1
+            return False
+        v = self.codec.decode(data)  # Crc, Alive, Mode, Enable, EStop, VelRef, YawRateRef, FaultReset
+        self.mode = v[2]
+        self.enable = bool(v[3])
+        self.estop = bool(v[4])
+        self.v_ref_mps = v[5]
+        self.yaw_rate_ref_rps = v[6]
+        self.fault_reset = bool(v[7])
+        self.updates += 1
+        return True

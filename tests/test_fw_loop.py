@@ -1,0 +1,132 @@
+"""The firmware loop against fake devices on python-can's virtual bus (one process, a thread)."""
+import math
+import threading
+import time
+import uuid
+
+import can
+import pytest
+
+from firmware_py import safety as S
+from firmware_py.controller import Controller
+from firmware_py.loop import FirmwareLoop
+from firmware_py.params import ControllerParams
+from hal.codec import CodecSet
+from hal.e2e import E2EProtector
+
+CODECS = CodecSet.from_dbc()
+
+
+class FakeDevices(threading.Thread):
+    """Answers Sync(k) with DriveCmd, MotorFb_R/L and ImuMotion for tick k; heartbeats first.
+
+    ``pitch_rad`` is reported by the IMU; ``drop`` is a set of ticks whose IMU frame is withheld;
+    ``corrupt`` a set of ticks whose IMU frame gets a bad CRC (and a wild pitch).
+    """
+
+    def __init__(self, channel, pitch_rad=0.02, drop=(), corrupt=(), stop_after=None):
+        super().__init__(daemon=True)
+        self.codecs = CodecSet.from_dbc()
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.pitch = pitch_rad
+        self.drop, self.corrupt = set(drop), set(corrupt)
+        self.stop_after = stop_after
+        self.cmds = []
+        self.status_ticks = []
+        self.running = True
+        c = self.codecs
+        self.prot = {n: E2EProtector(c[n]) for n in ("MotorFb_R", "MotorFb_L", "ImuMotion", "DriveCmd")}
+
+    def send(self, name, *values):
+        msg = self.codecs[name].encode(*values)
+        if name in self.prot:
+            self.prot[name].protect(msg.data)
+        self.bus.send(msg)
+
+    def run(self):
+        c = self.codecs
+        for n in ("DRV_R", "DRV_L", "IMU"):
+            self.send(f"Heartbeat_{n}", 5, 1)
+        while self.running:
+            msg = self.bus.recv(0.05)
+            if msg is None:
+                continue
+            aid = msg.arbitration_id
+            if aid == c["Heartbeat_FW"].frame_id:
+                for n in ("DRV_R", "DRV_L", "IMU"):
+                    self.send(f"Heartbeat_{n}", 5, 1)
+            elif aid == c["Sync"].frame_id:
+                k = c["Sync"].decode(msg.data)[0]
+                if self.stop_after is not None and k >= self.stop_after:
+                    continue
+                self.send("DriveCmd", 0, 0, 0, 1, 0, 0.0, 0.0, 0)
+                self.send("MotorFb_R", 0, 0, 1, 100 + k, 0.0, k & 0xFF)
+                self.send("MotorFb_L", 0, 0, 1, 100 + k, 0.0, k & 0xFF)
+                if k in self.drop:
+                    continue
+                if k in self.corrupt:
+                    m = c["ImuMotion"].encode(0, 0, 0, 1.0, 0.0, 0.0, k & 0xFF)
+                    self.prot["ImuMotion"].protect(m.data)
+                    m.data[0] ^= 0x5A
+                    self.bus.send(m)
+                    continue
+                self.send("ImuMotion", 0, 0, 0, self.pitch, 0.0, 0.0, k & 0xFF)
+            elif aid in (c["MotorCmd_R"].frame_id, c["MotorCmd_L"].frame_id):
+                name = "MotorCmd_R" if aid == c["MotorCmd_R"].frame_id else "MotorCmd_L"
+                v = c[name].decode(msg.data)
+                self.cmds.append((name, v[4], v[2], v[3]))  # tick, mode, torque
+            elif aid == c["FwStatus"].frame_id:
+                self.status_ticks.append(c["FwStatus"].decode(msg.data)[4])
+
+    def close(self):
+        self.running = False
+        self.join(2)
+        self.bus.shutdown()
+
+
+def run_loop(n, **fake_kw):
+    ch = f"fw-{uuid.uuid4().hex}"
+    fake = FakeDevices(ch, **fake_kw)
+    fake.start()
+    bus = can.Bus(interface="virtual", channel=ch)
+    try:
+        loop = FirmwareLoop(bus, Controller(ControllerParams(mode="pid")), CODECS, lockstep_timeout_s=0.3)
+        assert loop.wait_devices(2.0)
+        status = loop.run(n)
+        time.sleep(0.2)  # let the fake devices read the last frames
+    finally:
+        bus.shutdown()
+        fake.close()
+    return loop, status, fake
+
+
+def test_lockstep_ticks_commands_and_status():
+    loop, status, fake = run_loop(50)
+    assert status["ticks"] == 50 and status["state"] == "BALANCING"
+    assert status["missed_feedback"] == 0
+    r = [c for c in fake.cmds if c[0] == "MotorCmd_R"]
+    # one command per tick, answering that tick, plus the final zero-torque command
+    assert [c[1] for c in r[:50]] == list(range(50))
+    # leaning forward 0.02 rad: positive torque in torque mode
+    assert all(c[2] == 1 and c[3] > 0 for c in r[5:50])
+    assert r[-1][2] == 0 and r[-1][3] == 0.0
+    assert fake.status_ticks[:10] == list(range(0, 50, 5))
+
+
+def test_missing_feedback_in_lockstep_faults_with_zero_torque():
+    loop, status, fake = run_loop(30, drop={10})
+    assert status["state"] == "FAULT" and status["fault"] == "imu timeout"
+    r = [c for c in fake.cmds if c[0] == "MotorCmd_R"]
+    after = [c for c in r if c[1] >= 10]
+    assert after and all(c[3] == 0.0 and c[2] == 0 for c in after)
+
+
+def test_corrupted_frame_is_never_used():
+    # a bad-CRC IMU frame carrying pitch 1.0 rad must not reach the controller: the commands
+    # equal those of a run where the frame was simply lost... except lockstep faults on loss,
+    # so compare with the wall-clock tolerance off: the corrupt tick counts as missed
+    loop, status, fake = run_loop(20, corrupt={8})
+    assert loop.imu.rejected == 1
+    assert status["state"] == "FAULT"  # lockstep: the tick's IMU feedback never came
+    r = [c for c in fake.cmds if c[0] == "MotorCmd_R"]
+    assert all(abs(c[3]) < 5.0 for c in r)  # 1 rad of pitch would have commanded the limit
