@@ -135,3 +135,13 @@ def test_theta_eq_reference_numbers():
     p.theta_eq_rad(math.radians(70.8))
     with pytest.raises(ValueError):
         p.theta_eq_rad(math.radians(71.0))
+
+
+def test_lqr_design_reproduces_model_md_and_the_defaults():
+    from tools.gains import lqr, pid_gains
+    K, poles = lqr((10, 1, 100, 1), 1.0)
+    assert K == pytest.approx([-3.1623, -5.7851, -37.194, -5.3512], abs=2e-3)
+    g = pid_gains(lqr((3, 30, 300, 1), 1.0)[0])
+    d = ControllerParams()
+    for k, v in g.items():
+        assert getattr(d, k) == pytest.approx(v, abs=1e-3), k
