@@ -30,6 +30,10 @@ def add_subparser(sub) -> None:
     p.add_argument("--controllers", default=",".join(MODES),
                    help="comma-separated subset of " + ",".join(MODES))
     p.add_argument("--plot", metavar="DIR", help="write the scenario's figure (PNG) into DIR")
+    p.add_argument("--bus", choices=("inprocess", "udp", "socketcan", "auto"), default="auto",
+                   help="where each run happens: inprocess (one process, direct calls) or over a CAN bus with "
+                        "twip-sim + twip-fw (as twip run): udp (udp_multicast on loopback), socketcan (vcan0), "
+                        "auto (default: vcan0 where it is up, else udp)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=_do_compare)
 
@@ -50,10 +54,23 @@ def _modes(text: str) -> tuple:
     return modes
 
 
+def _runner(bus: str):
+    """inprocess.run, or a bus run per controller (fresh udp channel each) via cmd_run.run_over_bus."""
+    if bus == "inprocess":
+        return inprocess.run
+    from .cmd_run import BusUnavailable, resolve_bus, run_over_bus
+    try:
+        resolve_bus(bus)  # an unavailable transport is bad input (exit 2) before any run
+    except BusUnavailable as e:
+        from .cli import UsageError
+        raise UsageError(str(e)) from None
+    return lambda sc, mode: run_over_bus(sc, mode, bus=bus)[0]
+
+
 def _do_compare(args) -> int:
     sc = build(args.scenario, slope_deg=args.slope, speed_mps=args.speed, payload_kg=args.payload,
                friction=False if args.no_friction else None, seed=args.seed)
-    res = compare(sc, inprocess.run, _modes(args.controllers), plot_dir=args.plot)
+    res = compare(sc, _runner(args.bus), _modes(args.controllers), plot_dir=args.plot)
     if args.json:
         print(json.dumps(res, indent=2))
     else:

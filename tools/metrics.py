@@ -1,8 +1,9 @@
 """Metrics of one run, computed from its Record and its Scenario alone.
 
 Definitions (times in s, distances in m):
-- climbing window: from ramp entry (the first tick with s >= ramp_start_m) until the robot leaves
-  the ramp, the host's command changes, or the run ends;
+- climbing window: from ramp entry (the first tick with s >= ramp_start_m) until the robot is
+  0.5 m from the ramp's end (before the crest's transition), the host's command changes, or the
+  run ends;
 - ``velocity_rmse_mps``: RMS of v - v_cmd over the climbing window;
 - ``max_velocity_drop_mps``: largest v_cmd - v over the climbing window;
 - ``recovery_time_s``: from ramp entry until v is back within 5 % of v_cmd and stays there to the
@@ -37,6 +38,7 @@ METRIC_KEYS = (
 REST_SPEED_MPS = 0.02
 STEADY_SPAN_S = 1.0
 BAND = 0.05
+CREST_MARGIN_M = 0.5  # the climbing window ends this far before the ramp's end
 
 
 def _f(x):
@@ -54,7 +56,7 @@ def climbing_window(rec: Record, sc: Scenario) -> tuple[int, int] | None:
     i0 = int(on[0])
     i1 = rec.n
     if sc.ramp_end_m is not None:
-        off = np.nonzero(s >= sc.ramp_end_m)[0]
+        off = np.nonzero(s >= sc.ramp_end_m - CREST_MARGIN_M)[0]
         if len(off):
             i1 = min(i1, int(off[0]))
     t_entry = t[i0]

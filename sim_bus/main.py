@@ -1,0 +1,149 @@
+"""``twip-sim``: the plant simulator on a CAN bus (simulated motor drivers, IMU, scenario HOST node
+and truth frames), answering the firmware's Sync per ``docs/bus-protocol.md``.
+
+Exit codes: 0 normal end (Heartbeat_FW State 4, idle timeout, --max-wall, SIGTERM); 2 usage
+error, unknown scenario or bus that cannot be opened; 130 SIGINT; 1 unexpected error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+
+from hal.bus import BusConfig, BusOpenError, open_node_bus
+
+from .nodes import SIM_TX_NAMES, SimServer, make_codecs
+from .scenarios import BUILDERS, ScenarioError, build
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_USAGE = 2
+EXIT_SIGINT = 130
+
+
+def _channel(text: str | None):
+    """python-can channel: digits become an int (kvaser/pcan style), anything else stays text."""
+    if text is None:
+        return None
+    return int(text) if text.isdigit() else text
+
+
+def _positive(kind):
+    def parse(text: str):
+        v = kind(text)
+        if not v > 0:
+            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+        return v
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="twip-sim",
+        description="TWIP plant simulator on a CAN bus: plays the motor drivers DRV_R/DRV_L, the IMU, "
+                    "the HOST (scenario drive commands) and SIM (truth frames), answering each "
+                    "Sync of the firmware (docs/bus-protocol.md).",
+        epilog="Scenarios: " + ", ".join(BUILDERS) + ". "
+               "Bus: flags beat python-can's own configuration (CAN_INTERFACE, CAN_CHANNEL, "
+               "CAN_BITRATE, CAN_CONFIG env, ~/can.conf, ...); with none of them, socketcan vcan0 if "
+               "it is up, else udp_multicast kept on this host. "
+               "Exit: 0 normal end (Heartbeat_FW State 4, idle timeout, --max-wall, SIGTERM), "
+               "2 usage/unknown scenario/bus error, 130 SIGINT, 1 unexpected error. "
+               "A summary line goes to stderr at exit.",
+    )
+    p.add_argument("scenario", metavar="SCENARIO", help="scenario name (listed below)")
+    g = p.add_argument_group("scenario overrides (default: the scenario's own values)")
+    g.add_argument("--slope", type=float, metavar="DEG", help="ramp slope [deg], within +-30")
+    g.add_argument("--speed", type=float, metavar="MPS", help="driving speed [m/s], within +-3")
+    g.add_argument("--payload", type=float, metavar="KG", help="payload mass [kg], 0..20")
+    g.add_argument("--no-friction", action="store_true",
+                   help="disable axle friction and rolling resistance")
+    g.add_argument("--seed", type=int, metavar="N", help="sensor noise seed (integer)")
+    s = p.add_argument_group("simulation")
+    s.add_argument("--realtime", action="store_true",
+                   help="physics on the wall clock (devices sample on Sync); default: lockstep, "
+                        "one Sync_PeriodUs of physics per new Sync tick")
+    s.add_argument("--physics-rate", type=_positive(float), default=2000.0, metavar="HZ",
+                   help="RK4 substep rate of the plant [Hz] (default 2000)")
+    s.add_argument("--watchdog-ms", type=_positive(float), default=100.0, metavar="MS",
+                   help="motor drivers' command watchdog [ms of wall time] (default 100)")
+    s.add_argument("--idle-timeout", type=_positive(float), default=2.0, metavar="S",
+                   help="exit after this many seconds without Sync once ticking has started "
+                        "(default 2.0)")
+    s.add_argument("--max-wall", type=_positive(float), default=None, metavar="S",
+                   help="exit after this many seconds of wall time (default: no limit)")
+    b = p.add_argument_group("bus (python-can)")
+    b.add_argument("--interface", metavar="NAME",
+                   help="python-can interface: socketcan, udp_multicast, virtual, slcan, ... "
+                        "(udp_multicast from this flag is kept on this host: hop_limit 0)")
+    b.add_argument("--channel", metavar="CH",
+                   help="channel: can0, vcan0, a udp_multicast group address, /dev/ttyACM0@115200, ...")
+    b.add_argument("--port", type=int, metavar="PORT", help="udp_multicast UDP port")
+    b.add_argument("--bitrate", type=int, metavar="BPS", help="CAN bitrate [bit/s]")
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="log to stderr (-v info, -vv debug)")
+    return p
+
+
+def bus_config(args: argparse.Namespace) -> BusConfig:
+    extra = {}
+    if args.port is not None:
+        extra["port"] = args.port
+    if args.interface == "udp_multicast":
+        extra["hop_limit"] = 0
+    return BusConfig(args.interface, _channel(args.channel), args.bitrate, extra)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=(logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)],
+        format="twip-sim: %(levelname)s: %(message)s", stream=sys.stderr)
+    log = logging.getLogger("twip.sim")
+    try:
+        sc = build(args.scenario, slope_deg=args.slope, speed_mps=args.speed,
+                   payload_kg=args.payload, friction=False if args.no_friction else None,
+                   seed=args.seed)
+    except ScenarioError as exc:
+        print(f"twip-sim: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    codecs = make_codecs()
+    tx_ids = [codecs[n].frame_id for n in SIM_TX_NAMES]
+    try:
+        bus = open_node_bus(bus_config(args), tx_ids)
+    except BusOpenError as exc:
+        print(f"twip-sim: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    got: list[int] = []
+    with bus:
+        log.info("scenario %s on %s (%s)", sc.name, bus.channel_info,
+                 "real time" if args.realtime else "lockstep")
+        server = SimServer(sc, bus, realtime=args.realtime, watchdog_s=args.watchdog_ms * 1e-3,
+                           idle_timeout_s=args.idle_timeout, physics_rate_hz=args.physics_rate,
+                           log=log, max_wall_s=args.max_wall)
+
+        def on_signal(signum, _frame):
+            got.append(signum)
+            server.request_stop(signal.Signals(signum).name)
+
+        old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            stats = server.run()
+        except Exception as exc:  # noqa: BLE001 - report in one line, State 4 already sent
+            log.debug("run failed", exc_info=True)
+            print(f"twip-sim: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+            print(server.stats.summary(), file=sys.stderr)
+            return EXIT_ERROR
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)
+    print(stats.summary(), file=sys.stderr)
+    if got and got[0] == signal.SIGINT:
+        return EXIT_SIGINT
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())
