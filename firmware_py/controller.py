@@ -94,6 +94,12 @@ class Controller:
         self.input_fault = False
         self.steps = 0
 
+    def hold(self, periods: int = 1) -> None:
+        """Control periods without a step (feedback lost, or ticks skipped after a stall): the
+        outputs stay as they are (the caller re-sends the last torques), and the next step's
+        encoder rate spans the longer interval."""
+        self.estimator.gap += periods
+
     def _zero(self) -> None:
         self.torque_r_nm = self.torque_l_nm = 0.0
         self.comp_r_nm = self.comp_l_nm = 0.0

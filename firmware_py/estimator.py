@@ -12,7 +12,7 @@ from .filters import LowPass
 
 
 class StateEstimator:
-    __slots__ = ("r", "inv_dt", "v_filter", "prev_r", "prev_l", "primed",
+    __slots__ = ("r", "inv_dt", "v_filter", "prev_r", "prev_l", "primed", "gap",
                  "theta_rad", "theta_rate_rps", "yaw_rate_rps", "v_mps", "x_m")
 
     def __init__(self, r_wheel_m: float, dt_s: float, velocity_cutoff_hz: float) -> None:
@@ -25,6 +25,7 @@ class StateEstimator:
         self.v_filter.reset(0.0, primed=True)
         self.prev_r = self.prev_l = 0.0
         self.primed = False
+        self.gap = 0  # control periods skipped since the last update (feedback lost)
         self.theta_rad = self.theta_rate_rps = self.yaw_rate_rps = 0.0
         self.v_mps = 0.0
         self.x_m = 0.0
@@ -33,7 +34,9 @@ class StateEstimator:
                wheel_r_rad: float, wheel_l_rad: float) -> None:
         """Angles in rad (wheel angles relative to the body, unwrapped), rates in rad/s."""
         if self.primed:
-            wheel_rate = (wheel_r_rad - self.prev_r + wheel_l_rad - self.prev_l) * 0.5 * self.inv_dt
+            # the encoder difference spans 1 + gap periods when feedback was lost in between
+            wheel_rate = (wheel_r_rad - self.prev_r + wheel_l_rad - self.prev_l) * 0.5 * self.inv_dt / (1 + self.gap)
+            self.gap = 0
         else:
             wheel_rate = -pitch_rate_rps  # first sample: assume the wheels roll with the body
             self.primed = True

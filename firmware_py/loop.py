@@ -29,7 +29,7 @@ _perf = time.perf_counter
 class FirmwareLoop:
     def __init__(self, bus, controller: Controller, codecs: CodecSet | None = None, *,
                  rate_hz: float = 500.0, realtime: bool = False, status_every: int = 5,
-                 lockstep_timeout_s: float = 1.0, feedback_deadline: float = 0.6,
+                 lockstep_timeout_s: float = 1.0, feedback_deadline: float = 0.75,
                  max_missed: int = 5, counts_per_rev: int = 16384) -> None:
         self.bus = bus
         self.ctrl = controller
@@ -61,6 +61,7 @@ class FirmwareLoop:
         # Counters and clocks
         self.tick = 0
         self.overruns = 0
+        self.skipped_ticks = 0
         self.missed_feedback = 0
         self.consecutive_missed = 0
         self.unknown_frames = 0
@@ -71,6 +72,7 @@ class FirmwareLoop:
         self.lateness = Histogram(5.0, 100_000.0)
         self.jitter = Histogram(5.0, 100_000.0)
         self.compute = Histogram(1.0, 20_000.0)
+        self.feedback = Histogram(5.0, 100_000.0)  # Sync sent -> the tick's feedback complete
         self.torque_r = self.torque_l = 0.0
         self.t_start = 0.0
         self.wall_s = 0.0
@@ -156,6 +158,10 @@ class FirmwareLoop:
             c = self.ctrl
             if was != S.BALANCING:
                 c.reset()
+            if got != 7 and was == S.BALANCING:
+                # lost feedback, tolerated: hold the last torques rather than step on stale data
+                c.hold()
+                return
             m, r, l = self.imu, self.drv_r, self.drv_l
             c.step(m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps, r.position_rad, l.position_rad,
                    h.v_ref_mps, h.yaw_rate_ref_rps)
@@ -211,6 +217,15 @@ class FirmwareLoop:
                         time.sleep(sched - now)
                     start = _perf()
                     self.lateness.add((start - sched) * 1e6)
+                    late = start - sched
+                    if late > period:
+                        # Re-anchor instead of bursting to catch up: the ticks that could not
+                        # start on time are skipped (counted), the next deadline is one period on.
+                        skip = int(late / period)
+                        self.skipped_ticks += skip
+                        self.ctrl.hold(skip)
+                        t0 += skip * period
+                        sched += skip * period
                     if k:
                         self.jitter.add(abs(start - prev_start - period) * 1e6)
                     prev_start = start
@@ -223,6 +238,8 @@ class FirmwareLoop:
                     bus.send(sync_enc(k & 0xFFFFFFFF, period_us))
                     got = self._collect(k & 0xFF, deadline)
                     c0 = _perf()
+                    if got == 7:
+                        self.feedback.add((c0 - start) * 1e6)
                     self._control(got)
                     self._send_commands(k)
                     self.compute.add((_perf() - c0) * 1e6)
@@ -268,9 +285,10 @@ class FirmwareLoop:
         return {
             "ticks": self.tick, "rate_hz": self.rate_hz, "clock": "wall" if self.realtime else "lockstep",
             "state": sm.name, "fault": S.FAULT_NAMES[sm.fault], "mode": c.mode,
-            "overruns": self.overruns, "missed_feedback": self.missed_feedback,
+            "overruns": self.overruns, "skipped_ticks": self.skipped_ticks,
+            "missed_feedback": self.missed_feedback,
             "lateness_us": self.lateness.summary(), "period_jitter_us": self.jitter.summary(),
-            "compute_us": self.compute.summary(),
+            "compute_us": self.compute.summary(), "feedback_us": self.feedback.summary(),
             "unknown_frames": self.unknown_frames, "bad_length": self.bad_length,
             "own_echo_dropped": getattr(self.bus, "own_dropped", 0),
             "asin_clamps": c.asin_clamp_count, "e2e": e2e,

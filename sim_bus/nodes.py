@@ -69,7 +69,8 @@ DRV_TORQUE = 1
 DRV_WATCHDOG = 2
 
 # MotorStatus_*_Faults bit of a tripped command watchdog (docs/bus-protocol.md, "Watchdog": bit 0)
-FAULT_WATCHDOG = 0x01
+STATUS_EVERY_TICKS = 5  # MotorStatus_R/L on every 5th Sync
+FAULT_WATCHDOG = 1 << 5  # bit 5: command watchdog (dbc/twip.dbc, MotorStatus_*_Faults)
 
 HEARTBEAT_PERIOD_S = 0.1  # 10 Hz of wall time
 STATUS_PERIOD_S = 0.05  # MotorStatus while the watchdog is tripped: 20 Hz of wall time
@@ -124,7 +125,7 @@ class MotorDriverNode:
     is ignored; WRONG_CRC, WRONG_SEQUENCE, WRONG_LENGTH and unknown modes count in ``bad_frames``,
     REPEATED in ``repeated``). Holds the commanded torque ``torque_nm``. The command watchdog
     (wall clock, ``watchdog_s``) arms on the first valid command; when it trips the torque drops to
-    zero, ``state`` becomes 2 and bit 0 of the faults is set; the next valid command re-arms it.
+    zero, ``state`` becomes 2 and bit 5 (command watchdog) of the faults is set; the next valid command re-arms it.
     """
 
     __slots__ = (
@@ -578,8 +579,9 @@ class SimServer:
         self.drv_l.send_feedback(send, r, tick)
         self.imu.send_motion(send, r, tick)
         self.imu.send_accel(send, r, tick)
-        self.drv_r.send_status(send, plant.tau_r_applied_nm)
-        self.drv_l.send_status(send, plant.tau_l_applied_nm)
+        if tick % STATUS_EVERY_TICKS == 0:  # MotorStatus is decimated (its DBC cycle time)
+            self.drv_r.send_status(send, plant.tau_r_applied_nm)
+            self.drv_l.send_status(send, plant.tau_l_applied_nm)
         self.truth.send_truth(send, plant, tick, self._sim_us)
 
     # -- physics ------------------------------------------------------------------------------
@@ -689,7 +691,9 @@ class SimServer:
         t_start = clock()
         wall_end = math.inf if self.max_wall_s is None else t_start + self.max_wall_s
         idle = self.idle_timeout_s
-        poll_s = 0.02 if realtime else 0.1  # longest recv: reacts to signals and keeps physics warm
+        # longest recv: reacts to signals; in real time it also advances physics in the idle gaps, so a
+        # Sync finds at most one substep left to integrate before the devices sample
+        poll_s = 0.0005 if realtime else 0.1
         self._next_status = math.inf
         try:
             self.heartbeat.send_all(self._send)

@@ -157,11 +157,8 @@ def test_procs_orchestrator_sigint_and_sigterm(tmp_path):
 
 
 def _twip_run(*args, timeout=900):
-    code = ("import sys; from tools import cli, cmd_run; "
-            "cli.COMMANDS = tuple(cli.COMMANDS) + ((cmd_run,) if cmd_run not in cli.COMMANDS else ()); "
-            "sys.exit(cli.main(sys.argv[1:]))")
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
-    return subprocess.run([sys.executable, "-c", code, "run", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "tools.cli", "run", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=REPO, env=env)
 
 

@@ -305,13 +305,15 @@ def test_answers_carry_the_right_ticks_in_protocol_order(run_a):
     assert stats.exit_reason == "fw-stopped" and stats.ticks == N_TICKS
     for k, ans in enumerate(answers):
         names = [C[aid].name for aid, _ in ans]
-        expect = ["DriveCmd", "MotorFb_R", "MotorFb_L", "ImuMotion"] + (["ImuAccel"] if k % 5 == 0 else []) + [
-            "MotorStatus_R", "MotorStatus_L", "TruthPose", "TruthVel", "TruthTerrain", "TruthTorque", "TruthDist"]
+        every5 = k % 5 == 0
+        expect = ["DriveCmd", "MotorFb_R", "MotorFb_L", "ImuMotion"] + (["ImuAccel"] if every5 else []) + (
+            ["MotorStatus_R", "MotorStatus_L"] if every5 else []) + ["TruthPose", "TruthVel", "TruthTerrain", "TruthTorque", "TruthDist"]
         assert names == expect, k
         assert C["MotorFb_R"].decode(one(ans, "MotorFb_R"))[5] == k & 0xFF
         assert C["MotorFb_L"].decode(one(ans, "MotorFb_L"))[5] == k & 0xFF
         assert C["ImuMotion"].decode(one(ans, "ImuMotion"))[6] == k & 0xFF
-        assert C["MotorStatus_R"].decode(one(ans, "MotorStatus_R"))[4] == k
+        if k % 5 == 0:
+            assert C["MotorStatus_R"].decode(one(ans, "MotorStatus_R"))[4] == k
         assert C["TruthVel"].decode(one(ans, "TruthVel"))[3] == k
         assert C["TruthDist"].decode(one(ans, "TruthDist"))[3] == k
         assert C["TruthTorque"].decode(one(ans, "TruthTorque"))[2] == k * PERIOD_US
@@ -351,8 +353,9 @@ def test_truth_and_feedback_equal_direct_stepping(run_a):
             assert payload_bits(one(ans, "ImuAccel")) == payload_bits(encoded("ImuAccel", 0, 0, ax, 0.0, az, 0.0)), k
         d = C["TruthDist"].decode(one(ans, "TruthDist"))[:3]
         assert d == pytest.approx(e["dist"], abs=0.0051), k
-        tm = C["MotorStatus_R"].decode(one(ans, "MotorStatus_R"))[0]
-        assert tm == C["TruthTorque"].decode(one(ans, "TruthTorque"))[0]
+        if k % 5 == 0:
+            tm = C["MotorStatus_R"].decode(one(ans, "MotorStatus_R"))[0]
+            assert tm == C["TruthTorque"].decode(one(ans, "TruthTorque"))[0]
     # the run did something: the payload and the slope moved the robot
     x_end = C["TruthPose"].decode(one(answers[-1], "TruthPose"))[0]
     assert x_end != 0.0
@@ -434,7 +437,8 @@ def test_watchdog_drops_torque_and_reports_it():
                 for side in "RL":
                     assert C[f"MotorFb_{side}"].decode(one(ans, f"MotorFb_{side}"))[2] == 2
                     # (the 20 Hz status may interleave with the tick's answer: take the tick's own, last)
-                    assert C[f"MotorStatus_{side}"].decode(frames_of(ans, f"MotorStatus_{side}")[-1])[1] & FAULT_WATCHDOG
+                    if k % 5 == 0:
+                        assert C[f"MotorStatus_{side}"].decode(frames_of(ans, f"MotorStatus_{side}")[-1])[1] & FAULT_WATCHDOG
             tr, tl, _ = C["TruthTorque"].decode(one(ans, "TruthTorque"))
             assert tr == 0.0 and tl == 0.0  # 10 ticks of zero command: e^-10 of the 2 ms lag is left
             # a new command re-arms it

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 
@@ -42,6 +43,10 @@ def add_subparser(sub) -> None:
                                    "write one PNG per scenario.")
     d.add_argument("--plot", metavar="DIR", default="out", help="directory for the PNGs (default: out)")
     d.add_argument("--json", metavar="FILE", help="also write all results as JSON to FILE")
+    d.add_argument("--bus", choices=("inprocess", "udp", "socketcan", "auto"), default="auto",
+                   help="inprocess (direct calls, about 30 s in all) or over a CAN bus with twip-sim + twip-fw "
+                        "(default auto: vcan0 where it is up, else udp_multicast; about 10 s per run)")
+    d.add_argument("--scenarios", help="comma-separated subset of the scenarios (default: all)")
     d.set_defaults(func=_do_demo)
 
 
@@ -54,23 +59,25 @@ def _modes(text: str) -> tuple:
     return modes
 
 
-def _runner(bus: str):
-    """inprocess.run, or a bus run per controller (fresh udp channel each) via cmd_run.run_over_bus."""
+def _runner(bus: str, runs_dir="runs"):
+    """inprocess.run, or a bus run per controller (fresh udp channel each) via cmd_run.run_over_bus,
+    each run's logs in its own directory under ``runs_dir``."""
     if bus == "inprocess":
         return inprocess.run
-    from .cmd_run import BusUnavailable, resolve_bus, run_over_bus
+    from .cmd_run import BusUnavailable, default_out_dir, resolve_bus, run_over_bus
     try:
         resolve_bus(bus)  # an unavailable transport is bad input (exit 2) before any run
     except BusUnavailable as e:
         from .cli import UsageError
         raise UsageError(str(e)) from None
-    return lambda sc, mode: run_over_bus(sc, mode, bus=bus)[0]
+    return lambda sc, mode: run_over_bus(sc, mode, bus=bus, out_dir=default_out_dir(sc.name, mode, runs_dir))[0]
 
 
 def _do_compare(args) -> int:
     sc = build(args.scenario, slope_deg=args.slope, speed_mps=args.speed, payload_kg=args.payload,
                friction=False if args.no_friction else None, seed=args.seed)
-    res = compare(sc, _runner(args.bus), _modes(args.controllers), plot_dir=args.plot)
+    runs_dir = os.path.join(args.plot, "runs") if args.plot else "runs"
+    res = compare(sc, _runner(args.bus, runs_dir), _modes(args.controllers), plot_dir=args.plot)
     if args.json:
         print(json.dumps(res, indent=2))
     else:
@@ -82,9 +89,19 @@ def _do_compare(args) -> int:
 
 def _do_demo(args) -> int:
     results = []
-    for name in BUILDERS:
+    runner = _runner(args.bus, os.path.join(args.plot, "runs"))
+    names = list(BUILDERS)
+    if args.scenarios:
+        names = [n.strip() for n in args.scenarios.split(",") if n.strip()]
+        bad = [n for n in names if n not in BUILDERS]
+        if bad:
+            from .cli import UsageError
+            raise UsageError(f"--scenarios: unknown {', '.join(bad)}; known: {', '.join(BUILDERS)}")
+    where = "in one process" if args.bus == "inprocess" else "over the bus (twip-sim + twip-fw, lockstep)"
+    print(f"twip demo: {len(names)} scenarios x {len(MODES)} controllers, {where}\n", flush=True)
+    for name in names:
         t0 = time.perf_counter()
-        res = compare(build(name), inprocess.run, MODES, plot_dir=args.plot)
+        res = compare(build(name), runner, MODES, plot_dir=args.plot)
         results.append(res)
         print(format_table(res))
         print(f"({time.perf_counter() - t0:.1f} s)\n", flush=True)

@@ -144,9 +144,12 @@ def _tail(text: str, n: int = 8) -> str:
     return "\n".join(text.rstrip().splitlines()[-n:])
 
 
+RT_MAX_MISSED = 25  # --realtime runs of twip run: 50 ms at 500 Hz
+
+
 def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
                  out_dir: str | Path | None = None, timeout: float | None = None,
-                 rate_hz: float | None = None, echo_stderr=None) -> tuple:
+                 rate_hz: float | None = None, echo_stderr=None, fw_args=()) -> tuple:
     """Run ``scenario`` (a Scenario or a name) with controller ``mode`` over the bus.
 
     Returns ``(Record, info)``; the Record is rebuilt from the candump log alone. ``info``:
@@ -171,7 +174,7 @@ def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
     sim_argv = [py, "-m", "sim_bus.main", *scenario_args(sc), *rt, *bargs,
                 "--idle-timeout", f"{SIM_IDLE_TIMEOUT_S:g}", "--max-wall", f"{timeout + 15:g}"]
     fw_argv = [py, "-m", "firmware_py.main", "--controller", mode, "--ticks", str(ticks),
-               "--rate", f"{rate:g}", *rt, *bargs]
+               "--rate", f"{rate:g}", *rt, *bargs, *fw_args]
     info: dict[str, Any] = {"scenario": sc.name, "controller": mode, "bus": bus_info(cfg),
                             "realtime": realtime, "ticks": ticks, "out_dir": str(out),
                             "argv": {"sim": sim_argv, "fw": fw_argv}, "errors": []}
@@ -254,6 +257,11 @@ def add_subparser(sub) -> None:
     p.add_argument("--timeout", type=float, metavar="S",
                    help="wall-clock limit for the firmware process (default: 2 x duration + 30 s in "
                         "--realtime, else max(120, 20 x duration))")
+    p.add_argument("--max-missed", type=int, metavar="N",
+                   help="--realtime: consecutive ticks of missing feedback the firmware tolerates (holding the "
+                        f"last torques) before FAULT (default here {RT_MAX_MISSED}: the simulator shares the CPUs "
+                        "with the firmware and virtual machines stall for tens of ms; twip-fw's own default, "
+                        "for a robot, is 5 = 10 ms at 500 Hz)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=_do_run)
 
@@ -296,7 +304,11 @@ def _do_run(args) -> int:
     except BusUnavailable as e:
         raise UsageError(str(e)) from None
     try:
-        rec, info = run_over_bus(sc, args.controller, bus=cfg, realtime=args.realtime, out_dir=args.out,
+        if args.max_missed is not None and args.max_missed < 0:
+            raise UsageError(f"--max-missed: must be >= 0, got {args.max_missed}")
+        missed = args.max_missed if args.max_missed is not None else RT_MAX_MISSED
+        fw_args = ("--max-missed", str(missed)) if args.realtime else ()
+        rec, info = run_over_bus(sc, args.controller, bus=cfg, realtime=args.realtime, out_dir=args.out, fw_args=fw_args,
                                  timeout=args.timeout)
     except RunError as e:
         info = e.info

@@ -1,0 +1,59 @@
+"""The real firmware loop and the real simulator server in one process, on python-can's virtual
+interface (two threads): the same code paths as twip-fw / twip-sim, no sockets."""
+import threading
+import uuid
+from dataclasses import replace
+
+import can
+import numpy as np
+import pytest
+
+from firmware_py.controller import Controller
+from firmware_py.loop import FirmwareLoop
+from firmware_py.params import ControllerParams
+from hal.bus import NodeBus
+from sim_bus.nodes import SimServer
+from sim_bus.scenarios import build
+from tools import inprocess
+
+pytestmark = pytest.mark.slow
+
+
+def test_virtual_bus_run_matches_direct_calls():
+    sc = replace(build("payload-longitudinal"), duration_s=4.0)
+    ch = f"twip-{uuid.uuid4().hex}"
+    sim_bus_ = NodeBus(can.Bus(interface="virtual", channel=ch))
+    fw_bus = NodeBus(can.Bus(interface="virtual", channel=ch))
+    tap = can.Bus(interface="virtual", channel=ch)
+    server = SimServer(sc, sim_bus_, idle_timeout_s=2.0)
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    try:
+        loop = FirmwareLoop(fw_bus, Controller(ControllerParams(mode="ndob-pitchref")), lockstep_timeout_s=2.0)
+        assert loop.wait_devices(5.0)
+        status = loop.run(2000)
+        th.join(10)
+    finally:
+        sim_bus_.shutdown()
+        fw_bus.shutdown()
+    assert not th.is_alive()
+    assert status["state"] == "BALANCING" and status["missed_feedback"] == 0
+    # the truth the simulator sent, against the one-process run
+    from hal.codec import CodecSet
+    c = CodecSet.from_dbc()
+    pose_id = c["TruthPose"].frame_id
+    xs, pitches = [], []
+    while True:
+        m = tap.recv(0)
+        if m is None:
+            break
+        if m.arbitration_id == pose_id:
+            x, pitch, _ = c["TruthPose"].decode(m.data)
+            xs.append(x)
+            pitches.append(pitch)
+    tap.shutdown()
+    ref = inprocess.run(sc, "ndob-pitchref")
+    assert len(xs) == 2000
+    # quantised bus signals only: within a few mm and 0.2 deg over the 4 s (weight put on at 2 s)
+    assert np.max(np.abs(np.array(xs) - ref["x_m"][:2000])) < 0.005
+    assert np.max(np.abs(np.degrees(np.array(pitches) - ref["theta_rad"][:2000]))) < 0.2
