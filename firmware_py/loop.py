@@ -2,7 +2,8 @@
 
 Two clocks drive the same tick (docs/bus-protocol.md):
 - lockstep: the tick advances when the simulator's feedback for it has arrived (deterministic,
-  faster than real time); a missing answer within ``lockstep_timeout_s`` is a feedback fault;
+  faster than real time); an answer that does not come within ``lockstep_timeout_s`` (or that
+  the simulator marks complete without it) counts as missing feedback;
 - wall clock: ticks start on deadlines t0 + k/rate; feedback is awaited until a fraction of the
   period; lateness, period jitter, overruns and missed feedback are measured and reported.
 
@@ -19,6 +20,8 @@ from hal.devices import HostLink, Imu, MotorDriver
 
 from . import safety as S
 from .controller import Controller
+from .monitor import EncoderMonitor, ImuMonitor, TorqueMonitor
+from .params import SafetyParams
 from .timing import Histogram
 
 HB_PERIOD_S = 0.1  # heartbeat at 10 Hz (CANopen style)
@@ -29,8 +32,9 @@ _perf = time.perf_counter
 class FirmwareLoop:
     def __init__(self, bus, controller: Controller, codecs: CodecSet | None = None, *,
                  rate_hz: float = 500.0, realtime: bool = False, status_every: int = 5,
-                 lockstep_timeout_s: float = 1.0, feedback_deadline: float = 0.75,
-                 max_missed: int = 5, counts_per_rev: int = 16384) -> None:
+                 lockstep_timeout_s: float = 0.25, feedback_deadline: float = 0.75,
+                 max_missed: int | None = None, counts_per_rev: int = 16384,
+                 safety: SafetyParams | None = None) -> None:
         self.bus = bus
         self.ctrl = controller
         self.codecs = codecs = codecs or CodecSet.from_dbc()
@@ -40,12 +44,33 @@ class FirmwareLoop:
         self.status_every = max(1, int(status_every))
         self.lockstep_timeout_s = lockstep_timeout_s
         self.feedback_deadline = feedback_deadline
-        self.max_missed = max_missed
+        sp = safety or SafetyParams()
+        if max_missed is not None:
+            from dataclasses import replace
+            sp = replace(sp, max_missed_ticks=max_missed)
+        self.sp = sp
+        self.max_missed = sp.max_missed_ticks
         self.safety = S.SafetyStateMachine()
-        self.drv_r = MotorDriver(codecs, "R", counts_per_rev)
-        self.drv_l = MotorDriver(codecs, "L", counts_per_rev)
-        self.imu = Imu(codecs)
-        self.host = HostLink(codecs)
+        self.drv_r = MotorDriver(codecs, "R", counts_per_rev, sp.max_wheel_rate_rps)
+        self.drv_l = MotorDriver(codecs, "L", counts_per_rev, sp.max_wheel_rate_rps)
+        self.imu = Imu(codecs, sp.max_pitch_rad, sp.max_rate_rps)
+        self.host = HostLink(codecs, sp.max_speed_mps, sp.max_yaw_rate_rps)
+        robot = controller.robot
+        self.imu_monitor = ImuMonitor(sp, self.period)
+        self.enc_monitor = EncoderMonitor(sp, robot.r_wheel_m, robot.d_track_m, self.period)
+        self.tq_r = TorqueMonitor(sp)
+        self.tq_l = TorqueMonitor(sp)
+        self.id_st_r, self.id_st_l = codecs["MotorStatus_R"].frame_id, codecs["MotorStatus_L"].frame_id
+        self.id_marker = codecs["TruthDist"].frame_id  # the simulator's last frame of a tick's answer
+        self.marker = codecs["TruthDist"]
+        self.answer_done = False
+        self.k16 = -1
+        self.miss_r = self.miss_l = self.miss_imu = 0
+        self.imu_gap = self.enc_gap = 1
+        self.host_seen = 0.0
+        self.host_timeouts = 0
+        self.heartbeat_timeouts = 0
+        self.last_cmd_r = self.last_cmd_l = 0.0
         c = codecs
         self.sync = c["Sync"]
         self.hb = c["Heartbeat_FW"]
@@ -102,7 +127,26 @@ class FirmwareLoop:
             m = self.imu
             return 4 if m.on_motion(data) and m.tick8 == k8 else 0
         if aid == self.id_drive:
-            self.host.on_drive(data)
+            if self.host.on_drive(data):
+                self.host_seen = _perf()
+            return 0
+        if aid == self.id_marker:
+            # Lockstep with the simulator: its answer to Sync(k) is complete; what did not come
+            # with it is lost (no need to wait for the timeout).
+            if self.marker.decode(data)[3] == self.k16:
+                self.answer_done = True
+            return 0
+        if aid == self.id_st_r:
+            d = self.drv_r
+            d.on_status(data)
+            if self.safety.state == S.BALANCING and self.tq_r.update(self.last_cmd_r, d.torque_meas_nm):
+                self.safety.trip(S.F_DRIVER_NO_TORQUE)
+            return 0
+        if aid == self.id_st_l:
+            d = self.drv_l
+            d.on_status(data)
+            if self.safety.state == S.BALANCING and self.tq_l.update(self.last_cmd_l, d.torque_meas_nm):
+                self.safety.trip(S.F_DRIVER_NO_TORQUE)
             return 0
         name = self.hb_ids.get(aid)
         if name is not None:
@@ -132,7 +176,8 @@ class FirmwareLoop:
     def _collect(self, k8: int, deadline: float) -> int:
         got = 0
         bus = self.bus
-        while got != 7:
+        self.answer_done = False
+        while got != 7 and not self.answer_done:
             remaining = deadline - _perf()
             if remaining <= 0.0:
                 break
@@ -143,26 +188,70 @@ class FirmwareLoop:
         return got
 
     def _control(self, got: int) -> None:
+        """Watchdogs, plausibility, the safety state machine and the control step of one tick.
+
+        ``got``: bits of the tick's fresh feedback (1 MotorFb_R, 2 MotorFb_L, 4 ImuMotion).
+        Missing feedback is tolerated for ``max_missed_ticks`` per device, the last torques
+        held; beyond that, or on any other fault, the torque goes to zero and FAULT latches.
+        """
         sm = self.safety
+        mx = self.max_missed
+        self.miss_r = 0 if got & 1 else self.miss_r + 1
+        self.miss_l = 0 if got & 2 else self.miss_l + 1
+        self.miss_imu = 0 if got & 4 else self.miss_imu + 1
         if got != 7:
             self.missed_feedback += 1
             self.consecutive_missed += 1
-            if not self.realtime or self.consecutive_missed > self.max_missed:
-                sm.trip(S.F_IMU_TIMEOUT if not got & 4 else S.F_FEEDBACK_TIMEOUT)
+            if self.miss_imu > mx:
+                sm.trip(S.F_IMU_TIMEOUT)
+            elif self.miss_r > mx or self.miss_l > mx:
+                sm.trip(S.F_FEEDBACK_TIMEOUT)
         else:
             self.consecutive_missed = 0
+        now = _perf()
         h = self.host
+        if now - self.host_seen > self.sp.host_timeout_s and self.host_seen > 0.0:
+            if h.v_ref_mps != 0.0 or h.yaw_rate_ref_rps != 0.0:
+                self.host_timeouts += 1
+            h.stop()
+        hb_old = now - self.sp.heartbeat_timeout_s
+        seen = self.hb_seen
+        if seen["DRV_R"] < hb_old or seen["DRV_L"] < hb_old or seen["IMU"] < hb_old:
+            if sm.state in (S.READY, S.BALANCING):
+                self.heartbeat_timeouts += 1
+                sm.trip(S.F_HEARTBEAT_TIMEOUT)
         was = sm.state
         sm.host(h.enable, h.estop, h.fault_reset)
+        m, r, l = self.imu, self.drv_r, self.drv_l
+        if sm.state == S.BALANCING:
+            if got & 4:
+                if self.imu_monitor.update(m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps,
+                                           r.position_rad + l.position_rad, self.imu_gap):
+                    sm.trip(S.F_IMU_IMPLAUSIBLE)
+                self.imu_gap = 1
+            else:
+                self.imu_gap += 1
+            if got & 7 == 7:
+                if self.enc_monitor.update(r.position_rad, l.position_rad, m.yaw_rate_rps, self.enc_gap):
+                    sm.trip(S.F_ENCODER_IMPLAUSIBLE)
+                self.enc_gap = 1
+            else:
+                self.enc_gap += 1
+            if (r.state >= 2 and self.miss_r == 0) or (l.state >= 2 and self.miss_l == 0):
+                if was == S.BALANCING:  # drive reports watchdog trip or fault while we command it
+                    sm.trip(S.F_DRIVER_FAULT)
         if sm.state == S.BALANCING:
             c = self.ctrl
             if was != S.BALANCING:
                 c.reset()
+                self.imu_monitor.reset()
+                self.enc_monitor.reset()
+                self.tq_r.reset()
+                self.tq_l.reset()
             if got != 7 and was == S.BALANCING:
                 # lost feedback, tolerated: hold the last torques rather than step on stale data
                 c.hold()
                 return
-            m, r, l = self.imu, self.drv_r, self.drv_l
             c.step(m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps, r.position_rad, l.position_rad,
                    h.v_ref_mps, h.yaw_rate_ref_rps)
             if c.input_fault:
@@ -177,6 +266,10 @@ class FirmwareLoop:
 
     def _send_commands(self, k: int) -> None:
         on = self.safety.state == S.BALANCING
+        if not on:
+            self.torque_r = self.torque_l = 0.0
+        self.last_cmd_r = self.torque_r
+        self.last_cmd_l = self.torque_l
         self.bus.send(self.drv_r.command(self.torque_r, k, on))
         self.bus.send(self.drv_l.command(self.torque_l, k, on))
 
@@ -192,7 +285,8 @@ class FirmwareLoop:
         seq = sum(x.checker.count(3) for x in (r, l, m, h))  # WRONG_SEQUENCE
         rep = sum(x.checker.count(1) for x in (r, l, m, h))  # REPEATED
         lost = sum(x.checker.count(2) for x in (r, l, m, h))  # OK_SOME_LOST
-        bus.send(self.st_counters.encode(crc, seq, rep, self.missed_feedback, self.bad_length + self.unknown_frames,
+        bad = self.bad_length + self.unknown_frames + r.out_of_range + l.out_of_range + m.out_of_range + h.out_of_range
+        bus.send(self.st_counters.encode(crc, seq, rep, self.missed_feedback, bad,
                                          lost, c.asin_clamp_count))
         bus.send(self.tm_ref.encode(c.theta_ref_rad, c.v_ref_mps, c.v_est_mps, c.estimator.theta_rad))
         bus.send(self.tm_dist.encode(c.d1, c.d2, c.d3, k & 0xFFFF))
@@ -234,6 +328,7 @@ class FirmwareLoop:
                     start = _perf()
                     deadline = start + self.lockstep_timeout_s
                 self.tick = k
+                self.k16 = k & 0xFFFF
                 try:
                     bus.send(sync_enc(k & 0xFFFFFFFF, period_us))
                     got = self._collect(k & 0xFF, deadline)
@@ -290,6 +385,11 @@ class FirmwareLoop:
             "lateness_us": self.lateness.summary(), "period_jitter_us": self.jitter.summary(),
             "compute_us": self.compute.summary(), "feedback_us": self.feedback.summary(),
             "unknown_frames": self.unknown_frames, "bad_length": self.bad_length,
+            "out_of_range": {n: d.out_of_range for n, d in devs.items()},
+            "host_timeouts": self.host_timeouts, "heartbeat_timeouts": self.heartbeat_timeouts,
+            "plausibility": {"imu_jumps": self.imu_monitor.jump_count, "imu_stuck": self.imu_monitor.stuck_count,
+                             "encoder_mismatch": self.enc_monitor.mismatch_count,
+                             "driver_low_torque": int(self.tq_r.implausible) + int(self.tq_l.implausible)},
             "own_echo_dropped": getattr(self.bus, "own_dropped", 0),
             "asin_clamps": c.asin_clamp_count, "e2e": e2e,
             "wall_s": round(self.wall_s, 3), "rtf": round(sim_s / self.wall_s, 3) if self.wall_s > 0 else None,

@@ -42,13 +42,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall-clock deadlines (default: lockstep with the simulator)")
     t.add_argument("--ticks", type=int, default=0, help="stop after N ticks (default 0: run until SIGTERM)")
     t.add_argument("--status-every", type=int, default=5, help="status and telemetry every N ticks (default 5)")
-    t.add_argument("--lockstep-timeout", type=float, default=1.0,
-                   help="lockstep: seconds to wait for a tick's feedback before FAULT (default 1.0)")
+    t.add_argument("--lockstep-timeout", type=float, default=0.25,
+                   help="lockstep: seconds to wait for a tick's answer before counting it missing (default 0.25)")
     t.add_argument("--device-timeout", type=float, default=10.0,
                    help="seconds to wait for the devices' heartbeats at start-up (default 10)")
     t.add_argument("--max-missed", type=int, default=5,
-                   help="wall clock: consecutive ticks of missing feedback tolerated (last values held) "
-                        "before FAULT (default 5)")
+                   help="consecutive ticks a device's feedback may be missing (last torques held) before "
+                        "FAULT (default 5)")
     return p
 
 

@@ -182,3 +182,47 @@ class ControllerParams:
     def dt_s(self) -> float:
         """Control period, in s."""
         return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class SafetyParams:
+    """Watchdogs, bounds and plausibility limits of the firmware loop (firmware_py.loop)."""
+
+    max_missed_ticks: int = 5  # consecutive ticks a device's feedback may be missing (torques held), in ticks
+    heartbeat_timeout_s: float = 0.35  # a device heartbeat older than this is a fault (10 Hz heartbeats), in s
+    host_timeout_s: float = 0.5  # no valid DriveCmd for this long: references go to zero, in s
+    max_speed_mps: float = 2.0  # |DriveCmd velocity| above this: the frame is ignored and counted, in m/s
+    max_yaw_rate_rps: float = 2.0  # |DriveCmd yaw rate| above this: ignored and counted, in rad/s
+    max_pitch_rad: float = 1.5  # |IMU pitch| above this is out of range: ignored and counted, in rad
+    max_rate_rps: float = 8.0  # |IMU rate| above this is out of range (the frame's own limit), in rad/s
+    max_wheel_rate_rps: float = 300.0  # |driver velocity| above this is out of range, in rad/s
+    imu_stuck_ticks: int = 25  # identical IMU values this long while the gyro integrates > imu_stuck_rad
+    imu_stuck_rad: float = 0.01  # in rad
+    imu_jump_rad: float = 0.02  # |pitch step - gyro rate * dt| beyond this in one tick: a jump, in rad
+    imu_jump_ticks: int = 2  # jumps within imu_jump_window ticks that make the IMU implausible
+    imu_jump_window: int = 50  # in ticks
+    encoder_window_ticks: int = 50  # window of the wheel-odometry vs gyro yaw check, in ticks
+    encoder_mismatch_rad: float = 0.05  # |yaw from the wheels - yaw from the gyro| over the window, in rad
+    driver_torque_min_nm: float = 1.0  # commands above this must show up in MotorStatus torque, in N m
+    driver_torque_frames: int = 4  # MotorStatus frames in a row below 20 % of the command: a dead driver
+
+    def __post_init__(self) -> None:
+        _check(self, {
+            "max_missed_ticks": (0, 100000, "ticks"),
+            "heartbeat_timeout_s": (0.01, 60.0, "s"),
+            "host_timeout_s": (0.01, 60.0, "s"),
+            "max_speed_mps": (0.0, 20.0, "m/s"),
+            "max_yaw_rate_rps": (0.0, 20.0, "rad/s"),
+            "max_pitch_rad": (0.1, 3.2, "rad"),
+            "max_rate_rps": (0.1, 100.0, "rad/s"),
+            "max_wheel_rate_rps": (1.0, 10000.0, "rad/s"),
+            "imu_stuck_ticks": (2, 100000, "ticks"),
+            "imu_stuck_rad": (1e-6, 1.0, "rad"),
+            "imu_jump_rad": (1e-4, 1.0, "rad"),
+            "imu_jump_ticks": (1, 1000, "ticks"),
+            "imu_jump_window": (1, 100000, "ticks"),
+            "encoder_window_ticks": (2, 100000, "ticks"),
+            "encoder_mismatch_rad": (1e-4, 10.0, "rad"),
+            "driver_torque_min_nm": (0.0, 100.0, "N m"),
+            "driver_torque_frames": (1, 1000, "frames"),
+        })

@@ -10,10 +10,13 @@ from __future__ import annotations
 BOOT, WAIT_DEVICES, READY, BALANCING, FAULT, ESTOP = range(6)
 STATE_NAMES = ("BOOT", "WAIT_DEVICES", "READY", "BALANCING", "FAULT", "ESTOP")
 
-# Fault codes (FwStatus_Fault)
-F_NONE, F_TIP_OVER, F_FEEDBACK_TIMEOUT, F_IMU_TIMEOUT, F_EXCEPTION, F_NON_FINITE, F_E2E, F_HOST_TIMEOUT = range(8)
+# Fault codes (FwStatus_Fault, the VAL_ table of dbc/twip.dbc)
+(F_NONE, F_TIP_OVER, F_FEEDBACK_TIMEOUT, F_IMU_TIMEOUT, F_EXCEPTION, F_NON_FINITE, F_E2E, F_HOST_TIMEOUT,
+ F_DRIVER_FAULT, F_DEADLINE_OVERRUN, F_BAD_CONFIG, F_HEARTBEAT_TIMEOUT, F_IMU_IMPLAUSIBLE,
+ F_ENCODER_IMPLAUSIBLE, F_DRIVER_NO_TORQUE) = range(15)
 FAULT_NAMES = ("none", "tip-over", "feedback timeout", "imu timeout", "exception", "non-finite input",
-               "e2e error", "host timeout")
+               "e2e error", "host timeout", "driver fault", "deadline overrun", "bad config",
+               "heartbeat timeout", "imu implausible", "encoder implausible", "driver not applying torque")
 
 
 class SafetyStateMachine:

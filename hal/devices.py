@@ -20,11 +20,12 @@ _HALF24 = 1 << 23
 class MotorDriver:
     """One wheel's motor driver: torque command out, wheel angle and velocity (relative to the body) in."""
 
-    __slots__ = ("side", "cmd", "cmd_msg", "protector", "fb", "checker", "rad_per_count",
-                 "last_raw", "counts", "position_rad", "velocity_rps", "state", "tick8",
-                 "updates", "rejected", "primed")
+    __slots__ = ("side", "cmd", "cmd_msg", "protector", "fb", "checker", "status_codec", "rad_per_count",
+                 "max_rate", "last_raw", "counts", "position_rad", "velocity_rps", "state", "tick8",
+                 "torque_meas_nm", "faults", "status_updates", "updates", "rejected", "out_of_range", "primed")
 
-    def __init__(self, codecs: CodecSet, side: str, counts_per_rev: int = 16384) -> None:
+    def __init__(self, codecs: CodecSet, side: str, counts_per_rev: int = 16384,
+                 max_wheel_rate_rps: float = 300.0) -> None:
         if side not in ("R", "L"):
             raise ValueError(f"side must be 'R' or 'L', got {side!r}")
         self.side = side
@@ -33,9 +34,15 @@ class MotorDriver:
         self.protector = E2EProtector(self.cmd)
         self.fb = codecs[f"MotorFb_{side}"]
         self.checker = E2EChecker(self.fb)
+        self.status_codec = codecs[f"MotorStatus_{side}"]
         self.rad_per_count = _TWO_PI / counts_per_rev
+        self.max_rate = max_wheel_rate_rps
         self.updates = 0
         self.rejected = 0
+        self.out_of_range = 0
+        self.status_updates = 0
+        self.torque_meas_nm = 0.0
+        self.faults = 0
         self.reset()
 
     def reset(self) -> None:
@@ -59,6 +66,9 @@ class MotorDriver:
             self.rejected += 1
             return False
         v = self.fb.decode(data)  # Crc, Alive, State, Position, Velocity, Tick
+        if not -self.max_rate <= v[4] <= self.max_rate:
+            self.out_of_range += 1
+            return False
         raw = v[3]
         if self.primed:
             d = (raw - self.last_raw) % _INT24
@@ -76,18 +86,28 @@ class MotorDriver:
         self.updates += 1
         return True
 
+    def on_status(self, data) -> None:
+        """MotorStatus (not E2E protected): measured torque and fault bits."""
+        v = self.status_codec.decode(data)  # TorqueMeas, Faults, BusVoltage, Temperature, Tick
+        self.torque_meas_nm = v[0]
+        self.faults = v[1]
+        self.status_updates += 1
+
 
 class Imu:
     """The IMU: pitch from the gravity vertical (rad), pitch and yaw rates (rad/s)."""
 
-    __slots__ = ("motion", "checker", "pitch_rad", "pitch_rate_rps", "yaw_rate_rps", "status",
-                 "tick8", "updates", "rejected")
+    __slots__ = ("motion", "checker", "max_pitch", "max_rate", "pitch_rad", "pitch_rate_rps", "yaw_rate_rps",
+                 "status", "tick8", "updates", "rejected", "out_of_range")
 
-    def __init__(self, codecs: CodecSet) -> None:
+    def __init__(self, codecs: CodecSet, max_pitch_rad: float = 1.5, max_rate_rps: float = 8.0) -> None:
         self.motion = codecs["ImuMotion"]
         self.checker = E2EChecker(self.motion)
+        self.max_pitch = max_pitch_rad
+        self.max_rate = max_rate_rps
         self.updates = 0
         self.rejected = 0
+        self.out_of_range = 0
         self.reset()
 
     def reset(self) -> None:
@@ -100,6 +120,10 @@ class Imu:
             self.rejected += 1
             return False
         v = self.motion.decode(data)  # Crc, Alive, Status, Pitch, PitchRate, YawRate, Tick
+        mp, mr = self.max_pitch, self.max_rate
+        if v[2] == 2 or not (-mp <= v[3] <= mp and -mr <= v[4] <= mr and -mr <= v[5] <= mr):
+            self.out_of_range += 1  # saturated or beyond the plausible range: not used
+            return False
         self.status = v[2]
         self.pitch_rad = v[3]
         self.pitch_rate_rps = v[4]
@@ -112,23 +136,36 @@ class Imu:
 class HostLink:
     """The host's drive command: velocity and yaw-rate references, enable, e-stop, fault reset."""
 
-    __slots__ = ("codec", "checker", "v_ref_mps", "yaw_rate_ref_rps", "mode", "enable", "estop",
-                 "fault_reset", "updates", "rejected")
+    __slots__ = ("codec", "checker", "max_speed", "max_yaw_rate", "v_ref_mps", "yaw_rate_ref_rps", "mode",
+                 "enable", "estop", "fault_reset", "updates", "rejected", "out_of_range")
 
-    def __init__(self, codecs: CodecSet) -> None:
+    def __init__(self, codecs: CodecSet, max_speed_mps: float = 2.0, max_yaw_rate_rps: float = 2.0) -> None:
         self.codec = codecs["DriveCmd"]
         self.checker = E2EChecker(self.codec)
+        self.max_speed = max_speed_mps
+        self.max_yaw_rate = max_yaw_rate_rps
+        self.out_of_range = 0
         self.v_ref_mps = self.yaw_rate_ref_rps = 0.0
         self.mode = 0
         self.enable = self.estop = self.fault_reset = False
         self.updates = 0
         self.rejected = 0
 
+    def stop(self) -> None:
+        """Host silent: references to zero (keep balancing, stop driving)."""
+        self.v_ref_mps = 0.0
+        self.yaw_rate_ref_rps = 0.0
+
     def on_drive(self, data) -> bool:
         if self.checker.check(data) not in _GOOD:
             self.rejected += 1
             return False
         v = self.codec.decode(data)  # Crc, Alive, Mode, Enable, EStop, VelRef, YawRateRef, FaultReset
+        if v[4]:
+            self.estop = True  # an e-stop is acted on whatever else the frame says
+        if not (-self.max_speed <= v[5] <= self.max_speed and -self.max_yaw_rate <= v[6] <= self.max_yaw_rate):
+            self.out_of_range += 1
+            return False
         self.mode = v[2]
         self.enable = bool(v[3])
         self.estop = bool(v[4])

@@ -70,7 +70,8 @@ class FakeDevices(threading.Thread):
                     m.data[0] ^= 0x5A
                     self.bus.send(m)
                     continue
-                self.send("ImuMotion", 0, 0, 0, self.pitch, 0.0, 0.0, k & 0xFF)
+                # a real IMU's output is never frozen bit for bit: a little jitter (1e-4 rad)
+                self.send("ImuMotion", 0, 0, 0, self.pitch + 1e-4 * (k % 3), 0.0, 0.0, k & 0xFF)
             elif aid in (c["MotorCmd_R"].frame_id, c["MotorCmd_L"].frame_id):
                 name = "MotorCmd_R" if aid == c["MotorCmd_R"].frame_id else "MotorCmd_L"
                 v = c[name].decode(msg.data)
@@ -113,20 +114,26 @@ def test_lockstep_ticks_commands_and_status():
     assert fake.status_ticks[:10] == list(range(0, 50, 5))
 
 
-def test_missing_feedback_in_lockstep_faults_with_zero_torque():
+def test_lost_feedback_is_tolerated_then_faults_with_zero_torque():
+    # one lost IMU frame: held, counted, still balancing
     loop, status, fake = run_loop(30, drop={10})
+    assert status["state"] == "BALANCING" and status["missed_feedback"] == 1
+    # max_missed (5) + 1 in a row: FAULT, zero torque from then on
+    loop, status, fake = run_loop(40, drop=set(range(10, 30)))
     assert status["state"] == "FAULT" and status["fault"] == "imu timeout"
     r = [c for c in fake.cmds if c[0] == "MotorCmd_R"]
-    after = [c for c in r if c[1] >= 10]
-    assert after and all(c[3] == 0.0 and c[2] == 0 for c in after)
+    # ticks 10..14 held (5 missed), the 6th in a row (tick 15) trips
+    assert all(c[3] == 0.0 and c[2] == 0 for c in r if c[1] >= 15)
+    assert all(c[2] == 1 for c in r if 5 <= c[1] < 15)
+    assert len({c[3] for c in r if 9 <= c[1] < 15}) == 1  # the last torque, held
 
 
 def test_corrupted_frame_is_never_used():
     # a bad-CRC IMU frame carrying pitch 1.0 rad must not reach the controller: the commands
-    # equal those of a run where the frame was simply lost... except lockstep faults on loss,
-    # so compare with the wall-clock tolerance off: the corrupt tick counts as missed
-    loop, status, fake = run_loop(20, corrupt={8})
-    assert loop.imu.rejected == 1
-    assert status["state"] == "FAULT"  # lockstep: the tick's IMU feedback never came
-    r = [c for c in fake.cmds if c[0] == "MotorCmd_R"]
-    assert all(abs(c[3]) < 5.0 for c in r)  # 1 rad of pitch would have commanded the limit
+    # are identical to those of a run where that frame was simply lost
+    loop_c, status_c, fake_c = run_loop(30, corrupt={8})
+    loop_d, status_d, fake_d = run_loop(30, drop={8})
+    assert loop_c.imu.rejected == 1 and loop_c.imu.checker.count(4) == 1  # WRONG_CRC
+    assert status_c["state"] == status_d["state"] == "BALANCING"
+    torques = lambda f: [(c[0], c[1], c[3]) for c in f.cmds]
+    assert torques(fake_c) == torques(fake_d)

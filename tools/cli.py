@@ -35,6 +35,9 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"twip {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except RuntimeError as e:  # a run over the bus failed (tools.cmd_run.RunError)
+        print(f"twip {args.command}: error: {e}", file=sys.stderr)
+        return 1
     except ValueError as e:  # parameter and scenario validation errors name the field
         print(f"twip {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -29,7 +29,7 @@ BUS_CHOICES = ("auto", "udp", "socketcan")
 SIM_IDLE_TIMEOUT_S = 3.0
 
 
-class RunError(Exception):
+class RunError(RuntimeError):
     """A bus run produced no usable log. ``.info`` holds what is known (paths, stderr tails)."""
 
     def __init__(self, message: str, info: dict | None = None) -> None:
