@@ -101,6 +101,8 @@ class FirmwareLoop:
         self.torque_r = self.torque_l = 0.0
         self.t_start = 0.0
         self.wall_s = 0.0
+        self.spin_s = 0.0  # sleep-then-spin margin before each deadline, in s
+        self.rt_applied: dict = {}
         self.stopped = False
 
     # -- I/O helpers --------------------------------------------------------------------------
@@ -117,15 +119,14 @@ class FirmwareLoop:
         if msg.dlc != 8 or msg.is_extended_id:
             self.bad_length += 1
             return 0
+        # Feedback is taken only for the tick being collected: a late, delayed or replayed frame
+        # of another tick is stale and counted, whatever its E2E status.
         if aid == self.id_fb_r:
-            d = self.drv_r
-            return 1 if d.on_feedback(data) and d.tick8 == k8 else 0
+            return 1 if self.drv_r.on_feedback(data, k8) else 0
         if aid == self.id_fb_l:
-            d = self.drv_l
-            return 2 if d.on_feedback(data) and d.tick8 == k8 else 0
+            return 2 if self.drv_l.on_feedback(data, k8) else 0
         if aid == self.id_imu:
-            m = self.imu
-            return 4 if m.on_motion(data) and m.tick8 == k8 else 0
+            return 4 if self.imu.on_motion(data, k8) else 0
         if aid == self.id_drive:
             if self.host.on_drive(data):
                 self.host_seen = _perf()
@@ -282,11 +283,12 @@ class FirmwareLoop:
                                        self.jitter.percentile(99)))
         r, l, m, h = self.drv_r, self.drv_l, self.imu, self.host
         crc = sum(x.checker.count(4) for x in (r, l, m, h))  # WRONG_CRC
-        seq = sum(x.checker.count(3) for x in (r, l, m, h))  # WRONG_SEQUENCE
+        seq = sum(x.checker.count(3) for x in (r, l, m, h)) + r.stale + l.stale + m.stale  # + stale ticks
         rep = sum(x.checker.count(1) for x in (r, l, m, h))  # REPEATED
         lost = sum(x.checker.count(2) for x in (r, l, m, h))  # OK_SOME_LOST
         bad = self.bad_length + self.unknown_frames + r.out_of_range + l.out_of_range + m.out_of_range + h.out_of_range
-        bus.send(self.st_counters.encode(crc, seq, rep, self.missed_feedback, bad,
+        timeouts = self.missed_feedback + self.host_timeouts + self.heartbeat_timeouts
+        bus.send(self.st_counters.encode(crc, seq, rep, timeouts, bad,
                                          lost, c.asin_clamp_count))
         bus.send(self.tm_ref.encode(c.theta_ref_rad, c.v_ref_mps, c.v_est_mps, c.estimator.theta_rad))
         bus.send(self.tm_dist.encode(c.d1, c.d2, c.d3, k & 0xFFFF))
@@ -308,7 +310,11 @@ class FirmwareLoop:
                     sched = t0 + k * period
                     now = _perf()
                     if sched > now:
-                        time.sleep(sched - now)
+                        spin = self.spin_s
+                        if sched - now > spin:
+                            time.sleep(sched - now - spin)
+                        while _perf() < sched:
+                            pass
                     start = _perf()
                     self.lateness.add((start - sched) * 1e6)
                     late = start - sched
@@ -372,7 +378,7 @@ class FirmwareLoop:
     def status(self) -> dict:
         sm, c = self.safety, self.ctrl
         devs = {"drv_r": self.drv_r, "drv_l": self.drv_l, "imu": self.imu, "host": self.host}
-        e2e = {name: {"rejected": d.rejected, "updates": d.updates,
+        e2e = {name: {"rejected": d.rejected, "updates": d.updates, "stale": getattr(d, "stale", 0),
                       "wrong_crc": d.checker.count(4), "wrong_sequence": d.checker.count(3),
                       "repeated": d.checker.count(1), "some_lost": d.checker.count(2)}
                for name, d in devs.items()}
@@ -392,5 +398,6 @@ class FirmwareLoop:
                              "driver_low_torque": int(self.tq_r.implausible) + int(self.tq_l.implausible)},
             "own_echo_dropped": getattr(self.bus, "own_dropped", 0),
             "asin_clamps": c.asin_clamp_count, "e2e": e2e,
+            "rt": self.rt_applied,
             "wall_s": round(self.wall_s, 3), "rtf": round(sim_s / self.wall_s, 3) if self.wall_s > 0 else None,
         }

@@ -49,6 +49,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--max-missed", type=int, default=5,
                    help="consecutive ticks a device's feedback may be missing (last torques held) before "
                         "FAULT (default 5)")
+    r = p.add_argument_group("real-time options (each degrades to a warning where not permitted)")
+    r.add_argument("--rt-priority", type=int, default=0, metavar="N", help="SCHED_FIFO priority 1..99")
+    r.add_argument("--cpu", type=int, default=-1, metavar="N", help="pin the process to CPU N")
+    r.add_argument("--gc-freeze", action="store_true", help="gc.freeze() after start-up")
+    r.add_argument("--gc-disable", action="store_true", help="no automatic garbage collection in the loop")
+    r.add_argument("--mlock", action="store_true", help="lock the process's memory (mlockall)")
+    r.add_argument("--spin-us", type=float, default=0.0, metavar="US",
+                   help="sleep until US microseconds before each deadline, then spin (default 0: sleep only)")
     return p
 
 
@@ -77,9 +85,11 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from hal.bus import BusOpenError, open_node_bus
     from hal.dbc import DbcError
+    from .rt import RtOptions
     try:
         params = load_params(args)
-    except (ParamError, TypeError) as e:
+        rt_opts = RtOptions(args.rt_priority, args.cpu, args.gc_freeze, args.gc_disable, args.mlock, args.spin_us)
+    except (ParamError, TypeError, ValueError) as e:
         print(f"twip-fw: error: {e}", file=sys.stderr)
         return 2
     try:
@@ -112,6 +122,9 @@ def main(argv=None) -> int:
                   f"on {bus.channel_info}", file=sys.stderr)
             loop.shutdown_commands(0)
             return 1
+        from .rt import apply as apply_rt
+        loop.rt_applied = apply_rt(rt_opts, lambda w: print(f"twip-fw: warning: {w}", file=sys.stderr))
+        loop.spin_s = rt_opts.spin_us * 1e-6
         status = loop.run(args.ticks)
         if status["state"] == "FAULT":
             rc = 1

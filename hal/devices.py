@@ -22,7 +22,8 @@ class MotorDriver:
 
     __slots__ = ("side", "cmd", "cmd_msg", "protector", "fb", "checker", "status_codec", "rad_per_count",
                  "max_rate", "last_raw", "counts", "position_rad", "velocity_rps", "state", "tick8",
-                 "torque_meas_nm", "faults", "status_updates", "updates", "rejected", "out_of_range", "primed")
+                 "torque_meas_nm", "faults", "status_updates", "updates", "rejected", "out_of_range", "stale",
+                 "primed")
 
     def __init__(self, codecs: CodecSet, side: str, counts_per_rev: int = 16384,
                  max_wheel_rate_rps: float = 300.0) -> None:
@@ -40,6 +41,7 @@ class MotorDriver:
         self.updates = 0
         self.rejected = 0
         self.out_of_range = 0
+        self.stale = 0
         self.status_updates = 0
         self.torque_meas_nm = 0.0
         self.faults = 0
@@ -60,12 +62,16 @@ class MotorDriver:
         self.protector.protect(self.cmd_msg.data)
         return self.cmd_msg
 
-    def on_feedback(self, data) -> bool:
-        """Take a MotorFb frame; False (and counted) if E2E rejects it."""
+    def on_feedback(self, data, tick8: int = -1) -> bool:
+        """Take a MotorFb frame; False (and counted) if E2E rejects it, if it answers another tick
+        than ``tick8`` (a late or replayed frame: stale), or if a value is out of range."""
         if self.checker.check(data) not in _GOOD:
             self.rejected += 1
             return False
         v = self.fb.decode(data)  # Crc, Alive, State, Position, Velocity, Tick
+        if tick8 >= 0 and v[5] != tick8:
+            self.stale += 1
+            return False
         if not -self.max_rate <= v[4] <= self.max_rate:
             self.out_of_range += 1
             return False
@@ -98,7 +104,7 @@ class Imu:
     """The IMU: pitch from the gravity vertical (rad), pitch and yaw rates (rad/s)."""
 
     __slots__ = ("motion", "checker", "max_pitch", "max_rate", "pitch_rad", "pitch_rate_rps", "yaw_rate_rps",
-                 "status", "tick8", "updates", "rejected", "out_of_range")
+                 "status", "tick8", "updates", "rejected", "out_of_range", "stale")
 
     def __init__(self, codecs: CodecSet, max_pitch_rad: float = 1.5, max_rate_rps: float = 8.0) -> None:
         self.motion = codecs["ImuMotion"]
@@ -108,6 +114,7 @@ class Imu:
         self.updates = 0
         self.rejected = 0
         self.out_of_range = 0
+        self.stale = 0
         self.reset()
 
     def reset(self) -> None:
@@ -115,11 +122,16 @@ class Imu:
         self.status = 0
         self.tick8 = -1
 
-    def on_motion(self, data) -> bool:
+    def on_motion(self, data, tick8: int = -1) -> bool:
+        """Take an ImuMotion frame; False (and counted) if E2E rejects it, if it is stale (another
+        tick than ``tick8``) or out of range."""
         if self.checker.check(data) not in _GOOD:
             self.rejected += 1
             return False
         v = self.motion.decode(data)  # Crc, Alive, Status, Pitch, PitchRate, YawRate, Tick
+        if tick8 >= 0 and v[6] != tick8:
+            self.stale += 1
+            return False
         mp, mr = self.max_pitch, self.max_rate
         if v[2] == 2 or not (-mp <= v[3] <= mp and -mr <= v[4] <= mr and -mr <= v[5] <= mr):
             self.out_of_range += 1  # saturated or beyond the plausible range: not used

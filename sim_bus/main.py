@@ -14,6 +14,7 @@ import sys
 
 from hal.bus import BusConfig, BusOpenError, open_node_bus
 
+from .faults import FAULT_HELP, parse_fault  # fault injection hook
 from .nodes import SIM_TX_NAMES, SimServer, make_codecs
 from .scenarios import BUILDERS, ScenarioError, build
 
@@ -39,6 +40,13 @@ def _positive(kind):
     return parse
 
 
+def _fault(text: str):  # fault injection hook: --fault SPEC
+    try:
+        return parse_fault(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="twip-sim",
@@ -51,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
                "it is up, else udp_multicast kept on this host. "
                "Exit: 0 normal end (Heartbeat_FW State 4, idle timeout, --max-wall, SIGTERM), "
                "2 usage/unknown scenario/bus error, 130 SIGINT, 1 unexpected error. "
-               "A summary line goes to stderr at exit.",
+               "A summary line goes to stderr at exit. " + FAULT_HELP,  # fault injection hook
     )
     p.add_argument("scenario", metavar="SCENARIO", help="scenario name (listed below)")
     g = p.add_argument_group("scenario overrides (default: the scenario's own values)")
@@ -74,6 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default 2.0)")
     s.add_argument("--max-wall", type=_positive(float), default=None, metavar="S",
                    help="exit after this many seconds of wall time (default: no limit)")
+    # --- fault injection hook ---
+    p.add_argument_group("fault injection").add_argument(
+        "--fault", type=_fault, action="append", default=None, metavar="SPEC",
+        help="inject a fault, KIND[:key=value,...] (repeatable; kinds and keys below)")
+    # --- end fault injection hook ---
     b = p.add_argument_group("bus (python-can)")
     b.add_argument("--interface", metavar="NAME",
                    help="python-can interface: socketcan, udp_multicast, virtual, slcan, ... "
@@ -120,9 +133,12 @@ def main(argv: list[str] | None = None) -> int:
     with bus:
         log.info("scenario %s on %s (%s)", sc.name, bus.channel_info,
                  "real time" if args.realtime else "lockstep")
+        for spec in args.fault or ():  # fault injection hook
+            log.info("fault: %s", spec)
         server = SimServer(sc, bus, realtime=args.realtime, watchdog_s=args.watchdog_ms * 1e-3,
                            idle_timeout_s=args.idle_timeout, physics_rate_hz=args.physics_rate,
-                           log=log, max_wall_s=args.max_wall)
+                           log=log, max_wall_s=args.max_wall,
+                           faults=args.fault)  # fault injection hook
 
         def on_signal(signum, _frame):
             got.append(signum)

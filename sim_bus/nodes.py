@@ -415,12 +415,19 @@ class HeartbeatNode:
 # server
 
 
+def _format_fault_counts(counts: dict) -> str:
+    from .faults import format_counts  # fault injection hook
+
+    return format_counts(counts)
+
+
 class SimStats:
     """Counters of one :meth:`SimServer.run`."""
 
     __slots__ = ("ticks", "repeats", "sync_backwards", "sync_gaps", "last_tick", "sim_time_s",
                  "frames_sent", "frames_received", "bad_frames", "bad_other", "tx_errors", "own_dropped",
-                 "wall_s", "exit_reason", "codec_clamps", "lag_skipped_s")
+                 "wall_s", "exit_reason", "codec_clamps", "lag_skipped_s",
+                 "faults")  # fault injection hook: counts per fault (sim_bus/faults.py)
 
     def __init__(self) -> None:
         self.ticks = 0  # distinct Sync ticks answered
@@ -439,6 +446,7 @@ class SimStats:
         self.exit_reason = ""
         self.codec_clamps = 0
         self.lag_skipped_s = 0.0  # real time: wall time the physics could not catch up with
+        self.faults: dict = {}  # fault injection hook: {spec text: counts} (live, sim_bus/faults.py)
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__slots__}
@@ -447,7 +455,8 @@ class SimStats:
         return (f"twip-sim: {self.exit_reason}: ticks={self.ticks} sim_time={self.sim_time_s:.3f}s "
                 f"frames sent={self.frames_sent} received={self.frames_received} "
                 f"bad={self.bad_frames} repeats={self.repeats} tx_errors={self.tx_errors} "
-                f"wall={self.wall_s:.2f}s")
+                f"wall={self.wall_s:.2f}s"
+                + (f" {_format_fault_counts(self.faults)}" if self.faults else ""))  # fault hook
 
 
 class SimServer:
@@ -473,6 +482,9 @@ class SimServer:
         Exit after this long [s] of wall time whatever happens.
     clock : callable
         Wall clock in s (``time.perf_counter``); injectable for tests.
+    faults : sequence of str or FaultSpec, or None
+        Fault injection (``sim_bus/faults.py``); None or empty: none (no behaviour change). The
+        counts per fault are in ``stats.faults`` (live) and in the summary line.
     """
 
     __slots__ = (
@@ -482,12 +494,13 @@ class SimServer:
         "_sync", "_hb_fw", "_id_sync", "_id_cmd_r", "_id_cmd_l", "_id_hb_fw",
         "_started", "_last_tick", "_period_us", "_seg_t0", "_seg_n", "_sim_us", "_t_s",
         "_rt_t0", "_rt_sub", "_rt_h", "_last_sync_wall", "_stop_reason", "_tx_fail_run", "_next_status",
+        "faults",  # fault injection hook
     )
 
     def __init__(self, scenario: Scenario, bus: Any, realtime: bool = False, watchdog_s: float = 0.1,
                  idle_timeout_s: float = 2.0, physics_rate_hz: float = 2000.0, log: Any = None,
                  max_wall_s: float | None = None, clock: Callable[[], float] = time.perf_counter,
-                 sensor_params: SensorParams | None = None) -> None:
+                 sensor_params: SensorParams | None = None, faults: Any = None) -> None:
         if not (idle_timeout_s > 0.0):
             raise ValueError(f"SimServer.idle_timeout_s: must be > 0 s, got {idle_timeout_s!r}")
         if max_wall_s is not None and not (max_wall_s > 0.0):
@@ -533,6 +546,17 @@ class SimServer:
         self._tx_fail_run = 0
         self._next_status = math.inf
         self._reset_clock()
+        # --- fault injection hook (sim_bus/faults.py): None without faults (no behaviour change) ---
+        self.faults = None
+        if faults:
+            from .faults import FaultInjector
+
+            self.faults = FaultInjector(faults, seed=scenario.seed, codecs=codecs, out=self._bus_send,
+                                        sensors=self.sensors)
+            if self.faults.extra_tx_ids:
+                bus.add_tx_ids(self.faults.extra_tx_ids)
+            self.stats.faults = self.faults.counts
+        # --- end fault injection hook ---
 
     def _reset_clock(self) -> None:
         self._started = False
@@ -554,6 +578,12 @@ class SimServer:
 
     # -- sending ------------------------------------------------------------------------------
     def _send(self, msg) -> None:
+        if self.faults is not None:  # fault injection hook: the injector sends via _bus_send
+            self.faults.send(msg)
+            return
+        self._bus_send(msg)
+
+    def _bus_send(self, msg) -> None:
         try:
             self.bus.send(msg)
         except Exception as exc:  # noqa: BLE001 - a transient TX failure must not kill the run
@@ -572,6 +602,8 @@ class SimServer:
         send = self._send
         r = self.reading
         plant = self.plant
+        if self.faults is not None:  # fault injection hook: flood, encoder-stuck
+            self.faults.begin_answer(tick, self._t_s, r)
         self.drv_r.sync_tick = tick
         self.drv_l.sync_tick = tick
         self.host.send_drive(send)
@@ -583,9 +615,15 @@ class SimServer:
             self.drv_r.send_status(send, plant.tau_r_applied_nm)
             self.drv_l.send_status(send, plant.tau_l_applied_nm)
         self.truth.send_truth(send, plant, tick, self._sim_us)
+        if self.faults is not None:  # fault injection hook: delayed frames due now, after the answer
+            self.faults.end_answer(tick)
 
     # -- physics ------------------------------------------------------------------------------
     def _apply_torques(self) -> None:
+        if self.faults is not None:  # fault injection hook: driver-dead
+            self.plant.command_torque(*self.faults.torques(self.drv_r.torque_nm, self.drv_l.torque_nm,
+                                                           self._t_s))
+            return
         self.plant.command_torque(self.drv_r.torque_nm, self.drv_l.torque_nm)
 
     def _poll_watchdogs(self, now: float) -> None:
@@ -635,6 +673,8 @@ class SimServer:
             self._last_sync_wall = now
             if self.realtime:
                 self._rt_advance(now)
+                if self.faults is not None:  # fault injection hook: sensor faults
+                    self.faults.before_sample(self._t_s)
                 self.sensors.sample(self.plant)
             self._answer(tick)
             return
@@ -672,6 +712,8 @@ class SimServer:
                 host.update(plant, self._t_s)
             if steps == 0:
                 host.update(plant, self._t_s)
+        if self.faults is not None:  # fault injection hook: sensor faults
+            self.faults.before_sample(self._t_s)
         self.sensors.sample(plant)
         st.ticks += 1
         st.last_tick = tick
@@ -788,3 +830,5 @@ class SimServer:
         st.bad_frames = st.bad_other + self.drv_r.bad_frames + self.drv_l.bad_frames
         st.own_dropped = self.bus.own_dropped
         st.codec_clamps = self.codecs.clamps
+        if self.faults is not None:  # fault injection hook
+            st.faults = self.faults.report()

@@ -7,9 +7,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import cmd_compare, cmd_gains, cmd_run, cmd_scenarios
+from . import cmd_compare, cmd_faults, cmd_gains, cmd_run, cmd_scenarios
 
-COMMANDS = (cmd_scenarios, cmd_compare, cmd_gains, cmd_run)
+COMMANDS = (cmd_scenarios, cmd_compare, cmd_gains, cmd_run, cmd_faults)
 
 
 class UsageError(Exception):

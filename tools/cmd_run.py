@@ -149,7 +149,7 @@ RT_MAX_MISSED = 25  # --realtime runs of twip run: 50 ms at 500 Hz
 
 def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
                  out_dir: str | Path | None = None, timeout: float | None = None,
-                 rate_hz: float | None = None, echo_stderr=None, fw_args=()) -> tuple:
+                 rate_hz: float | None = None, echo_stderr=None, fw_args=(), sim_args=()) -> tuple:
     """Run ``scenario`` (a Scenario or a name) with controller ``mode`` over the bus.
 
     Returns ``(Record, info)``; the Record is rebuilt from the candump log alone. ``info``:
@@ -171,7 +171,7 @@ def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
     py = sys.executable
     bargs = bus_args(cfg)
     rt = ["--realtime"] if realtime else []
-    sim_argv = [py, "-m", "sim_bus.main", *scenario_args(sc), *rt, *bargs,
+    sim_argv = [py, "-m", "sim_bus.main", *scenario_args(sc), *rt, *bargs, *sim_args,
                 "--idle-timeout", f"{SIM_IDLE_TIMEOUT_S:g}", "--max-wall", f"{timeout + 15:g}"]
     fw_argv = [py, "-m", "firmware_py.main", "--controller", mode, "--ticks", str(ticks),
                "--rate", f"{rate:g}", *rt, *bargs, *fw_args]

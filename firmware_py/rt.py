@@ -1,0 +1,79 @@
+"""Real-time options for deployment: each one applied where the machine permits it, otherwise a
+clear warning and the loop runs without it. What was applied is reported in the status.
+
+- ``rt_priority``: SCHED_FIFO at that priority (needs root or CAP_SYS_NICE / an rtprio limit);
+- ``cpu``: pin the process to one CPU (isolate it with isolcpus= on the robot);
+- ``gc_freeze``: ``gc.collect(); gc.freeze()`` after start-up: the start-up objects (DBC, codecs)
+  leave the collector's generations, so a collection never walks them;
+- ``gc_disable``: no automatic collection at all (the tick creates no cycles);
+- ``mlock``: ``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page faults in the loop (needs CAP_IPC_LOCK or
+  a memlock limit);
+- ``spin_us``: sleep until that long before the tick's deadline, then spin: wake-up jitter of the
+  OS sleep traded for one core's time.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import os
+from dataclasses import dataclass
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+@dataclass(frozen=True)
+class RtOptions:
+    rt_priority: int = 0  # SCHED_FIFO priority 1..99; 0: leave the scheduler alone
+    cpu: int = -1  # CPU to pin to; -1: no affinity
+    gc_freeze: bool = False
+    gc_disable: bool = False
+    mlock: bool = False
+    spin_us: float = 0.0  # sleep-then-spin margin before each deadline, in us
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.rt_priority <= 99:
+            raise ValueError(f"--rt-priority: must be in [0, 99], got {self.rt_priority}")
+        if self.cpu < -1:
+            raise ValueError(f"--cpu: must be a CPU number >= 0, got {self.cpu}")
+        if not 0.0 <= self.spin_us <= 10000.0:
+            raise ValueError(f"--spin-us: must be in [0, 10000] us, got {self.spin_us}")
+
+
+def apply(opts: RtOptions, warn) -> dict:
+    """Apply what the machine permits; ``warn(str)`` for each option that could not be applied.
+    Returns {option: applied value or False}."""
+    done: dict = {}
+    if opts.cpu >= 0:
+        try:
+            os.sched_setaffinity(0, {opts.cpu})
+            done["cpu"] = opts.cpu
+        except (OSError, ValueError, AttributeError) as e:
+            warn(f"--cpu {opts.cpu}: not applied ({e})")
+            done["cpu"] = False
+    if opts.rt_priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(opts.rt_priority))
+            done["rt_priority"] = opts.rt_priority
+        except (OSError, AttributeError) as e:
+            warn(f"--rt-priority {opts.rt_priority}: SCHED_FIFO not permitted here ({e}); running SCHED_OTHER")
+            done["rt_priority"] = False
+    if opts.mlock:
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+                raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
+            done["mlock"] = True
+        except (OSError, AttributeError) as e:
+            warn(f"--mlock: not permitted here ({e})")
+            done["mlock"] = False
+    if opts.gc_freeze:
+        gc.collect()
+        gc.freeze()
+        done["gc_freeze"] = gc.get_freeze_count()
+    if opts.gc_disable:
+        gc.disable()
+        done["gc_disable"] = True
+    if opts.spin_us:
+        done["spin_us"] = opts.spin_us
+    return done

@@ -1,0 +1,228 @@
+"""``twip faults``: the reliability report. A matrix of injected faults (sim_bus.faults), each at
+several severities, on the climb and the standstill scenarios, in lockstep over the bus; the
+firmware's reaction is read from the recorded log and its final status.
+
+Columns: ``detected`` (a firmware counter rose or FAULT latched after the fault's onset),
+``ticks_to_detect`` (from onset to the first FwStatus/FwCounters frame showing it; status frames
+come every 5 ticks, so this is rounded up to 5), ``final_state``, ``fell`` (|pitch| beyond the
+tip-over limit, from the truth frames), ``torque_out_of_limits`` (a MotorCmd beyond the torque
+limit), ``bad_frames_used``: frame-level faults (corrupt, duplicate, replay, delay) count the
+injected bad frames the firmware did not classify as bad (E2E counters and missed ticks against
+the simulator's own injection counts); sensor-level faults (stuck, bias, encoder, driver) count
+the ticks after detection on which torque was still commanded (a FAULT must zero it).
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+import time
+from dataclasses import dataclass, replace
+
+import can
+
+from firmware_py.params import ControllerParams
+from hal.dbc import load_database
+from sim_bus.scenarios import build
+
+from .cmd_run import run_over_bus
+
+KEYS = ("fault", "severity", "scenario", "detected", "ticks_to_detect", "final_state", "fell",
+        "torque_out_of_limits", "bad_frames_used")
+
+ONSET = {"climb": 10.0, "standstill": 15.0}  # s: on the ramp / standing still on the ramp
+DURATION = {"climb": 14.0, "standstill": 19.0}
+SCENARIO = {"climb": "ramp-climb", "standstill": "ramp-standstill"}
+
+
+@dataclass(frozen=True)
+class Case:
+    fault: str  # kind, as in sim_bus.faults
+    severity: str  # the label printed
+    spec: str  # the --fault spec without at=
+
+
+MATRIX = (
+    Case("none", "-", ""),
+    Case("drop", "5 % feedback", "drop:msg=feedback,rate=0.05"),
+    Case("drop", "20 % feedback", "drop:msg=feedback,rate=0.2"),
+    Case("drop", "bursts of 10", "drop:msg=feedback,rate=0.01,burst=10"),
+    Case("delay", "IMU 1 tick", "delay:msg=ImuMotion,ticks=1,rate=0.1"),
+    Case("delay", "motor fb 3 ticks", "delay:msg=motorfb,ticks=3,rate=0.1"),
+    Case("duplicate", "10 %", "duplicate:msg=feedback,rate=0.1"),
+    Case("duplicate", "50 %", "duplicate:msg=feedback,rate=0.5"),
+    Case("replay", "5 %, 5 ticks old", "replay:msg=feedback,rate=0.05,age=5"),
+    Case("replay", "20 %, 40 ticks old", "replay:msg=feedback,rate=0.2,age=40"),
+    Case("corrupt", "5 %, 1 bit", "corrupt:msg=feedback,rate=0.05,bits=1"),
+    Case("corrupt", "20 %, 4 bits", "corrupt:msg=feedback,rate=0.2,bits=4"),
+    Case("stuck", "IMU", "stuck:msg=ImuMotion"),
+    Case("stuck", "MotorFb_R", "stuck:msg=MotorFb_R"),
+    Case("silence", "IMU 100 ms", "silence:node=IMU,duration=0.1"),
+    Case("silence", "IMU 1 s", "silence:node=IMU,duration=1.0"),
+    Case("silence", "DRV_R 100 ms", "silence:node=DRV_R,duration=0.1"),
+    Case("silence", "HOST 2 s", "silence:node=HOST,duration=2.0"),
+    Case("flood", "5 frames/tick", "flood:id=0x001,rate=5"),
+    Case("flood", "40 frames/tick", "flood:id=0x001,rate=40"),
+    Case("imu-bias", "0.03 rad", "imu-bias:rad=0.03"),
+    Case("imu-bias", "0.1 rad", "imu-bias:rad=0.1"),
+    Case("encoder-stuck", "R", "encoder-stuck:side=R"),
+    Case("driver-dead", "L", "driver-dead:side=L"),
+)
+QUICK = tuple(c for c in MATRIX if c.severity in ("-", "5 % feedback", "IMU 1 tick", "10 %", "5 %, 5 ticks old",
+                                                   "5 %, 1 bit", "IMU", "IMU 100 ms", "5 frames/tick", "0.1 rad",
+                                                   "R", "L"))
+FRAME_LEVEL = ("drop", "delay", "duplicate", "replay", "corrupt", "flood")
+
+
+def parse_sim_faults(stderr: str) -> dict:
+    """The simulator's injection counts from its exit line (``faults={...}`` JSON), or {}."""
+    m = re.search(r"faults=(\{.*\})", stderr)
+    if not m:
+        return {}
+    try:
+        return json.loads(m.group(1))
+    except json.JSONDecodeError:
+        return {}
+
+
+def analyse(log_path: str, onset_tick: int, torque_limit: float, tip_over: float) -> dict:
+    """Read the log: detection tick, final state, fall, torque limits, torque after detection."""
+    db = load_database()
+    ids = {db.get_message_by_name(n).frame_id: n for n in
+           ("FwStatus", "FwCounters", "MotorCmd_R", "MotorCmd_L", "TruthPose")}
+    base = None
+    detect_tick = None
+    state = None
+    fell = False
+    out_of_limits = False
+    torque_after_detect = 0
+    last_status_tick = 0
+    counters = ("FwCounters_CrcErrors", "FwCounters_SeqErrors", "FwCounters_Repeated", "FwCounters_Timeouts",
+                "FwCounters_BadFrames", "FwCounters_SomeLost")
+    wrap = 0
+    prev16 = 0
+    with can.LogReader(log_path) as reader:
+        for msg in reader:
+            name = ids.get(msg.arbitration_id)
+            if name is None:
+                continue
+            d = db.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
+            if name == "FwStatus":
+                t16 = d["FwStatus_Tick"]
+                if t16 < prev16:
+                    wrap += 1 << 16
+                prev16 = t16
+                last_status_tick = wrap + t16
+                state = d["FwStatus_State"]
+                if detect_tick is None and last_status_tick >= onset_tick and state == 4:
+                    detect_tick = last_status_tick
+            elif name == "FwCounters":
+                vals = tuple(d[c] for c in counters)
+                if last_status_tick < onset_tick:
+                    base = vals
+                elif detect_tick is None and base is not None and any(v > b for v, b in zip(vals, base)):
+                    detect_tick = last_status_tick
+            elif name in ("MotorCmd_R", "MotorCmd_L"):
+                tq = d[f"{name}_TorqueCmd"]
+                if abs(tq) > torque_limit + 1e-3:
+                    out_of_limits = True
+                if detect_tick is not None and d[f"{name}_Tick"] > (detect_tick & 0xFFFF) and tq != 0.0 \
+                        and state == 4:
+                    torque_after_detect += 1
+            elif name == "TruthPose" and abs(d["TruthPose_Pitch"]) > tip_over:
+                fell = True
+    return {"detect_tick": detect_tick, "state": state, "fell": fell, "out_of_limits": out_of_limits,
+            "torque_after_detect": torque_after_detect}
+
+
+STATE_NAMES = ("BOOT", "WAIT_DEVICES", "READY", "BALANCING", "FAULT", "ESTOP")
+
+
+def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults") -> dict:
+    onset = ONSET[scenario]
+    sc = replace(build(SCENARIO[scenario], seed=seed), duration_s=DURATION[scenario])
+    rate = ControllerParams().rate_hz
+    onset_tick = int(round(onset * rate))
+    sim_args = ("--fault", f"{case.spec},at={onset:g}") if case.spec else ()
+    tag = re.sub(r"[^a-z0-9]+", "-", f"{case.fault}-{case.severity}".lower()).strip("-")
+    rec, info = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=f"{out_root}/{scenario}-{tag}",
+                             sim_args=sim_args)
+    p = ControllerParams()
+    a = analyse(info["log"]["candump"], onset_tick, p.torque_limit_nm, p.tip_over_rad)
+    st = info.get("status") or {}
+    sim_counts = parse_sim_faults(info.get("stderr_tail", {}).get("sim", ""))
+    detected = a["detect_tick"] is not None
+    if case.fault in ("corrupt", "duplicate", "replay", "delay"):
+        e2e = st.get("e2e", {})
+        classified = sum(d.get("wrong_crc", 0) + d.get("repeated", 0) + d.get("wrong_sequence", 0)
+                         + d.get("stale", 0) for d in e2e.values())
+        injected = sum(v for k, v in sim_counts.items() if k.endswith(("corrupted", "duplicated", "replayed",
+                                                                       "delayed")))
+        bad_used = max(0, injected - classified) if sim_counts else None
+    elif case.fault in FRAME_LEVEL or case.fault in ("none", "silence"):
+        bad_used = 0  # nothing bad was sent: frames were withheld, or unknown IDs (counted, ignored)
+    else:
+        bad_used = a["torque_after_detect"]
+    state = st.get("state") or (STATE_NAMES[a["state"]] if a["state"] is not None else None)
+    return {"fault": case.fault if case.spec else "none", "severity": case.severity, "scenario": scenario,
+            "detected": detected if case.spec else None,
+            "ticks_to_detect": (a["detect_tick"] - onset_tick) if detected else None,
+            "final_state": state, "fault_code": st.get("fault"), "fell": a["fell"],
+            "torque_out_of_limits": a["out_of_limits"], "bad_frames_used": bad_used,
+            "spec": f"{case.spec},at={onset:g}" if case.spec else "", "sim_counts": sim_counts}
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser("faults", help="run the fault matrix in lockstep and print the reliability table",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="one severity per fault (about half the runs)")
+    p.add_argument("--scenarios", default="climb,standstill", help="climb, standstill or both (default)")
+    p.add_argument("--only", help="comma-separated fault kinds to run (default: all)")
+    p.add_argument("--seed", type=int, default=0, help="scenario and fault seed (default 0)")
+    p.add_argument("--out", default="runs/faults", help="directory for the runs' logs (default runs/faults)")
+    p.add_argument("--json", action="store_true", help="print the rows as a JSON list")
+    p.set_defaults(func=_do_faults)
+
+
+def format_rows(rows) -> str:
+    head = ("fault", "severity", "scenario", "detected", "ticks", "final state", "fell", "T>limit", "bad used")
+    body = [(r["fault"], r["severity"], r["scenario"], "-" if r["detected"] is None else ("yes" if r["detected"] else "NO"),
+             "-" if r["ticks_to_detect"] is None else str(r["ticks_to_detect"]),
+             f"{r['final_state']}" + (f" ({r['fault_code']})" if r["final_state"] == "FAULT" else ""),
+             "yes" if r["fell"] else "no", "YES" if r["torque_out_of_limits"] else "no",
+             "-" if r["bad_frames_used"] is None else str(r["bad_frames_used"])) for r in rows]
+    w = [max(len(str(x[i])) for x in (head, *body)) for i in range(len(head))]
+    line = lambda x: "  ".join(str(c).ljust(wi) for c, wi in zip(x, w)).rstrip()
+    return "\n".join([line(head), line(["-" * wi for wi in w]), *map(line, body)])
+
+
+def _do_faults(args) -> int:
+    from .cli import UsageError
+    scen = [s.strip() for s in args.scenarios.split(",") if s.strip()]
+    bad = [s for s in scen if s not in ONSET]
+    if bad or not scen:
+        raise UsageError(f"--scenarios: choose from climb, standstill; got {args.scenarios!r}")
+    cases = QUICK if args.quick else MATRIX
+    if args.only:
+        kinds = {k.strip() for k in args.only.split(",")}
+        unknown = kinds - {c.fault for c in MATRIX}
+        if unknown:
+            raise UsageError(f"--only: unknown fault kind(s) {', '.join(sorted(unknown))}")
+        cases = tuple(c for c in cases if c.fault in kinds or c.fault == "none")
+    rows = []
+    t0 = time.monotonic()
+    for s in scen:
+        for c in cases:
+            rows.append(run_case(c, s, seed=args.seed, out_root=args.out))
+            if not args.json:
+                print(format_rows(rows[-1:]).splitlines()[-1], flush=True)
+    if args.json:
+        print(json.dumps([{k: r[k] for k in KEYS} | {"spec": r["spec"], "fault_code": r["fault_code"]}
+                          for r in rows], indent=2))
+    else:
+        print()
+        print(format_rows(rows))
+        print(f"\n{len(rows)} runs in {time.monotonic() - t0:.0f} s; logs in {args.out}/")
+    ok = all(r["bad_frames_used"] in (0, None) and not r["torque_out_of_limits"]
+             and (r["detected"] is not False) for r in rows)
+    return 0 if ok else 1
