@@ -32,7 +32,7 @@ _perf = time.perf_counter
 class FirmwareLoop:
     def __init__(self, bus, controller: Controller, codecs: CodecSet | None = None, *,
                  rate_hz: float = 500.0, realtime: bool = False, status_every: int = 5,
-                 lockstep_timeout_s: float = 0.25, feedback_deadline: float = 0.75,
+                 lockstep_timeout_s: float = 1.0, feedback_deadline: float = 0.75,
                  max_missed: int | None = None, counts_per_rev: int = 16384,
                  safety: SafetyParams | None = None) -> None:
         self.bus = bus
@@ -178,13 +178,23 @@ class FirmwareLoop:
         got = 0
         bus = self.bus
         self.answer_done = False
+        lockstep = not self.realtime
+        hb_timeout = self.sp.heartbeat_timeout_s
+        seen = self.hb_seen
         while got != 7 and not self.answer_done:
-            remaining = deadline - _perf()
+            now = _perf()
+            remaining = deadline - now
             if remaining <= 0.0:
                 break
+            if lockstep and remaining > 0.05:
+                # a long lockstep wait keeps an eye on the devices' heartbeats: a dead simulator
+                # is a heartbeat timeout, not a wait of lockstep_timeout_s per tick
+                remaining = 0.05
             msg = bus.recv(remaining)
             if msg is None:
-                break
+                if lockstep and now - min(seen["DRV_R"], seen["DRV_L"], seen["IMU"]) > hb_timeout:
+                    break
+                continue
             got |= self._dispatch(msg, k8)
         return got
 
@@ -203,6 +213,14 @@ class FirmwareLoop:
         if got != 7:
             self.missed_feedback += 1
             self.consecutive_missed += 1
+            # an expected cycle without a frame widens the E2E counter window (Profile 1's
+            # MaxDeltaCounter), so the frame after a loss is OK_SOME_LOST, not a sequence error
+            if not got & 1:
+                self.drv_r.checker.timeout_tick()
+            if not got & 2:
+                self.drv_l.checker.timeout_tick()
+            if not got & 4:
+                self.imu.checker.timeout_tick()
             if self.miss_imu > mx:
                 sm.trip(S.F_IMU_TIMEOUT)
             elif self.miss_r > mx or self.miss_l > mx:

@@ -42,8 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall-clock deadlines (default: lockstep with the simulator)")
     t.add_argument("--ticks", type=int, default=0, help="stop after N ticks (default 0: run until SIGTERM)")
     t.add_argument("--status-every", type=int, default=5, help="status and telemetry every N ticks (default 5)")
-    t.add_argument("--lockstep-timeout", type=float, default=0.25,
-                   help="lockstep: seconds to wait for a tick's answer before counting it missing (default 0.25)")
+    t.add_argument("--lockstep-timeout", type=float, default=1.0,
+                   help="lockstep: seconds to wait for a tick's answer before counting it missing (default 1.0; "
+                        "a simulator whose heartbeats stop is a fault after the heartbeat timeout, 0.35 s)")
     t.add_argument("--device-timeout", type=float, default=10.0,
                    help="seconds to wait for the devices' heartbeats at start-up (default 10)")
     t.add_argument("--max-missed", type=int, default=5,

@@ -199,7 +199,8 @@ class SafetyParams:
     imu_stuck_ticks: int = 25  # identical IMU values this long while the gyro integrates > imu_stuck_rad
     imu_stuck_rad: float = 0.01  # in rad
     imu_jump_rad: float = 0.02  # |pitch step - gyro rate * dt| beyond this in one tick: a jump, in rad
-    imu_jump_ticks: int = 2  # jumps within imu_jump_window ticks that make the IMU implausible
+    # one jump is enough: 0.02 rad is 7 sigma of the step noise of a 0.002 rad IMU pitch
+    imu_jump_ticks: int = 1  # jumps within imu_jump_window ticks that make the IMU implausible
     imu_jump_window: int = 50  # in ticks
     encoder_window_ticks: int = 50  # window of the wheel-odometry vs gyro yaw check, in ticks
     encoder_mismatch_rad: float = 0.05  # |yaw from the wheels - yaw from the gyro| over the window, in rad

@@ -257,6 +257,9 @@ def add_subparser(sub) -> None:
     p.add_argument("--timeout", type=float, metavar="S",
                    help="wall-clock limit for the firmware process (default: 2 x duration + 30 s in "
                         "--realtime, else max(120, 20 x duration))")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault in the simulator (repeatable), e.g. drop:msg=feedback,rate=0.05 or "
+                        "silence:node=IMU,at=10,duration=0.1 (see twip-sim --help)")
     p.add_argument("--max-missed", type=int, metavar="N",
                    help="--realtime: consecutive ticks of missing feedback the firmware tolerates (holding the "
                         f"last torques) before FAULT (default here {RT_MAX_MISSED}: the simulator shares the CPUs "
@@ -308,7 +311,15 @@ def _do_run(args) -> int:
             raise UsageError(f"--max-missed: must be >= 0, got {args.max_missed}")
         missed = args.max_missed if args.max_missed is not None else RT_MAX_MISSED
         fw_args = ("--max-missed", str(missed)) if args.realtime else ()
-        rec, info = run_over_bus(sc, args.controller, bus=cfg, realtime=args.realtime, out_dir=args.out, fw_args=fw_args,
+        from sim_bus.faults import parse_fault
+        for spec in args.fault:
+            try:
+                parse_fault(spec)
+            except ValueError as e:
+                raise UsageError(f"--fault {spec}: {e}") from None
+        sim_args = tuple(a for spec in args.fault for a in ("--fault", spec))
+        rec, info = run_over_bus(sc, args.controller, bus=cfg, realtime=args.realtime, out_dir=args.out,
+                                 fw_args=fw_args, sim_args=sim_args,
                                  timeout=args.timeout)
     except RunError as e:
         info = e.info

@@ -1,0 +1,120 @@
+"""Faults over the bus (real twip-sim and twip-fw on udp_multicast, lockstep unless said), judged
+from the recorded log: loss tolerated, silence and a dead simulator detected within their
+timeouts, the log complete and readable after a FAULT or a kill."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import can
+import pytest
+
+from hal.bus import unique_udp_channel
+from hal.dbc import load_database
+from sim_bus.scenarios import build
+from tools import metrics
+from tools.cmd_faults import Case, run_case
+from tools.cmd_run import bus_args, run_over_bus, scenario_args
+from tools.logrecord import BusLogger
+from tools.procs import ProcessGroup
+
+pytestmark = [pytest.mark.bus, pytest.mark.slow]
+DB = load_database()
+ID = {m.name: m.frame_id for m in DB.messages}
+
+
+def frames(path):
+    with can.LogReader(str(path)) as r:
+        return list(r)
+
+
+def decode(m):
+    return DB.decode_message(m.arbitration_id, m.data, decode_choices=False)
+
+
+def test_climb_with_5_percent_feedback_loss_does_not_fault(tmp_path):
+    sc = build("ramp-climb")
+    rec, info = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "run",
+                             sim_args=("--fault", "drop:msg=feedback,rate=0.05"))
+    st = info["status"]
+    assert st["state"] == "BALANCING", st["fault"]
+    assert st["missed_feedback"] > 0.05 * st["ticks"]  # the loss happened (3 frames a tick at 5 %)
+    m = metrics.compute(rec, sc)
+    assert not m["fell"] and m["velocity_rmse_mps"] < 0.1 and m["recovered"]
+
+
+def test_imu_silence_of_100_ms_faults_with_zero_torque_within_the_timeout(tmp_path):
+    row = run_case(Case("silence", "IMU 100 ms", "silence:node=IMU,duration=0.1"), "climb",
+                   out_root=str(tmp_path))
+    assert row["detected"] and row["final_state"] == "FAULT" and row["fault_code"] == "imu timeout"
+    assert not row["torque_out_of_limits"] and row["bad_frames_used"] == 0
+    # from the log: the first zero-torque command comes max_missed + 1 = 6 ticks after the
+    # last IMU frame, and every command after it is zero
+    log = tmp_path / "climb-silence-imu-100-ms" / "bus.log"
+    fr = frames(log)
+    onset = 5000
+    imu_ticks = [decode(m)["ImuMotion_Tick"] for m in fr if m.arbitration_id == ID["ImuMotion"]]
+    cmds = [decode(m) for m in fr if m.arbitration_id == ID["MotorCmd_R"]]
+    first_off = next(c["MotorCmd_R_Tick"] for c in cmds if c["MotorCmd_R_Tick"] >= onset and c["MotorCmd_R_Mode"] == 0)
+    assert first_off - onset <= 6
+    assert all(c["MotorCmd_R_TorqueCmd"] == 0.0 for c in cmds if c["MotorCmd_R_Tick"] >= first_off)
+    assert len(imu_ticks) < 7000  # the IMU was silent from the onset on for 100 ms
+
+
+def _run_and_kill(tmp_path, victim: str, realtime: bool):
+    sc = build("ramp-climb")
+    cfg = unique_udp_channel()
+    py = sys.executable
+    rt = ["--realtime"] if realtime else []
+    with BusLogger(cfg, tmp_path) as logger:
+        with ProcessGroup(grace_s=2.0) as pg:
+            procs = {
+                "sim": pg.start("sim", [py, "-m", "sim_bus.main", *scenario_args(sc), *rt, *bus_args(cfg),
+                                        "--idle-timeout", "30", "--max-wall", "60"]),
+                "fw": pg.start("fw", [py, "-m", "firmware_py.main", *rt, "--max-missed", "25", *bus_args(cfg)]),
+            }
+            time.sleep(4.0)
+            os.kill(procs[victim].pid, signal.SIGKILL)
+            time.sleep(1.5)
+        time.sleep(0.1)
+    return logger.paths
+
+
+def test_killing_twip_sim_makes_the_firmware_fault_within_its_timeout(tmp_path):
+    """Lockstep: after the simulator dies no answer and no heartbeat comes; the firmware's
+    heartbeat consumer timeout (0.35 s, checked while it waits) trips: FAULT with zero torque
+    within the heartbeat timeout + one 50 ms wait slice + VM stalls (< 1 s accepted)."""
+    paths = _run_and_kill(tmp_path, "sim", realtime=False)
+    fr = frames(paths["candump"])
+    sim_ids = {ID[n] for n in ("MotorFb_R", "MotorFb_L", "ImuMotion", "TruthDist")}
+    t_last_sim = max(m.timestamp for m in fr if m.arbitration_id in sim_ids)
+    status = [(m.timestamp, decode(m)) for m in fr if m.arbitration_id == ID["FwStatus"]]
+    fault = [t for t, d in status if d["FwStatus_State"] == 4]
+    assert fault, "the firmware never reported FAULT"
+    assert 0.0 < fault[0] - t_last_sim < 1.0, fault[0] - t_last_sim
+    codes = {d["FwStatus_Fault"] for t, d in status if d["FwStatus_State"] == 4}
+    assert codes & {2, 3, 11}  # feedback / imu / heartbeat timeout
+    cmds = [decode(m) for m in fr if m.arbitration_id == ID["MotorCmd_R"] and m.timestamp > fault[0]]
+    assert cmds and all(c["MotorCmd_R_TorqueCmd"] == 0.0 for c in cmds)
+
+
+def test_log_of_a_killed_run_is_complete_and_readable(tmp_path):
+    paths = _run_and_kill(tmp_path, "fw", realtime=True)
+    fr = frames(paths["candump"])
+    blf = frames(paths["blf"])
+    assert len(fr) > 10_000 and abs(len(blf) - len(fr)) <= 1
+    # every candump line is whole: cantools decodes the whole file
+    r = subprocess.run([sys.executable, "-m", "cantools", "decode", "dbc/twip.dbc"], stdin=open(paths["candump"]),
+                       capture_output=True, text=True, timeout=300,
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert r.returncode == 0, r.stderr[-500:]
+    assert "MotorStatus_R(" in r.stdout and "Sync(" in r.stdout
+    # and the kill is in it: the watchdog trip after the last command
+    last_cmd = max(m.timestamp for m in fr if m.arbitration_id == ID["MotorCmd_R"])
+    trips = [m for m in fr if m.arbitration_id == ID["MotorStatus_R"] and m.timestamp > last_cmd
+             and decode(m)["MotorStatus_R_Faults"] & (1 << 5)]
+    assert trips
