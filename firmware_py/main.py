@@ -42,6 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall-clock deadlines (default: lockstep with the simulator)")
     t.add_argument("--ticks", type=int, default=0, help="stop after N ticks (default 0: run until SIGTERM)")
     t.add_argument("--status-every", type=int, default=5, help="status and telemetry every N ticks (default 5)")
+    t.add_argument("--bus-limit", type=float, default=0.6,
+                   help="refuse to start when the configuration's worst-case CAN load (twip busload) exceeds "
+                        "this fraction of the bit rate (--bitrate, else 1 Mbit/s) (default 0.6; 0: no check, "
+                        "for a transport without a CAN bit rate such as udp_multicast)")
     t.add_argument("--lockstep-timeout", type=float, default=1.0,
                    help="lockstep: seconds to wait for a tick's answer before counting it missing (default 1.0; "
                         "a simulator whose heartbeats stop is a fault after the heartbeat timeout, 0.35 s)")
@@ -97,6 +101,13 @@ def main(argv=None) -> int:
         from hal.codec import CodecSet
         codecs = CodecSet.from_dbc()
     except DbcError as e:
+        print(f"twip-fw: error: {e}", file=sys.stderr)
+        return 2
+    from hal.busload import BusBudgetError, check_budget
+    try:
+        if args.bus_limit:
+            check_budget(args.rate, args.bitrate or 1_000_000, args.bus_limit, status_every=args.status_every)
+    except (BusBudgetError, ValueError) as e:
         print(f"twip-fw: error: {e}", file=sys.stderr)
         return 2
     extra = {"port": args.port} if args.port else {}

@@ -7,9 +7,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import cmd_compare, cmd_faults, cmd_gains, cmd_run, cmd_scenarios
+from . import cmd_bench, cmd_busload, cmd_compare, cmd_faults, cmd_gains, cmd_run, cmd_scenarios
 
-COMMANDS = (cmd_scenarios, cmd_compare, cmd_gains, cmd_run, cmd_faults)
+COMMANDS = (cmd_scenarios, cmd_compare, cmd_gains, cmd_run, cmd_faults, cmd_busload, cmd_bench)
 
 
 class UsageError(Exception):
