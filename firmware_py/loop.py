@@ -12,7 +12,6 @@ preallocated fields, commands reuse one message per frame, histograms are fixed 
 """
 from __future__ import annotations
 
-import math
 import time
 
 from hal.codec import CodecSet

@@ -154,7 +154,7 @@ class Sensors:
         q = plant.yaw_rate_rps
         # specific force at the IMU (see module doc); accelerations of the quasi-static model
         h = p.imu_height_m
-        xdd, thdd, psdd = plant.xdd_mps2, plant.thetadd_rps2, plant.psidd_rps2
+        xdd, thdd = plant.xdd_mps2, plant.thetadd_rps2
         s, c = math.sin(ths), math.cos(ths)
         sa, ca, cp = math.sin(a), math.cos(a), math.cos(ps)
         g = plant.params.g_mps2

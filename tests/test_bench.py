@@ -5,11 +5,12 @@ finite numbers and the correctness of what is timed (the replayed tick reproduce
 closed loop, the naive tick sends the same frames)."""
 from __future__ import annotations
 
-import argparse
 import json
 import math
 
 import pytest
+
+from conftest import run_twip
 
 from tools import bench as B
 
@@ -144,21 +145,7 @@ def test_report_renders_every_section(rec):
 
 
 def twip(argv, capsys):
-    """Run ``twip`` (through tools.cli once bench is registered there); (exit code, stdout)."""
-    from tools import cli, cmd_bench
-
-    if cmd_bench in cli.COMMANDS:
-        rc = cli.main(argv)
-    else:
-        p = argparse.ArgumentParser(prog="twip")
-        sub = p.add_subparsers(dest="command", required=True)
-        cmd_bench.add_subparser(sub)
-        args = p.parse_args(argv)
-        try:
-            rc = int(args.func(args) or 0)
-        except cli.UsageError:
-            rc = 2
-    return rc, capsys.readouterr().out
+    return run_twip(argv, capsys)
 
 
 def test_cli_quick_json_without_processes(capsys):

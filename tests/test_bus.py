@@ -43,15 +43,6 @@ def clean_can_config(monkeypatch, tmp_path):
     yield
 
 
-@pytest.fixture(autouse=True)
-def no_leaked_buses():
-    """Fail a test that leaves a bus opened by open_bus() running (and close it)."""
-    before = set(map(id, open_buses()))
-    yield
-    leaked = [b for b in open_buses() if id(b) not in before]
-    for b in leaked:
-        b.shutdown()
-    assert not leaked, f"test leaked open buses: {leaked}"
 
 
 def virtual_cfg() -> BusConfig:

@@ -10,7 +10,6 @@ standstill drift within 10 % + 5 mm.
 """
 from __future__ import annotations
 
-import math
 import os
 import signal
 import sys

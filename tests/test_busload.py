@@ -3,10 +3,11 @@
 never typed in (except the classic 135 / 111 bits of an 8-byte frame)."""
 from __future__ import annotations
 
-import argparse
 import json
 
 import pytest
+
+from conftest import run_twip
 
 from hal import busload as BL
 from hal.dbc import load_database
@@ -171,21 +172,7 @@ def test_check_budget_passes_and_validates():
 
 
 def twip(argv, capsys):
-    """Run ``twip`` (through tools.cli once busload is registered there); (exit code, stdout)."""
-    from tools import cli, cmd_busload
-
-    if cmd_busload in cli.COMMANDS:
-        rc = cli.main(argv)
-    else:
-        p = argparse.ArgumentParser(prog="twip")
-        sub = p.add_subparsers(dest="command", required=True)
-        cmd_busload.add_subparser(sub)
-        args = p.parse_args(argv)
-        try:
-            rc = int(args.func(args) or 0)
-        except cli.UsageError:
-            rc = 2
-    return rc, capsys.readouterr().out
+    return run_twip(argv, capsys)
 
 
 def test_cli_json(capsys):

@@ -20,7 +20,7 @@ import uuid
 
 import pytest
 
-from hal.bus import BusConfig, open_buses, open_node_bus
+from hal.bus import BusConfig, open_node_bus
 from hal.codec import CodecSet
 from hal.e2e import E2EChecker, E2EProtector, E2EStatus, e2e_crc
 from sim_bus import main as sim_main
@@ -41,14 +41,6 @@ SC = Scenario(name="faults", figure="", description="flat, standing", duration_s
               terrain=((-1.0, 0.0),), commands=(Command(0.0, 0.0),), seed=11)
 
 
-@pytest.fixture(autouse=True)
-def no_leaked_buses():
-    before = set(map(id, open_buses()))
-    yield
-    leaked = [b for b in open_buses() if id(b) not in before]
-    for b in leaked:
-        b.shutdown()
-    assert not leaked, f"test leaked open buses: {leaked}"
 
 
 class Run:

@@ -1,13 +1,10 @@
 """The firmware loop against fake devices on python-can's virtual bus (one process, a thread)."""
-import math
 import threading
 import time
 import uuid
 
 import can
-import pytest
 
-from firmware_py import safety as S
 from firmware_py.controller import Controller
 from firmware_py.loop import FirmwareLoop
 from firmware_py.params import ControllerParams

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from hal.bus import BusConfig, open_buses, open_node_bus, unique_udp_channel
+from hal.bus import BusConfig, open_node_bus, unique_udp_channel
 from hal.codec import CodecSet
 from hal.e2e import E2EChecker, E2EProtector, E2EStatus
 from sim_bus import main as sim_main
@@ -60,14 +60,6 @@ SCENARIO = Scenario(
 )
 
 
-@pytest.fixture(autouse=True)
-def no_leaked_buses():
-    before = set(map(id, open_buses()))
-    yield
-    leaked = [b for b in open_buses() if id(b) not in before]
-    for b in leaked:
-        b.shutdown()
-    assert not leaked, f"test leaked open buses: {leaked}"
 
 
 def virtual_cfg() -> BusConfig:

@@ -308,7 +308,6 @@ def record_feedback(ticks: int, mode: str = MODE, rate_hz: float = 500.0) -> Rec
     inputs = array("d", bytes(56 * ticks))
     fw = FastTick(None, mode, rate_hz, bus=_ToDrivers(drv_r, drv_l))
     lp = fw.loop
-    msgs = fw.msgs
     pos = [0]
 
     def capture(msg) -> None:

@@ -14,7 +14,6 @@ the ticks after detection on which torque was still commanded (a FAULT must zero
 from __future__ import annotations
 
 import json
-import math
 import re
 import time
 from dataclasses import dataclass, replace

@@ -198,7 +198,7 @@ def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
     info["frames"] = logger.frames
     if logger.errors:
         errors.append("logger: " + "; ".join(logger.errors[:3]))
-    fw, sim = procs["fw"], procs["sim"]
+    fw = procs["fw"]
     info["returncodes"] = {n: p.returncode for n, p in procs.items()}
     for n, p in procs.items():
         (out / f"{n}.stderr.log").write_text(p.stderr)
