@@ -114,9 +114,11 @@ class ControllerParams:
 
     # Yaw-rate loop: torque difference T_R - T_L = kp*(r_ref - r) + ki*integral(r_ref - r) + kd*d/dt
     kp_yaw_nms_per_rad: float = 3.0  # in N m per rad/s
-    # Off by default: the seed's Fig. 13 PID drifts far off the line under a lateral weight, as a
-    # yaw-rate loop without integral does; with ki_yaw = 6 PID alone holds the heading to 0.5 deg.
-    ki_yaw_nm_per_rad: float = 0.0  # in N m per rad
+    # The yaw-rate integral is a heading hold, and a slope needs one: leaning forward across the
+    # fall line, gravity turns the robot away from it (g3 = -mB g l sin(alpha) sin(psi) sin(ths),
+    # a negative yaw stiffness of about 2 N m/rad on 15 deg). Without it (0) PID alone veers off a
+    # 15 deg ramp, and drifts far off the line under a lateral weight as in the seed's Fig. 13.
+    ki_yaw_nm_per_rad: float = 6.0  # in N m per rad
     kd_yaw_nms2_per_rad: float = 0.0  # in N m per rad/s^2
     i_yaw_limit_nm: float = 4.0  # clamp of the yaw integrator's torque, in N m
 

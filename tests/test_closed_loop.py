@@ -78,10 +78,23 @@ def test_longitudinal_payload_drift():
     assert r["ndob-pitchref"]["steady_theta_ref_deg"] < -2.0
 
 
-def test_lateral_payload_heading_drift():
-    # Fig. 13: the yaw disturbance is compensated through d3
-    r = run_all(build("payload-lateral"))
+def test_lateral_payload_heading_drift_without_a_yaw_integral():
+    # Fig. 13 with the seed's yaw-rate loop (no integral): the yaw disturbance of the lateral
+    # weight is compensated through d3, PID alone drifts off the line
+    from dataclasses import replace
+    sc = build("payload-lateral")
+    p = replace(ControllerParams(), ki_yaw_nm_per_rad=0.0)
+    r = {m: metrics.compute(inprocess.run(sc, m, params=p), sc) for m in MODES}
     assert r["pid"]["heading_drift_deg"] > 5 * r["ndob-pitchref"]["heading_drift_deg"]
+
+
+def test_heading_held_on_a_steep_ramp():
+    # the default yaw-rate integral holds the heading of every mode on 15 deg (fig3-slopes)
+    from sim_bus.scenarios import variant
+    sc = variant(build("fig3-slopes"), 15.0)
+    for m in MODES:
+        rec = inprocess.run(sc, m)
+        assert abs(math.degrees(rec["psi_rad"][-1])) < 5.0, m
 
 
 @pytest.mark.parametrize("name", [n for n in BUILDERS if n != "fig3-slopes"])
