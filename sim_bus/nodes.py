@@ -70,6 +70,7 @@ DRV_WATCHDOG = 2
 
 # MotorStatus_*_Faults bit of a tripped command watchdog (docs/bus-protocol.md, "Watchdog": bit 0)
 STATUS_EVERY_TICKS = 5  # MotorStatus_R/L on every 5th Sync
+LOCKSTEP_STALL_S = 1.0  # lockstep: wall time without a Sync before the drives' watchdog clock runs on
 FAULT_WATCHDOG = 1 << 5  # bit 5: command watchdog (dbc/twip.dbc, MotorStatus_*_Faults)
 
 HEARTBEAT_PERIOD_S = 0.1  # 10 Hz of wall time
@@ -626,9 +627,25 @@ class SimServer:
             return
         self.plant.command_torque(self.drv_r.torque_nm, self.drv_l.torque_nm)
 
+    def _drv_now(self, now: float) -> float:
+        """The drivers' watchdog clock. Real time: the wall clock. Lockstep: sim time, so that a
+        machine stall between two ticks is no missed command; plus the wall time beyond
+        LOCKSTEP_STALL_S without any Sync, so that a dead firmware still trips the drives."""
+        if self.realtime:
+            return now
+        stall = now - self._last_sync_wall - LOCKSTEP_STALL_S if self._started else 0.0
+        return self._t_s + (stall if stall > 0.0 else 0.0)
+
+    def _drv_wake(self, deadline: float, now: float) -> float:
+        """Wall time at which a driver deadline (in the watchdog clock) falls due."""
+        if self.realtime or deadline == math.inf:
+            return deadline
+        return self._last_sync_wall + LOCKSTEP_STALL_S + max(0.0, deadline - self._t_s)
+
     def _poll_watchdogs(self, now: float) -> None:
-        tr = self.drv_r.poll(now)
-        tl = self.drv_l.poll(now)
+        dnow = self._drv_now(now)
+        tr = self.drv_r.poll(dnow)
+        tl = self.drv_l.poll(dnow)
         if tr or tl:
             self.log.warning("command watchdog tripped (R=%s L=%s) after tick %d",
                              self.drv_r.tripped, self.drv_l.tripped, self._last_tick)
@@ -767,8 +784,8 @@ class SimServer:
                         self._next_status = now + STATUS_PERIOD_S
                     wake = self._next_status
                 else:
-                    wake = drv_r.deadline()
-                    dl = drv_l.deadline()
+                    wake = self._drv_wake(drv_r.deadline(), now)
+                    dl = self._drv_wake(drv_l.deadline(), now)
                     if dl < wake:
                         wake = dl
                 if next_hb < wake:
@@ -805,7 +822,7 @@ class SimServer:
                     now = clock()
                     if realtime:
                         self._rt_advance(now)
-                    if drv.on_cmd(data, now):
+                    if drv.on_cmd(data, self._drv_now(now)):
                         self._apply_torques()
                 elif aid == id_hb:
                     if len(data) == 8 and data[0] == STATE_STOPPED:

@@ -25,6 +25,7 @@ from hal.e2e import E2EChecker, E2EProtector, E2EStatus
 from sim_bus import main as sim_main
 from sim_bus.nodes import (
     FAULT_WATCHDOG,
+    LOCKSTEP_STALL_S,
     MotorDriverNode,
     SimServer,
     TruthNode,
@@ -401,6 +402,30 @@ def test_truth_dist_is_zero_for_the_nominal_robot():
         assert C["TruthDist"].decode(one(ans, "TruthDist"))[:3] == pytest.approx([0.0, 0.0, 0.0], abs=0.011)
 
 
+def test_lockstep_watchdog_counts_sim_time():
+    # Syncs keep coming but the commands stop: the drives trip after 0.1 s of sim time (50 ticks)
+    cfg = virtual_cfg()
+    srv = ServerThread(SCENARIO, cfg, watchdog_s=0.1)
+    try:
+        with open_node_bus(cfg, tx_ids=FW_TX) as bus:
+            fw = FakeFw(bus)
+            fw.wait_devices()
+            for k in range(5):
+                fw.sync(k)
+                fw.command(k, 1.0, 1.0)
+            states = []
+            for k in range(5, 70):
+                ans = fw.sync(k)
+                states.append(C["MotorFb_R"].decode(one(ans, "MotorFb_R"))[2])
+            first_trip = 5 + states.index(2)
+            assert 53 <= first_trip <= 56, first_trip  # last command acted at tick 4 (t = 8 ms)
+            fw.stop()
+            srv.join()
+    finally:
+        if srv.thread.is_alive():
+            srv.join()
+
+
 def test_watchdog_drops_torque_and_reports_it():
     cfg = virtual_cfg()
     srv = ServerThread(SCENARIO, cfg, watchdog_s=0.1)
@@ -413,14 +438,16 @@ def test_watchdog_drops_torque_and_reports_it():
                 fw.command(k, 1.0, 1.0)
             t_last = time.monotonic()
             status = []  # (t, id, faults) of MotorStatus sent without Sync
-            while time.monotonic() - t_last < 0.35:
+            # lockstep: the watchdog clock is sim time, and runs on with the wall clock once no
+            # Sync has come for LOCKSTEP_STALL_S (a dead firmware): trip at 1.0 + 0.1 s
+            while time.monotonic() - t_last < LOCKSTEP_STALL_S + 0.35:
                 m = fw.recv(0.05)
                 if m is not None and m.arbitration_id in (ID["MotorStatus_R"], ID["MotorStatus_L"]):
                     status.append((time.monotonic() - t_last, m.arbitration_id,
                                    C[m.arbitration_id].decode(m.data)[1]))
             tripped = [s for s in status if s[2] & FAULT_WATCHDOG]
             assert {s[1] for s in tripped} == {ID["MotorStatus_R"], ID["MotorStatus_L"]}
-            assert min(s[0] for s in tripped) >= 0.09  # not before 0.1 s of silence
+            assert min(s[0] for s in tripped) >= LOCKSTEP_STALL_S + 0.09  # not before 1.1 s of silence
             # 20 Hz of wall time while tripped: about 5 per side in the remaining ~0.25 s
             assert sum(1 for s in tripped if s[1] == ID["MotorStatus_R"]) >= 3
             assert srv.server.drv_r.torque_nm == 0.0 and srv.server.drv_r.trips == 1
