@@ -24,6 +24,7 @@ from .params import SafetyParams
 from .timing import Histogram
 
 HB_PERIOD_S = 0.1  # heartbeat at 10 Hz (CANopen style)
+WALL_CHECK_TICKS = 5  # host and heartbeat timeouts are checked every 5 ticks (10 ms at 500 Hz)
 NMT_PREOP, NMT_OPERATIONAL, NMT_STOPPED = 127, 5, 4
 _perf = time.perf_counter
 
@@ -66,9 +67,12 @@ class FirmwareLoop:
         self.k16 = -1
         self.miss_r = self.miss_l = self.miss_imu = 0
         self.imu_gap = self.enc_gap = 1
-        self.host_seen = 0.0
+        self.host_seen_tick = -1
+        self.host_lost = False
+        self.host_timeout_ticks = int(round(sp.host_timeout_s * rate_hz))
         self.host_timeouts = 0
         self.heartbeat_timeouts = 0
+        self.wall_check = 0
         self.last_cmd_r = self.last_cmd_l = 0.0
         c = codecs
         self.sync = c["Sync"]
@@ -128,7 +132,8 @@ class FirmwareLoop:
             return 4 if self.imu.on_motion(data, k8) else 0
         if aid == self.id_drive:
             if self.host.on_drive(data):
-                self.host_seen = _perf()
+                self.host_seen_tick = self.tick
+                self.host_lost = False
             return 0
         if aid == self.id_marker:
             # Lockstep with the simulator: its answer to Sync(k) is complete; what did not come
@@ -226,18 +231,26 @@ class FirmwareLoop:
                 sm.trip(S.F_FEEDBACK_TIMEOUT)
         else:
             self.consecutive_missed = 0
-        now = _perf()
         h = self.host
-        if now - self.host_seen > self.sp.host_timeout_s and self.host_seen > 0.0:
-            if h.v_ref_mps != 0.0 or h.yaw_rate_ref_rps != 0.0:
-                self.host_timeouts += 1
-            h.stop()
-        hb_old = now - self.sp.heartbeat_timeout_s
-        seen = self.hb_seen
-        if seen["DRV_R"] < hb_old or seen["DRV_L"] < hb_old or seen["IMU"] < hb_old:
-            if sm.state in (S.READY, S.BALANCING):
-                self.heartbeat_timeouts += 1
-                sm.trip(S.F_HEARTBEAT_TIMEOUT)
+        self.wall_check -= 1
+        if self.wall_check <= 0:
+            # wall-clock timeouts (host 0.5 s, heartbeats 0.35 s) are checked every
+            # WALL_CHECK_TICKS ticks, not on every one
+            self.wall_check = WALL_CHECK_TICKS
+            now = _perf()
+            # the host's silence is counted in ticks (control time: the same in lockstep and in
+            # real time); the references go to zero and the robot keeps balancing
+            if self.host_seen_tick >= 0 and self.tick - self.host_seen_tick > self.host_timeout_ticks:
+                if not self.host_lost:
+                    self.host_lost = True
+                    self.host_timeouts += 1
+                h.stop()
+            hb_old = now - self.sp.heartbeat_timeout_s
+            seen = self.hb_seen
+            if seen["DRV_R"] < hb_old or seen["DRV_L"] < hb_old or seen["IMU"] < hb_old:
+                if sm.state in (S.READY, S.BALANCING):
+                    self.heartbeat_timeouts += 1
+                    sm.trip(S.F_HEARTBEAT_TIMEOUT)
         was = sm.state
         sm.host(h.enable, h.estop, h.fault_reset)
         m, r, l = self.imu, self.drv_r, self.drv_l
@@ -341,6 +354,9 @@ class FirmwareLoop:
                         skip = int(late / period)
                         self.skipped_ticks += skip
                         self.ctrl.hold(skip)
+                        # the plausibility checks must know the samples are further apart too
+                        self.imu_gap += skip
+                        self.enc_gap += skip
                         t0 += skip * period
                         sched += skip * period
                     if k:

@@ -34,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--controller", choices=MODES, default="ndob-pitchref",
                    help="compensation mode: pid, ndob (conventional, Eq. 6) or ndob-pitchref (proposed; default)")
     c.add_argument("--observer", choices=OBSERVERS, help="disturbance observer form (default: aux)")
+    c.add_argument("--dbc", metavar="FILE", help="the CAN database (default: the package's dbc/twip.dbc)")
     c.add_argument("--config", metavar="FILE",
                    help="JSON object of ControllerParams overrides, e.g. {\"kp_pitch_nm_per_rad\": 40}")
     t = p.add_argument_group("loop")
@@ -99,7 +100,7 @@ def main(argv=None) -> int:
         return 2
     try:
         from hal.codec import CodecSet
-        codecs = CodecSet.from_dbc()
+        codecs = CodecSet.from_dbc(args.dbc) if args.dbc else CodecSet.from_dbc()
     except DbcError as e:
         print(f"twip-fw: error: {e}", file=sys.stderr)
         return 2

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 
 from .codec import CodecSet
-from .e2e import E2EChecker, E2EProtector, E2EStatus
+from .e2e import E2EChecker, E2EProtector, E2EStatus, e2e_crc
 
 _GOOD = (E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.INITIAL)
 _TWO_PI = 2.0 * math.pi
@@ -65,12 +65,14 @@ class MotorDriver:
     def on_feedback(self, data, tick8: int = -1) -> bool:
         """Take a MotorFb frame; False (and counted) if E2E rejects it, if it answers another tick
         than ``tick8`` (a late or replayed frame: stale), or if a value is out of range."""
+        v = self.fb.decode(data)  # Crc, Alive, State, Position, Velocity, Tick
+        if tick8 >= 0 and v[5] != tick8 and data[0] == e2e_crc(data, self.fb.frame_id):
+            # a genuine frame of another tick (late, delayed, replayed): not used, and it must not
+            # move the alive-counter reference either, or the next fresh frame would be rejected
+            self.stale += 1
+            return False
         if self.checker.check(data) not in _GOOD:
             self.rejected += 1
-            return False
-        v = self.fb.decode(data)  # Crc, Alive, State, Position, Velocity, Tick
-        if tick8 >= 0 and v[5] != tick8:
-            self.stale += 1
             return False
         if not -self.max_rate <= v[4] <= self.max_rate:
             self.out_of_range += 1
@@ -125,12 +127,12 @@ class Imu:
     def on_motion(self, data, tick8: int = -1) -> bool:
         """Take an ImuMotion frame; False (and counted) if E2E rejects it, if it is stale (another
         tick than ``tick8``) or out of range."""
+        v = self.motion.decode(data)  # Crc, Alive, Status, Pitch, PitchRate, YawRate, Tick
+        if tick8 >= 0 and v[6] != tick8 and data[0] == e2e_crc(data, self.motion.frame_id):
+            self.stale += 1  # another tick's genuine frame: not used, sequence state untouched
+            return False
         if self.checker.check(data) not in _GOOD:
             self.rejected += 1
-            return False
-        v = self.motion.decode(data)  # Crc, Alive, Status, Pitch, PitchRate, YawRate, Tick
-        if tick8 >= 0 and v[6] != tick8:
-            self.stale += 1
             return False
         mp, mr = self.max_pitch, self.max_rate
         if v[2] == 2 or not (-mp <= v[3] <= mp and -mr <= v[4] <= mr and -mr <= v[5] <= mr):

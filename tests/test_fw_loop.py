@@ -21,12 +21,13 @@ class FakeDevices(threading.Thread):
     ``corrupt`` a set of ticks whose IMU frame gets a bad CRC (and a wild pitch).
     """
 
-    def __init__(self, channel, pitch_rad=0.02, drop=(), corrupt=(), stop_after=None):
+    def __init__(self, channel, pitch_rad=0.02, drop=(), corrupt=(), replay=(), stop_after=None):
         super().__init__(daemon=True)
         self.codecs = CodecSet.from_dbc()
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.pitch = pitch_rad
-        self.drop, self.corrupt = set(drop), set(corrupt)
+        self.drop, self.corrupt, self.replay = set(drop), set(corrupt), set(replay)
+        self.sent_imu = {}  # tick -> bytes of the IMU frame sent for it
         self.stop_after = stop_after
         self.cmds = []
         self.status_ticks = []
@@ -68,7 +69,14 @@ class FakeDevices(threading.Thread):
                     self.bus.send(m)
                     continue
                 # a real IMU's output is never frozen bit for bit: a little jitter (1e-4 rad)
-                self.send("ImuMotion", 0, 0, 0, self.pitch + 1e-4 * (k % 3), 0.0, 0.0, k & 0xFF)
+                m = self.codecs["ImuMotion"].encode(0, 0, 0, self.pitch + 1e-4 * (k % 3), 0.0, 0.0, k & 0xFF)
+                self.prot["ImuMotion"].protect(m.data)
+                self.sent_imu[k] = bytes(m.data)
+                self.bus.send(m)
+                if k in self.replay and k - 5 in self.sent_imu:
+                    # replay: the IMU frame of 5 ticks ago again, valid CRC, old alive counter
+                    self.bus.send(can.Message(arbitration_id=m.arbitration_id, data=self.sent_imu[k - 5],
+                                              is_extended_id=False))
             elif aid in (c["MotorCmd_R"].frame_id, c["MotorCmd_L"].frame_id):
                 name = "MotorCmd_R" if aid == c["MotorCmd_R"].frame_id else "MotorCmd_L"
                 v = c[name].decode(msg.data)
@@ -134,3 +142,14 @@ def test_corrupted_frame_is_never_used():
     assert status_c["state"] == status_d["state"] == "BALANCING"
     torques = lambda f: [(c[0], c[1], c[3]) for c in f.cmds]
     assert torques(fake_c) == torques(fake_d)
+
+
+def test_replayed_frame_is_never_used():
+    # a valid-CRC replay of an old IMU frame after the fresh one: rejected (old alive counter,
+    # another tick), the commands are identical to the run without it
+    loop_r, status_r, fake_r = run_loop(30, replay={12, 20})
+    loop_n, status_n, fake_n = run_loop(30)
+    assert loop_r.imu.stale == 2 and loop_r.imu.rejected == 0
+    assert status_r["state"] == status_n["state"] == "BALANCING"
+    torques = lambda f: [(c[0], c[1], c[3]) for c in f.cmds]
+    assert torques(fake_r) == torques(fake_n)

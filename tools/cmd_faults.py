@@ -157,6 +157,8 @@ def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults") -
                          + d.get("stale", 0) for d in e2e.values())
         injected = sum(v for k, v in sim_counts.items() if k.endswith(("corrupted", "duplicated", "replayed",
                                                                        "delayed")))
+        # delayed frames still held back when the run ended were never sent
+        injected -= sum(v for k, v in sim_counts.items() if k.endswith("/pending"))
         bad_used = max(0, injected - classified) if sim_counts else None
     elif case.fault in FRAME_LEVEL or case.fault in ("none", "silence"):
         bad_used = 0  # nothing bad was sent: frames were withheld, or unknown IDs (counted, ignored)
