@@ -57,6 +57,9 @@ class FakeDevices(threading.Thread):
                 k = c["Sync"].decode(msg.data)[0]
                 if self.stop_after is not None and k >= self.stop_after:
                     continue
+                if k % 10 == 0:  # heartbeats on tick time too, so a slow thread never looks dead
+                    for n in ("DRV_R", "DRV_L", "IMU"):
+                        self.send(f"Heartbeat_{n}", 5, 1)
                 self.send("DriveCmd", 0, 0, 0, 1, 0, 0.0, 0.0, 0)
                 self.send("MotorFb_R", 0, 0, 1, 100 + k, 0.0, k & 0xFF)
                 self.send("MotorFb_L", 0, 0, 1, 100 + k, 0.0, k & 0xFF)
