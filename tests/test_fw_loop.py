@@ -45,8 +45,14 @@ class FakeDevices(threading.Thread):
         c = self.codecs
         for n in ("DRV_R", "DRV_L", "IMU"):
             self.send(f"Heartbeat_{n}", 5, 1)
+        last_hb = time.monotonic()
         while self.running:
-            msg = self.bus.recv(0.05)
+            now = time.monotonic()
+            if now - last_hb > 0.05:  # heartbeats of their own, at 20 Hz, as real devices do
+                last_hb = now
+                for n in ("DRV_R", "DRV_L", "IMU"):
+                    self.send(f"Heartbeat_{n}", 5, 1)
+            msg = self.bus.recv(0.02)
             if msg is None:
                 continue
             aid = msg.arbitration_id
@@ -57,9 +63,6 @@ class FakeDevices(threading.Thread):
                 k = c["Sync"].decode(msg.data)[0]
                 if self.stop_after is not None and k >= self.stop_after:
                     continue
-                if k % 10 == 0:  # heartbeats on tick time too, so a slow thread never looks dead
-                    for n in ("DRV_R", "DRV_L", "IMU"):
-                        self.send(f"Heartbeat_{n}", 5, 1)
                 self.send("DriveCmd", 0, 0, 0, 1, 0, 0.0, 0.0, 0)
                 self.send("MotorFb_R", 0, 0, 1, 100 + k, 0.0, k & 0xFF)
                 self.send("MotorFb_L", 0, 0, 1, 100 + k, 0.0, k & 0xFF)
