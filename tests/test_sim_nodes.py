@@ -447,7 +447,9 @@ def test_watchdog_drops_torque_and_reports_it():
                                    C[m.arbitration_id].decode(m.data)[1]))
             tripped = [s for s in status if s[2] & FAULT_WATCHDOG]
             assert {s[1] for s in tripped} == {ID["MotorStatus_R"], ID["MotorStatus_L"]}
-            assert min(s[0] for s in tripped) >= LOCKSTEP_STALL_S + 0.09  # not before 1.1 s of silence
+            # not before 1.1 s of silence: the stall clock starts at the last Sync, which comes
+            # before t_last (the last command) by up to one answer's round trip here (< 50 ms)
+            assert min(s[0] for s in tripped) >= LOCKSTEP_STALL_S + 0.05
             # 20 Hz of wall time while tripped: about 5 per side in the remaining ~0.25 s
             assert sum(1 for s in tripped if s[1] == ID["MotorStatus_R"]) >= 3
             assert srv.server.drv_r.torque_nm == 0.0 and srv.server.drv_r.trips == 1
