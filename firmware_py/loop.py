@@ -34,7 +34,7 @@ class FirmwareLoop:
                  rate_hz: float = 500.0, realtime: bool = False, status_every: int = 5,
                  lockstep_timeout_s: float = 1.0, feedback_deadline: float = 0.75,
                  max_missed: int | None = None, counts_per_rev: int = 16384,
-                 safety: SafetyParams | None = None) -> None:
+                 safety: SafetyParams | None = None, lockstep_poll_s: float = 0.0) -> None:
         self.bus = bus
         self.ctrl = controller
         self.codecs = codecs = codecs or CodecSet.from_dbc()
@@ -43,6 +43,10 @@ class FirmwareLoop:
         self.realtime = realtime
         self.status_every = max(1, int(status_every))
         self.lockstep_timeout_s = lockstep_timeout_s
+        if not 0.0 <= lockstep_poll_s <= 1.0:
+            raise ValueError(f"lockstep_poll_s must be in [0, 1] s, got {lockstep_poll_s!r}")
+        #: lockstep only: busy-poll the bus this long before blocking in recv (see docs)
+        self.lockstep_poll_s = float(lockstep_poll_s)
         self.feedback_deadline = feedback_deadline
         sp = safety or SafetyParams()
         if max_missed is not None:
@@ -84,8 +88,15 @@ class FirmwareLoop:
         self.hb_ids = {c[f"Heartbeat_{n}"].frame_id: n for n in ("DRV_R", "DRV_L", "IMU", "SIM", "HOST")}
         self.known_ids = frozenset(m.frame_id for m in c)
         own = [m.frame_id for m in c if "FW" in (m.senders or ())]
+        used = {self.id_fb_r, self.id_fb_l, self.id_imu, self.id_drive, self.id_marker, self.id_st_r,
+                self.id_st_l, *self.hb_ids}
+        #: DBC frames the firmware never reads (the simulator's truth but its end-of-answer
+        #: marker, ImuAccel, ...): a NodeBus drops them in the kernel where it can
+        self.ignored_ids = frozenset(self.known_ids - used - set(own))
         if hasattr(bus, "add_tx_ids"):
             bus.add_tx_ids(own)
+        if hasattr(bus, "add_ignored_ids"):
+            bus.add_ignored_ids(self.ignored_ids)
         # Counters and clocks
         self.tick = 0
         self.overruns = 0
@@ -185,11 +196,17 @@ class FirmwareLoop:
         lockstep = not self.realtime
         hb_timeout = self.sp.heartbeat_timeout_s
         seen = self.hb_seen
+        poll_end = _perf() + self.lockstep_poll_s if lockstep else 0.0
         while got != 7 and not self.answer_done:
             now = _perf()
             remaining = deadline - now
             if remaining <= 0.0:
                 break
+            if now < poll_end:
+                msg = bus.recv(0.0)  # busy-poll: the CPU never idles, so no wake-up latency
+                if msg is not None:
+                    got |= self._dispatch(msg, k8)
+                continue
             if lockstep and remaining > 0.05:
                 # a long lockstep wait keeps an eye on the devices' heartbeats: a dead simulator
                 # is a heartbeat timeout, not a wait of lockstep_timeout_s per tick
@@ -334,6 +351,7 @@ class FirmwareLoop:
         k = 0
         sync_enc = self.sync.encode
         bus = self.bus
+        status_tick = -1  # a tick whose status frames are due (sent after the next Sync)
         try:
             while not self.stopped and (ticks <= 0 or k < ticks):
                 if self.realtime:
@@ -370,6 +388,12 @@ class FirmwareLoop:
                 self.k16 = k & 0xFFFF
                 try:
                     bus.send(sync_enc(k & 0xFFFFFFFF, period_us))
+                    # the previous tick's status and telemetry, and the heartbeat, go out while the
+                    # devices prepare their answer: off the Sync -> feedback -> command path
+                    if status_tick >= 0:
+                        self._send_status(status_tick)
+                        status_tick = -1
+                    self._heartbeat(NMT_OPERATIONAL, start)
                     got = self._collect(k & 0xFF, deadline)
                     c0 = _perf()
                     if got == 7:
@@ -378,21 +402,24 @@ class FirmwareLoop:
                     self._send_commands(k)
                     self.compute.add((_perf() - c0) * 1e6)
                     if k % self.status_every == 0:
-                        self._send_status(k)
+                        status_tick = k
                 except Exception:
                     # Any exception inside a tick: zero torque and FAULT, latched.
                     self.safety.trip(S.F_EXCEPTION)
                     self.torque_r = self.torque_l = 0.0
                     self._send_commands(k)
                     raise
-                now = _perf()
-                if self.realtime and now > t0 + (k + 1) * period:
+                if self.realtime and _perf() > t0 + (k + 1) * period:
                     self.overruns += 1
-                self._heartbeat(NMT_OPERATIONAL, now)
                 k += 1
         finally:
             self.wall_s = _perf() - t0
             self.tick = k
+            if status_tick >= 0:
+                try:
+                    self._send_status(status_tick)
+                except Exception:  # noqa: BLE001 - the bus may be gone; shutdown_commands tries too
+                    pass
             self.shutdown_commands(k)
         return self.status()
 
@@ -430,6 +457,7 @@ class FirmwareLoop:
                              "encoder_mismatch": self.enc_monitor.mismatch_count,
                              "driver_low_torque": int(self.tq_r.implausible) + int(self.tq_l.implausible)},
             "own_echo_dropped": getattr(self.bus, "own_dropped", 0),
+            "kernel_filter": getattr(self.bus, "kernel_filter_state", "none"),
             "asin_clamps": c.asin_clamp_count, "e2e": e2e,
             "rt": self.rt_applied,
             "wall_s": round(self.wall_s, 3), "rtf": round(sim_s / self.wall_s, 3) if self.wall_s > 0 else None,

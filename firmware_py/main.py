@@ -50,6 +50,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lockstep-timeout", type=float, default=1.0,
                    help="lockstep: seconds to wait for a tick's answer before counting it missing (default 1.0; "
                         "a simulator whose heartbeats stop is a fault after the heartbeat timeout, 0.35 s)")
+    t.add_argument("--lockstep-poll-us", type=float, default=0.0, metavar="US",
+                   help="lockstep: busy-poll the bus this many microseconds before blocking while waiting "
+                        "for the simulator's answer (default 0: block at once). Saves the wake-up "
+                        "latency of an idle CPU (about 80 us per tick on a VM without guest halt polling) "
+                        "at the price of a busy core; use it only with a core to spare")
     t.add_argument("--device-timeout", type=float, default=10.0,
                    help="seconds to wait for the devices' heartbeats at start-up (default 10)")
     t.add_argument("--max-missed", type=int, default=5,
@@ -95,6 +100,8 @@ def main(argv=None) -> int:
     try:
         params = load_params(args)
         rt_opts = RtOptions(args.rt_priority, args.cpu, args.gc_freeze, args.gc_disable, args.mlock, args.spin_us)
+        if not 0.0 <= args.lockstep_poll_us <= 1e6:
+            raise ValueError(f"--lockstep-poll-us must be in 0..1000000, got {args.lockstep_poll_us:g}")
     except (ParamError, TypeError, ValueError) as e:
         print(f"twip-fw: error: {e}", file=sys.stderr)
         return 2
@@ -121,7 +128,8 @@ def main(argv=None) -> int:
     from .loop import FirmwareLoop
     loop = FirmwareLoop(bus, Controller(params, RobotParams()), codecs, rate_hz=args.rate,
                         realtime=args.realtime, status_every=args.status_every,
-                        lockstep_timeout_s=args.lockstep_timeout, max_missed=args.max_missed)
+                        lockstep_timeout_s=args.lockstep_timeout, max_missed=args.max_missed,
+                        lockstep_poll_s=args.lockstep_poll_us * 1e-6)
 
     def stop(signum, frame):
         loop.stopped = True

@@ -308,9 +308,11 @@ def open_bus(config: BusConfig | None = None, **overrides: Any) -> can.BusABC:
     return bus
 
 
-def open_node_bus(config: BusConfig | None = None, tx_ids: Iterable[int] = (), **overrides: Any) -> "NodeBus":
-    """:func:`open_bus` wrapped in a :class:`NodeBus` that drops the node's own TX IDs."""
-    return NodeBus(open_bus(config, **overrides), tx_ids)
+def open_node_bus(config: BusConfig | None = None, tx_ids: Iterable[int] = (), *,
+                  ignore_ids: Iterable[int] = (), kernel_filter: bool = True, **overrides: Any) -> "NodeBus":
+    """:func:`open_bus` wrapped in a :class:`NodeBus` that drops the node's own TX IDs (and
+    ``ignore_ids``, in the kernel where it can)."""
+    return NodeBus(open_bus(config, **overrides), tx_ids, ignore_ids, kernel_filter)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -325,17 +327,57 @@ class NodeBus:
     ``own_dropped``; the remaining timeout keeps running while echoes are dropped. The wrapped bus
     is ``.bus``; ``send``, ``shutdown`` and context management pass through. The recv path adds no
     allocation beyond python-can's own ``Message``.
+
+    ``ignore_ids``: further IDs the node never reads (another node's frames it has no use for).
+    With ``kernel_filter`` (default) on python-can's udp_multicast, ``tx_ids`` and ``ignore_ids``
+    are dropped in the kernel by a BPF program (:mod:`hal.kfilter`) before python-can sees them,
+    and ``kernel_filter_state`` says so; those echoes are then not counted in ``own_dropped``.
+    Ignored IDs that still arrive (no kernel filter) reach the node, which must ignore them
+    itself: the kernel filter only saves work, it never decides what a node accepts.
     """
 
-    __slots__ = ("bus", "tx_ids", "own_dropped", "__weakref__")
+    __slots__ = ("bus", "tx_ids", "ignore_ids", "own_dropped", "use_kernel_filter", "kernel_filter_state",
+                 "__weakref__")
 
-    def __init__(self, bus: can.BusABC, tx_ids: Iterable[int] = ()) -> None:
+    def __init__(self, bus: can.BusABC, tx_ids: Iterable[int] = (), ignore_ids: Iterable[int] = (),
+                 kernel_filter: bool = True) -> None:
         self.bus = bus
         self.tx_ids: frozenset[int] = frozenset(int(i) for i in tx_ids)
+        self.ignore_ids: frozenset[int] = frozenset(int(i) for i in ignore_ids)
         self.own_dropped = 0
+        self.use_kernel_filter = bool(kernel_filter)
+        self.kernel_filter_state = "off"
+        self._refilter()
+
+    def _refilter(self) -> None:
+        if not self.use_kernel_filter:
+            self.kernel_filter_state = "off (disabled)"
+            return
+        if type(self.bus).__name__ != "UdpMulticastBus":
+            self.kernel_filter_state = "off (not udp_multicast)"
+            return
+        from . import kfilter
+
+        ids = self.tx_ids | self.ignore_ids
+        try:
+            if not ids:
+                kfilter.detach(self.bus)
+                self.kernel_filter_state = "off (nothing to drop)"
+                return
+            n = kfilter.attach_drop_filter(self.bus, ids)
+        except (kfilter.KernelFilterError, ValueError, OSError) as exc:
+            self.kernel_filter_state = f"off ({exc})"
+            return
+        self.kernel_filter_state = f"bpf: {len(ids)} IDs dropped in the kernel ({n} instructions)"
 
     def add_tx_ids(self, ids: Iterable[int]) -> None:
         self.tx_ids = self.tx_ids | frozenset(int(i) for i in ids)
+        self._refilter()
+
+    def add_ignored_ids(self, ids: Iterable[int]) -> None:
+        """IDs this node never reads (dropped in the kernel where a kernel filter is attached)."""
+        self.ignore_ids = self.ignore_ids | frozenset(int(i) for i in ids)
+        self._refilter()
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         bus = self.bus
@@ -381,4 +423,5 @@ class NodeBus:
 
     def __repr__(self) -> str:
         ids = ",".join(f"0x{i:X}" for i in sorted(self.tx_ids))
-        return f"<NodeBus {self.bus.channel_info} own=[{ids}] dropped={self.own_dropped}>"
+        return (f"<NodeBus {self.bus.channel_info} own=[{ids}] dropped={self.own_dropped} "
+                f"kernel filter {self.kernel_filter_state}>")

@@ -40,6 +40,18 @@ def _positive(kind):
     return parse
 
 
+def _range(kind, lo, hi):
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be in {lo:g}..{hi:g}, got {text}")
+        return v
+    return parse
+
+
 def _fault(text: str):  # fault injection hook: --fault SPEC
     try:
         return parse_fault(text)
@@ -80,6 +92,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--idle-timeout", type=_positive(float), default=2.0, metavar="S",
                    help="exit after this many seconds without Sync once ticking has started "
                         "(default 2.0)")
+    s.add_argument("--lockstep-poll-us", type=_range(float, 0.0, 1e6), default=0.0, metavar="US",
+                   help="lockstep: busy-poll the bus this many microseconds before blocking while waiting "
+                        "for the firmware's commands (default 0: block at once); saves an idle CPU's "
+                        "wake-up latency per tick at the price of a busy core")
     s.add_argument("--max-wall", type=_positive(float), default=None, metavar="S",
                    help="exit after this many seconds of wall time (default: no limit)")
     # --- fault injection hook ---
@@ -138,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         server = SimServer(sc, bus, realtime=args.realtime, watchdog_s=args.watchdog_ms * 1e-3,
                            idle_timeout_s=args.idle_timeout, physics_rate_hz=args.physics_rate,
                            log=log, max_wall_s=args.max_wall,
+                           lockstep_poll_s=args.lockstep_poll_us * 1e-6,
                            faults=args.fault)  # fault injection hook
 
         def on_signal(signum, _frame):

@@ -2,8 +2,8 @@
 heartbeats, and :class:`SimServer` that runs them against a python-can bus.
 
 The protocol is ``docs/bus-protocol.md``; every frame is in ``dbc/twip.dbc``. One control tick k:
-FW sends ``Sync(k)``; the simulator answers with ``DriveCmd``, ``MotorFb_R``, ``MotorFb_L``,
-``ImuMotion``, every 5th tick ``ImuAccel``, ``MotorStatus_R/L``, then ``TruthPose``, ``TruthVel``,
+FW sends ``Sync(k)``; the simulator answers with ``DriveCmd`` (at its 20 ms DBC cycle and on each
+change of the command), ``MotorFb_R``, ``MotorFb_L``, ``ImuMotion``, every 5th tick ``ImuAccel``, ``MotorStatus_R/L``, then ``TruthPose``, ``TruthVel``,
 ``TruthTerrain``, ``TruthTorque``, ``TruthDist``; FW answers with ``MotorCmd_R/L`` for tick k.
 
 Two clocks:
@@ -76,6 +76,7 @@ FAULT_WATCHDOG = 1 << 5  # bit 5: command watchdog (dbc/twip.dbc, MotorStatus_*_
 HEARTBEAT_PERIOD_S = 0.1  # 10 Hz of wall time
 STATUS_PERIOD_S = 0.05  # MotorStatus while the watchdog is tripped: 20 Hz of wall time
 IMU_ACCEL_DECIMATION = 5  # ImuAccel every 5th tick
+DRIVE_PERIOD_S = 0.02  # DriveCmd's DBC cycle time (GenMsgCycleTime 20 ms)
 DEFAULT_PERIOD_US = 2000
 _MAX_GAP_TICKS = 1000  # a Sync jump beyond this is a re-numbering, not lost Syncs: advance one tick
 _TWO_PI = 2.0 * math.pi
@@ -282,10 +283,14 @@ class ScenarioNode:
     """
 
     __slots__ = ("scenario", "events", "ev_i", "cmds", "cmd_i", "v_ref_mps", "yaw_rate_ref_rps",
-                 "_drive", "_drive_tx", "mode")
+                 "_drive", "_drive_tx", "mode", "_sent_v", "_sent_q", "_next_drive_s", "drive_period_s")
 
-    def __init__(self, scenario: Scenario, codecs: CodecSet | None = None) -> None:
+    def __init__(self, scenario: Scenario, codecs: CodecSet | None = None,
+                 drive_period_s: float = DRIVE_PERIOD_S) -> None:
         codecs = make_codecs() if codecs is None else codecs
+        if not drive_period_s >= 0.0:
+            raise ValueError(f"drive_period_s must be >= 0 s, got {drive_period_s!r}")
+        self.drive_period_s = float(drive_period_s)
         self.scenario = scenario
         self.events = tuple(sorted(scenario.payload_events, key=lambda e: e.t_s))
         self.cmds = tuple(scenario.commands)
@@ -299,6 +304,8 @@ class ScenarioNode:
     def reset(self) -> None:
         self.ev_i = 0
         self.cmd_i = 0
+        self._sent_v = self._sent_q = math.nan  # nothing sent yet: the first answer sends
+        self._next_drive_s = -math.inf
         self.v_ref_mps = self.cmds[0].v_ref_mps
         self.yaw_rate_ref_rps = self.cmds[0].yaw_rate_ref_rps
 
@@ -314,8 +321,17 @@ class ScenarioNode:
         self.v_ref_mps = c.v_ref_mps
         self.yaw_rate_ref_rps = c.yaw_rate_ref_rps
 
-    def send_drive(self, send: Send) -> None:
-        msg = self._drive.encode(0, 0, self.mode, 1, 0, self.v_ref_mps, self.yaw_rate_ref_rps, 0)
+    def send_drive(self, send: Send, t_s: float, always: bool = False) -> None:
+        """``DriveCmd`` every ``drive_period_s`` of sim time (default its DBC cycle time,
+        ``DRIVE_PERIOD_S``; 0: on every Sync) and at once whenever the command changes
+        (cycle-and-on-change), so the firmware applies a new reference on the tick it takes effect,
+        as ``tools/inprocess.py`` does. ``always``: send now regardless."""
+        v, q = self.v_ref_mps, self.yaw_rate_ref_rps
+        if not always and v == self._sent_v and q == self._sent_q and t_s < self._next_drive_s:
+            return
+        self._sent_v, self._sent_q = v, q
+        self._next_drive_s = t_s + self.drive_period_s - 1e-9
+        msg = self._drive.encode(0, 0, self.mode, 1, 0, v, q, 0)
         self._drive_tx.protect(msg.data)
         send(msg)
 
@@ -495,18 +511,22 @@ class SimServer:
         "_sync", "_hb_fw", "_id_sync", "_id_cmd_r", "_id_cmd_l", "_id_hb_fw",
         "_started", "_last_tick", "_period_us", "_seg_t0", "_seg_n", "_sim_us", "_t_s",
         "_rt_t0", "_rt_sub", "_rt_h", "_last_sync_wall", "_stop_reason", "_tx_fail_run", "_next_status",
-        "faults",  # fault injection hook
+        "lockstep_poll_s", "faults",  # fault injection hook
     )
 
     def __init__(self, scenario: Scenario, bus: Any, realtime: bool = False, watchdog_s: float = 0.1,
                  idle_timeout_s: float = 2.0, physics_rate_hz: float = 2000.0, log: Any = None,
                  max_wall_s: float | None = None, clock: Callable[[], float] = time.perf_counter,
-                 sensor_params: SensorParams | None = None, faults: Any = None) -> None:
+                 sensor_params: SensorParams | None = None, faults: Any = None,
+                 lockstep_poll_s: float = 0.0, drive_period_s: float = DRIVE_PERIOD_S) -> None:
         if not (idle_timeout_s > 0.0):
             raise ValueError(f"SimServer.idle_timeout_s: must be > 0 s, got {idle_timeout_s!r}")
         if max_wall_s is not None and not (max_wall_s > 0.0):
             raise ValueError(f"SimServer.max_wall_s: must be > 0 s or None, got {max_wall_s!r}")
+        if not 0.0 <= lockstep_poll_s <= 1.0:
+            raise ValueError(f"SimServer.lockstep_poll_s: must be in [0, 1] s, got {lockstep_poll_s!r}")
         self.scenario = scenario
+        self.lockstep_poll_s = float(lockstep_poll_s)
         self.realtime = bool(realtime)
         self.watchdog_s = float(watchdog_s)
         self.idle_timeout_s = float(idle_timeout_s)
@@ -526,7 +546,7 @@ class SimServer:
         self.drv_r = MotorDriverNode("R", codecs, watchdog_s)
         self.drv_l = MotorDriverNode("L", codecs, watchdog_s)
         self.imu = ImuNode(codecs)
-        self.host = ScenarioNode(scenario, codecs)
+        self.host = ScenarioNode(scenario, codecs, drive_period_s)
         self.truth = TruthNode(params, codecs)
         self.heartbeat = HeartbeatNode(codecs)
         self._sync = codecs["Sync"]
@@ -537,10 +557,14 @@ class SimServer:
         self._id_hb_fw = self._hb_fw.frame_id
         # the bus, with our own TX IDs dropped on receive
         tx_ids = [codecs[n].frame_id for n in SIM_TX_NAMES]
+        # the simulator reads Sync, the motor commands and the firmware's heartbeat, nothing else
+        read = {self._id_sync, self._id_cmd_r, self._id_cmd_l, self._id_hb_fw}
+        ignored = [m.frame_id for m in codecs if m.frame_id not in read and m.frame_id not in tx_ids]
         if not isinstance(bus, NodeBus):
-            bus = NodeBus(bus, tx_ids)
+            bus = NodeBus(bus, tx_ids, ignored)
         else:
             bus.add_tx_ids(tx_ids)
+            bus.add_ignored_ids(ignored)
         self.bus = bus
         self.stats = SimStats()
         self._stop_reason = ""
@@ -607,7 +631,7 @@ class SimServer:
             self.faults.begin_answer(tick, self._t_s, r)
         self.drv_r.sync_tick = tick
         self.drv_l.sync_tick = tick
-        self.host.send_drive(send)
+        self.host.send_drive(send, self._t_s)
         self.drv_r.send_feedback(send, r, tick)
         self.drv_l.send_feedback(send, r, tick)
         self.imu.send_motion(send, r, tick)
@@ -753,6 +777,7 @@ class SimServer:
         # longest recv: reacts to signals; in real time it also advances physics in the idle gaps, so a
         # Sync finds at most one substep left to integrate before the devices sample
         poll_s = 0.0005 if realtime else 0.1
+        busy_s = 0.0 if realtime else self.lockstep_poll_s
         self._next_status = math.inf
         try:
             self.heartbeat.send_all(self._send)
@@ -799,7 +824,15 @@ class SimServer:
                     timeout = poll_s
                 elif timeout < 0.0:
                     timeout = 0.0
-                msg = bus.recv(timeout)
+                msg = None
+                if busy_s > 0.0 and self._started:
+                    # lockstep busy-poll before blocking: an idle CPU would take its wake-up
+                    # latency (tens of us on a VM) on every answer to the firmware
+                    pe = clock() + (timeout if timeout < busy_s else busy_s)
+                    while msg is None and clock() < pe:
+                        msg = bus.recv(0.0)
+                if msg is None:
+                    msg = bus.recv(timeout)
                 if msg is None:
                     if realtime:
                         self._rt_advance(clock())

@@ -190,8 +190,11 @@ def test_two_unique_channels_do_not_hear_each_other():
 
 
 def test_udp_echoes_own_frames_and_nodebus_drops_them():
+    """The software path (kernel filter off): echoes reach python-can and NodeBus counts them."""
     cfg = unique_udp_channel()
-    with open_bus(cfg) as raw, open_node_bus(cfg, tx_ids=[0x010]) as node, open_bus(cfg) as other:
+    with open_bus(cfg) as raw, open_node_bus(cfg, tx_ids=[0x010], kernel_filter=False) as node, \
+            open_bus(cfg) as other:
+        assert node.kernel_filter_state.startswith("off")
         # python-can's udp_multicast delivers a bus's own frames back to it
         raw.send(can.Message(arbitration_id=0x7FF, data=bytes(8), is_extended_id=False))
         echo = raw.recv(2.0)
@@ -246,7 +249,7 @@ CHILD = textwrap.dedent(
             tx.protect(out.data)
             bus.send(out)
             done += 1
-        print("done", done, bus.own_dropped, flush=True)
+        print("done", done, bus.own_dropped, bus.kernel_filter_state.split(":")[0], flush=True)
     finally:
         bus.shutdown()
     """
@@ -267,7 +270,7 @@ def test_udp_multicast_lockstep_between_two_processes():
     cfg = unique_udp_channel()
     sync, fb = CODECS["Sync"], CODECS["MotorFb_R"]
     env = {**os.environ, **cfg.to_env(), "PYTHONPATH": str(REPO)}
-    with open_node_bus(cfg, tx_ids=[sync.frame_id]) as fw:
+    with open_node_bus(cfg, tx_ids=[sync.frame_id], kernel_filter=False) as fw:
         proc = subprocess.Popen(
             [sys.executable, "-c", CHILD, str(n)], cwd=REPO, env=env,
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -291,8 +294,9 @@ def test_udp_multicast_lockstep_between_two_processes():
             rtt = (time.perf_counter() - t0) / n
             line = _readline(proc, 10.0)
             assert line.split()[:2] == ["done", str(n)]
-            # the child dropped its own echoes (all but the last, sent after it stopped reading)
-            assert int(line.split()[2]) in (n - 1, n)
+            # the child's kernel filter dropped its own echoes before python-can saw them; the
+            # parent (kernel filter off) dropped and counted its own
+            assert line.split()[2:] == ["0", "bpf"]
             assert fw.own_dropped == n and rx.counts[E2EStatus.OK] == n - 1
             assert proc.wait(10) == 0, proc.stderr.read()
             assert rtt < 0.05

@@ -50,7 +50,8 @@ class Run:
     def __init__(self, faults=None, n: int = N, scenario: Scenario = SC, slow=None) -> None:
         cfg = BusConfig("virtual", f"twip-faults-{uuid.uuid4().hex}")
         sbus = open_node_bus(cfg)
-        self.server = server = SimServer(scenario, sbus, faults=faults)
+        # the host sends DriveCmd on every Sync (not at its 20 ms cycle), so that it opens every answer
+        self.server = server = SimServer(scenario, sbus, faults=faults, drive_period_s=0.0)
         out: dict = {}
         th = threading.Thread(target=lambda: out.setdefault("stats", server.run()), daemon=True)
         th.start()

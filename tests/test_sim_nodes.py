@@ -27,6 +27,7 @@ from sim_bus.nodes import (
     FAULT_WATCHDOG,
     LOCKSTEP_STALL_S,
     MotorDriverNode,
+    ScenarioNode,
     SimServer,
     TruthNode,
     make_codecs,
@@ -43,6 +44,7 @@ C = CodecSet.from_dbc()  # the fake firmware's codecs (the server compiles its o
 ID = {c.name: c.frame_id for c in C}
 DT = 0.002
 PERIOD_US = 2000
+DRIVE_TICKS = 10  # DriveCmd's 20 ms cycle in 2 ms ticks
 N_TICKS = 200
 BAD_CRC_TICK = 100
 REPEAT_TICKS = (50, 120)
@@ -299,7 +301,8 @@ def test_answers_carry_the_right_ticks_in_protocol_order(run_a):
     for k, ans in enumerate(answers):
         names = [C[aid].name for aid, _ in ans]
         every5 = k % 5 == 0
-        expect = ["DriveCmd", "MotorFb_R", "MotorFb_L", "ImuMotion"] + (["ImuAccel"] if every5 else []) + (
+        drive = ["DriveCmd"] if k % DRIVE_TICKS == 0 else []  # its 20 ms cycle (the change at 0.2 s is on it)
+        expect = drive + ["MotorFb_R", "MotorFb_L", "ImuMotion"] + (["ImuAccel"] if every5 else []) + (
             ["MotorStatus_R", "MotorStatus_L"] if every5 else []) + ["TruthPose", "TruthVel", "TruthTerrain", "TruthTorque", "TruthDist"]
         assert names == expect, k
         assert C["MotorFb_R"].decode(one(ans, "MotorFb_R"))[5] == k & 0xFF
@@ -321,11 +324,40 @@ def test_e2e_frames_are_valid_with_consecutive_alive_counters(run_a):
 
 
 def test_drive_commands_follow_the_scenario(run_a):
-    for k, ans in enumerate(run_a[0]):
-        _, _, mode, enable, estop, v, w, reset = C["DriveCmd"].decode(one(ans, "DriveCmd"))
+    sent = [k for k, ans in enumerate(run_a[0]) if frames_of(ans, "DriveCmd")]
+    assert sent == list(range(0, N_TICKS, DRIVE_TICKS))  # the DBC's 20 ms cycle
+    rx = E2EChecker(C["DriveCmd"])
+    for k in sent:
+        data = one(run_a[0][k], "DriveCmd")
+        assert rx.check(data) in (E2EStatus.INITIAL, E2EStatus.OK)  # consecutive alive counters
+        _, _, mode, enable, estop, v, w, reset = C["DriveCmd"].decode(data)
         cmd = SCENARIO.command_at(k * DT)
         assert (mode, enable, estop, reset) == (0, 1, 0, 0)
         assert v == pytest.approx(cmd.v_ref_mps) and w == pytest.approx(cmd.yaw_rate_ref_rps)
+
+
+def test_drive_command_goes_out_on_change_between_cycles():
+    """Cycle-and-on-change: a command change off the 20 ms grid is sent on the tick it takes effect
+    (as tools/inprocess applies it), and the cycle restarts from there; drive_period_s=0: every Sync."""
+    sc = Scenario(name="t", figure="", description="", duration_s=1.0, terrain=((-1.0, 0.0),),
+                  commands=(Command(0.0, 0.0), Command(0.013, 0.4)), seed=1)
+    sent = []
+    node = ScenarioNode(sc)
+    plant = Plant(PlantParams())
+    for k in range(40):
+        node.update(plant, k * DT)
+        node.send_drive(lambda m: sent.append((k, C["DriveCmd"].decode(m.data)[5])), k * DT)
+    # 0.013 s falls in tick 7 (t_7 = 0.014 s is the first tick at or after it)
+    assert [k for k, _ in sent] == [0, 7, 17, 27, 37]
+    assert [v for _, v in sent] == [0.0, pytest.approx(0.4), pytest.approx(0.4), pytest.approx(0.4), pytest.approx(0.4)]
+    every = []
+    node = ScenarioNode(sc, drive_period_s=0.0)
+    for k in range(5):
+        node.update(plant, k * DT)
+        node.send_drive(lambda m: every.append(k), k * DT)
+    assert every == [0, 1, 2, 3, 4]
+    with pytest.raises(ValueError, match="drive_period_s"):
+        ScenarioNode(sc, drive_period_s=-1.0)
 
 
 def test_truth_and_feedback_equal_direct_stepping(run_a):
@@ -377,7 +409,9 @@ def test_repeated_sync_is_answered_again_without_advancing(run_a):
     answers, again, _, _, stats, server = lockstep_run(repeats=REPEAT_TICKS)
     assert stats.repeats == len(REPEAT_TICKS) and stats.ticks == N_TICKS
     for k in REPEAT_TICKS:
-        first, second = answers[k], again[k]
+        # DriveCmd is the host's, on its own cycle: a repeated Sync is answered by the devices only
+        first = [(a, d) for a, d in answers[k] if a != ID["DriveCmd"]]
+        second = again[k]
         assert [a for a, _ in first] == [a for a, _ in second]
         for (aid, d1), (_, d2) in zip(first, second):
             if C[aid].has_e2e:

@@ -12,7 +12,8 @@ Sections (each a function, run in this order by :func:`run_all`):
   decode from bytes, E2E check, ``_control``: watchdogs, plausibility, safety, state estimate,
   control step, ``_send_commands``: two E2E-protected commands, every ``status_every`` ticks
   ``_send_status``: six frames) on a bus whose ``send`` does nothing (:class:`FastTick`). The
-  frames are pre-encoded: :func:`record_feedback` runs the closed loop (plant, the simulator's own
+  frames are pre-encoded (DriveCmd in every tick: the worst case; on the bus it comes at 50 Hz and
+  on change): :func:`record_feedback` runs the closed loop (plant, the simulator's own
   node encoders, this firmware) in lockstep without a bus and keeps the bytes, so the alive
   counters advance as on the bus and a replay from tick 0 reproduces the recorded torques exactly
   (checked). Then the same tick done the obvious way (:class:`NaiveTick`: the same FirmwareLoop
@@ -25,8 +26,9 @@ Sections (each a function, run in this order by :func:`run_all`):
 * ``plant``: :meth:`Plant.advance` (RK4 substeps at 2 kHz) inside a closed loop, substeps per s.
 * ``lockstep``: real-time factor of ``ramp-climb`` (simulated s per wall s) per transport: direct
   calls in one process, python-can ``virtual`` (FirmwareLoop and SimServer threads),
-  ``udp_multicast`` across processes (``tools.cmd_run.run_over_bus``), socketcan ``vcan0`` where
-  it is up.
+  ``udp_multicast`` across processes (``tools.cmd_run.run_over_bus`` without its logger) with
+  blocking waits and with ``--lockstep-poll-us`` busy-polling, and with ``twip run``'s bus logger
+  as a third process; socketcan ``vcan0`` where it is up.
 * ``realtime``: the wall-clock loop at 500 Hz and 1 kHz over udp_multicast across processes
   (lateness, period jitter, overruns, missed feedback from twip-fw's status; the Sync period as
   the bus logger saw it), with a baseline of the machine itself: ``time.sleep(0.001)`` wake-up
@@ -324,7 +326,7 @@ def record_feedback(ticks: int, mode: str = MODE, rate_hz: float = 500.0) -> Rec
         reading = sensors.sample(plant)
         pos[0] = 32 * k
         drv_r.sync_tick = drv_l.sync_tick = k
-        host.send_drive(capture)
+        host.send_drive(capture, k * dt, always=True)  # every tick: the worst case of the bus's 50 Hz
         drv_r.send_feedback(capture, reading, k)
         drv_l.send_feedback(capture, reading, k)
         imu.send_motion(capture, reading, k)
@@ -903,24 +905,45 @@ def rtf_virtual(sc, mode: str = MODE) -> dict:
             "missed_feedback": st["missed_feedback"]}
 
 
-def rtf_bus(sc, bus: str, mode: str = MODE, out_dir: str | None = None) -> dict:
+#: busy-poll budget of the ``_poll`` lockstep cases (twip-fw and twip-sim ``--lockstep-poll-us``)
+POLL_US = 1000
+
+
+def rtf_bus(sc, bus: str, mode: str = MODE, out_dir: str | None = None, record: bool = False,
+            poll_us: float = 0.0) -> dict:
+    """twip-sim and twip-fw as processes on ``bus``; ``record``: with the bus logger of ``twip run``
+    as a third process; ``poll_us``: both busy-poll that long before blocking."""
     from .cmd_run import RunError, run_over_bus
 
+    extra = ("--lockstep-poll-us", f"{poll_us:g}") if poll_us else ()
     with tempfile.TemporaryDirectory(prefix="twip-bench-") as tmp:
         try:
-            _, info = run_over_bus(sc, mode, bus=bus, out_dir=out_dir or tmp)
+            _, info = run_over_bus(sc, mode, bus=bus, out_dir=out_dir or tmp, record=record,
+                                   fw_args=extra, sim_args=extra)
         except RunError as e:
             return {"error": str(e)}
     st = info.get("status") or {}
-    return {"rtf": info.get("rtf"), "sim_s": info.get("sim_s"), "wall_s": info.get("fw_wall_s"),
-            "state": st.get("state"), "missed_feedback": st.get("missed_feedback"),
-            "frames": info.get("frames"), "errors": info.get("errors") or []}
+    out = {"rtf": info.get("rtf"), "sim_s": info.get("sim_s"), "wall_s": info.get("fw_wall_s"),
+           "state": st.get("state"), "missed_feedback": st.get("missed_feedback"),
+           "recorder": bool(record), "lockstep_poll_us": poll_us,
+           "kernel_filter": st.get("kernel_filter"), "errors": info.get("errors") or []}
+    if record:
+        out["frames"] = info.get("frames")
+    return out
 
 
-def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = ("inprocess", "virtual",
-                   "udp_multicast", "socketcan"), mode: str = MODE,
-                   progress: Callable[[str], None] | None = None) -> dict:
-    """Lockstep real-time factor of ``ramp-climb`` (``duration_s``: its first seconds; None: all)."""
+LOCKSTEP_CASES = ("inprocess", "virtual", "udp_multicast", "udp_multicast_poll", "udp_multicast_recorded",
+                  "socketcan", "socketcan_poll")
+
+
+def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = LOCKSTEP_CASES,
+                   mode: str = MODE, progress: Callable[[str], None] | None = None) -> dict:
+    """Lockstep real-time factor of ``ramp-climb`` (``duration_s``: its first seconds; None: all).
+
+    ``inprocess``: direct calls, one process. ``virtual``: python-can's virtual bus, simulator in a
+    thread. ``udp_multicast``: twip-sim and twip-fw as processes, blocking waits (the default);
+    ``_poll``: both with ``--lockstep-poll-us POLL_US``; ``_recorded``: blocking, with ``twip run``'s
+    bus logger as a third process. ``socketcan``/``_poll``: the same on vcan0 where it exists."""
     from hal.bus import vcan_available
 
     sc = _scenario(duration_s)
@@ -935,9 +958,14 @@ def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = 
                 out[t] = rtf_virtual(sc, mode)
             elif t == "udp_multicast":
                 out[t] = rtf_bus(sc, "udp", mode)
-            elif t == "socketcan":
+            elif t == "udp_multicast_poll":
+                out[t] = rtf_bus(sc, "udp", mode, poll_us=POLL_US)
+            elif t == "udp_multicast_recorded":
+                out[t] = rtf_bus(sc, "udp", mode, record=True)
+            elif t in ("socketcan", "socketcan_poll"):
                 ok, why = vcan_available("vcan0")
-                out[t] = rtf_bus(sc, "socketcan", mode) if ok else {"skipped": why}
+                poll = POLL_US if t.endswith("_poll") else 0.0
+                out[t] = rtf_bus(sc, "socketcan", mode, poll_us=poll) if ok else {"skipped": why}
             else:
                 raise ValueError(f"unknown transport {t!r}")
         except Exception as e:  # noqa: BLE001 - one failed transport must not lose the others
@@ -1171,14 +1199,21 @@ def format_report(r: dict) -> str:
     if "lockstep_rtf" in r:
         ls = r["lockstep_rtf"]
         L += ["", f"lockstep real-time factor, {ls['scenario']} {ls['duration_s']:g} s, {ls['mode']}"]
-        for t in ("inprocess", "virtual", "udp_multicast", "socketcan"):
+        notes = {"inprocess": "direct calls, one process", "virtual": "python-can virtual bus, sim in a thread",
+                 "udp_multicast": "twip-sim + twip-fw processes, blocking waits",
+                 "udp_multicast_poll": f"the same, both --lockstep-poll-us {POLL_US}",
+                 "udp_multicast_recorded": "blocking, with twip run's bus logger (3 processes)",
+                 "socketcan": "vcan0, blocking waits", "socketcan_poll": f"vcan0, --lockstep-poll-us {POLL_US}"}
+        for t in LOCKSTEP_CASES:
             d = ls.get(t)
             if d is None:
                 continue
             if "rtf" in d and d.get("rtf") is not None:
-                L.append(f"  {t:<14} rtf {d['rtf']:>7}   ({_f(d.get('sim_s'))} s simulated in {_f(d.get('wall_s'))} s)")
+                bad = "" if d.get("state") in (None, "BALANCING") else f"  state {d.get('state')}!"
+                L.append(f"  {t:<23} rtf {d['rtf']:>7}   ({_f(d.get('sim_s'))} s simulated in "
+                         f"{_f(d.get('wall_s'))} s; {notes.get(t, '')}){bad}")
             else:
-                L.append(f"  {t:<14} {d.get('skipped') and 'skipped: ' + d['skipped'] or 'error: ' + str(d.get('error') or d)}")
+                L.append(f"  {t:<23} {d.get('skipped') and 'skipped: ' + d['skipped'] or 'error: ' + str(d.get('error') or d)}")
     if "realtime" in r:
         rt = r["realtime"]
         b = rt["baseline_sleep_1ms_us"]

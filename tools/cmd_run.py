@@ -8,6 +8,7 @@ over the bus. :func:`run_over_bus` is the same run as a ``tools.compare`` runner
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sys
@@ -149,7 +150,8 @@ RT_MAX_MISSED = 25  # --realtime runs of twip run: 50 ms at 500 Hz
 
 def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
                  out_dir: str | Path | None = None, timeout: float | None = None,
-                 rate_hz: float | None = None, echo_stderr=None, fw_args=(), sim_args=()) -> tuple:
+                 rate_hz: float | None = None, echo_stderr=None, fw_args=(), sim_args=(),
+                 record: bool = True) -> tuple:
     """Run ``scenario`` (a Scenario or a name) with controller ``mode`` over the bus.
 
     Returns ``(Record, info)``; the Record is rebuilt from the candump log alone. ``info``:
@@ -158,6 +160,8 @@ def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
     ``frames``, ``missing`` (frames missing per message), ``errors`` (empty when both processes
     ended by themselves with exit code 0). Raises :class:`RunError` when the log holds no tick.
     For ``tools.compare.compare`` use ``lambda sc, m: run_over_bus(sc, m, ...)[0]``.
+    ``record=False``: no bus logger (the firmware and the simulator alone on the bus, as
+    ``twip bench`` times them); the Record is then None and ``info`` has no ``log``/``frames``.
     """
     sc = scenario if isinstance(scenario, Scenario) else build(str(scenario))
     if mode not in MODES:
@@ -180,10 +184,11 @@ def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
                             "argv": {"sim": sim_argv, "fw": fw_argv}, "errors": []}
     errors: list[str] = info["errors"]
     t0 = time.monotonic()
-    logger = BusLogger(cfg, out)
-    info["log"] = {k: str(v) for k, v in logger.paths.items()}
+    logger = BusLogger(cfg, out) if record else None
+    if logger is not None:
+        info["log"] = {k: str(v) for k, v in logger.paths.items()}
     procs = {}
-    with logger:  # up before any node sends; stopped (files closed) after the processes
+    with logger or contextlib.nullcontext():  # up before any node sends; closed after the processes
         with ProcessGroup(grace_s=3.0, echo_stderr=echo_stderr) as pg:
             procs["sim"] = pg.start("sim", sim_argv)
             procs["fw"] = pg.start("fw", fw_argv)
@@ -195,9 +200,10 @@ def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
                 errors.append("twip-sim did not exit after the firmware ended (stopped)")
         time.sleep(0.05)  # the notifier's last reads
     info["wall_s"] = round(time.monotonic() - t0, 3)
-    info["frames"] = logger.frames
-    if logger.errors:
-        errors.append("logger: " + "; ".join(logger.errors[:3]))
+    if logger is not None:
+        info["frames"] = logger.frames
+        if logger.errors:
+            errors.append("logger: " + "; ".join(logger.errors[:3]))
     fw = procs["fw"]
     info["returncodes"] = {n: p.returncode for n, p in procs.items()}
     for n, p in procs.items():
@@ -219,7 +225,9 @@ def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
     if fw.returncode == 0 and status is None:
         errors.append("twip-fw printed no status line")
     info["stderr_tail"] = {n: _tail(p.stderr) for n, p in procs.items()}
-
+    if logger is None:
+        (out / "info.json").write_text(json.dumps(info, indent=2, default=str))
+        return None, info
     try:
         rec = record_from_log(logger.paths["candump"], sc)
     except Exception as e:  # noqa: BLE001 - an unreadable log is a failed run

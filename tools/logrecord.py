@@ -17,7 +17,8 @@ from the simulator's truth frames. How each frame is assigned to a tick k (docs/
   k * dt only in lockstep; in real time it is the plant's clock) belong to the tick of the last
   tagged frame *the simulator* sent (frames of one sender keep their order in the log; another
   node's Sync(k+1) may overtake the tail of the simulator's answer to Sync(k));
-* ``DriveCmd`` (answered on Sync before the feedback) belongs to the last Sync;
+* ``DriveCmd`` (answered on Sync before the feedback, at its 20 ms cycle and on change) belongs to
+  the last Sync, and holds until the next one;
 * untagged firmware telemetry (``TelemRef``, ``TelemTorque``) belongs to the last MotorCmd tick
   (the firmware sends it right after its commands).
 
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import os
 import socket
+import time
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +50,7 @@ __all__ = ["BusLogger", "record_from_log", "LOG_NAMES", "log_channel_name"]
 LOG_NAMES = {"candump": "bus.log", "blf": "bus.blf"}
 
 TRUTH = ("TruthPose", "TruthVel", "TruthTerrain", "TruthTorque")
+DRIVE_CYCLE_S = 0.02  # DriveCmd's GenMsgCycleTime in the DBC (sent on change as well)
 _SIM_TAG8 = ("MotorFb_R", "MotorFb_L", "ImuMotion")
 _NEEDED = ("Sync", "DriveCmd", "MotorCmd_R", "MotorCmd_L", "TelemRef", "TelemDist", "TelemTorque",
            "TruthDist") + TRUTH + _SIM_TAG8
@@ -83,12 +86,45 @@ class _Tag(can.Listener):
         self.errors.append(f"{type(exc).__name__}: {exc}")
 
 
+class _Polled:
+    """The logger's bus as its ``can.Notifier`` sees it: ``recv`` takes what is queued without
+    waiting on the socket and sleeps ``poll_s`` when nothing is.
+
+    Why: a process blocked in ``select`` on a udp_multicast socket must be woken for every frame,
+    and the *sender* pays for that wakeup inside ``sendto`` (about 25 us per frame on the CI
+    machines, ``twip bench`` prints it). A logger that only polls is never waiting on the socket,
+    so the firmware and the simulator send at the cost of a copy. Frames wait in the (enlarged)
+    receive buffer for at most ``poll_s``; their timestamps are the kernel's receive times either
+    way.
+    """
+
+    def __init__(self, bus: Any, poll_s: float = 0.001) -> None:
+        self.bus = bus
+        self.poll_s = poll_s
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        msg = self.bus.recv(0.0)
+        if msg is None:
+            time.sleep(self.poll_s if timeout is None else min(self.poll_s, timeout))
+            msg = self.bus.recv(0.0)
+        return msg
+
+    def fileno(self) -> int:
+        raise NotImplementedError  # the notifier must use its thread, which calls recv above
+
+    @property
+    def channel_info(self) -> str:
+        return self.bus.channel_info
+
+
 class BusLogger:
     """Listen on ``config`` and write ``bus.log`` (candump) and ``bus.blf`` into ``out_dir``.
 
     Use as a context manager, or call :meth:`start` / :meth:`stop` (idempotent). The receive
     buffer of the logger's socket is enlarged (best effort) so that bursts of a faster than real
-    time run are not dropped while the writers are busy.
+    time run are not dropped while the writers are busy. The logger polls the bus every
+    millisecond rather than waiting on it (:class:`_Polled`: on udp_multicast, waking a waiting
+    listener costs every sender time in each ``send``).
     """
 
     def __init__(self, config: BusConfig, out_dir: os.PathLike | str, rcvbuf: int = 4 << 20) -> None:
@@ -131,7 +167,7 @@ class BusLogger:
             self._grow_rcvbuf()
             self._writers = [can.CanutilsLogWriter(self.paths["candump"], channel=self._tag.channel),
                              can.BLFWriter(self.paths["blf"], channel=1)]
-            self.notifier = can.Notifier(self.bus, [self._tag, *self._writers], timeout=0.05)
+            self.notifier = can.Notifier(_Polled(self.bus), [self._tag, *self._writers], timeout=0.05)
         except BaseException:
             self.stop()
             raise
@@ -308,7 +344,12 @@ def record_from_log(path: os.PathLike | str, scenario=None, db=None,
             cols["t_s"][i] = (k0 + i) * dt
         else:
             cols["t_s"][i] = v[0]
-    fill(drive, "DriveCmd", 0.0, ("v_cmd_mps",))
+    # DriveCmd comes at its DBC cycle time and on change, not every tick: held between frames; a
+    # frame is missing where a gap is longer than the cycle
+    fill(drive, None, 0.0, ("v_cmd_mps",))
+    cycle = max(1, int(round(DRIVE_CYCLE_S / dt)))
+    dk = sorted(k for k in drive if k0 <= k <= k1)
+    missing["DriveCmd"] = sum((b - a - 1) // cycle for a, b in zip([k0 - 1] + dk, dk + [k1 + 1]))
     fill(cmd_r, "MotorCmd_R", 0.0, ("tau_r_nm",))
     fill(cmd_l, "MotorCmd_L", 0.0, ("tau_l_nm",))
 
