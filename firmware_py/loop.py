@@ -329,10 +329,12 @@ class FirmwareLoop:
         bus.send(self.st_timing.encode(lat.percentile(50), lat.percentile(99), lat.max_seen,
                                        self.jitter.percentile(99)))
         r, l, m, h = self.drv_r, self.drv_l, self.imu, self.host
-        crc = sum(x.checker.count(4) for x in (r, l, m, h))  # WRONG_CRC
-        seq = sum(x.checker.count(3) for x in (r, l, m, h)) + r.stale + l.stale + m.stale  # + stale ticks
-        rep = sum(x.checker.count(1) for x in (r, l, m, h))  # REPEATED
-        lost = sum(x.checker.count(2) for x in (r, l, m, h))  # OK_SOME_LOST
+        # E2E status counts (index = E2EStatus), summed without generators: nothing allocated here
+        cr, cl, cm, ch = r.checker.counts, l.checker.counts, m.checker.counts, h.checker.counts
+        crc = cr[4] + cl[4] + cm[4] + ch[4]  # WRONG_CRC
+        seq = cr[3] + cl[3] + cm[3] + ch[3] + r.stale + l.stale + m.stale  # WRONG_SEQUENCE + stale ticks
+        rep = cr[1] + cl[1] + cm[1] + ch[1]  # REPEATED
+        lost = cr[2] + cl[2] + cm[2] + ch[2]  # OK_SOME_LOST
         bad = self.bad_length + self.unknown_frames + r.out_of_range + l.out_of_range + m.out_of_range + h.out_of_range
         timeouts = self.missed_feedback + self.host_timeouts + self.heartbeat_timeouts
         bus.send(self.st_counters.encode(crc, seq, rep, timeouts, bad,

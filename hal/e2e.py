@@ -166,8 +166,11 @@ class E2EProtector:
 
     def protect(self, data: bytearray) -> int:
         a = self.alive
-        data[1] = (data[1] & 0xF0) | a
-        crc = _crc_from(self._start, data)
+        b1 = (data[1] & 0xF0) | a
+        data[1] = b1
+        t = CRC8_TABLE  # _crc_from, inlined: this runs twice per control tick
+        c = t[t[t[t[t[t[t[self._start ^ b1] ^ data[2]] ^ data[3]] ^ data[4]] ^ data[5]] ^ data[6]] ^ data[7]]
+        crc = c ^ _XOROUT
         data[0] = crc
         self.alive = (a + 1) & 0x0F
         return crc
@@ -205,9 +208,11 @@ class E2EChecker:
 
     def check(self, data: Any) -> E2EStatus:
         """Classify one received payload (bytes-like, 8 bytes)."""
+        t = CRC8_TABLE  # _crc_from, inlined: this runs for every feedback frame
         if len(data) != 8:
             st = WRONG_LENGTH
-        elif data[0] != _crc_from(self._start, data):
+        elif data[0] != t[t[t[t[t[t[t[self._start ^ data[1]] ^ data[2]] ^ data[3]] ^ data[4]] ^ data[5]]
+                                ^ data[6]] ^ data[7]] ^ _XOROUT:
             st = WRONG_CRC
         else:
             alive = data[1] & 0x0F

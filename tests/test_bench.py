@@ -85,13 +85,31 @@ def test_bench_tick(rec):
 
 
 def test_bench_alloc(rec):
-    r = B.bench_alloc(rec, 400, 100, warmup=200)
+    r = B.bench_alloc(rec, 400, 100, warmup=200, start_tick=100)
     for k in ("heap_growth_blocks", "gc_collections", "tracemalloc_growth_b", "tracemalloc_growth_project_b"):
         assert isinstance(r[k], int)
     assert r["gc_collections"] >= 0 and len(r["gc_collections_by_generation"]) == 3
     assert isinstance(r["tracemalloc_top"], list)
     assert {"ticks", "heap_growth_blocks", "gc_collections"} <= set(r["naive"])
     assert r["state"] == "BALANCING"
+
+
+def test_full_tick_leaves_no_heap_growth():
+    """The measurement behind heap_growth_blocks, asserted: 4000 full ticks (gc on) after the
+    counters have left the small-int cache (those updated every 50th tick pass 256 by tick 12,800)
+    leave no block behind and trigger no collection. A tick that kept one object per tick would
+    read 4000 here."""
+    r = B.record_feedback(B.alloc_ticks_needed(4000, warmup=1000, start_tick=13_000))
+    a = B.bench_alloc(r, 4000, 100, warmup=1000, start_tick=13_000)
+    assert a["state"] == "BALANCING"
+    assert a["heap_growth_blocks"] == 0 and a["gc_collections"] == 0 and a["gc_unreachable_after"] == 0
+
+
+def test_block_counter_sees_a_leak():
+    """_blocks_across is not blind: a run that keeps one small object per call is counted."""
+    keep = []
+    growth, counts, _ = B._blocks_across(lambda: keep.extend(object() for _ in range(1000)))
+    assert 1000 <= growth <= 1010
 
 
 def test_bench_plant():
@@ -123,7 +141,7 @@ def test_report_renders_every_section(rec):
     res = {"quick": True, "machine": B.machine(), "timer_overhead_ns": B.timer_overhead_ns(100),
            "step_us": B.bench_step(100, warmup=10), "recording": {"ticks": rec.n}}
     res.update(B.bench_tick(rec, 200, 50, warmup=50, verify_ticks=50))
-    res["alloc"] = B.bench_alloc(rec, 200, 50, warmup=100)
+    res["alloc"] = B.bench_alloc(rec, 200, 50, warmup=100, start_tick=100)
     res["plant"] = B.bench_plant(50)
     res["plant_steps_per_s"] = res["plant"]["plant_steps_per_s"]
     res["lockstep_rtf"] = {"scenario": "ramp-climb", "duration_s": 4.0, "mode": "ndob-pitchref",

@@ -756,41 +756,72 @@ class _GcCounter:
             self.counts[info["generation"]] += 1
 
 
-def _blocks_across(run: Callable[[], None]) -> tuple[int, list]:
-    """(allocated-block growth across ``run()``, gc collections per generation during it)."""
+def _blocks_across(run: Callable[[], None]) -> tuple[int, list, int]:
+    """(allocated-block growth across ``run()``, gc collections per generation during it, objects
+    a full collection found unreachable right after it).
+
+    ``sys.getallocatedblocks()`` counts the interpreter's free lists (tuples, floats, frames...) as
+    allocated, so a free list whose high-water mark rises by one during the run would read as
+    growth. A full collection empties them; one is done just before and just after the run (outside
+    the counted window: the gc callback is attached only around ``run()``), so what remains is
+    objects still alive. Cyclic garbage the run left behind would be freed by the second collection
+    and is reported as the third value instead."""
     cnt = _GcCounter()
+    gc.collect()
+    b0 = sys.getallocatedblocks()
+    b1 = sys.getallocatedblocks()
+    before = sys.getallocatedblocks()
     gc.callbacks.append(cnt)
     try:
-        b0 = sys.getallocatedblocks()
-        b1 = sys.getallocatedblocks()
-        before = sys.getallocatedblocks()
         run()
-        after = sys.getallocatedblocks()
     finally:
         gc.callbacks.remove(cnt)
-    return after - before - (b1 - b0), cnt.counts
+    unreachable = gc.collect()
+    after = sys.getallocatedblocks()
+    return after - before - (b1 - b0), cnt.counts, unreachable
+
+
+#: the allocation run starts past this tick, so that the measured window sees no counter's first
+#: values (an int counter that passes 256 leaves CPython's small-int cache: one heap block, once);
+#: the first pass through the 16-bit Tick fields' range is measured and reported apart
+ALLOC_START_TICK = 1 << 16
+
+
+def alloc_ticks_needed(ticks: int, warmup: int = 5000, start_tick: int = ALLOC_START_TICK) -> int:
+    """Recorded ticks :func:`bench_alloc` needs."""
+    return start_tick + 2 * warmup + ticks
 
 
 def bench_alloc(recording: Recording, ticks: int = 100_000, naive_ticks: int = 20_000, top: int = 5,
-                warmup: int = 5000) -> dict:
+                warmup: int = 5000, start_tick: int = ALLOC_START_TICK) -> dict:
     """Heap blocks (``sys.getallocatedblocks``) and traced memory (tracemalloc) across ``ticks``
-    full ticks with gc enabled; gc collections counted with ``gc.callbacks``. Needs
-    ``ticks + 2 * warmup`` recorded ticks (and ``naive_ticks + 2 * warmup``)."""
+    full ticks with gc enabled, from tick ``start_tick + 2 * warmup`` on; gc collections
+    counted with ``gc.callbacks``. ``first_pass``: the same across ticks ``warmup`` ..
+    ``start_tick + warmup`` (start-up: every counter's first values). Needs
+    :func:`alloc_ticks_needed` recorded ticks (and ``naive_ticks + 2 * warmup``)."""
     if not gc.isenabled():
         gc.enable()
     fast = FastTick(recording)
     fast.run(0, warmup)
     gc.collect()
-    fast.run(warmup, warmup)  # refill the interpreter's free lists that gc.collect() emptied
-    growth, counts = _blocks_across(lambda: fast.run(2 * warmup, ticks))
+    k_first = warmup
+    first_growth, first_counts, _ = _blocks_across(lambda: fast.run(k_first, start_tick))
+    k_warm = k_first + start_tick
+    gc.collect()
+    fast.run(k_warm, warmup)  # refill the interpreter's free lists that gc.collect() emptied
+    k_meas = k_warm + warmup
+    growth, counts, garbage = _blocks_across(lambda: fast.run(k_meas, ticks))
     state = fast.check()
     # tracemalloc, a fresh firmware: growth of everything traced, and of the project's own lines
     fast = FastTick(recording)
+    fast.run(0, k_meas)
     tracemalloc.start(1)
     try:
-        fast.run(0, warmup)
+        fast.run(k_meas, warmup)
+        gc.collect()  # empty the free lists at both snapshots, as _blocks_across does
         s0 = tracemalloc.take_snapshot()
-        fast.run(warmup, ticks)
+        fast.run(k_meas + warmup, ticks - warmup)
+        gc.collect()
         s1 = tracemalloc.take_snapshot()
     finally:
         tracemalloc.stop()
@@ -809,9 +840,12 @@ def bench_alloc(recording: Recording, ticks: int = 100_000, naive_ticks: int = 2
     naive.run(0, nw)
     gc.collect()
     naive.run(nw, nw)
-    ngrowth, ncounts = _blocks_across(lambda: naive.run(2 * nw, naive_ticks))
-    return {"ticks": ticks, "heap_growth_blocks": int(growth), "gc_collections": int(sum(counts)),
-            "gc_collections_by_generation": counts,
+    ngrowth, ncounts, _ = _blocks_across(lambda: naive.run(2 * nw, naive_ticks))
+    return {"ticks": ticks, "from_tick": k_meas, "heap_growth_blocks": int(growth),
+            "gc_collections": int(sum(counts)), "gc_collections_by_generation": counts,
+            "gc_unreachable_after": int(garbage),
+            "first_pass": {"from_tick": k_first, "ticks": start_tick, "heap_growth_blocks": int(first_growth),
+                           "gc_collections": int(sum(first_counts))},
             "tracemalloc_growth_b": int(total), "tracemalloc_growth_project_b": int(proj_growth),
             "tracemalloc_top": tops,
             "naive": {"ticks": naive_ticks, "heap_growth_blocks": int(ngrowth),
@@ -1100,6 +1134,8 @@ def run_all(quick: bool = False, rt_options: str | Sequence[str] = "", sections:
     rec = None
     if "step" in sections or "tick" in sections or "alloc" in sections:
         n_rec = max(n_tick, n_step) + 10_000
+        if "alloc" in sections:
+            n_rec = max(n_rec, alloc_ticks_needed(n_tick))
         say(f"recording {n_rec} ticks of closed-loop feedback")
         rec = record_feedback(n_rec)
         res["recording"] = {"ticks": rec.n, "scenario": rec.scenario, "mode": rec.mode, "rate_hz": rec.rate_hz,
@@ -1186,9 +1222,14 @@ def format_report(r: dict) -> str:
                  f"{v.get('frames_differing')} of {v.get('frames_fast')}")
     if "alloc" in r:
         a = r["alloc"]
-        L += ["", f"allocation across {a['ticks']} full ticks, gc enabled: heap growth {a['heap_growth_blocks']} "
-                  f"blocks, gc collections {a['gc_collections']} {a['gc_collections_by_generation']}, "
-                  f"tracemalloc growth {a['tracemalloc_growth_b']} B (project lines {a['tracemalloc_growth_project_b']} B)",
+        fp = a.get("first_pass") or {}
+        L += ["", f"allocation across {a['ticks']} full ticks (from tick {a.get('from_tick')}), gc enabled: heap growth "
+                  f"{a['heap_growth_blocks']} blocks, gc collections {a['gc_collections']} "
+                  f"{a['gc_collections_by_generation']}, tracemalloc growth {a['tracemalloc_growth_b']} B "
+                  f"(project lines {a['tracemalloc_growth_project_b']} B)",
+              f"  first pass, ticks {fp.get('from_tick')}..{(fp.get('from_tick') or 0) + (fp.get('ticks') or 0)}: "
+              f"heap growth {fp.get('heap_growth_blocks')} blocks (once: a counter passing 256 becomes a heap int), "
+              f"gc collections {fp.get('gc_collections')}",
               f"  naive, {a['naive']['ticks']} ticks: heap growth {a['naive']['heap_growth_blocks']} blocks, "
               f"gc collections {a['naive']['gc_collections']} {a['naive']['gc_collections_by_generation']}"]
     if "plant" in r:
