@@ -12,8 +12,6 @@ The observer runs in every mode, so its estimates are reported even where they a
 """
 from __future__ import annotations
 
-import math
-
 from .compensation import ConventionalCompensation, ModulatedCompensation
 from .estimator import StateEstimator
 from .filters import RateLimiter
@@ -23,8 +21,6 @@ from .params import MODES, ControllerParams, ParamError, RobotParams
 from .pid import Pid
 
 MODE_PID, MODE_NDOB, MODE_PITCHREF = 0, 1, 2
-
-_isfinite = math.isfinite
 
 
 class Controller:
@@ -114,9 +110,12 @@ class Controller:
         gives zero torque and sets ``input_fault`` / ``tipped``; the safety layer latches them.
         """
         self.steps += 1
-        if not (_isfinite(pitch_rad) and _isfinite(pitch_rate_rps) and _isfinite(yaw_rate_rps)
-                and _isfinite(wheel_r_rad) and _isfinite(wheel_l_rad)
-                and _isfinite(v_ref_mps) and _isfinite(yaw_rate_ref_rps)):
+        # all seven finite, in one test: a NaN or an infinity anywhere makes the sum NaN or
+        # infinite, and s - s is then NaN (never 0.0); finite inputs (range-checked by the HAL,
+        # far below 1e308) cannot overflow the sum
+        s = (pitch_rad + pitch_rate_rps + yaw_rate_rps + wheel_r_rad + wheel_l_rad
+             + v_ref_mps + yaw_rate_ref_rps)
+        if s - s != 0.0:
             self.input_fault = True
             self._zero()
             return
