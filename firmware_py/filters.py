@@ -79,5 +79,8 @@ class RateLimiter:
         elif e < -m:
             self.y -= m
         else:
-            self.y = u
+            # a float of its own (u * 1.0 == u exactly, signed zero included): the output never
+            # aliases the caller's input, so how many objects are alive does not depend on
+            # whether the limiter is limiting (the allocation bench counts them)
+            self.y = u * 1.0
         return self.y

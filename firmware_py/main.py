@@ -68,6 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mlock", action="store_true", help="lock the process's memory (mlockall)")
     r.add_argument("--spin-us", type=float, default=0.0, metavar="US",
                    help="sleep until US microseconds before each deadline, then spin (default 0: sleep only)")
+    r.add_argument("--cpu-dma-latency-us", type=int, default=-1, metavar="US",
+                   help="hold a PM QoS request on /dev/cpu_dma_latency while running: idle CPUs use no "
+                        "sleep state slower than US to wake (0: they poll; wake-ups take microseconds, "
+                        "idle cores stay busy). Needs root. Default: no request")
     return p
 
 
@@ -99,7 +103,8 @@ def main(argv=None) -> int:
     from .rt import RtOptions
     try:
         params = load_params(args)
-        rt_opts = RtOptions(args.rt_priority, args.cpu, args.gc_freeze, args.gc_disable, args.mlock, args.spin_us)
+        rt_opts = RtOptions(args.rt_priority, args.cpu, args.gc_freeze, args.gc_disable, args.mlock, args.spin_us,
+                            args.cpu_dma_latency_us)
         if not 0.0 <= args.lockstep_poll_us <= 1e6:
             raise ValueError(f"--lockstep-poll-us must be in 0..1000000, got {args.lockstep_poll_us:g}")
     except (ParamError, TypeError, ValueError) as e:

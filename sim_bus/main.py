@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 
@@ -96,6 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: busy-poll the bus this many microseconds before blocking while waiting "
                         "for the firmware's commands (default 0: block at once); saves an idle CPU's "
                         "wake-up latency per tick at the price of a busy core")
+    s.add_argument("--cpu", type=_range(int, 0, 4095), default=None, metavar="N",
+                   help="pin the process to CPU N (lockstep: with --lockstep-poll-us give the firmware "
+                        "another CPU; blocking, the same CPU is faster, see docs/bus-protocol.md)")
     s.add_argument("--max-wall", type=_positive(float), default=None, metavar="S",
                    help="exit after this many seconds of wall time (default: no limit)")
     # --- fault injection hook ---
@@ -138,6 +142,11 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as exc:
         print(f"twip-sim: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if args.cpu is not None:
+        try:
+            os.sched_setaffinity(0, {args.cpu})
+        except (OSError, ValueError, AttributeError) as exc:
+            print(f"twip-sim: warning: --cpu {args.cpu}: not applied ({exc})", file=sys.stderr)
     codecs = make_codecs()
     tx_ids = [codecs[n].frame_id for n in SIM_TX_NAMES]
     try:

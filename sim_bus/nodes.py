@@ -77,6 +77,7 @@ HEARTBEAT_PERIOD_S = 0.1  # 10 Hz of wall time
 STATUS_PERIOD_S = 0.05  # MotorStatus while the watchdog is tripped: 20 Hz of wall time
 IMU_ACCEL_DECIMATION = 5  # ImuAccel every 5th tick
 DRIVE_PERIOD_S = 0.02  # DriveCmd's DBC cycle time (GenMsgCycleTime 20 ms)
+FAST_FRAMES = 8  # frames the simulator takes back to back before its loop's bookkeeping again
 DEFAULT_PERIOD_US = 2000
 _MAX_GAP_TICKS = 1000  # a Sync jump beyond this is a re-numbering, not lost Syncs: advance one tick
 _TWO_PI = 2.0 * math.pi
@@ -837,30 +838,40 @@ class SimServer:
                     if realtime:
                         self._rt_advance(clock())
                     continue
-                st.frames_received += 1
-                if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
-                    continue
-                aid = msg.arbitration_id
-                data = msg.data
-                if aid == id_sync:
-                    if len(data) != 8:
-                        st.bad_other += 1
-                        continue
-                    v = sync_dec(data)
-                    now = clock()
-                    self._poll_watchdogs(now)  # a trip due before this Sync acts before it
-                    self._on_sync(v[0], v[1], now)
-                elif aid == id_r or aid == id_l:
-                    drv = drv_r if aid == id_r else drv_l
-                    now = clock()
-                    if realtime:
-                        self._rt_advance(now)
-                    if drv.on_cmd(data, self._drv_now(now)):
-                        self._apply_torques()
-                elif aid == id_hb:
-                    if len(data) == 8 and data[0] == STATE_STOPPED:
-                        reason = "fw-stopped"
+                # frames that are already waiting are taken at once, without the bookkeeping
+                # above (a lockstep tick brings MotorCmd_R, MotorCmd_L and Sync back to back);
+                # at most FAST_FRAMES in a row, so heartbeats and watchdogs keep their pace
+                fast = FAST_FRAMES
+                while msg is not None:
+                    st.frames_received += 1
+                    if not (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame):
+                        aid = msg.arbitration_id
+                        data = msg.data
+                        if aid == id_sync:
+                            if len(data) != 8:
+                                st.bad_other += 1
+                            else:
+                                v = sync_dec(data)
+                                now = clock()
+                                self._poll_watchdogs(now)  # a trip due before this Sync acts before it
+                                self._on_sync(v[0], v[1], now)
+                        elif aid == id_r or aid == id_l:
+                            drv = drv_r if aid == id_r else drv_l
+                            now = clock()
+                            if realtime:
+                                self._rt_advance(now)
+                            if drv.on_cmd(data, self._drv_now(now)):
+                                self._apply_torques()
+                        elif aid == id_hb:
+                            if len(data) == 8 and data[0] == STATE_STOPPED:
+                                reason = "fw-stopped"
+                                break
+                    fast -= 1
+                    if fast <= 0 or self._stop_reason:
                         break
+                    msg = bus.recv(0.0)
+                if reason:
+                    break
         except BaseException:
             self._finish(t_start, "error")
             raise

@@ -48,3 +48,40 @@ def test_step_allocation_free(mode, observer):
     diff = snap1.filter_traces(filt).compare_to(snap0.filter_traces(filt), "filename")
     growth = sum(s.size_diff for s in diff)
     assert growth <= 10 * 24, f"traced growth in firmware_py: {growth} B"
+
+
+
+def _live_blocks() -> int:
+    gc.collect()  # empties the interpreter's free lists: what remains is alive
+    return sys.getallocatedblocks()
+
+
+def test_rate_limiter_holds_as_many_objects_limiting_or_tracking():
+    """A run's heap count must not depend on the state it ends in: a rate limiter whose output
+    were the caller's own float while tracking, and a new one while limiting, would hold one
+    object more when it ends limiting (the allocation bench read 1 block of 'growth' so)."""
+    from firmware_py.filters import RateLimiter
+
+    lim = RateLimiter(1.0, 0.01)  # at most 0.01 per step
+
+    class Caller:  # keeps its target alive between steps, as the controller's attributes do
+        target = 0.0
+
+    c = Caller()
+    scale = float(len("abc"))  # targets computed at run time, not shared code constants
+
+    def step(u):
+        c.target = u
+        lim.update(c.target)
+
+    step(0.001 * scale)
+    step(0.002 * scale)  # within one step of the output: tracks
+    assert lim.y == c.target
+    tracking = _live_blocks()
+    same = _live_blocks() - tracking  # a held count is itself an object: measure that
+    step(0.5 * scale)  # far away: limits
+    assert lim.y < c.target
+    limiting = _live_blocks()
+    assert limiting - tracking == same
+    lim.reset(0.0)
+    assert math.copysign(1.0, lim.update(-0.0)) == -1.0  # u * 1.0 keeps the sign of zero

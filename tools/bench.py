@@ -944,30 +944,63 @@ POLL_US = 1000
 
 
 def rtf_bus(sc, bus: str, mode: str = MODE, out_dir: str | None = None, record: bool = False,
-            poll_us: float = 0.0) -> dict:
-    """twip-sim and twip-fw as processes on ``bus``; ``record``: with the bus logger of ``twip run``
-    as a third process; ``poll_us``: both busy-poll that long before blocking."""
+            poll_us: float = 0.0, cpus: tuple[int, int] | None = None, qos_us: int | None = None) -> dict:
+    """twip-sim and twip-fw as processes on ``bus``. ``record``: with the bus logger of ``twip run``
+    as a third process; ``poll_us``: both busy-poll that long before blocking; ``cpus``: (the
+    simulator's CPU, the firmware's CPU), each pinned with ``--cpu``; ``qos_us``: twip-fw holds
+    ``--cpu-dma-latency-us qos_us``. ``rtf`` is None unless both processes ended cleanly."""
     from .cmd_run import RunError, run_over_bus
 
     extra = ("--lockstep-poll-us", f"{poll_us:g}") if poll_us else ()
+    sim_extra, fw_extra = extra, extra
+    if cpus is not None:
+        sim_extra = (*sim_extra, "--cpu", str(cpus[0]))
+        fw_extra = (*fw_extra, "--cpu", str(cpus[1]))
+    if qos_us is not None:
+        fw_extra = (*fw_extra, "--cpu-dma-latency-us", str(int(qos_us)))
     with tempfile.TemporaryDirectory(prefix="twip-bench-") as tmp:
         try:
             _, info = run_over_bus(sc, mode, bus=bus, out_dir=out_dir or tmp, record=record,
-                                   fw_args=extra, sim_args=extra)
+                                   fw_args=fw_extra, sim_args=sim_extra)
         except RunError as e:
             return {"error": str(e)}
     st = info.get("status") or {}
-    out = {"rtf": info.get("rtf"), "sim_s": info.get("sim_s"), "wall_s": info.get("fw_wall_s"),
+    errors = info.get("errors") or []
+    rt = st.get("rt") or {}
+    out = {"rtf": None if errors else info.get("rtf"), "sim_s": info.get("sim_s"), "wall_s": info.get("fw_wall_s"),
            "state": st.get("state"), "missed_feedback": st.get("missed_feedback"),
-           "recorder": bool(record), "lockstep_poll_us": poll_us,
-           "kernel_filter": st.get("kernel_filter"), "errors": info.get("errors") or []}
+           "recorder": bool(record), "lockstep_poll_us": poll_us, "cpus": list(cpus) if cpus else None,
+           "cpu_dma_latency_us": rt.get("cpu_dma_latency_us") if qos_us is not None else None,
+           "kernel_filter": st.get("kernel_filter"), "errors": errors}
+    if errors:
+        out["error"] = "; ".join(errors)
     if record:
         out["frames"] = info.get("frames")
     return out
 
 
-LOCKSTEP_CASES = ("inprocess", "virtual", "udp_multicast", "udp_multicast_poll", "udp_multicast_recorded",
-                  "socketcan", "socketcan_poll")
+def split_cpus() -> tuple[int, int] | None:
+    """Two different CPUs this process may use (the simulator's, the firmware's), or None."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None
+    return (cpus[0], cpus[1]) if len(cpus) >= 2 else None
+
+
+#: lockstep over a bus, each case: (transport, keyword arguments of rtf_bus, what it is)
+BUS_CASES = {
+    "udp_multicast": ("udp", {}, "twip-sim + twip-fw processes, defaults (blocking waits)"),
+    "udp_multicast_qos": ("udp", {"qos_us": 0}, "blocking, twip-fw --cpu-dma-latency-us 0 (idle CPUs poll)"),
+    "udp_multicast_poll": ("udp", {"poll_us": POLL_US, "cpus": "split", "qos_us": 0},
+                           f"both --lockstep-poll-us {POLL_US}, pinned to two CPUs (--cpu), "
+                           "--cpu-dma-latency-us 0"),
+    "udp_multicast_recorded": ("udp", {"record": True}, "defaults, with twip run's bus logger (3 processes)"),
+    "socketcan": ("socketcan", {}, "vcan0, defaults (blocking waits)"),
+    "socketcan_poll": ("socketcan", {"poll_us": POLL_US, "cpus": "split", "qos_us": 0},
+                       "vcan0, as udp_multicast_poll"),
+}
+LOCKSTEP_CASES = ("inprocess", "virtual", *BUS_CASES)
 
 
 def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = LOCKSTEP_CASES,
@@ -975,9 +1008,9 @@ def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = 
     """Lockstep real-time factor of ``ramp-climb`` (``duration_s``: its first seconds; None: all).
 
     ``inprocess``: direct calls, one process. ``virtual``: python-can's virtual bus, simulator in a
-    thread. ``udp_multicast``: twip-sim and twip-fw as processes, blocking waits (the default);
-    ``_poll``: both with ``--lockstep-poll-us POLL_US``; ``_recorded``: blocking, with ``twip run``'s
-    bus logger as a third process. ``socketcan``/``_poll``: the same on vcan0 where it exists."""
+    thread. The bus cases (:data:`BUS_CASES`) run twip-sim and twip-fw as processes: with their
+    defaults, with the PM QoS request, with every lockstep speed option, with the bus logger; the
+    socketcan ones on vcan0 where it exists."""
     from hal.bus import vcan_available
 
     sc = _scenario(duration_s)
@@ -990,16 +1023,17 @@ def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = 
                 out[t] = rtf_inprocess(sc, mode)
             elif t == "virtual":
                 out[t] = rtf_virtual(sc, mode)
-            elif t == "udp_multicast":
-                out[t] = rtf_bus(sc, "udp", mode)
-            elif t == "udp_multicast_poll":
-                out[t] = rtf_bus(sc, "udp", mode, poll_us=POLL_US)
-            elif t == "udp_multicast_recorded":
-                out[t] = rtf_bus(sc, "udp", mode, record=True)
-            elif t in ("socketcan", "socketcan_poll"):
-                ok, why = vcan_available("vcan0")
-                poll = POLL_US if t.endswith("_poll") else 0.0
-                out[t] = rtf_bus(sc, "socketcan", mode, poll_us=poll) if ok else {"skipped": why}
+            elif t in BUS_CASES:
+                bus, kw, _ = BUS_CASES[t]
+                if bus == "socketcan":
+                    ok, why = vcan_available("vcan0")
+                    if not ok:
+                        out[t] = {"skipped": why}
+                        continue
+                kw = dict(kw)
+                if kw.get("cpus") == "split":
+                    kw["cpus"] = split_cpus()
+                out[t] = rtf_bus(sc, bus, mode, **kw)
             else:
                 raise ValueError(f"unknown transport {t!r}")
         except Exception as e:  # noqa: BLE001 - one failed transport must not lose the others
@@ -1241,16 +1275,17 @@ def format_report(r: dict) -> str:
         ls = r["lockstep_rtf"]
         L += ["", f"lockstep real-time factor, {ls['scenario']} {ls['duration_s']:g} s, {ls['mode']}"]
         notes = {"inprocess": "direct calls, one process", "virtual": "python-can virtual bus, sim in a thread",
-                 "udp_multicast": "twip-sim + twip-fw processes, blocking waits",
-                 "udp_multicast_poll": f"the same, both --lockstep-poll-us {POLL_US}",
-                 "udp_multicast_recorded": "blocking, with twip run's bus logger (3 processes)",
-                 "socketcan": "vcan0, blocking waits", "socketcan_poll": f"vcan0, --lockstep-poll-us {POLL_US}"}
+                 **{t: c[2] for t, c in BUS_CASES.items()}}
         for t in LOCKSTEP_CASES:
             d = ls.get(t)
             if d is None:
                 continue
             if "rtf" in d and d.get("rtf") is not None:
                 bad = "" if d.get("state") in (None, "BALANCING") else f"  state {d.get('state')}!"
+                if d.get("cpu_dma_latency_us") is False:
+                    bad += "  (PM QoS request not permitted here)"
+                if d.get("lockstep_poll_us") and d.get("cpus") is None and t.endswith("_poll"):
+                    bad += "  (one CPU only: not pinned)"
                 L.append(f"  {t:<23} rtf {d['rtf']:>7}   ({_f(d.get('sim_s'))} s simulated in "
                          f"{_f(d.get('wall_s'))} s; {notes.get(t, '')}){bad}")
             else:

@@ -273,8 +273,44 @@ def add_subparser(sub) -> None:
                         f"last torques) before FAULT (default here {RT_MAX_MISSED}: the simulator shares the CPUs "
                         "with the firmware and virtual machines stall for tens of ms; twip-fw's own default, "
                         "for a robot, is 5 = 10 ms at 500 Hz)")
+    f = p.add_argument_group("lockstep speed (see the README's Performance section)")
+    f.add_argument("--lockstep-poll-us", type=float, default=0.0, metavar="US",
+                   help="twip-fw and twip-sim busy-poll this long before blocking (default 0); "
+                        "give them a CPU each with --cpus")
+    f.add_argument("--cpus", metavar="SIM,FW",
+                   help="pin twip-sim and twip-fw to these CPUs (--cpu of each), e.g. 0,1")
+    f.add_argument("--cpu-dma-latency-us", type=int, default=None, metavar="US",
+                   help="twip-fw holds this PM QoS CPU wake-up latency limit while it runs (0: idle "
+                        "CPUs poll instead of halting; needs root, a warning otherwise)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=_do_run)
+
+
+def speed_args(poll_us: float = 0.0, cpus: str | None = None, qos_us: int | None = None) -> tuple:
+    """(twip-sim, twip-fw) arguments of ``twip run``'s lockstep speed options; ValueError on bad
+    values."""
+    if not (math.isfinite(poll_us) and 0.0 <= poll_us <= 1e6):
+        raise ValueError(f"--lockstep-poll-us: must be in 0..1000000, got {poll_us:g}")
+    sim: list[str] = []
+    fw: list[str] = []
+    if poll_us:
+        sim += ["--lockstep-poll-us", f"{poll_us:g}"]
+        fw += ["--lockstep-poll-us", f"{poll_us:g}"]
+    if cpus is not None:
+        parts = cpus.split(",")
+        try:
+            ids = [int(x) for x in parts]
+        except ValueError:
+            ids = []
+        if len(ids) != 2 or min(ids) < 0:
+            raise ValueError(f"--cpus: must be two CPU numbers SIM,FW such as 0,1, got {cpus!r}")
+        sim += ["--cpu", str(ids[0])]
+        fw += ["--cpu", str(ids[1])]
+    if qos_us is not None:
+        if not 0 <= qos_us <= 10_000_000:
+            raise ValueError(f"--cpu-dma-latency-us: must be in 0..10000000, got {qos_us}")
+        fw += ["--cpu-dma-latency-us", str(int(qos_us))]
+    return tuple(sim), tuple(fw)
 
 
 def _fmt(v, unit="") -> str:
@@ -326,6 +362,12 @@ def _do_run(args) -> int:
             except ValueError as e:
                 raise UsageError(f"--fault {spec}: {e}") from None
         sim_args = tuple(a for spec in args.fault for a in ("--fault", spec))
+        try:
+            sim_speed, fw_speed = speed_args(args.lockstep_poll_us, args.cpus, args.cpu_dma_latency_us)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        sim_args += sim_speed
+        fw_args += fw_speed
         rec, info = run_over_bus(sc, args.controller, bus=cfg, realtime=args.realtime, out_dir=args.out,
                                  fw_args=fw_args, sim_args=sim_args,
                                  timeout=args.timeout)
