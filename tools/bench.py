@@ -967,7 +967,11 @@ def rtf_bus(sc, bus: str, mode: str = MODE, out_dir: str | None = None, record: 
     st = info.get("status") or {}
     errors = info.get("errors") or []
     rt = st.get("rt") or {}
-    out = {"rtf": None if errors else info.get("rtf"), "sim_s": info.get("sim_s"), "wall_s": info.get("fw_wall_s"),
+    # rtf as for the virtual bus: simulated time over the firmware loop's own wall time (its
+    # status), from the first Sync to the last tick; rtf_process adds the programs' start-up
+    # (interpreter, imports, DBC, waiting for the heartbeats), a fixed cost of about half a second
+    out = {"rtf": None if errors else st.get("rtf"), "sim_s": info.get("sim_s"), "wall_s": st.get("wall_s"),
+           "rtf_process": None if errors else info.get("rtf"), "process_wall_s": info.get("fw_wall_s"),
            "state": st.get("state"), "missed_feedback": st.get("missed_feedback"),
            "recorder": bool(record), "lockstep_poll_us": poll_us, "cpus": list(cpus) if cpus else None,
            "cpu_dma_latency_us": rt.get("cpu_dma_latency_us") if qos_us is not None else None,
@@ -1286,8 +1290,9 @@ def format_report(r: dict) -> str:
                     bad += "  (PM QoS request not permitted here)"
                 if d.get("lockstep_poll_us") and d.get("cpus") is None and t.endswith("_poll"):
                     bad += "  (one CPU only: not pinned)"
+                proc = f", {d['rtf_process']} with start-up" if d.get("rtf_process") else ""
                 L.append(f"  {t:<23} rtf {d['rtf']:>7}   ({_f(d.get('sim_s'))} s simulated in "
-                         f"{_f(d.get('wall_s'))} s; {notes.get(t, '')}){bad}")
+                         f"{_f(d.get('wall_s'))} s{proc}; {notes.get(t, '')}){bad}")
             else:
                 L.append(f"  {t:<23} {d.get('skipped') and 'skipped: ' + d['skipped'] or 'error: ' + str(d.get('error') or d)}")
     if "realtime" in r:
