@@ -949,15 +949,9 @@ def rtf_bus(sc, bus: str, mode: str = MODE, out_dir: str | None = None, record: 
     as a third process; ``poll_us``: both busy-poll that long before blocking; ``cpus``: (the
     simulator's CPU, the firmware's CPU), each pinned with ``--cpu``; ``qos_us``: twip-fw holds
     ``--cpu-dma-latency-us qos_us``. ``rtf`` is None unless both processes ended cleanly."""
-    from .cmd_run import RunError, run_over_bus
+    from .cmd_run import RunError, run_over_bus, speed_args
 
-    extra = ("--lockstep-poll-us", f"{poll_us:g}") if poll_us else ()
-    sim_extra, fw_extra = extra, extra
-    if cpus is not None:
-        sim_extra = (*sim_extra, "--cpu", str(cpus[0]))
-        fw_extra = (*fw_extra, "--cpu", str(cpus[1]))
-    if qos_us is not None:
-        fw_extra = (*fw_extra, "--cpu-dma-latency-us", str(int(qos_us)))
+    sim_extra, fw_extra = speed_args(poll_us, None if cpus is None else f"{cpus[0]},{cpus[1]}", qos_us)
     with tempfile.TemporaryDirectory(prefix="twip-bench-") as tmp:
         try:
             _, info = run_over_bus(sc, mode, bus=bus, out_dir=out_dir or tmp, record=record,
