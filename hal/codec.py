@@ -195,8 +195,15 @@ def _gen_source(name: str, sigs: Sequence[SignalLayout], range_mode: str) -> str
             enc.append(f"    x = v{i} / {_num(s.scale)}")
         if range_mode == "clamp":
             nan_raw = 0 if s.raw_min <= 0 <= s.raw_max else s.raw_min
+            if s.identity:
+                # an int in range is its own raw value (what round() would return): the tick
+                # counters, modes, flags and E2E fields take this branch
+                enc += [
+                    f"    if x.__class__ is int and {s.raw_min} <= x <= {s.raw_max}:",
+                    f"        r{i} = x",
+                ]
             enc += [
-                f"    if x >= {_num(s.raw_max + 0.5)}:",
+                f"    {'elif' if s.identity else 'if'} x >= {_num(s.raw_max + 0.5)}:",
                 f"        r{i} = {s.raw_max}; c += 1",
                 f"    elif x <= {_num(s.raw_min - 0.5)}:",
                 f"        r{i} = {s.raw_min}; c += 1",
