@@ -80,8 +80,20 @@ def test_bench_tick(rec):
     for key in ("tick_us", "naive_tick_us"):
         assert finite(r[key]["status_tick_median"]) and finite(r[key]["plain_tick_median"])
     assert finite(r["tick_speedup"]) and r["tick_speedup"] > 0
+    tr = r["tick_speedup_rounds"]  # 10 alternating blocks, every sample of both filled
+    assert tr["rounds"] == 10 and 0 < tr["min"] <= tr["median"] <= tr["max"]
+    assert r["tick_us"]["n"] == 400 and r["naive_tick_us"]["n"] == 100
     assert r["mode"] == "ndob-pitchref"
     assert r["tick_check"]["fast"]["state"] == "BALANCING"
+    assert r["tick_check"]["fast"]["steps"] == 100 + 400  # warm-up, then the blocks, each tick once
+
+
+def test_bench_tick_blocks_continue_the_recording(rec):
+    """Alternating blocks must replay consecutive ticks, not restart: a replay that skipped or
+    repeated ticks would break the alive-counter sequence and show as rejected frames."""
+    r = B.bench_tick(rec, 300, 60, warmup=50, verify_ticks=50, rounds=3)
+    for side in ("fast", "naive"):
+        assert r["tick_check"][side]["e2e_rejected"] == 0 and r["tick_check"][side]["missed_feedback"] == 0
 
 
 def test_bench_alloc(rec):

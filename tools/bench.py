@@ -20,15 +20,18 @@ Sections (each a function, run in this order by :func:`run_all`):
   code with every compiled codec swapped for cantools ``decode_message`` / ``encode_message`` and
   a new ``can.Message`` per sent frame, and numpy arrays for M, C, G, B and B~ built every tick with
   ``np.linalg.solve`` / ``inv`` / ``pinv``), in the same run; it sends byte-identical frames
-  (checked); the ratio of the medians is ``tick_speedup``.
+  (checked); the ratio of the medians is ``tick_speedup``, both timed in alternating blocks.
 * ``alloc``: ``sys.getallocatedblocks()`` and tracemalloc across the full ticks, gc enabled, gc
   collections counted with ``gc.callbacks``.
 * ``plant``: :meth:`Plant.advance` (RK4 substeps at 2 kHz) inside a closed loop, substeps per s.
 * ``lockstep``: real-time factor of ``ramp-climb`` (simulated s per wall s) per transport: direct
   calls in one process, python-can ``virtual`` (FirmwareLoop and SimServer threads),
   ``udp_multicast`` across processes (``tools.cmd_run.run_over_bus`` without its logger) with
-  blocking waits and with ``--lockstep-poll-us`` busy-polling, and with ``twip run``'s bus logger
-  as a third process; socketcan ``vcan0`` where it is up.
+  the programs' defaults (blocking waits), with the PM QoS request (``--cpu-dma-latency-us 0``),
+  with every lockstep speed option (that, ``--lockstep-poll-us`` and a CPU each), and with
+  ``twip run``'s bus logger as a third process; socketcan ``vcan0`` where it is up. The bus cases'
+  ``rtf`` is over the firmware loop's own wall time (as for ``virtual``); ``rtf_process`` also
+  counts the programs' start-up.
 * ``realtime``: the wall-clock loop at 500 Hz and 1 kHz over udp_multicast across processes
   (lateness, period jitter, overruns, missed feedback from twip-fw's status; the Sync period as
   the bus logger saw it), with a baseline of the machine itself: ``time.sleep(0.001)`` wake-up
@@ -713,16 +716,35 @@ def verify_naive(recording: Recording, ticks: int = 3000) -> dict:
 
 
 def bench_tick(recording: Recording, ticks: int = 100_000, naive_ticks: int = 20_000,
-               overhead_ns: float | None = None, warmup: int = 2000, verify_ticks: int = 3000) -> dict:
+               overhead_ns: float | None = None, warmup: int = 2000, verify_ticks: int = 3000,
+               rounds: int = 10) -> dict:
     """Full tick compute, fast and naive, replaying ``recording``; per-tick distributions in us
-    (clock cost subtracted), their ratio, and the replay checks."""
+    (clock cost subtracted), their ratio, and the replay checks.
+
+    The two are timed in ``rounds`` alternating blocks (fast ticks/rounds, then naive
+    naive_ticks/rounds, again), each continuing the recording where it stopped, so that both see
+    the same moments of a machine whose speed drifts; ``tick_speedup_rounds`` gives the ratio of
+    the medians block by block (min, median, max)."""
     if overhead_ns is None:
         overhead_ns = timer_overhead_ns(min(ticks, 100_000))["median"]
-
-    def dist(t: FastTick, n: int) -> dict:
+    rounds = max(1, min(int(rounds), ticks, naive_ticks))
+    fast = FastTick(recording)
+    naive = NaiveTick(recording)
+    runs = []
+    for t, n in ((fast, ticks), (naive, naive_ticks)):
         t.run(0, warmup)
-        out = _samples(n)
-        t.timed(warmup, n, out)
+        runs.append((t, n, _samples(n), [n * r // rounds for r in range(rounds + 1)]))
+    per_round = []
+    for r in range(rounds):
+        med = []
+        for t, n, out, cut in runs:
+            a, b = cut[r], cut[r + 1]
+            view = memoryview(out)[a:b]
+            t.timed(warmup + a, b - a, view)
+            med.append(float(np.median(np.frombuffer(view, dtype=np.int64))))
+        per_round.append(med[1] / med[0] if med[0] else float("nan"))
+
+    def dist(t: FastTick, n: int, out) -> dict:
         a = np.frombuffer(out, dtype=np.int64)
         st = np.arange(warmup, warmup + n) % t.loop.status_every == 0
         d = _dist_us(out, overhead_ns)
@@ -730,16 +752,17 @@ def bench_tick(recording: Recording, ticks: int = 100_000, naive_ticks: int = 20
         d["plain_tick_median"] = _dist_us(a[~st], overhead_ns)["median"]
         return d
 
-    fast = FastTick(recording)
-    tick = dist(fast, ticks)
-    naive = NaiveTick(recording)
-    ntick = dist(naive, naive_ticks)
+    tick = dist(fast, ticks, runs[0][2])
+    ntick = dist(naive, naive_ticks, runs[1][2])
     check = {"fast": fast.check(), "naive": naive.check(), "verify": verify_naive(recording, verify_ticks)}
     speed = (ntick["median"] / tick["median"]) if tick["median"] else None
     speed_mean = (ntick["mean"] / tick["mean"]) if tick["mean"] else None
+    pr = np.asarray(per_round)
     return {"mode": recording.mode, "tick_us": tick, "naive_tick_us": ntick,
             "tick_speedup": None if speed is None else round(speed, 2),
             "tick_speedup_mean": None if speed_mean is None else round(speed_mean, 2),
+            "tick_speedup_rounds": {"rounds": rounds, "min": round(float(pr.min()), 2),
+                                    "median": round(float(np.median(pr)), 2), "max": round(float(pr.max()), 2)},
             "tick_check": check}
 
 
@@ -1246,7 +1269,10 @@ def format_report(r: dict) -> str:
                      f"{_f(d['plain_tick_median'], '11.2f')}   (n={d['n']})")
         tc = r["tick_check"]
         v, fc = tc.get("verify", {}), tc.get("fast", {})
-        L.append(f"  tick_speedup (naive/fast medians) {_f(r['tick_speedup'])}x (means {_f(r['tick_speedup_mean'])}x)")
+        tr = r.get("tick_speedup_rounds") or {}
+        rounds = (f"; block by block over {tr['rounds']} alternating blocks: {_f(tr['min'])}x to {_f(tr['max'])}x, "
+                  f"median {_f(tr['median'])}x") if tr else ""
+        L.append(f"  tick_speedup (naive/fast medians) {_f(r['tick_speedup'])}x (means {_f(r['tick_speedup_mean'])}x{rounds})")
         L.append(f"  replay of {_f((r.get('recording') or {}).get('ticks'))} recorded closed-loop ticks: state "
                  f"{fc.get('state')}, missed feedback {fc.get('missed_feedback')}, e2e rejected "
                  f"{fc.get('e2e_rejected')}; torque vs recorded: fast {_f(v.get('fast_vs_recorded_torque_nm'))}, "
