@@ -398,7 +398,10 @@ def _do_run(args) -> int:
               + f"; {info['frames']} frames logged to {info['log']['candump']} and {info['log']['blf']}")
         if info["missing"]:
             print("missing frames (held): " + ", ".join(f"{k} {v}" for k, v in info["missing"].items()))
-        print(f"real-time factor {_fmt(info['rtf'])} ({info['sim_s']:g} s simulated in "
+        st = info["status"] or {}
+        loop = (f"{_fmt(st.get('rtf'))} over the firmware loop ({_fmt(st.get('wall_s'))} s), "
+                if st.get("rtf") else "")
+        print(f"real-time factor {loop}{_fmt(info['rtf'])} with start-up ({info['sim_s']:g} s simulated in "
               f"{_fmt(info['fw_wall_s'])} s of twip-fw wall time)")
         for line in status_lines(info["status"], args.realtime):
             print(line)
