@@ -137,6 +137,9 @@ def test_lockstep_in_one_process():
     for t in ("inprocess", "virtual"):
         assert finite(r[t]["rtf"]) and r[t]["rtf"] > 0, r[t]
         assert r[t]["sim_s"] == pytest.approx(0.5)
+    runs = r["inprocess"]["rtf_runs"]  # best of LOCKSTEP_REPEATS: the reported one is the highest
+    assert len(runs) == B.LOCKSTEP_REPEATS["inprocess"] and r["inprocess"]["rtf"] == max(runs)
+    assert len(r["virtual"]["rtf_runs"]) == 1
     assert r["virtual"]["state"] == "BALANCING" and r["virtual"]["missed_feedback"] == 0
     from hal.bus import vcan_available
     if not vcan_available("vcan0")[0]:

@@ -1024,14 +1024,31 @@ BUS_CASES = {
 LOCKSTEP_CASES = ("inprocess", "virtual", *BUS_CASES)
 
 
+#: runs per lockstep case; the best is reported (as timeit does: a shared machine's noise only
+#: ever slows a run down), every run's rtf in ``rtf_runs``. ``virtual`` (slow, no claim) runs once
+LOCKSTEP_REPEATS = {"inprocess": 5, "virtual": 1}
+BUS_REPEATS = 2
+
+
+def _best_of(n: int, run: Callable[[], dict]) -> dict:
+    """``run()`` ``n`` times; the result with the highest rtf, with ``rtf_runs`` (every rtf)."""
+    results = [run() for _ in range(max(1, n))]
+    ok = [r for r in results if r.get("rtf") is not None]
+    best = dict(max(ok, key=lambda r: r["rtf"]) if ok else results[-1])
+    best["rtf_runs"] = [r.get("rtf") for r in results]
+    return best
+
+
 def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = LOCKSTEP_CASES,
-                   mode: str = MODE, progress: Callable[[str], None] | None = None) -> dict:
+                   mode: str = MODE, progress: Callable[[str], None] | None = None,
+                   repeats: int | None = None, bus_repeats: int = BUS_REPEATS) -> dict:
     """Lockstep real-time factor of ``ramp-climb`` (``duration_s``: its first seconds; None: all).
 
     ``inprocess``: direct calls, one process. ``virtual``: python-can's virtual bus, simulator in a
     thread. The bus cases (:data:`BUS_CASES`) run twip-sim and twip-fw as processes: with their
     defaults, with the PM QoS request, with every lockstep speed option, with the bus logger; the
-    socketcan ones on vcan0 where it exists."""
+    socketcan ones on vcan0 where it exists. Each case runs :data:`LOCKSTEP_REPEATS` times, a bus
+    case ``bus_repeats`` times (``repeats``: that many for every case), and reports its best run."""
     from hal.bus import vcan_available
 
     sc = _scenario(duration_s)
@@ -1039,11 +1056,12 @@ def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = 
     for t in transports:
         if progress:
             progress(f"lockstep {t}")
+        n = repeats if repeats is not None else LOCKSTEP_REPEATS.get(t, bus_repeats)
         try:
             if t == "inprocess":
-                out[t] = rtf_inprocess(sc, mode)
+                out[t] = _best_of(n, lambda: rtf_inprocess(sc, mode))
             elif t == "virtual":
-                out[t] = rtf_virtual(sc, mode)
+                out[t] = _best_of(n, lambda: rtf_virtual(sc, mode))
             elif t in BUS_CASES:
                 bus, kw, _ = BUS_CASES[t]
                 if bus == "socketcan":
@@ -1054,7 +1072,7 @@ def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = 
                 kw = dict(kw)
                 if kw.get("cpus") == "split":
                     kw["cpus"] = split_cpus()
-                out[t] = rtf_bus(sc, bus, mode, **kw)
+                out[t] = _best_of(n, lambda: rtf_bus(sc, bus, mode, **kw))
             else:
                 raise ValueError(f"unknown transport {t!r}")
         except Exception as e:  # noqa: BLE001 - one failed transport must not lose the others
@@ -1214,7 +1232,7 @@ def run_all(quick: bool = False, rt_options: str | Sequence[str] = "", sections:
         res["plant"] = p
         res["plant_steps_per_s"] = p["plant_steps_per_s"]
     if "lockstep" in sections:
-        res["lockstep_rtf"] = bench_lockstep(4.0 if quick else None, progress=say)
+        res["lockstep_rtf"] = bench_lockstep(4.0 if quick else None, progress=say, bus_repeats=1 if quick else BUS_REPEATS)
     if "realtime" in sections:
         dur = float(realtime_s if realtime_s is not None else (3.0 if quick else 20.0))
         say(f"baseline: time.sleep(0.001) for {dur:g} s")
@@ -1311,8 +1329,10 @@ def format_report(r: dict) -> str:
                 if d.get("lockstep_poll_us") and d.get("cpus") is None and t.endswith("_poll"):
                     bad += "  (one CPU only: not pinned)"
                 proc = f", {d['rtf_process']} with start-up" if d.get("rtf_process") else ""
+                runs = d.get("rtf_runs") or []
+                of = f"; best of {len(runs)}: {', '.join(_f(x) for x in runs)}" if len(runs) > 1 else ""
                 L.append(f"  {t:<23} rtf {d['rtf']:>7}   ({_f(d.get('sim_s'))} s simulated in "
-                         f"{_f(d.get('wall_s'))} s{proc}; {notes.get(t, '')}){bad}")
+                         f"{_f(d.get('wall_s'))} s{proc}; {notes.get(t, '')}{of}){bad}")
             else:
                 L.append(f"  {t:<23} {d.get('skipped') and 'skipped: ' + d['skipped'] or 'error: ' + str(d.get('error') or d)}")
     if "realtime" in r:
