@@ -306,8 +306,14 @@ class Plant:
         alpha0 = terrain.slope_rad(0.0)
         sa0, ca0 = sin(alpha0), cos(alpha0)
         slope_grad = terrain.slope_and_gradient
+        span = terrain.constant_span
+        # the constant-slope region the last look-up fell in, with its sin and cos: most
+        # evaluations stay inside it (the same values the look-up would give, without it)
+        seg_lo = seg_hi = 0.0
+        seg_a, seg_sa, seg_ca = alpha0, sa0, ca0
 
         def acc(th, ps, s_pos, v, w, q, u_r, u_l):
+            nonlocal seg_lo, seg_hi, seg_a, seg_sa, seg_ca
             cps = cos(ps)
             sps = sin(ps)
             if uniform:
@@ -315,10 +321,19 @@ class Plant:
                 sa = sa0
                 ca = ca0
                 da = 0.0
+            elif seg_lo <= s_pos < seg_hi:
+                a = seg_a
+                sa = seg_sa
+                ca = seg_ca
+                da = 0.0
             else:
                 a, da = slope_grad(s_pos)
                 sa = sin(a)
                 ca = cos(a)
+                c = span(s_pos)
+                if c is not None:
+                    seg_lo, seg_hi, seg_a = c
+                    seg_sa, seg_ca = sa, ca
             phi = th + a + beta
             sb = sin(phi)
             cb = cos(phi)

@@ -155,6 +155,19 @@ class Terrain:
             return self._slopes[i // 2], 0.0
         return self._blend(i, s_m)
 
+    def constant_span(self, s_m: float) -> tuple[float, float, float] | None:
+        """(lo, hi, slope [rad]) of the constant-slope region holding ``s_m`` (lo <= s < hi, the
+        same edges :meth:`slope_and_gradient` uses), or None inside a blend zone."""
+        edges = self._edges
+        if not edges:
+            return -math.inf, math.inf, self._slopes[0]
+        i = bisect_right(edges, s_m)
+        if i % 2:
+            return None
+        lo = edges[i - 1] if i else -math.inf
+        hi = edges[i] if i < len(edges) else math.inf
+        return lo, hi, self._slopes[i // 2]
+
     def height_m(self, s_m: float) -> float:
         """Height of the ground at ``s_m`` relative to s = 0 [m]: integral of sin(slope) ds."""
         edges = self._edges

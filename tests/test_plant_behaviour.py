@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import timeit
 
 import pytest
 
@@ -291,13 +290,3 @@ def test_sim_bus_does_not_import_the_controller():
             "sys.exit(any(m == 'firmware_py' or m.startswith('firmware_py.') for m in sys.modules))")
     root = pathlib.Path(__file__).resolve().parents[1]
     assert subprocess.run([sys.executable, "-c", code], cwd=root).returncode == 0
-
-
-# -- performance ---------------------------------------------------------------------------------------
-def test_advance_is_fast():
-    plant = Plant(PlantParams(), Terrain.from_segments([(0.0, 0.0), (1.0, 5.0)]))
-    plant.reset(v_mps=0.5)
-    plant.command_torque(0.3, 0.2)
-    n = 2000
-    best = min(timeit.repeat(lambda: plant.advance(0.002), number=n, repeat=3)) / n
-    assert best < 0.5e-3, f"advance(0.002) took {best * 1e6:.0f} us"

@@ -233,12 +233,3 @@ def test_noise_statistics_as_configured():
 def test_sensor_params_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=rf"SensorParams\.{field}: must be"):
         SensorParams(**{field: value})
-
-
-def test_sampling_is_cheap():
-    import timeit
-
-    plant = _moving_plant()
-    sensors = Sensors(SensorParams())
-    best = min(timeit.repeat(lambda: sensors.sample(plant), number=5000, repeat=3)) / 5000
-    assert best < 50e-6

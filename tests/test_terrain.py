@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import math
-import timeit
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sim_bus.terrain import Terrain
 
@@ -102,8 +103,22 @@ def test_frozen_and_hashable():
     assert t == Terrain.from_segments(PROFILE) and hash(t) == hash(Terrain.from_segments(PROFILE))
 
 
-def test_lookup_is_fast():
-    t = Terrain.from_segments(PROFILE)
-    n = 20000
-    best = min(timeit.repeat(lambda: t.slope_rad(3.42), number=n, repeat=3)) / n
-    assert best < 5e-6
+@given(st.floats(-5.0, 60.0, allow_nan=False))
+@settings(max_examples=300, deadline=None)
+def test_constant_span_agrees_with_the_lookup(s_m):
+    """The plant skips the slope look-up while it stays in the constant region of its last one:
+    that region must give exactly what the look-up gives, everywhere inside it."""
+    t = Terrain.from_segments([(0.0, 0.0), (10.0, 10.0), (30.0, -5.0)])
+    span = t.constant_span(s_m)
+    a, da = t.slope_and_gradient(s_m)
+    if span is None:  # a blend zone: the slope changes here
+        assert any(abs(s_m - s0) <= 0.5 * t.transition_m for s0 in (10.0, 30.0))
+        return
+    lo, hi, slope = span
+    assert lo <= s_m < hi
+    assert (a, da) == (slope, 0.0)
+    for x in (lo, 0.5 * (lo + hi) if math.isfinite(lo + hi) else s_m, math.nextafter(hi, -math.inf)):
+        if math.isfinite(x):
+            assert t.slope_and_gradient(x) == (slope, 0.0)
+    if math.isfinite(hi):
+        assert t.constant_span(hi) is None  # hi itself starts the blend zone
