@@ -1027,7 +1027,7 @@ LOCKSTEP_CASES = ("inprocess", "virtual", *BUS_CASES)
 #: runs per lockstep case; the best is reported (as timeit does: a shared machine's noise only
 #: ever slows a run down), every run's rtf in ``rtf_runs``. ``virtual`` (slow, no claim) runs once
 LOCKSTEP_REPEATS = {"inprocess": 5, "virtual": 1}
-BUS_REPEATS = 2
+BUS_REPEATS = 3
 
 
 def _best_of(n: int, run: Callable[[], dict]) -> dict:
