@@ -1012,6 +1012,7 @@ def split_cpus() -> tuple[int, int] | None:
 #: lockstep over a bus, each case: (transport, keyword arguments of rtf_bus, what it is)
 BUS_CASES = {
     "udp_multicast": ("udp", {}, "twip-sim + twip-fw processes, defaults (blocking waits)"),
+    "udp_multicast_one_cpu": ("udp", {"cpus": "same"}, "blocking, both pinned to one CPU (no root needed)"),
     "udp_multicast_qos": ("udp", {"qos_us": 0}, "blocking, twip-fw --cpu-dma-latency-us 0 (idle CPUs poll)"),
     "udp_multicast_poll": ("udp", {"poll_us": POLL_US, "cpus": "split", "qos_us": 0},
                            f"both --lockstep-poll-us {POLL_US}, pinned to two CPUs (--cpu), "
@@ -1072,6 +1073,9 @@ def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = 
                 kw = dict(kw)
                 if kw.get("cpus") == "split":
                     kw["cpus"] = split_cpus()
+                elif kw.get("cpus") == "same":
+                    c = split_cpus()
+                    kw["cpus"] = (c[1], c[1]) if c else None
                 out[t] = _best_of(n, lambda: rtf_bus(sc, bus, mode, **kw))
             else:
                 raise ValueError(f"unknown transport {t!r}")
