@@ -769,8 +769,7 @@ class SimServer:
         bus = self.bus
         st = self.stats
         drv_r, drv_l = self.drv_r, self.drv_l
-        id_sync, id_r, id_l, id_hb = self._id_sync, self._id_cmd_r, self._id_cmd_l, self._id_hb_fw
-        sync_dec = self._sync.decode
+        take = self._take
         realtime = self.realtime
         t_start = clock()
         wall_end = math.inf if self.max_wall_s is None else t_start + self.max_wall_s
@@ -842,30 +841,8 @@ class SimServer:
                 # above (a lockstep tick brings MotorCmd_R, MotorCmd_L and Sync back to back);
                 # at most FAST_FRAMES in a row, so heartbeats and watchdogs keep their pace
                 fast = FAST_FRAMES
-                while msg is not None:
-                    st.frames_received += 1
-                    if not (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame):
-                        aid = msg.arbitration_id
-                        data = msg.data
-                        if aid == id_sync:
-                            if len(data) != 8:
-                                st.bad_other += 1
-                            else:
-                                v = sync_dec(data)
-                                now = clock()
-                                self._poll_watchdogs(now)  # a trip due before this Sync acts before it
-                                self._on_sync(v[0], v[1], now)
-                        elif aid == id_r or aid == id_l:
-                            drv = drv_r if aid == id_r else drv_l
-                            now = clock()
-                            if realtime:
-                                self._rt_advance(now)
-                            if drv.on_cmd(data, self._drv_now(now)):
-                                self._apply_torques()
-                        elif aid == id_hb:
-                            if len(data) == 8 and data[0] == STATE_STOPPED:
-                                reason = "fw-stopped"
-                                break
+                while msg is not None and not reason:
+                    reason = take(msg)
                     fast -= 1
                     if fast <= 0 or self._stop_reason:
                         break
@@ -877,6 +854,35 @@ class SimServer:
             raise
         self._finish(t_start, reason)
         return st
+
+    def _take(self, msg) -> str:
+        """Handle one received frame; returns "fw-stopped" when it is the firmware's STOPPED
+        heartbeat, else ""."""
+        st = self.stats
+        st.frames_received += 1
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            return ""
+        aid = msg.arbitration_id
+        data = msg.data
+        if aid == self._id_sync:
+            if len(data) != 8:
+                st.bad_other += 1
+                return ""
+            v = self._sync.decode(data)
+            now = self.clock()
+            self._poll_watchdogs(now)  # a trip due before this Sync acts before it
+            self._on_sync(v[0], v[1], now)
+        elif aid == self._id_cmd_r or aid == self._id_cmd_l:
+            drv = self.drv_r if aid == self._id_cmd_r else self.drv_l
+            now = self.clock()
+            if self.realtime:
+                self._rt_advance(now)
+            if drv.on_cmd(data, self._drv_now(now)):
+                self._apply_torques()
+        elif aid == self._id_hb_fw:
+            if len(data) == 8 and data[0] == STATE_STOPPED:
+                return "fw-stopped"
+        return ""
 
     def _finish(self, t_start: float, reason: str) -> None:
         st = self.stats
