@@ -15,6 +15,7 @@ import sys
 
 from hal.bus import BusConfig, BusOpenError, open_node_bus
 
+from . import kernel
 from .faults import FAULT_HELP, parse_fault  # fault injection hook
 from .nodes import SIM_TX_NAMES, SimServer, make_codecs
 from .scenarios import BUILDERS, ScenarioError, build
@@ -156,8 +157,8 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     got: list[int] = []
     with bus:
-        log.info("scenario %s on %s (%s)", sc.name, bus.channel_info,
-                 "real time" if args.realtime else "lockstep")
+        log.info("scenario %s on %s (%s; plant kernel %s)", sc.name, bus.channel_info,
+                 "real time" if args.realtime else "lockstep", kernel.JIT_STATUS)
         for spec in args.fault or ():  # fault injection hook
             log.info("fault: %s", spec)
         server = SimServer(sc, bus, realtime=args.realtime, watchdog_s=args.watchdog_ms * 1e-3,

@@ -46,6 +46,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+import numpy as np
+
+from . import kernel
 from .terrain import Terrain
 
 __all__ = ["PlantParams", "Payload", "Plant", "dynamics_terms", "input_matrix"]
@@ -231,12 +234,22 @@ class Plant:
         # Composite body
         "m_body_kg", "com_l_m", "com_beta_rad", "com_y_m", "i1_kgm2", "i2_kgm2", "i3_kgm2",
         # Precomputed
-        "_acc", "_lag_h", "_lag_e", "_lag_mean",
+        "jit", "_rk4", "_acc_at", "_k", "_terrain", "_lag_h", "_lag_e", "_lag_mean",
     )
 
-    def __init__(self, params: PlantParams = PlantParams(), terrain: Terrain | None = None) -> None:
+    def __init__(self, params: PlantParams = PlantParams(), terrain: Terrain | None = None,
+                 jit: bool | None = None) -> None:
         if not isinstance(params, PlantParams):
             raise TypeError(f"Plant.params: must be a PlantParams, got {type(params).__name__}")
+        if jit is None:
+            jit = kernel.JIT
+        elif not isinstance(jit, bool):
+            raise TypeError(f"Plant.jit: must be True, False or None, got {jit!r}")
+        elif jit and not kernel.JIT:
+            raise ValueError(f"Plant.jit: the compiled kernel is not available: {kernel.JIT_STATUS}")
+        self.jit = jit  # numba-compiled step (sim_bus.kernel) or the same source as plain Python
+        kern = kernel if jit else kernel.plain()
+        self._rk4, self._acc_at = kern.rk4_substeps, kern.accelerations_at
         self.params = params
         self.terrain = Terrain.flat() if terrain is None else terrain
         self.payload = None
@@ -257,14 +270,14 @@ class Plant:
         self.i1_kgm2 = cb["i1_kgm2"]
         self.i2_kgm2 = cb["i2_kgm2"]
         self.i3_kgm2 = cb["i3_kgm2"]
-        self._acc = self._make_acc()
+        self._make_kernel_args()
 
     def set_terrain(self, terrain: Terrain | None) -> None:
         """Replace the terrain (None = flat) from now on; the state is kept."""
         if terrain is not None and not isinstance(terrain, Terrain):
             raise TypeError(f"Plant.terrain: must be a Terrain or None, got {type(terrain).__name__}")
         self.terrain = Terrain.flat() if terrain is None else terrain
-        self._acc = self._make_acc()  # the step binds the terrain's look-up
+        self._make_kernel_args()
         self._update_outputs()
 
     def set_payload(self, payload: Payload | None) -> None:
@@ -274,97 +287,33 @@ class Plant:
         self._set_body(payload)
         self._update_outputs()
 
-    def _make_acc(self):
-        """Build the acceleration function with all constants bound as closure cells (fast)."""
+    def _make_kernel_args(self) -> None:
+        """Bind the model constants and the terrain for :mod:`sim_bus.kernel`."""
         p = self.params
-        sin, cos, tanh = math.sin, math.cos, math.tanh
-        mb, lc, beta = self.m_body_kg, self.com_l_m, self.com_beta_rad
+        mb, lc = self.m_body_kg, self.com_l_m
         mw, r, d, g = p.m_wheel_kg, p.r_wheel_m, p.d_track_m, p.g_mps2
         jw, kw = p.j_wheel_kgm2, p.k_wheel_kgm2
-        m11 = mb + 2.0 * mw + 2.0 * jw / (r * r)
-        m22 = mb * lc * lc + self.i2_kgm2
-        dd = self.i3_kgm2 - self.i1_kgm2 - mb * lc * lc
-        m33_0 = self.i3_kgm2 + 2.0 * kw + 0.5 * d * d * (mw + jw / (r * r))
-        mlc = mb * lc
-        mglc = mb * g * lc
         mtg = (mb + 2.0 * mw) * g
-        inv_r = 1.0 / r
-        hd = 0.5 * d
-        hd_r = hd / r
-        fric = p.friction_enabled
-        bv = p.axle_viscous_nms_per_rad
-        tc = p.axle_coulomb_nm
-        inv_ec = 1.0 / p.coulomb_smoothing_radps
-        inv_ev = 1.0 / p.rolling_smoothing_mps
-        crr = p.rolling_resistance
         # static normal loads per unit cos(alpha) [N]; lateral COM shifts load to its side
         shift = mb * g * self.com_y_m / d
-        n_r0 = crr * max(0.0, 0.5 * mtg - shift)
-        n_l0 = crr * max(0.0, 0.5 * mtg + shift)
-        terrain = self.terrain
-        uniform = terrain.is_uniform
-        alpha0 = terrain.slope_rad(0.0)
-        sa0, ca0 = sin(alpha0), cos(alpha0)
-        slope_grad = terrain.slope_and_gradient
-        span = terrain.constant_span
-        # the constant-slope region the last look-up fell in, with its sin and cos: most
-        # evaluations stay inside it (the same values the look-up would give, without it)
-        seg_lo = seg_hi = 0.0
-        seg_a, seg_sa, seg_ca = alpha0, sa0, ca0
-
-        def acc(th, ps, s_pos, v, w, q, u_r, u_l):
-            nonlocal seg_lo, seg_hi, seg_a, seg_sa, seg_ca
-            cps = cos(ps)
-            sps = sin(ps)
-            if uniform:
-                a = alpha0
-                sa = sa0
-                ca = ca0
-                da = 0.0
-            elif seg_lo <= s_pos < seg_hi:
-                a = seg_a
-                sa = seg_sa
-                ca = seg_ca
-                da = 0.0
-            else:
-                a, da = slope_grad(s_pos)
-                sa = sin(a)
-                ca = cos(a)
-                c = span(s_pos)
-                if c is not None:
-                    seg_lo, seg_hi, seg_a = c
-                    seg_sa, seg_ca = sa, ca
-            phi = th + a + beta
-            sb = sin(phi)
-            cb = cos(phi)
-            if fric:
-                ths_d = w + da * v * cps
-                v_r = v + hd * q
-                v_l = v - hd * q
-                w_r = v_r * inv_r - ths_d
-                w_l = v_l * inv_r - ths_d
-                qr = u_r - bv * w_r - tc * tanh(w_r * inv_ec)
-                ql = u_l - bv * w_l - tc * tanh(w_l * inv_ec)
-                f_r = ca * n_r0 * tanh(v_r * inv_ev)
-                f_l = ca * n_l0 * tanh(v_l * inv_ev)
-                q1 = (qr + ql) * inv_r - f_r - f_l
-                q3 = hd_r * (qr - ql) + hd * (f_l - f_r)
-            else:
-                qr = u_r
-                ql = u_l
-                q1 = (qr + ql) * inv_r
-                q3 = hd_r * (qr - ql)
-            mlsb = mlc * sb
-            dsc = dd * sb * cb
-            rhs1 = q1 + mlsb * (w * w + q * q) - mtg * sa * cps
-            rhs2 = -(qr + ql) - dsc * q * q + mglc * (ca * sb - sa * cps * cb)
-            rhs3 = q3 - mlsb * v * q + 2.0 * dsc * w * q + mglc * sa * sps * sb
-            m12 = mlc * cb
-            det = m11 * m22 - m12 * m12
-            return ((m22 * rhs1 - m12 * rhs2) / det, (m11 * rhs2 - m12 * rhs1) / det,
-                    rhs3 / (m33_0 - dd * sb * sb), cps, sps)
-
-        return acc
+        crr = p.rolling_resistance
+        self._k = kernel.pack_constants(
+            m11=mb + 2.0 * mw + 2.0 * jw / (r * r),
+            m22=mb * lc * lc + self.i2_kgm2,
+            dd=self.i3_kgm2 - self.i1_kgm2 - mb * lc * lc,
+            m33_0=self.i3_kgm2 + 2.0 * kw + 0.5 * d * d * (mw + jw / (r * r)),
+            mlc=mb * lc, mglc=mb * g * lc, mtg=mtg, inv_r=1.0 / r, hd=0.5 * d, hd_r=0.5 * d / r,
+            friction=1.0 if p.friction_enabled else 0.0,
+            bv=p.axle_viscous_nms_per_rad, tc=p.axle_coulomb_nm,
+            inv_ec=1.0 / p.coulomb_smoothing_radps, inv_ev=1.0 / p.rolling_smoothing_mps,
+            n_r0=crr * max(0.0, 0.5 * mtg - shift), n_l0=crr * max(0.0, 0.5 * mtg + shift),
+            beta=self.com_beta_rad)
+        t = self.terrain
+        if self.jit:  # compiled: one signature, float64 arrays
+            self._terrain = (np.asarray(t.edges_m, dtype=np.float64),
+                             np.asarray(t.slopes_rad, dtype=np.float64), t.transition_m)
+        else:  # plain Python indexes tuples faster
+            self._terrain = (t.edges_m, t.slopes_rad, t.transition_m)
 
     # -- state ----------------------------------------------------------------------------------
     def equilibrium_theta_rad(self, s_m: float = 0.0, psi_rad: float = 0.0) -> float:
@@ -452,71 +401,21 @@ class Plant:
         else:
             e = 0.0
             mf = 0.0
-        acc = self._acc
-        hd = 0.5 * p.d_track_m
-        inv_r = 1.0 / p.r_wheel_m
-        h2 = 0.5 * h
-        h6 = h / 6.0
-        x = self.x_m
-        th = self.theta_rad
-        ps = self.psi_rad
-        sp = self.s_m
-        yp = self.y_m
-        rr = self._roll_r
-        rl = self._roll_l
-        v = self.v_mps
-        w = self.theta_rate_rps
-        q = self.yaw_rate_rps
-        tr = self.tau_r_applied_nm
-        tl = self.tau_l_applied_nm
-        for _ in range(n):
-            ur = cr + (tr - cr) * mf  # exact mean of the lagged torque over the substep
-            ul = cl + (tl - cl) * mf
-            a1, b1, g1, c1, s1 = acc(th, ps, sp, v, w, q, ur, ul)
-            v2 = v + h2 * a1
-            w2 = w + h2 * b1
-            q2 = q + h2 * g1
-            a2, b2, g2, c2, s2 = acc(th + h2 * w, ps + h2 * q, sp + h2 * v * c1, v2, w2, q2, ur, ul)
-            v3 = v + h2 * a2
-            w3 = w + h2 * b2
-            q3 = q + h2 * g2
-            a3, b3, g3, c3, s3 = acc(th + h2 * w2, ps + h2 * q2, sp + h2 * v2 * c2, v3, w3, q3, ur, ul)
-            v4 = v + h * a3
-            w4 = w + h * b3
-            q4 = q + h * g3
-            a4, b4, g4, c4, s4 = acc(th + h * w3, ps + h * q3, sp + h * v3 * c3, v4, w4, q4, ur, ul)
-            vs = v + 2.0 * (v2 + v3) + v4
-            qs = q + 2.0 * (q2 + q3) + q4
-            x += h6 * vs
-            th += h6 * (w + 2.0 * (w2 + w3) + w4)
-            ps += h6 * qs
-            sp += h6 * (v * c1 + 2.0 * (v2 * c2 + v3 * c3) + v4 * c4)
-            yp += h6 * (v * s1 + 2.0 * (v2 * s2 + v3 * s3) + v4 * s4)
-            rr += h6 * (vs + hd * qs) * inv_r
-            rl += h6 * (vs - hd * qs) * inv_r
-            v += h6 * (a1 + 2.0 * (a2 + a3) + a4)
-            w += h6 * (b1 + 2.0 * (b2 + b3) + b4)
-            q += h6 * (g1 + 2.0 * (g2 + g3) + g4)
-            tr = cr + (tr - cr) * e
-            tl = cl + (tl - cl) * e
+        (self.x_m, self.theta_rad, self.psi_rad, self.s_m, self.y_m, self._roll_r, self._roll_l,
+         self.v_mps, self.theta_rate_rps, self.yaw_rate_rps, self.tau_r_applied_nm,
+         self.tau_l_applied_nm) = self._rk4(
+            self._k, *self._terrain,
+            (self.x_m, self.theta_rad, self.psi_rad, self.s_m, self.y_m, self._roll_r, self._roll_l,
+             self.v_mps, self.theta_rate_rps, self.yaw_rate_rps, self.tau_r_applied_nm,
+             self.tau_l_applied_nm), n, h, cr, cl, e, mf)
         self.t_s += dt_s
-        self.x_m = x
-        self.theta_rad = th
-        self.psi_rad = ps
-        self.s_m = sp
-        self.y_m = yp
-        self._roll_r = rr
-        self._roll_l = rl
-        self.v_mps = v
-        self.theta_rate_rps = w
-        self.yaw_rate_rps = q
-        self.tau_r_applied_nm = tr
-        self.tau_l_applied_nm = tl
         self._update_outputs()
 
     def _update_outputs(self) -> None:
         """Derived truth at the current state: slope, encoders, accelerations."""
-        a, da = self.terrain.slope_and_gradient(self.s_m)
+        a, da, self.xdd_mps2, self.thetadd_rps2, self.psidd_rps2 = self._acc_at(
+            self._k, *self._terrain, self.theta_rad, self.psi_rad, self.s_m, self.v_mps,
+            self.theta_rate_rps, self.yaw_rate_rps, self.tau_r_applied_nm, self.tau_l_applied_nm)
         self.alpha_rad = a
         ths = self.theta_rad + a
         ths_d = self.theta_rate_rps + da * self.v_mps * math.cos(self.psi_rad)
@@ -526,9 +425,6 @@ class Plant:
         inv_r = 1.0 / self.params.r_wheel_m
         self.wheel_rate_rel_r_rps = (self.v_mps + hdq) * inv_r - ths_d
         self.wheel_rate_rel_l_rps = (self.v_mps - hdq) * inv_r - ths_d
-        self.xdd_mps2, self.thetadd_rps2, self.psidd_rps2, _, _ = self._acc(
-            self.theta_rad, self.psi_rad, self.s_m, self.v_mps, self.theta_rate_rps,
-            self.yaw_rate_rps, self.tau_r_applied_nm, self.tau_l_applied_nm)
 
     # -- energy ---------------------------------------------------------------------------------
     def energy_j(self) -> float:

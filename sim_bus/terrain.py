@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .kernel import blend_slope
+
 _MAX_SLOPE_DEG = 60.0  # plant model (point contact, no slip) is meaningless beyond this
 
 _GL_X, _GL_W = (list(map(float, a)) for a in np.polynomial.legendre.leggauss(16))
@@ -112,6 +114,16 @@ class Terrain:
         return cls(segments=((0.0, 0.0),), transition_m=0.0)
 
     @property
+    def edges_m(self) -> tuple:
+        """Blend-zone edges [m], start and end of each zone in turn (empty for one segment)."""
+        return self._edges
+
+    @property
+    def slopes_rad(self) -> tuple:
+        """Slope of each segment [rad], in order."""
+        return self._slopes
+
+    @property
     def is_uniform(self) -> bool:
         """True when the slope is the same everywhere (lets the plant skip the look-up)."""
         return self._uniform
@@ -120,11 +132,7 @@ class Terrain:
     def _blend(self, i: int, s: float) -> tuple[float, float]:
         """Slope [rad] and d slope/ds [rad/m] inside blend zone between edges[i-1] and edges[i]."""
         k = (i + 1) // 2  # index of the segment being blended in
-        a0 = self._slopes[k - 1]
-        da = self._slopes[k] - a0
-        w = self.transition_m
-        t = (s - self._edges[i - 1]) / w
-        return a0 + da * 0.5 * (1.0 - math.cos(math.pi * t)), da * 0.5 * math.pi * math.sin(math.pi * t) / w
+        return blend_slope(self._slopes[k - 1], self._slopes[k], self.transition_m, s - self._edges[i - 1])
 
     def _blend_integral(self, i: int, s_lo: float, s_hi: float) -> float:
         """Integral of sin(slope) over [s_lo, s_hi] inside blend zone ``i`` (Gauss-Legendre)."""
@@ -154,19 +162,6 @@ class Terrain:
         if i % 2 == 0:
             return self._slopes[i // 2], 0.0
         return self._blend(i, s_m)
-
-    def constant_span(self, s_m: float) -> tuple[float, float, float] | None:
-        """(lo, hi, slope [rad]) of the constant-slope region holding ``s_m`` (lo <= s < hi, the
-        same edges :meth:`slope_and_gradient` uses), or None inside a blend zone."""
-        edges = self._edges
-        if not edges:
-            return -math.inf, math.inf, self._slopes[0]
-        i = bisect_right(edges, s_m)
-        if i % 2:
-            return None
-        lo = edges[i - 1] if i else -math.inf
-        hi = edges[i] if i < len(edges) else math.inf
-        return lo, hi, self._slopes[i // 2]
 
     def height_m(self, s_m: float) -> float:
         """Height of the ground at ``s_m`` relative to s = 0 [m]: integral of sin(slope) ds."""

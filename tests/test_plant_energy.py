@@ -10,6 +10,7 @@ import math
 
 import pytest
 
+from sim_bus import kernel
 from sim_bus.plant import Payload, Plant, PlantParams
 from sim_bus.terrain import Terrain
 
@@ -65,23 +66,28 @@ def test_energy_conserved_without_friction_and_input(case):
     assert abs(plant.psi_rad - psi0) > 0.5
 
 
-def test_energy_drift_detects_a_wrong_term():
+def test_energy_drift_detects_a_wrong_term(monkeypatch):
     """Sanity of the method: the same run with a dropped gravity cross-term is caught.
 
     Dropping the psi-dependence of the slope gravity (the paper's psi = 0 form) at psi != 0 makes
-    the energy drift far beyond the tolerance, so the tolerance is tight enough to matter.
+    the energy drift far beyond the tolerance, so the tolerance is tight enough to matter. The
+    plant runs its kernel as plain Python here, so that the wrong term can be swapped in.
     """
     p = PlantParams(friction_enabled=False, motor_lag_s=0.0)
-    plant = Plant(p, Terrain.from_segments([(0.0, 10.0)]))
+    plant = Plant(p, Terrain.from_segments([(0.0, 10.0)]), jit=False)
     plant.reset(v_mps=0.8, theta_rad=0.2, psi_rad=0.9, theta_rate_rps=-1.5, yaw_rate_rps=2.0)
     scale = _scale(plant)
-    good = plant._acc
+    plain = kernel.plain()
+    good = plain.accelerations
 
-    def paper_form(th, ps, s_pos, v, w, q, u_r, u_l):  # heading-free slope gravity, as in the paper
-        xdd, thdd, psdd, c, s = good(th, 0.0, s_pos, v, w, q, u_r, u_l)
+    def paper_form(k, th, ps, v, w, q, u_r, u_l, a, sa, ca, da):  # heading-free slope gravity
+        xdd, thdd, psdd, _, _ = good(k, th, 0.0, v, w, q, u_r, u_l, a, sa, ca, da)
         return xdd, thdd, psdd, math.cos(ps), math.sin(ps)
 
-    plant._acc = paper_form
+    energies, _ = _run(plant, t_end=1.0)  # the right term first: within the tolerance
+    assert max(abs(e - energies[0]) for e in energies) / scale < 1e-6
+    plant.reset(v_mps=0.8, theta_rad=0.2, psi_rad=0.9, theta_rate_rps=-1.5, yaw_rate_rps=2.0)
+    monkeypatch.setattr(plain, "accelerations", paper_form)
     energies, _ = _run(plant, t_end=1.0)
     assert max(abs(e - energies[0]) for e in energies) / scale > 1e-3
 

@@ -1,4 +1,4 @@
-"""Terrain profile: C1 blends, height integral, validation, speed."""
+"""Terrain profile: C1 blends, height integral, validation; the kernel's slope look-up agrees."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from sim_bus import kernel
 from sim_bus.terrain import Terrain
 
 PROFILE = [(-5.0, 0.0), (1.0, 10.0), (3.0, -6.0), (3.5, 25.0), (6.0, 25.0), (8.0, 0.0)]
@@ -103,22 +104,31 @@ def test_frozen_and_hashable():
     assert t == Terrain.from_segments(PROFILE) and hash(t) == hash(Terrain.from_segments(PROFILE))
 
 
-@given(st.floats(-5.0, 60.0, allow_nan=False))
+_SPAN_TERRAIN = Terrain.from_segments([(0.0, 0.0), (10.0, 10.0), (30.0, -5.0)])
+_LOOKUPS = [("plain", kernel.plain().slope_lookup,
+             (_SPAN_TERRAIN.edges_m, _SPAN_TERRAIN.slopes_rad))]
+if kernel.JIT:
+    _LOOKUPS.append(("compiled", kernel.slope_lookup,
+                     (np.asarray(_SPAN_TERRAIN.edges_m), np.asarray(_SPAN_TERRAIN.slopes_rad))))
+
+
+@pytest.mark.parametrize("form, lookup, arrays", _LOOKUPS, ids=[c[0] for c in _LOOKUPS])
+@given(s_m=st.floats(-5.0, 60.0, allow_nan=False))
 @settings(max_examples=300, deadline=None)
-def test_constant_span_agrees_with_the_lookup(s_m):
-    """The plant skips the slope look-up while it stays in the constant region of its last one:
-    that region must give exactly what the look-up gives, everywhere inside it."""
-    t = Terrain.from_segments([(0.0, 0.0), (10.0, 10.0), (30.0, -5.0)])
-    span = t.constant_span(s_m)
-    a, da = t.slope_and_gradient(s_m)
-    if span is None:  # a blend zone: the slope changes here
+def test_kernel_lookup_and_its_region_agree_with_the_terrain(form, lookup, arrays, s_m):
+    """The plant's step looks the slope up in :mod:`sim_bus.kernel` and skips the look-up while it
+    stays in the constant region of the last one: the look-up must give exactly what
+    ``Terrain.slope_and_gradient`` gives, and so must every point of that region."""
+    t = _SPAN_TERRAIN
+    a, da, lo, hi = lookup(*arrays, t.transition_m, s_m)
+    assert (a, da) == t.slope_and_gradient(s_m)
+    if math.isnan(lo):  # a blend zone: the slope changes here
+        assert math.isnan(hi)
         assert any(abs(s_m - s0) <= 0.5 * t.transition_m for s0 in (10.0, 30.0))
         return
-    lo, hi, slope = span
-    assert lo <= s_m < hi
-    assert (a, da) == (slope, 0.0)
+    assert lo <= s_m < hi and da == 0.0
     for x in (lo, 0.5 * (lo + hi) if math.isfinite(lo + hi) else s_m, math.nextafter(hi, -math.inf)):
         if math.isfinite(x):
-            assert t.slope_and_gradient(x) == (slope, 0.0)
+            assert t.slope_and_gradient(x) == (a, 0.0)
     if math.isfinite(hi):
-        assert t.constant_span(hi) is None  # hi itself starts the blend zone
+        assert math.isnan(lookup(*arrays, t.transition_m, hi)[2])  # hi itself starts the blend zone
