@@ -12,6 +12,7 @@ import pytest
 
 from conftest import run_twip
 
+from sim_bus import kernel
 from tools import bench as B
 
 DIST_KEYS = {"n", "median", "p99", "p999", "max", "mean"}
@@ -129,6 +130,10 @@ def test_bench_plant():
     assert r["substeps"] == 200 * 4 and r["substep_hz"] == 2000.0
     assert finite(r["plant_steps_per_s"]) and r["plant_steps_per_s"] > 0
     assert r["fell"] is False
+    plain = r["plain_python"]  # the same loop with the kernel as plain Python, for the ratio
+    assert plain["substeps"] == 200 * 4 and plain["fell"] is False and plain["plant_steps_per_s"] > 0
+    assert r["kernel"] == kernel.JIT_STATUS
+    assert (r["jit_speedup"] > 0) if kernel.JIT else (r["jit_speedup"] is None)
 
 
 def test_lockstep_in_one_process():

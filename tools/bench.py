@@ -880,9 +880,7 @@ def bench_alloc(recording: Recording, ticks: int = 100_000, naive_ticks: int = 2
 # plant
 
 
-def bench_plant(control_ticks: int = 11_000, physics_rate_hz: float = 2000.0) -> dict:
-    """Plant.advance substeps per second inside the closed loop of ``ramp-climb`` (only the
-    advance calls are timed)."""
+def _plant_loop(control_ticks: int, physics_rate_hz: float, jit: bool) -> dict:
     from sim_bus.scenarios import build
 
     from .inprocess import make_world
@@ -890,7 +888,7 @@ def bench_plant(control_ticks: int = 11_000, physics_rate_hz: float = 2000.0) ->
     sc = build(SCENARIO)
     params = ControllerParams(mode=MODE)
     ctrl = Controller(params)
-    plant, sensors = make_world(sc, physics_rate_hz)
+    plant, sensors = make_world(sc, physics_rate_hz, jit=jit)
     dt = params.dt_s
     v = sc.commands[0].v_ref_mps
     sub = max(1, int(round(dt * physics_rate_hz)))
@@ -912,6 +910,23 @@ def bench_plant(control_ticks: int = 11_000, physics_rate_hz: float = 2000.0) ->
             "plant_steps_per_s": round(steps / (spent / 1e9)) if spent else None,
             "advance_us_per_control_period": round(spent / n / 1000.0, 2) if n else None,
             "fell": abs(plant.theta_rad) > params.tip_over_rad}
+
+
+def bench_plant(control_ticks: int = 11_000, physics_rate_hz: float = 2000.0) -> dict:
+    """Plant.advance substeps per second inside the closed loop of ``ramp-climb`` (only the
+    advance calls are timed), with the compiled kernel and, in the same run, with the same kernel
+    as plain Python (``Plant(jit=False)``)."""
+    from sim_bus import kernel
+
+    out = _plant_loop(control_ticks, physics_rate_hz, jit=kernel.JIT)
+    out["kernel"] = kernel.JIT_STATUS
+    plain = _plant_loop(control_ticks, physics_rate_hz, jit=False)
+    out["plain_python"] = plain
+    if kernel.JIT and out["plant_steps_per_s"] and plain["plant_steps_per_s"]:
+        out["jit_speedup"] = round(out["plant_steps_per_s"] / plain["plant_steps_per_s"], 1)
+    else:
+        out["jit_speedup"] = None
+    return out
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1314,9 +1329,12 @@ def format_report(r: dict) -> str:
               f"gc collections {a['naive']['gc_collections']} {a['naive']['gc_collections_by_generation']}"]
     if "plant" in r:
         p = r["plant"]
-        L += ["", f"plant: {_f(p['plant_steps_per_s'], ',')} RK4 substeps/s at {p['substep_hz']:g} Hz "
+        pp = p.get("plain_python", {})
+        L += ["", f"plant ({p.get('kernel')}): {_f(p['plant_steps_per_s'], ',')} RK4 substeps/s at {p['substep_hz']:g} Hz "
                   f"({_f(p['advance_us_per_control_period'])} us per 2 ms control period; "
-                  f"real-time factor of physics alone {_f(round(p['plant_steps_per_s'] / p['substep_hz'], 1) if p['plant_steps_per_s'] else None)})"]
+                  f"real-time factor of physics alone {_f(round(p['plant_steps_per_s'] / p['substep_hz'], 1) if p['plant_steps_per_s'] else None)})",
+              f"  the same kernel as plain Python: {_f(pp.get('plant_steps_per_s'), ',')} substeps/s "
+              f"({_f(pp.get('advance_us_per_control_period'))} us per period); compiled is {_f(p.get('jit_speedup'))} times faster"]
     if "lockstep_rtf" in r:
         ls = r["lockstep_rtf"]
         L += ["", f"lockstep real-time factor, {ls['scenario']} {ls['duration_s']:g} s, {ls['mode']}"]

@@ -18,9 +18,10 @@ from .record import Record
 
 
 def make_world(sc: Scenario, physics_rate_hz: float = 2000.0,
-               sensor_params: SensorParams | None = None) -> tuple[Plant, Sensors]:
+               sensor_params: SensorParams | None = None, jit: bool | None = None) -> tuple[Plant, Sensors]:
+    """The plant (at rest on the scenario's terrain) and its sensors; ``jit`` as in :class:`Plant`."""
     terrain = Terrain.from_segments(sc.terrain)
-    plant = Plant(PlantParams(friction_enabled=sc.friction, physics_rate_hz=physics_rate_hz), terrain)
+    plant = Plant(PlantParams(friction_enabled=sc.friction, physics_rate_hz=physics_rate_hz), terrain, jit=jit)
     plant.reset()
     return plant, Sensors(sensor_params or SensorParams(), seed=sc.seed)
 
