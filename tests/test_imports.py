@@ -34,3 +34,15 @@ def test_packages_do_not_import_each_other(pkg, forbidden):
 def test_control_core_imports_no_io(mod):
     used = imports_of(ROOT / "firmware_py" / f"{mod}.py")
     assert not (used & IO_LIBS), f"firmware_py/{mod}.py imports {used & IO_LIBS}"
+
+
+def test_the_firmware_process_loads_no_numba():
+    """numba compiles the simulator's plant only: the firmware (what a robot runs) never loads it,
+    nor the simulator."""
+    import subprocess
+    import sys
+    code = ("import sys, firmware_py.main, firmware_py.loop, hal.bus, hal.devices; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite', 'sim_bus')))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
