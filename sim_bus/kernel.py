@@ -6,16 +6,18 @@ the tests derive and compare against). The functions use only float arithmetic a
 same source runs two ways:
 
 - compiled by numba (``njit``, machine code cached next to this file), the default when numba
-  imports: a 2 ms control period of the 10 deg climb (four RK4 substeps at 2 kHz) takes about 1 us
-  instead of about 24 us;
+  imports: ``Plant.advance`` over a 2 ms control period of the 10 deg climb (four RK4 substeps at
+  2 kHz) takes about 4 us, call included, against about 40 us as plain Python (``twip bench``
+  prints both);
 - as plain Python, when numba is missing or ``TWIP_JIT=0`` is set (for a debugger or profiler),
   or for one plant with ``Plant(jit=False)`` (:func:`plain`).
 
 Both give the same floats: no fast-math, the operations in the same order, and the same libm for
-sin, cos and tanh. ``tests/test_plant_kernel.py`` holds them to equality.
+sin, cos and tanh; ``tests/test_plant_kernel.py`` holds them to equality. Where this directory is
+not writable, numba keeps its cache in its user-wide cache directory (or ``NUMBA_CACHE_DIR``).
 
-Arguments (see :func:`pack_constants`): ``k`` is the tuple of model constants indexed by the
-``K_*`` names, ``edges``/``slopes``/``width`` the terrain's blend-zone edges [m], segment slopes
+Arguments (see :func:`pack_constants`): ``k`` is the tuple of model constants in
+:data:`K_NAMES` order, ``edges``/``slopes``/``width`` the terrain's blend-zone edges [m], segment slopes
 [rad] and blend width [m] (arrays for the compiled form, tuples or arrays for Python).
 """
 
