@@ -7,7 +7,7 @@ same source runs two ways:
 
 - compiled by numba (``njit``, machine code cached next to this file), the default when numba
   imports: ``Plant.advance`` over a 2 ms control period of the 10 deg climb (four RK4 substeps at
-  2 kHz) takes about 4 us, call included, against about 40 us as plain Python (``twip bench``
+  2 kHz) takes about 4 us, call included, against 28 to 44 us as plain Python (``twip bench``
   prints both);
 - as plain Python, when numba is missing or ``TWIP_JIT=0`` is set (for a debugger or profiler),
   or for one plant with ``Plant(jit=False)`` (:func:`plain`).
@@ -53,22 +53,23 @@ def _load_njit():
         from numba import njit
     except Exception as exc:  # numba missing or broken (e.g. no wheel for this platform)
         warnings.warn(f"sim_bus.kernel: numba unavailable ({exc}); the plant runs as plain Python, "
-                      "about 25 times slower", RuntimeWarning, stacklevel=3)
+                      "about 7 to 10 times slower", RuntimeWarning, stacklevel=3)
         return _plain, False, f"off (numba unavailable: {exc})"
     import numba
     return njit, True, f"numba {numba.__version__}"
 
 
-_njit, JIT, JIT_STATUS = _load_njit()
 #: True when the functions below are compiled; JIT_STATUS says why or why not
+_njit, JIT, JIT_STATUS = _load_njit()
 
 
 def _jit(signature: str):
     """Compile with this one signature when this module is imported (so no run ever pauses to
     compile; the machine code comes from numba's cache after the first time)."""
-    return _njit(signature.replace("K", f"UniTuple(float64, {len(K_NAMES)})"), cache=True) if JIT else _plain
+    return _njit(signature, cache=True) if JIT else _plain
 
 
+_K = f"UniTuple(float64, {len(K_NAMES)})"
 _F2, _F4, _F5 = (f"UniTuple(float64, {n})" for n in (2, 4, 5))
 _REGION = "UniTuple(float64, 6)"
 _STATE = "UniTuple(float64, 12)"
@@ -134,7 +135,7 @@ def slope_lookup(edges, slopes, width, s):
     return a, da, math.nan, math.nan
 
 
-@_jit(f"{_F5}(K, {', '.join(['float64'] * 11)})")
+@_jit(f"{_F5}({_K}, {', '.join(['float64'] * 11)})")
 def accelerations(k, th, ps, v, w, q, u_r, u_l, a, sa, ca, da):
     """(x'' [m/s^2], theta'' [rad/s^2], psi'' [rad/s^2], cos psi, sin psi) at a state.
 
@@ -176,7 +177,7 @@ def accelerations(k, th, ps, v, w, q, u_r, u_l, a, sa, ca, da):
             rhs3 / (m33_0 - dd * sb * sb), cps, sps)
 
 
-@_jit(f"{_F5}(K, {_ARR}, {_ARR}, {', '.join(['float64'] * 9)})")
+@_jit(f"{_F5}({_K}, {_ARR}, {_ARR}, {', '.join(['float64'] * 9)})")
 def accelerations_at(k, edges, slopes, width, th, ps, s, v, w, q, u_r, u_l):
     """(slope [rad], d slope/ds [rad/m], x'', theta'', psi'') at profile position ``s`` [m]."""
     a, da, _, _ = slope_lookup(edges, slopes, width, s)
@@ -194,7 +195,7 @@ def _slope_cached(edges, slopes, width, s, region):
     return lo, hi, a, math.sin(a), math.cos(a), da
 
 
-@_jit(f"{_STATE}(K, {_ARR}, {_ARR}, float64, {_STATE}, int64, {', '.join(['float64'] * 5)})")
+@_jit(f"{_STATE}({_K}, {_ARR}, {_ARR}, float64, {_STATE}, int64, {', '.join(['float64'] * 5)})")
 def rk4_substeps(k, edges, slopes, width, state, n, h, cmd_r, cmd_l, lag_e, lag_mean):
     """``n`` RK4 substeps of ``h`` [s]; ``state`` and the result are
     ``(x, theta, psi, s, y, roll_r, roll_l, v, theta', psi', tau_r, tau_l)``.
