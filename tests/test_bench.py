@@ -137,11 +137,17 @@ def test_bench_plant():
 
 
 def test_lockstep_in_one_process():
-    r = B.bench_lockstep(0.5, transports=("inprocess", "virtual", "socketcan"))
+    import os
+    before = os.sched_getaffinity(0)
+    r = B.bench_lockstep(0.5, transports=("inprocess", "virtual", "virtual_one_cpu", "socketcan"))
+    assert os.sched_getaffinity(0) == before  # the pinned case gives the CPUs back
     assert r["scenario"] == "ramp-climb" and r["duration_s"] == 0.5
-    for t in ("inprocess", "virtual"):
+    for t in ("inprocess", "virtual", "virtual_one_cpu"):
         assert finite(r[t]["rtf"]) and r[t]["rtf"] > 0, r[t]
         assert r[t]["sim_s"] == pytest.approx(0.5)
+    cpus = B.split_cpus()
+    assert r["virtual"]["cpu"] is None and r["virtual_one_cpu"]["cpu"] == (cpus[1] if cpus else None)
+    assert r["virtual_one_cpu"]["state"] == "BALANCING" and r["virtual_one_cpu"]["missed_feedback"] == 0
     runs = r["inprocess"]["rtf_runs"]  # best of LOCKSTEP_REPEATS: the reported one is the highest
     assert len(runs) == B.LOCKSTEP_REPEATS["inprocess"] and r["inprocess"]["rtf"] == max(runs)
     assert len(r["virtual"]["rtf_runs"]) == 1

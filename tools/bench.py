@@ -23,9 +23,11 @@ Sections (each a function, run in this order by :func:`run_all`):
   (checked); the ratio of the medians is ``tick_speedup``, both timed in alternating blocks.
 * ``alloc``: ``sys.getallocatedblocks()`` and tracemalloc across the full ticks, gc enabled, gc
   collections counted with ``gc.callbacks``.
-* ``plant``: :meth:`Plant.advance` (RK4 substeps at 2 kHz) inside a closed loop, substeps per s.
+* ``plant``: :meth:`Plant.advance` (RK4 substeps at 2 kHz) inside a closed loop, substeps per s,
+  compiled and as plain Python.
 * ``lockstep``: real-time factor of ``ramp-climb`` (simulated s per wall s) per transport: direct
-  calls in one process, python-can ``virtual`` (FirmwareLoop and SimServer threads),
+  calls in one process, python-can ``virtual`` (FirmwareLoop and SimServer threads; also with the
+  process pinned to one CPU),
   ``udp_multicast`` across processes (``tools.cmd_run.run_over_bus`` without its logger) with
   the programs' defaults (blocking waits), with the PM QoS request (``--cpu-dma-latency-us 0``),
   with every lockstep speed option (that, ``--lockstep-poll-us`` and a CPU each), and with
@@ -950,7 +952,23 @@ def rtf_inprocess(sc, mode: str = MODE) -> dict:
     return {"rtf": round(sim_s / wall, 2), "sim_s": sim_s, "wall_s": round(wall, 3), "fell": bool(rec.fell)}
 
 
-def rtf_virtual(sc, mode: str = MODE) -> dict:
+def rtf_virtual(sc, mode: str = MODE, cpu: int | None = None) -> dict:
+    """python-can's virtual bus, the simulator in a thread of this process. ``cpu``: pin this
+    thread, and so the simulator's thread it starts, to that CPU for the run (restored after)."""
+    old_affinity = None
+    if cpu is not None:
+        old_affinity = os.sched_getaffinity(0)  # on Linux: this thread's; new threads inherit it
+        os.sched_setaffinity(0, {cpu})
+    try:
+        r = _rtf_virtual(sc, mode)
+    finally:
+        if old_affinity is not None:
+            os.sched_setaffinity(0, old_affinity)
+    r["cpu"] = cpu
+    return r
+
+
+def _rtf_virtual(sc, mode: str) -> dict:
     from hal.bus import NodeBus
     from sim_bus.nodes import SimServer
 
@@ -1037,12 +1055,20 @@ BUS_CASES = {
     "socketcan_poll": ("socketcan", {"poll_us": POLL_US, "cpus": "split", "qos_us": 0},
                        "vcan0, as udp_multicast_poll"),
 }
-LOCKSTEP_CASES = ("inprocess", "virtual", *BUS_CASES)
+#: the in-process cases: direct calls; python-can's virtual bus with the simulator in a thread, on
+#: whatever CPUs the scheduler picks and with the process pinned to one CPU
+INPROCESS_CASES = {
+    "inprocess": "direct calls, one process",
+    "virtual": "python-can virtual bus, sim in a thread",
+    "virtual_one_cpu": "the same, pinned to one CPU (the GIL runs one thread at a time: a second CPU "
+                       "only adds a cross-CPU wake-up to every handoff)",
+}
+LOCKSTEP_CASES = (*INPROCESS_CASES, *BUS_CASES)
 
 
 #: runs per lockstep case; the best is reported (as timeit does: a shared machine's noise only
 #: ever slows a run down), every run's rtf in ``rtf_runs``. ``virtual`` (slow, no claim) runs once
-LOCKSTEP_REPEATS = {"inprocess": 5, "virtual": 1}
+LOCKSTEP_REPEATS = {"inprocess": 5, "virtual": 1, "virtual_one_cpu": 1}
 BUS_REPEATS = 3
 
 
@@ -1061,7 +1087,7 @@ def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = 
     """Lockstep real-time factor of ``ramp-climb`` (``duration_s``: its first seconds; None: all).
 
     ``inprocess``: direct calls, one process. ``virtual``: python-can's virtual bus, simulator in a
-    thread. The bus cases (:data:`BUS_CASES`) run twip-sim and twip-fw as processes: with their
+    thread; ``virtual_one_cpu`` the same pinned to one CPU. The bus cases (:data:`BUS_CASES`) run twip-sim and twip-fw as processes: with their
     defaults, with the PM QoS request, with every lockstep speed option, with the bus logger; the
     socketcan ones on vcan0 where it exists. Each case runs :data:`LOCKSTEP_REPEATS` times, a bus
     case ``bus_repeats`` times (``repeats``: that many for every case), and reports its best run."""
@@ -1078,6 +1104,9 @@ def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = 
                 out[t] = _best_of(n, lambda: rtf_inprocess(sc, mode))
             elif t == "virtual":
                 out[t] = _best_of(n, lambda: rtf_virtual(sc, mode))
+            elif t == "virtual_one_cpu":
+                c = split_cpus()
+                out[t] = _best_of(n, lambda: rtf_virtual(sc, mode, cpu=c[1] if c else None))
             elif t in BUS_CASES:
                 bus, kw, _ = BUS_CASES[t]
                 if bus == "socketcan":
@@ -1338,8 +1367,7 @@ def format_report(r: dict) -> str:
     if "lockstep_rtf" in r:
         ls = r["lockstep_rtf"]
         L += ["", f"lockstep real-time factor, {ls['scenario']} {ls['duration_s']:g} s, {ls['mode']}"]
-        notes = {"inprocess": "direct calls, one process", "virtual": "python-can virtual bus, sim in a thread",
-                 **{t: c[2] for t, c in BUS_CASES.items()}}
+        notes = {**INPROCESS_CASES, **{t: c[2] for t, c in BUS_CASES.items()}}
         for t in LOCKSTEP_CASES:
             d = ls.get(t)
             if d is None:
