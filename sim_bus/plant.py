@@ -219,6 +219,9 @@ class Plant:
     state with the current applied torques). Wheel relative angles are positive when the wheel
     rolls forward relative to the body, both sides, and are zero at ``reset``. Change the terrain
     with ``set_terrain`` (the step binds it), the payload with ``set_payload``.
+
+    The step is :mod:`sim_bus.kernel`'s: ``jit=None`` takes it compiled where numba is available,
+    ``False`` as plain Python (the same floats), ``True`` insists on the compiled form.
     """
 
     __slots__ = (
