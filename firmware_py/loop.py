@@ -459,6 +459,8 @@ class FirmwareLoop:
                              "encoder_mismatch": self.enc_monitor.mismatch_count,
                              "driver_low_torque": int(self.tq_r.implausible) + int(self.tq_l.implausible)},
             "own_echo_dropped": getattr(self.bus, "own_dropped", 0),
+            # frames sent per ID (a NodeBus counts them): what the run's record is checked against
+            "tx_frames": self.bus.tx_report() if hasattr(self.bus, "tx_report") else None,
             "kernel_filter": getattr(self.bus, "kernel_filter_state", "none"),
             "asin_clamps": c.asin_clamp_count, "e2e": e2e,
             "rt": self.rt_applied,

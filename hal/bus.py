@@ -325,7 +325,8 @@ class NodeBus:
     On udp_multicast a node hears its own frames; CAN gives every ID a single sender, so a frame
     with one of the node's own TX IDs is its own echo. Dropped frames are counted in
     ``own_dropped``; the remaining timeout keeps running while echoes are dropped. The wrapped bus
-    is ``.bus``; ``send``, ``shutdown`` and context management pass through. The recv path adds no
+    is ``.bus``; ``shutdown`` and context management pass through; ``send`` passes through and
+    counts each frame sent per ID in ``tx_counts`` (:meth:`tx_report`). The recv path adds no
     allocation beyond python-can's own ``Message``.
 
     ``ignore_ids``: further IDs the node never reads (another node's frames it has no use for).
@@ -337,7 +338,7 @@ class NodeBus:
     """
 
     __slots__ = ("bus", "tx_ids", "ignore_ids", "own_dropped", "use_kernel_filter", "kernel_filter_state",
-                 "__weakref__")
+                 "tx_counts", "__weakref__")
 
     def __init__(self, bus: can.BusABC, tx_ids: Iterable[int] = (), ignore_ids: Iterable[int] = (),
                  kernel_filter: bool = True) -> None:
@@ -345,6 +346,7 @@ class NodeBus:
         self.tx_ids: frozenset[int] = frozenset(int(i) for i in tx_ids)
         self.ignore_ids: frozenset[int] = frozenset(int(i) for i in ignore_ids)
         self.own_dropped = 0
+        self.tx_counts: dict[int, int] = {}  # frames handed to the bus without error, per arbitration ID
         self.use_kernel_filter = bool(kernel_filter)
         self.kernel_filter_state = "off"
         self._refilter()
@@ -397,7 +399,17 @@ class NodeBus:
                 return msg
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send, and count the frame in ``tx_counts`` once python-can has accepted it (a send that
+        raises is not counted): the node's own word on what it put on the bus, which the run's
+        record is checked against (docs/record.md)."""
         self.bus.send(msg, timeout)
+        i = msg.arbitration_id
+        c = self.tx_counts
+        c[i] = c.get(i, 0) + 1
+
+    def tx_report(self) -> dict[str, int]:
+        """``tx_counts`` keyed by the ID in hex (``"0x10"``), as the nodes print it in their status."""
+        return {f"0x{i:X}": n for i, n in sorted(self.tx_counts.items())}
 
     def fileno(self) -> int:
         return self.bus.fileno()

@@ -8,6 +8,7 @@ error, unknown scenario or bus that cannot be opened; 130 SIGINT; 1 unexpected e
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import signal
@@ -130,6 +131,14 @@ def bus_config(args: argparse.Namespace) -> BusConfig:
     return BusConfig(args.interface, _channel(args.channel), args.bitrate, extra)
 
 
+def print_report(stats, bus) -> None:
+    """One JSON line on stdout, ``{"sim": {...}}``: the run's counters and the frames sent per ID
+    (``tx_frames``), which ``twip run`` checks the bus record against (docs/record.md)."""
+    rep = {k: stats.as_dict()[k] for k in ("exit_reason", "ticks", "frames_sent", "tx_errors", "frames_received")}
+    rep["tx_frames"] = bus.tx_report()
+    print(json.dumps({"sim": rep}), flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(
@@ -178,11 +187,13 @@ def main(argv: list[str] | None = None) -> int:
             log.debug("run failed", exc_info=True)
             print(f"twip-sim: error: {type(exc).__name__}: {exc}", file=sys.stderr)
             print(server.stats.summary(), file=sys.stderr)
+            print_report(server.stats, bus)
             return EXIT_ERROR
         finally:
             for sig, h in old.items():
                 signal.signal(sig, h)
     print(stats.summary(), file=sys.stderr)
+    print_report(stats, bus)
     if got and got[0] == signal.SIGINT:
         return EXIT_SIGINT
     return EXIT_OK

@@ -24,7 +24,7 @@ from hal.bus import unique_udp_channel
 from hal.dbc import load_database
 from sim_bus.scenarios import build
 from tools import inprocess, metrics
-from tools.cmd_run import bus_args, run_over_bus, scenario_args
+from tools.cmd_run import bus_args, check_record, run_over_bus, scenario_args
 from tools.logrecord import BusLogger
 from tools.procs import ProcessGroup
 
@@ -117,14 +117,16 @@ def test_killing_twip_fw_makes_the_drivers_drop_torque(tmp_path):
     py = sys.executable
     with BusLogger(cfg, tmp_path) as logger:
         with ProcessGroup(grace_s=2.0) as pg:
-            pg.start("sim", [py, "-m", "sim_bus.main", *scenario_args(sc), "--realtime", *bus_args(cfg),
-                             "--idle-timeout", "30", "--max-wall", "60"])
+            sim = pg.start("sim", [py, "-m", "sim_bus.main", *scenario_args(sc), "--realtime", *bus_args(cfg),
+                                   "--idle-timeout", "30", "--max-wall", "60"])
             fw = pg.start("fw", [py, "-m", "firmware_py.main", "--realtime", "--max-missed", "25",
                                  *bus_args(cfg)])
             time.sleep(4.0)
             os.kill(fw.pid, signal.SIGKILL)
             time.sleep(1.0)
         time.sleep(0.1)
+    comp = check_record(logger, {"sim": sim, "fw": fw})  # the killed firmware printed no counters
+    assert comp.complete is None and not comp.lost and comp.kernel_drops == 0, comp.message()
     db = load_database()
     cmd_ids = {db.get_message_by_name(n).frame_id for n in ("MotorCmd_R", "MotorCmd_L")}
     st_ids = {db.get_message_by_name(n).frame_id: n for n in ("MotorStatus_R", "MotorStatus_L")}

@@ -18,7 +18,7 @@ from hal.dbc import load_database
 from sim_bus.scenarios import build
 from tools import metrics
 from tools.cmd_faults import Case, run_case
-from tools.cmd_run import bus_args, run_over_bus, scenario_args
+from tools.cmd_run import bus_args, check_record, run_over_bus, scenario_args
 from tools.logrecord import BusLogger
 from tools.procs import ProcessGroup
 
@@ -81,6 +81,12 @@ def _run_and_kill(tmp_path, victim: str, realtime: bool):
             os.kill(procs[victim].pid, signal.SIGKILL)
             time.sleep(1.5)
         time.sleep(0.1)
+    # the record is checked too: every frame the surviving node says it sent is in the log (the
+    # killed one printed no counters, so its frames cannot be checked)
+    comp = check_record(logger, procs)
+    assert comp.complete is None and not comp.lost and comp.kernel_drops == 0, comp.message()
+    survivor = "twip-fw" if victim == "sim" else "twip-sim"
+    assert comp.sent[survivor] > 1000, comp.sent
     return logger.paths
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import re
+import sys
 import time
 from dataclasses import dataclass, replace
 
@@ -24,10 +25,10 @@ from firmware_py.params import ControllerParams
 from hal.dbc import load_database
 from sim_bus.scenarios import build
 
-from .cmd_run import run_over_bus
+from .cmd_run import RunError, run_over_bus
 
 KEYS = ("fault", "severity", "scenario", "detected", "ticks_to_detect", "final_state", "fell",
-        "torque_out_of_limits", "bad_frames_used")
+        "torque_out_of_limits", "bad_frames_used", "record")
 
 ONSET = {"climb": 10.0, "standstill": 15.0}  # s: on the ramp / standing still on the ramp
 DURATION = {"climb": 14.0, "standstill": 19.0}
@@ -144,8 +145,15 @@ def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults") -
     onset_tick = int(round(onset * rate))
     sim_args = ("--fault", f"{case.spec},at={onset:g}") if case.spec else ()
     tag = re.sub(r"[^a-z0-9]+", "-", f"{case.fault}-{case.severity}".lower()).strip("-")
-    rec, info = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=f"{out_root}/{scenario}-{tag}",
-                             sim_args=sim_args)
+    try:
+        rec, info = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=f"{out_root}/{scenario}-{tag}",
+                                 sim_args=sim_args)
+    except RunError as e:  # no row from a record that is missing or incomplete: the run failed
+        return {"fault": case.fault if case.spec else "none", "severity": case.severity, "scenario": scenario,
+                "detected": None, "ticks_to_detect": None, "final_state": None, "fault_code": None,
+                "fell": None, "torque_out_of_limits": None, "bad_frames_used": None,
+                "record": "FAILED", "error": str(e),
+                "spec": f"{case.spec},at={onset:g}" if case.spec else "", "sim_counts": {}}
     p = ControllerParams()
     a = analyse(info["log"]["candump"], onset_tick, p.torque_limit_nm, p.tip_over_rad)
     st = info.get("status") or {}
@@ -170,6 +178,7 @@ def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults") -
             "ticks_to_detect": (a["detect_tick"] - onset_tick) if detected else None,
             "final_state": state, "fault_code": st.get("fault"), "fell": a["fell"],
             "torque_out_of_limits": a["out_of_limits"], "bad_frames_used": bad_used,
+            "record": "complete" if (info.get("record") or {}).get("complete") else "FAILED",
             "spec": f"{case.spec},at={onset:g}" if case.spec else "", "sim_counts": sim_counts}
 
 
@@ -186,12 +195,14 @@ def add_subparser(sub) -> None:
 
 
 def format_rows(rows) -> str:
-    head = ("fault", "severity", "scenario", "detected", "ticks", "final state", "fell", "T>limit", "bad used")
+    head = ("fault", "severity", "scenario", "detected", "ticks", "final state", "fell", "T>limit", "bad used",
+            "record")
+    yes_no = lambda v, yes="yes": "-" if v is None else (yes if v else "no")  # noqa: E731
     body = [(r["fault"], r["severity"], r["scenario"], "-" if r["detected"] is None else ("yes" if r["detected"] else "NO"),
              "-" if r["ticks_to_detect"] is None else str(r["ticks_to_detect"]),
-             f"{r['final_state']}" + (f" ({r['fault_code']})" if r["final_state"] == "FAULT" else ""),
-             "yes" if r["fell"] else "no", "YES" if r["torque_out_of_limits"] else "no",
-             "-" if r["bad_frames_used"] is None else str(r["bad_frames_used"])) for r in rows]
+             f"{r['final_state'] or '-'}" + (f" ({r['fault_code']})" if r["final_state"] == "FAULT" else ""),
+             yes_no(r["fell"]), yes_no(r["torque_out_of_limits"], "YES"),
+             "-" if r["bad_frames_used"] is None else str(r["bad_frames_used"]), r["record"]) for r in rows]
     w = [max(len(str(x[i])) for x in (head, *body)) for i in range(len(head))]
     line = lambda x: "  ".join(str(c).ljust(wi) for c, wi in zip(x, w)).rstrip()
     return "\n".join([line(head), line(["-" * wi for wi in w]), *map(line, body)])
@@ -224,6 +235,10 @@ def _do_faults(args) -> int:
         print()
         print(format_rows(rows))
         print(f"\n{len(rows)} runs in {time.monotonic() - t0:.0f} s; logs in {args.out}/")
-    ok = all(r["bad_frames_used"] in (0, None) and not r["torque_out_of_limits"]
-             and (r["detected"] is not False) for r in rows)
+    failed = [r for r in rows if r["record"] != "complete"]
+    for r in failed:
+        print(f"twip faults: error: {r['fault']} {r['severity']} ({r['scenario']}): "
+              f"{r.get('error') or 'record incomplete'}", file=sys.stderr)
+    ok = not failed and all(r["bad_frames_used"] in (0, None) and not r["torque_out_of_limits"]
+                            and (r["detected"] is not False) for r in rows)
     return 0 if ok else 1

@@ -23,6 +23,8 @@ from sim_bus.scenarios import BUILDERS, Scenario, build
 
 from . import metrics as M
 from .compare import format_table
+from .completeness import Completeness
+from .completeness import check as check_completeness
 from .logrecord import BusLogger, record_from_log
 from .procs import ProcessGroup, ProcTimeout
 
@@ -125,8 +127,8 @@ def default_timeout(duration_s: float, realtime: bool) -> float:
     return 2.0 * duration_s + 30.0 if realtime else max(120.0, 20.0 * duration_s)
 
 
-def parse_status(stdout: str) -> dict | None:
-    """The last ``{"status": {...}}`` JSON line of the firmware's stdout."""
+def last_json(stdout: str, key: str) -> dict | None:
+    """The last ``{key: {...}}`` JSON line of a program's stdout."""
     found = None
     for line in stdout.splitlines():
         line = line.strip()
@@ -136,9 +138,35 @@ def parse_status(stdout: str) -> dict | None:
             obj = json.loads(line)
         except json.JSONDecodeError:
             continue
-        if isinstance(obj, dict) and isinstance(obj.get("status"), dict):
-            found = obj["status"]
+        if isinstance(obj, dict) and isinstance(obj.get(key), dict):
+            found = obj[key]
     return found
+
+
+def parse_status(stdout: str) -> dict | None:
+    """The last ``{"status": {...}}`` JSON line of the firmware's stdout."""
+    return last_json(stdout, "status")
+
+
+def parse_sim_report(stdout: str) -> dict | None:
+    """The ``{"sim": {...}}`` line of the simulator's stdout (counters, ``tx_frames``)."""
+    return last_json(stdout, "sim")
+
+
+def check_record(logger: BusLogger, procs: dict, rec=None, faults: bool = False) -> Completeness:
+    """The completeness of a run's record (:func:`tools.completeness.check`): ``procs`` maps
+    "fw"/"sim" to finished processes (their stdout holds the transmit counters); ``rec`` (the
+    Record rebuilt from the log) adds the per-tick check unless ``faults`` were injected."""
+    sent = {}
+    if "fw" in procs:
+        st = parse_status(procs["fw"].stdout)
+        sent["twip-fw"] = (st or {}).get("tx_frames")
+    if "sim" in procs:
+        sent["twip-sim"] = (parse_sim_report(procs["sim"].stdout) or {}).get("tx_frames")
+    gaps = None
+    if rec is not None and not faults:
+        gaps = {k: v for k, v in getattr(rec, "missing", {}).items() if v}
+    return check_completeness(logger.per_id, sent, logger.kernel_drops, gaps)
 
 
 def _tail(text: str, n: int = 8) -> str:
@@ -202,8 +230,9 @@ def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
     info["wall_s"] = round(time.monotonic() - t0, 3)
     if logger is not None:
         info["frames"] = logger.frames
+        info["recorder"] = {k: v for k, v in (logger.summary or {}).items() if k != "per_id"}
         if logger.errors:
-            errors.append("logger: " + "; ".join(logger.errors[:3]))
+            errors.append("recorder: " + "; ".join(logger.errors[:3]))
     fw = procs["fw"]
     info["returncodes"] = {n: p.returncode for n, p in procs.items()}
     for n, p in procs.items():
@@ -228,17 +257,30 @@ def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
     if logger is None:
         (out / "info.json").write_text(json.dumps(info, indent=2, default=str))
         return None, info
+    rec = None
     try:
         rec = record_from_log(logger.paths["candump"], sc)
     except Exception as e:  # noqa: BLE001 - an unreadable log is a failed run
-        raise RunError(f"cannot read the bus log {logger.paths['candump']}: {e}", info) from None
-    info["missing"] = {k: v for k, v in getattr(rec, "missing", {}).items() if v}
-    if rec.n == 0:
+        errors.append(f"cannot read the bus log {logger.paths['candump']}: {e}")
+    if rec is not None:
+        info["missing"] = {k: v for k, v in getattr(rec, "missing", {}).items() if v}
+        if 0 < rec.n < done:
+            info["missing"]["ticks"] = done - rec.n
+    # the record against the nodes' own transmit counters (and the ticks, without faults)
+    faults = "--fault" in sim_args
+    comp = check_record(logger, procs, rec, faults=faults)
+    if rec is not None and not faults and 0 < rec.n < done:
+        comp.tick_gaps["ticks"] = done - rec.n
+        comp.complete = False
+    info["record"] = comp.as_dict()
+    if not comp.complete:
+        errors.append(comp.message() + _drop_hint(comp, info.get("recorder") or {}))
+    elif rec is not None and rec.n == 0:
         errors.append(f"the bus log holds no tick ({logger.frames} frames)")
-        raise RunError("; ".join(errors), info)
-    if rec.n < ticks:
-        info["missing"]["ticks"] = ticks - rec.n
     (out / "info.json").write_text(json.dumps(info, indent=2, default=str))
+    if rec is None or rec.n == 0 or not comp.complete:
+        # no metrics from a record that is missing or may be incomplete (docs/record.md)
+        raise RunError("; ".join(errors), info)
     return rec, info
 
 
@@ -313,6 +355,29 @@ def speed_args(poll_us: float = 0.0, cpus: str | None = None, qos_us: int | None
     return tuple(sim), tuple(fw)
 
 
+def _drop_hint(comp: Completeness, recorder: dict) -> str:
+    """What to do about kernel drops: a bigger receive buffer (docs/record.md)."""
+    if not comp.kernel_drops:
+        return ""
+    buf = recorder.get("rcvbuf_bytes") or 0
+    how = recorder.get("rcvbuf_how") or ""
+    hint = f" (the recorder's receive buffer was {buf / 1024:.0f} KiB"
+    if not how.startswith("SO_RCVBUFFORCE"):
+        hint += ", capped by net.core.rmem_max: run as root or raise it, e.g. sysctl -w net.core.rmem_max=33554432"
+    return hint + ")"
+
+
+def record_line(info: dict) -> str:
+    """The record's verdict and the recorder's headroom, one line."""
+    r = info.get("record") or {}
+    rc = info.get("recorder") or {}
+    line = r.get("message", "not checked")
+    peak, buf = rc.get("peak_queue_bytes"), rc.get("rcvbuf_bytes")
+    if peak is not None and buf:
+        line += f"; recorder queue peak {peak / 1024:.0f} KiB of {buf / 1024:.0f} KiB"
+    return line
+
+
 def _fmt(v, unit="") -> str:
     if v is None:
         return "-"
@@ -376,6 +441,7 @@ def _do_run(args) -> int:
         if args.json:
             print(json.dumps({"scenario": sc.name, "controller": args.controller, "error": str(e),
                               "bus": info.get("bus"), "log": info.get("log"), "status": info.get("status"),
+                              "record": info.get("record"),
                               "stderr_tail": info.get("stderr_tail")}, indent=2))
         print(f"twip run: error: {e}", file=sys.stderr)
         for n, t in (info.get("stderr_tail") or {}).items():
@@ -387,7 +453,8 @@ def _do_run(args) -> int:
     if args.json:
         out = {"scenario": sc.name, "controller": args.controller, **m, "rtf": info["rtf"],
                "realtime": args.realtime, "bus": info["bus"], "log": info["log"], "status": info["status"],
-               "frames": info["frames"], "missing": info["missing"], "ok": ok, "errors": info["errors"]}
+               "frames": info["frames"], "missing": info["missing"], "record": info["record"],
+               "ok": ok, "errors": info["errors"]}
         print(json.dumps(out, indent=2))
     else:
         res = {"scenario": sc.name, "slope_deg": sc.slope_deg, "speed_mps": sc.speed_mps,
@@ -396,6 +463,7 @@ def _do_run(args) -> int:
         b = info["bus"]
         print(f"bus: {b['interface']} {b['channel']}" + (f" port {b['port']}" if "port" in b else "")
               + f"; {info['frames']} frames logged to {info['log']['candump']} and {info['log']['blf']}")
+        print("record " + record_line(info))
         if info["missing"]:
             print("missing frames (held): " + ", ".join(f"{k} {v}" for k, v in info["missing"].items()))
         st = info["status"] or {}

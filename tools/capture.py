@@ -1,0 +1,321 @@
+"""The bus recorder's own process: take every frame off the socket first, write the logs after.
+
+``python -m tools.capture --out DIR --interface udp_multicast --channel G --port P`` (or
+``--interface socketcan --channel vcan0``) listens on the bus, never sends, and on SIGTERM/SIGINT
+(or when its parent dies) drains the socket, then writes ``bus.log`` (candump ``-L``) and ``bus.blf``
+with python-can's writers and ``capture.json`` (what it holds and what it knows it lost).
+
+Why a process of its own, and why two phases (docs/record.md has the measurements):
+
+* A lockstep run sends about 40,000 frames/s. python-can's ``recv`` with msgpack decoding and the
+  two writers cost about 10-15 us a frame in Python: more than the share of a CPU a logger gets on
+  a loaded two-core machine, so the kernel's receive queue filled and dropped frames (issue 11:
+  down to 46 % of a run). Here the receive loop only takes the datagram (python-can's own
+  ``recv``, without decoding) and appends it to a raw file: a few microseconds a frame. Decoding
+  (python-can's ``unpack_message``) and writing the logs happen once the run is over.
+* A process of its own shares no interpreter lock with ``twip run``'s threads, and it still writes
+  the logs when ``twip run`` is killed (``PR_SET_PDEATHSIG``: its parent's death is a SIGTERM).
+* The receive buffer is enlarged (``SO_RCVBUFFORCE`` as root, else ``SO_RCVBUF`` up to
+  ``net.core.rmem_max``) so that a stall of the recorder (these machines' vCPUs stop for 50-140
+  ms) is absorbed. What the kernel dropped anyway is read from the socket's own drop counter
+  (``SO_MEMINFO``'s ``SK_MEMINFO_DROPS``, the counter ``SO_RXQ_OVFL`` reports per frame and
+  ``candump -d`` prints) and reported, as are the peak queue fill and the buffer size.
+
+The frames' timestamps are the kernel's receive times (``SO_TIMESTAMPNS``, set by python-can),
+whenever the loop reads them. The raw file (``bus.raw``, removed once both logs are written) is a
+sequence of records ``<d ts_s><B kind><H length>`` + payload, kind 0 python-can's msgpack form of a
+``can.Message`` (``can.interfaces.udp_multicast.utils.pack_message``): a udp_multicast datagram as
+received, a SocketCAN frame as python-can's ``recv`` built it, packed. Decoding is python-can's
+``unpack_message`` in both cases.
+
+Test hooks (environment): ``TWIP_CAPTURE_STALL=FRAMES:SECONDS`` stops reading for SECONDS after
+FRAMES frames, once (a recorder that cannot keep up, to see a run fail with the loss named).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import mmap
+import os
+import signal
+import socket
+import struct
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+
+__all__ = ["RAW_NAME", "SUMMARY_NAME", "DEFAULT_RCVBUF", "main", "convert", "raw_socket"]
+
+RAW_NAME = "bus.raw"
+SUMMARY_NAME = "capture.json"
+DEFAULT_RCVBUF = 32 << 20  # bytes asked for; the kernel doubles it for its bookkeeping
+_HDR = struct.Struct("<dBH")
+KIND_MSGPACK = 0  # python-can's msgpack form of a Message (udp_multicast's datagram)
+_SO_MEMINFO = 55  # linux/sock_diag.h: u32 SK_MEMINFO_* array
+_SO_RCVBUFFORCE = 33
+_MEMINFO_RMEM_ALLOC, _MEMINFO_RCVBUF, _MEMINFO_DROPS = 0, 1, 8
+
+
+def raw_socket(bus: Any) -> socket.socket | None:
+    """The OS socket under a python-can bus (udp_multicast, socketcan), else None."""
+    for path in (("_multicast", "_socket"), ("socket",)):
+        obj: Any = bus
+        for attr in path:
+            obj = getattr(obj, attr, None)
+        if isinstance(obj, socket.socket):
+            return obj
+    return None
+
+
+def meminfo(sock: socket.socket) -> tuple[int, ...] | None:
+    """The socket's ``SO_MEMINFO`` counters (queued bytes, buffer size, ..., drops), None where the
+    kernel has none."""
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 9 * 4)
+    except OSError:
+        return None
+    n = len(raw) // 4
+    return struct.unpack(f"{n}I", raw[: n * 4]) if n > _MEMINFO_DROPS else None
+
+
+def grow_rcvbuf(sock: socket.socket, nbytes: int) -> tuple[int, str]:
+    """Enlarge the receive buffer: ``SO_RCVBUFFORCE`` (root, beyond ``rmem_max``), else
+    ``SO_RCVBUF``. Returns (the size the kernel reports, how it was set)."""
+    how = "SO_RCVBUFFORCE"
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, nbytes)
+    except OSError:
+        how = "SO_RCVBUF (capped by net.core.rmem_max; root lifts the cap)"
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, nbytes)
+        except OSError:
+            how = "unchanged"
+    return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF), how
+
+
+def _stall_hook() -> tuple[int, float] | None:
+    text = os.environ.get("TWIP_CAPTURE_STALL")
+    if not text:
+        return None
+    try:
+        frames, seconds = text.split(":")
+        return int(frames), float(seconds)
+    except ValueError:
+        raise SystemExit(f"twip capture: TWIP_CAPTURE_STALL must be FRAMES:SECONDS, got {text!r}") from None
+
+
+class Capture:
+    """The receive loop of one bus into a raw file (see the module docstring)."""
+
+    def __init__(self, bus: Any, raw_path: Path, rcvbuf: int = DEFAULT_RCVBUF, poll_s: float = 0.001) -> None:
+        self.bus = bus
+        self.raw_path = Path(raw_path)
+        self.poll_s = poll_s
+        self.stop_requested = False
+        self.frames = 0
+        self.peak_queue_bytes = 0
+        name = type(bus).__name__
+        self.sock = raw_socket(bus)
+        if name == "UdpMulticastBus":
+            self._take = self._take_udp
+        elif name == "SocketcanBus":
+            self._take = self._take_socketcan
+            from can.interfaces.udp_multicast.utils import pack_message
+            self._pack = pack_message
+        else:
+            raise ValueError(f"the recorder process reads udp_multicast or socketcan, not {name}")
+        if self.sock is None:
+            raise ValueError(f"no socket found under the {name} bus")
+        self.rcvbuf_bytes, self.rcvbuf_how = grow_rcvbuf(self.sock, rcvbuf)
+        self.sock.setblocking(False)  # python-can selects before reading; we read until empty
+        mi = meminfo(self.sock)
+        self.drops_at_start = mi[_MEMINFO_DROPS] if mi else None
+
+    # one frame off the socket into the file; False when the queue is empty
+    def _take_udp(self, write) -> bool:
+        got = self.bus._multicast.recv(0.0)  # python-can: select, recvmsg, SO_TIMESTAMPNS
+        if got is None:
+            return False
+        data, _addr, ts = got
+        write(_HDR.pack(ts, KIND_MSGPACK, len(data)))
+        write(data)
+        return True
+
+    def _take_socketcan(self, write) -> bool:
+        msg = self.bus.recv(0.0)  # python-can's capture_message: the frame and its kernel timestamp
+        if msg is None:
+            return False
+        data = self._pack(msg)  # every field of python-can's Message, as udp_multicast carries it
+        write(_HDR.pack(msg.timestamp, KIND_MSGPACK, len(data)))
+        write(data)
+        return True
+
+    def _drain(self, write, limit: int | None = None) -> int:
+        n = 0
+        take = self._take
+        while (limit is None or n < limit) and take(write):
+            n += 1
+        self.frames += n
+        return n
+
+    def run(self) -> None:
+        """Read until a stop is requested, then until the queue has stayed empty for 50 ms."""
+        stall = _stall_hook()
+        sock = self.sock
+        with open(self.raw_path, "wb", buffering=1 << 20) as f:
+            write = f.write
+            while not self.stop_requested:
+                mi = meminfo(sock)
+                if mi is not None and mi[_MEMINFO_RMEM_ALLOC] > self.peak_queue_bytes:
+                    self.peak_queue_bytes = mi[_MEMINFO_RMEM_ALLOC]
+                if stall is not None and self.frames >= stall[0]:
+                    time.sleep(stall[1])  # test hook: a recorder that cannot keep up
+                    stall = None
+                if not self._drain(write, None if stall is None else max(1, stall[0] - self.frames)):
+                    time.sleep(self.poll_s)
+            quiet = 0
+            while quiet < 5:
+                quiet = 0 if self._drain(write) else quiet + 1
+                time.sleep(0.01)
+
+    def kernel_drops(self) -> int | None:
+        mi = meminfo(self.sock)
+        if mi is None or self.drops_at_start is None:
+            return None
+        return mi[_MEMINFO_DROPS] - self.drops_at_start
+
+
+def read_raw(path: Path):
+    """(timestamp, kind, payload) of each record of a raw capture file; a torn last record (the
+    process killed while writing) ends the iteration."""
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
+            return
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+            off, hdr = 0, _HDR.size
+            while off + hdr <= size:
+                ts, kind, n = _HDR.unpack_from(buf, off)
+                off += hdr
+                if off + n > size:
+                    return
+                yield ts, kind, buf[off:off + n]
+                off += n
+
+
+def _decoder(kind: int):
+    if kind != KIND_MSGPACK:
+        raise ValueError(f"unknown record kind {kind}")
+    from can.interfaces.udp_multicast.utils import unpack_message
+
+    return lambda ts, data: unpack_message(data, replace={"timestamp": ts})
+
+
+def convert(raw_path: Path, log_path: Path, blf_path: Path, channel: str) -> dict:
+    """Write the candump and BLF logs from a raw capture with python-can's writers. Returns
+    ``frames``, ``per_id`` (frames per arbitration ID, hex keys) and ``undecodable``."""
+    per_id: dict[int, int] = {}
+    frames = bad = 0
+    decoders: dict[int, Any] = {}
+    writers = [can.CanutilsLogWriter(log_path, channel=channel), can.BLFWriter(blf_path, channel=1)]
+    try:
+        for ts, kind, data in read_raw(raw_path):
+            dec = decoders.get(kind) or decoders.setdefault(kind, _decoder(kind))
+            try:
+                msg = dec(ts, data)
+            except Exception:  # noqa: BLE001 - counted: a datagram that is no CAN frame
+                bad += 1
+                continue
+            msg.channel = channel
+            frames += 1
+            per_id[msg.arbitration_id] = per_id.get(msg.arbitration_id, 0) + 1
+            for w in writers:
+                w.on_message_received(msg)
+    finally:
+        for w in writers:
+            w.stop()
+    return {"frames": frames, "undecodable": bad,
+            "per_id": {f"0x{i:X}": n for i, n in sorted(per_id.items())}}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m tools.capture",
+        description="Record a bus (udp_multicast or socketcan) without losing frames: raw first, "
+                    "candump and BLF logs on SIGTERM/SIGINT. Prints one JSON line when ready and "
+                    "one with the summary (also in capture.json) at the end.")
+    p.add_argument("--out", required=True, metavar="DIR", help="directory for bus.log, bus.blf, capture.json")
+    p.add_argument("--interface", required=True, choices=("udp_multicast", "socketcan"))
+    p.add_argument("--channel", required=True, help="udp_multicast group or SocketCAN device")
+    p.add_argument("--port", type=int, help="udp_multicast UDP port")
+    p.add_argument("--log-channel", default="can0", help="channel name written into the logs (default can0)")
+    p.add_argument("--rcvbuf", type=int, default=DEFAULT_RCVBUF, metavar="BYTES",
+                   help=f"receive buffer to ask for (default {DEFAULT_RCVBUF >> 20} MiB)")
+    p.add_argument("--keep-raw", action="store_true", help="keep bus.raw after the logs are written")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from hal.bus import BusConfig, open_bus
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    extra: dict[str, Any] = {}
+    if args.interface == "udp_multicast":
+        extra = {"hop_limit": 0, **({"port": args.port} if args.port else {})}
+    cfg = BusConfig(args.interface, args.channel, None, extra)
+    cap: Capture | None = None
+    stop = []  # a stop that came before the Capture existed
+
+    def on_signal(signum, _frame):
+        stop.append(signum)
+        if cap is not None:
+            cap.stop_requested = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    t0 = time.monotonic()
+    errors: list[str] = []
+    try:
+        bus = open_bus(cfg)
+    except Exception as exc:  # noqa: BLE001 - one line for the parent
+        print(json.dumps({"error": str(exc)}), flush=True)
+        return 2
+    try:
+        cap = Capture(bus, out / RAW_NAME, rcvbuf=args.rcvbuf)
+        cap.stop_requested = bool(stop)
+        print(json.dumps({"ready": {"pid": os.getpid(), "rcvbuf_bytes": cap.rcvbuf_bytes,
+                                    "rcvbuf_how": cap.rcvbuf_how}}), flush=True)
+        try:
+            cap.run()
+        except Exception as exc:  # noqa: BLE001 - still write what was taken
+            errors.append(f"receive: {type(exc).__name__}: {exc}")
+        drops = cap.kernel_drops()
+    finally:
+        bus.shutdown()
+    t1 = time.monotonic()
+    summary: dict[str, Any] = {"captured": cap.frames, "kernel_drops": drops, "rcvbuf_bytes": cap.rcvbuf_bytes,
+                               "rcvbuf_how": cap.rcvbuf_how, "peak_queue_bytes": cap.peak_queue_bytes,
+                               "receive_s": round(t1 - t0, 3)}
+    try:
+        summary.update(convert(out / RAW_NAME, out / "bus.log", out / "bus.blf", args.log_channel))
+        if not args.keep_raw:
+            (out / RAW_NAME).unlink()
+    except Exception as exc:  # noqa: BLE001
+        errors.append(f"writing the logs: {type(exc).__name__}: {exc} (the raw capture is kept in {out / RAW_NAME})")
+    summary["write_s"] = round(time.monotonic() - t1, 3)
+    summary["errors"] = errors
+    (out / SUMMARY_NAME).write_text(json.dumps(summary, indent=2))
+    try:
+        print(json.dumps({"summary": summary}), flush=True)
+    except OSError:  # the parent is gone (killed): capture.json holds the summary
+        pass
+    return 1 if errors else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
