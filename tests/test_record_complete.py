@@ -89,11 +89,34 @@ def test_a_lockstep_run_logs_every_frame_the_nodes_sent(tmp_path):
     assert "bus.raw" not in os.listdir(tmp_path / "run")
 
 
+LOSSY = {"TWIP_CAPTURE_STALL": "3000:1.5", "TWIP_CAPTURE_RCVBUF": "65536"}
+
+
+@pytest.mark.bus
+@pytest.mark.parametrize("argv", [
+    ["compare", "payload-longitudinal", "--controllers", "pid"],
+    ["demo", "--scenarios", "payload-longitudinal"],
+    ["faults", "--only", "none", "--scenarios", "climb"],
+], ids=["compare", "demo", "faults"])
+def test_compare_demo_and_faults_fail_on_an_incomplete_record(tmp_path, argv):
+    """The commands that print tables from bus runs: exit 1 with the loss named, no table row
+    from the lossy run."""
+    out = ["--out", str(tmp_path / "f")] if argv[0] == "faults" else ["--plot", str(tmp_path / "p")]
+    r = subprocess.run([sys.executable, "-m", "tools.cli", *argv, *out], capture_output=True, text=True,
+                       env={**os.environ, **LOSSY}, timeout=600, cwd=tmp_path)
+    assert r.returncode == 1, (r.stdout[-2000:], r.stderr[-2000:])
+    assert "record incomplete" in r.stderr and "frames sent are not in the log" in r.stderr, r.stderr[-2000:]
+    if argv[0] == "faults":
+        assert "FAILED" in r.stdout
+    else:
+        assert " pid " not in r.stdout  # no metrics row
+
+
 @pytest.mark.bus
 def test_a_recorder_that_cannot_keep_up_fails_the_run_and_names_the_loss(tmp_path):
     """The recorder stops reading for 1.5 s with a 64 KiB receive buffer: thousands of frames
     overflow it. The run must fail (exit 1), name the loss per message, print no table."""
-    env = {**os.environ, "TWIP_CAPTURE_STALL": "3000:1.5", "TWIP_CAPTURE_RCVBUF": "65536"}
+    env = {**os.environ, **LOSSY}
     out = tmp_path / "lossy"
     r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "ramp-climb", "--controller", "pid",
                         "--bus", "udp", "--out", str(out)], capture_output=True, text=True, env=env, timeout=600)

@@ -58,29 +58,59 @@ def _modes(text: str) -> tuple:
     return modes
 
 
+class BusRunner:
+    """A bus run per controller (fresh udp channel each) via cmd_run.run_over_bus, each run's logs
+    in its own directory under ``runs_dir``; ``records`` keeps each run's record verdict (a run
+    whose record is incomplete raises RunError: no figures from it, docs/record.md)."""
+
+    def __init__(self, bus: str, runs_dir="runs") -> None:
+        from .cmd_run import BusUnavailable, resolve_bus
+        try:
+            resolve_bus(bus)  # an unavailable transport is bad input (exit 2) before any run
+        except BusUnavailable as e:
+            from .cli import UsageError
+            raise UsageError(str(e)) from None
+        self.bus = bus
+        self.runs_dir = runs_dir
+        self.records: list[dict] = []
+
+    def __call__(self, sc, mode):
+        from .cmd_run import default_out_dir, run_over_bus
+        rec, info = run_over_bus(sc, mode, bus=self.bus, out_dir=default_out_dir(sc.name, mode, self.runs_dir))
+        self.records.append(info["record"])
+        return rec
+
+    def summary(self, since: int = 0) -> str:
+        """One line on the records of the runs since run ``since``."""
+        rs = self.records[since:]
+        logged = sum(r["logged"] for r in rs)
+        drops = sum(r.get("kernel_drops") or 0 for r in rs)
+        ok = sum(1 for r in rs if r["complete"])
+        return (f"records: {ok} of {len(rs)} runs complete, {logged:,} frames logged = frames sent "
+                f"(per message, against the nodes' counters), kernel drops {drops}")
+
+
 def _runner(bus: str, runs_dir="runs"):
-    """inprocess.run, or a bus run per controller (fresh udp channel each) via cmd_run.run_over_bus,
-    each run's logs in its own directory under ``runs_dir``."""
+    """inprocess.run, or a :class:`BusRunner`."""
     if bus == "inprocess":
         return inprocess.run
-    from .cmd_run import BusUnavailable, default_out_dir, resolve_bus, run_over_bus
-    try:
-        resolve_bus(bus)  # an unavailable transport is bad input (exit 2) before any run
-    except BusUnavailable as e:
-        from .cli import UsageError
-        raise UsageError(str(e)) from None
-    return lambda sc, mode: run_over_bus(sc, mode, bus=bus, out_dir=default_out_dir(sc.name, mode, runs_dir))[0]
+    return BusRunner(bus, runs_dir)
 
 
 def _do_compare(args) -> int:
     sc = build(args.scenario, slope_deg=args.slope, speed_mps=args.speed, payload_kg=args.payload,
                friction=False if args.no_friction else None, seed=args.seed)
     runs_dir = os.path.join(args.plot, "runs") if args.plot else "runs"
-    res = compare(sc, _runner(args.bus, runs_dir), _modes(args.controllers), plot_dir=args.plot)
+    runner = _runner(args.bus, runs_dir)
+    res = compare(sc, runner, _modes(args.controllers), plot_dir=args.plot)
+    if isinstance(runner, BusRunner):
+        res["records"] = runner.records
     if args.json:
         print(json.dumps(res, indent=2))
     else:
         print(format_table(res))
+        if isinstance(runner, BusRunner):
+            print(runner.summary())
         if args.plot:
             print(f"figures in {args.plot}/")
     return 0
@@ -100,9 +130,13 @@ def _do_demo(args) -> int:
     print(f"twip demo: {len(names)} scenarios x {len(MODES)} controllers, {where}\n", flush=True)
     for name in names:
         t0 = time.perf_counter()
+        n0 = len(getattr(runner, "records", ()))
         res = compare(build(name), runner, MODES, plot_dir=args.plot)
         results.append(res)
         print(format_table(res))
+        if isinstance(runner, BusRunner):
+            res["records"] = runner.records[n0:]
+            print(runner.summary(n0))
         print(f"({time.perf_counter() - t0:.1f} s)\n", flush=True)
     print(f"figures in {args.plot}/")
     if args.json:
