@@ -50,7 +50,7 @@ from hal.bus import BusConfig, open_bus
 from hal.dbc import load_database
 
 from .capture import DEFAULT_RCVBUF
-from .procs import _pdeathsig
+from .procs import set_pdeathsig
 from .record import FIELDS, Record
 
 __all__ = ["BusLogger", "record_from_log", "LOG_NAMES", "log_channel_name", "PROCESS_INTERFACES"]
@@ -213,7 +213,7 @@ class BusLogger:
             argv += ["--port", str(port)]
         self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True, start_new_session=True,
-                                     preexec_fn=_pdeathsig if sys.platform.startswith("linux") else None)
+                                     preexec_fn=set_pdeathsig if sys.platform.startswith("linux") else None)
         for target, stream in ((self._read_stdout, self.proc.stdout), (self._read_stderr, self.proc.stderr)):
             th = threading.Thread(target=target, args=(stream,), daemon=True, name="twip-recorder-io")
             th.start()

@@ -35,7 +35,7 @@ class ProcTimeout(Exception):
         super().__init__(f"timeout after {timeout_s:g} s waiting for {', '.join(names)}")
 
 
-def _pdeathsig() -> None:  # runs in the child between fork and exec
+def set_pdeathsig() -> None:  # runs in the child between fork and exec
     try:
         import ctypes
         libc = ctypes.CDLL(None, use_errno=True)
@@ -146,7 +146,7 @@ class ProcessGroup:
         popen = subprocess.Popen(
             list(argv), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             text=True, bufsize=1, env=full_env, cwd=cwd, start_new_session=True,
-            preexec_fn=_pdeathsig if sys.platform.startswith("linux") else None)
+            preexec_fn=set_pdeathsig if sys.platform.startswith("linux") else None)
         p = Proc(name, list(argv), popen, time.monotonic())
         self.procs[name] = p
         echo_to = self.echo_stderr if echo is None or echo else None
