@@ -9,7 +9,7 @@ cancels D is u = u_nom - (its preimage of D^):
   input, B~ = [[1/r, 1/r, 0], [-1, -1, 1], [d/(2r), -d/(2r), 0]] is square, and
   -B~^-1 D^ = -[r d1/2 + r d3/d,  r d1/2 - r d3/d,  r d1 + d2]: two wheel torques and a gravity
   moment mB g l sin(theta_ref) = -(r d1 + d2), i.e. the real-time pitch reference of Eq. 12.
-  Worked check (MODEL.md): an uphill 10 deg ramp gives d1 = -Mt g sin(alpha) = -37.48 N, so
+  Worked check (docs/model.md): an uphill 10 deg ramp gives d1 = -Mt g sin(alpha) = -37.48 N, so
   +2.38 N m per wheel and theta_ref = +10.59 deg, Eq. 3's equilibrium.
 """
 from __future__ import annotations

@@ -53,7 +53,7 @@ class NominalModel:
         c = math.cos(theta)
         self.m12 = self.mBl * c
         self.m33 = self.m33_0 - self.dd * s * s
-        # c(q, q') = C q' of MODEL.md; G at alpha = 0: [0, -mB g l sin(theta), 0]
+        # c(q, q') = C q' of docs/model.md; G at alpha = 0: [0, -mB g l sin(theta), 0]
         self.n1 = -self.mBl * s * (thd * thd + psid * psid)
         self.n2 = self.dd * s * c * psid * psid - self.mBgl * s
         self.n3 = self.mBl * s * xd * psid - 2.0 * self.dd * s * c * thd * psid

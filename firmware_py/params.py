@@ -1,6 +1,6 @@
 """Robot parameters, gains and limits of the controller: frozen, validated at construction.
 
-Sign conventions are those of ../MODEL.md (stated once, in README "Conventions"):
+Sign conventions are those of docs/model.md (stated once there; README "Conventions" in short):
 x forward along the heading, theta pitch from the gravity vertical (positive: top leaning
 forward), psi yaw counter-clockwise about the ground normal, tau = [T_R, T_L] torque applied to
 each wheel by its motor (reaction on the body); the right wheel sits at -d/2 along the axle.

@@ -1,6 +1,6 @@
 """The nonlinear TWIP plant: the simulated "real world" (truth) of the robot.
 
-Equations of motion (``/work/shared/MODEL.md``, re-derived independently in
+Equations of motion (``docs/model.md``, re-derived independently in
 ``tests/test_plant_derivation.py``)::
 
     M(ths) q'' + c(ths, q') + G(ths, psi, alpha) = B tau + Q_friction,   q = [x, theta, psi]

@@ -108,7 +108,7 @@ def test_no_controller_falls(name):
 
 
 def test_filtered_observer_form_gives_the_same_steady_estimate():
-    # MODEL.md: both observer forms give the same steady d1 on a ramp, -Mt g sin(alpha)
+    # docs/model.md: both observer forms give the same steady d1 on a ramp, -Mt g sin(alpha)
     from dataclasses import replace
     sc = build("ramp-climb", friction=False)
     p = RobotParams()

@@ -1,4 +1,4 @@
-"""Compensation (Eq. 6, 10-12): signs checked against MODEL.md's worked example and numpy."""
+"""Compensation (Eq. 6, 10-12): signs checked against docs/model.md's worked example and numpy."""
 import math
 
 import numpy as np
@@ -28,7 +28,7 @@ def settle(comp, d, n=2000):
 
 
 def test_ramp_worked_check_gives_eq3():
-    # GIVEN the steady ramp disturbance of MODEL.md: d1 = -Mt g sin(10 deg), d2 = d3 = 0
+    # GIVEN the steady ramp disturbance of docs/model.md: d1 = -Mt g sin(10 deg), d2 = d3 = 0
     d1 = -MT * P.g_mps2 * math.sin(math.radians(10.0))
     assert d1 == pytest.approx(-37.48, abs=0.01)
     # WHEN the modulated compensation has settled (theta_ref is rate limited)

@@ -13,7 +13,7 @@ def ctrl(mode="pid", **kw):
 
 
 def test_leaning_forward_drives_wheels_forward():
-    # theta > 0 (top forward): positive torque moves the wheels under the body (MODEL.md:
+    # theta > 0 (top forward): positive torque moves the wheels under the body (docs/model.md:
     # x'' = +0.787 u, theta'' = -4.24 u)
     c = ctrl()
     c.step(0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)

@@ -1,6 +1,6 @@
 """Both NDOB forms converge to a constant disturbance on the nominal model's own trajectories.
 
-The trajectory is integrated here from MODEL.md's equations with numpy (RK4, fine step), with a
+The trajectory is integrated here from docs/model.md's equations with numpy (RK4, fine step), with a
 known D and a persistently exciting torque, and fed to the observers at the control rate.
 """
 import math

@@ -28,7 +28,7 @@ def test_equal_positive_torques_drive_forward_and_pitch_back():
 def test_right_torque_larger_turns_ccw():
     plant = Plant(IDEAL)
     _, _, psdd = _applied(plant, 1.0, -1.0)
-    # psi'' = (d/2r)(T_R - T_L)/m33 at upright (MODEL.md)
+    # psi'' = (d/2r)(T_R - T_L)/m33 at upright (docs/model.md)
     assert psdd == pytest.approx((0.47 / (2 * 0.127)) * 2.0 / 0.57695, rel=1e-4)
     for _ in range(50):
         plant.advance(0.002)

@@ -14,7 +14,7 @@ The no-slip constraints are nonholonomic; they are embedded by writing every vel
 independent speeds [u_x, u_th, u_psi] through the kinematic equations
 ``S' = u_x cos psi, Y' = u_x sin psi, psi' = u_psi, ths' = u_th, phi_R/L' = (u_x +/- (d/2) u_psi)/r``
 (the contact point of each wheel then has zero velocity; asserted below). Nothing here is copied
-from MODEL.md's formulas; only its reference numbers are used at the end.
+from docs/model.md's formulas; only its reference numbers are used at the end.
 """
 
 from __future__ import annotations
@@ -228,7 +228,7 @@ def test_plant_step_accelerations_match_derivation(payload, friction):
 
 
 # --------------------------------------------------------------------------------------------
-# MODEL.md reference numbers, through the plant's own step
+# docs/model.md reference numbers, through the plant's own step
 # --------------------------------------------------------------------------------------------
 def test_m33_at_upright():
     m, _, _ = dynamics_terms(PlantParams(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -243,7 +243,7 @@ def _accels_after_tiny_step(plant, theta, u):
 
 
 def test_flat_linearization_by_finite_differences():
-    """x'' = -6.4407 theta + 0.78697 u, theta'' = 59.118 theta - 4.24089 u (MODEL.md)."""
+    """x'' = -6.4407 theta + 0.78697 u, theta'' = 59.118 theta - 4.24089 u (docs/model.md)."""
     plant = Plant(PlantParams(friction_enabled=False, motor_lag_s=0.0))
     e = 1e-5
     xp, tp = _accels_after_tiny_step(plant, e, 0.0)
