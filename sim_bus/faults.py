@@ -1,6 +1,6 @@
 """Bus-level fault injection for ``twip-sim``: :class:`FaultSpec` (the ``--fault SPEC`` grammar) and
 :class:`FaultInjector`, which sits between the simulated devices and the bus (every frame the
-:class:`~sim_bus.nodes.SimServer` sends passes through :meth:`FaultInjector.send`) and between the
+:class:`~sim_bus.server.SimServer` sends passes through :meth:`FaultInjector.send`) and between the
 plant/sensors and the device encoders (sensor and driver faults).
 
 Grammar: ``KIND[:key=value[,key=value...]]`` (see :data:`FAULT_HELP`). Times are SIM time in s
@@ -30,6 +30,8 @@ from typing import Any, Callable, Iterable
 import can
 
 from hal.e2e import e2e_crc, protect
+
+from .devices import SIM_TX_NAMES, make_codecs
 
 __all__ = [
     "FaultSpec",
@@ -103,16 +105,12 @@ FAULT_HELP = (
 
 @lru_cache(maxsize=1)
 def _codecs():
-    from .nodes import make_codecs
-
     return make_codecs()
 
 
 @lru_cache(maxsize=1)
 def _sim_names() -> dict[str, str]:
     """lower-case name -> DBC name, for every frame the simulator sends."""
-    from .nodes import SIM_TX_NAMES
-
     return {n.lower(): n for n in SIM_TX_NAMES}
 
 
@@ -521,9 +519,9 @@ class _Fault:
 
 
 class FaultInjector:
-    """Applies a list of faults to one :class:`~sim_bus.nodes.SimServer`.
+    """Applies a list of faults to one :class:`~sim_bus.server.SimServer`.
 
-    Hooks the server calls (``sim_bus/nodes.py``, marked "fault injection hook"):
+    Hooks the server calls (``sim_bus/server.py``, marked "fault injection hook"):
 
     * :meth:`send` for every frame instead of the bus (``out`` sends a frame on the bus);
     * :meth:`before_sample` before the sensors sample the plant at sim time ``t_s``;

@@ -17,9 +17,10 @@ import sys
 from hal.bus import BusConfig, BusOpenError, open_node_bus
 
 from . import kernel
+from .devices import SIM_TX_NAMES, make_codecs
 from .faults import FAULT_HELP, parse_fault  # fault injection hook
-from .nodes import SIM_TX_NAMES, SimServer, make_codecs
 from .scenarios import BUILDERS, ScenarioError, build
+from .server import SimServer
 
 EXIT_OK = 0
 EXIT_ERROR = 1

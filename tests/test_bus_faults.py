@@ -17,9 +17,9 @@ from hal.bus import unique_udp_channel
 from hal.dbc import load_database
 from sim_bus.scenarios import build
 from tools import metrics
+from tools.buslog import BusLogger
+from tools.busrun import bus_args, check_record, run_over_bus, scenario_args
 from tools.cmd_faults import Case, run_case
-from tools.cmd_run import bus_args, check_record, run_over_bus, scenario_args
-from tools.logrecord import BusLogger
 from tools.procs import ProcessGroup
 
 pytestmark = [pytest.mark.bus, pytest.mark.slow]

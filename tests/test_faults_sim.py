@@ -25,8 +25,8 @@ from hal.codec import CodecSet
 from hal.e2e import E2EChecker, E2EProtector, E2EStatus, e2e_crc
 from sim_bus import main as sim_main
 from sim_bus.faults import FaultInjector, FaultSpec, parse_fault
-from sim_bus.nodes import SimServer
 from sim_bus.scenarios import Command, Scenario
+from sim_bus.server import SimServer
 
 C = CodecSet.from_dbc()
 ID = {c.name: c.frame_id for c in C}

@@ -14,7 +14,7 @@ import pytest
 
 from sim_bus.scenarios import build
 from firmware_py import rt
-from tools.cmd_run import run_over_bus, speed_args
+from tools.busrun import run_over_bus, speed_args
 
 pytestmark = pytest.mark.bus
 

@@ -1,4 +1,4 @@
-"""tools.logrecord: a candump log of a few synthetic ticks (cantools-encoded, in the protocol's
+"""tools.logparse, tools.buslog: a candump log of a few synthetic ticks (cantools-encoded, in the protocol's
 order) is turned back into the Record's rows; missing frames are held and counted; the BLF and
 candump writers of BusLogger produce files python-can and ``cantools decode`` read."""
 from __future__ import annotations
@@ -14,7 +14,8 @@ import pytest
 
 from hal.bus import BusConfig, open_bus
 from hal.dbc import DBC_PATH, load_database
-from tools.logrecord import BusLogger, record_from_log
+from tools.buslog import BusLogger
+from tools.logparse import record_from_log
 
 DB = load_database()
 DT = 0.002

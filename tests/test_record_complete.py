@@ -24,9 +24,9 @@ import pytest
 
 from hal.bus import open_bus, unique_udp_channel
 from sim_bus.scenarios import build
-from tools.cmd_run import check_record, run_over_bus
+from tools.buslog import BusLogger
+from tools.busrun import check_record, run_over_bus
 from tools.completeness import check, message_names
-from tools.logrecord import BusLogger
 
 NAMES = message_names()
 ID = {v: k for k, v in NAMES.items()}
@@ -140,7 +140,7 @@ def test_the_recorder_writes_its_logs_when_its_parent_dies(tmp_path):
     script = (
         "import sys, time\n"
         "from hal.bus import BusConfig\n"
-        "from tools.logrecord import BusLogger\n"
+        "from tools.buslog import BusLogger\n"
         f"cfg = BusConfig('udp_multicast', {cfg.channel!r}, None, {cfg.kwargs!r})\n"
         f"log = BusLogger(cfg, {str(tmp_path / 'run')!r}).start()\n"
         "print(log.ready['pid'], flush=True)\n"

@@ -1,4 +1,4 @@
-"""sim_bus.nodes / twip-sim: the simulator's side of docs/bus-protocol.md.
+"""sim_bus.devices, sim_bus.server / twip-sim: the simulator's side of docs/bus-protocol.md.
 
 A fake firmware in the test (hal codecs + E2E) drives a SimServer over python-can's ``virtual``
 interface (server in a thread), and ``python -m sim_bus.main`` over udp_multicast in a child
@@ -23,21 +23,13 @@ from hal.bus import BusConfig, open_node_bus, unique_udp_channel
 from hal.codec import CodecSet
 from hal.e2e import E2EChecker, E2EProtector, E2EStatus
 from sim_bus import main as sim_main
-from sim_bus.nodes import (
-    FAULT_WATCHDOG,
-    LOCKSTEP_STALL_S,
-    MotorDriverNode,
-    ScenarioNode,
-    SimServer,
-    TruthNode,
-    make_codecs,
-    payload_of,
-    wrap_int24,
-)
+from sim_bus.devices import FAULT_WATCHDOG, MotorDriverNode, ScenarioNode, TruthNode, make_codecs, wrap_int24
 from sim_bus.plant import Plant, PlantParams, dynamics_terms, input_matrix
 from sim_bus.scenarios import Command, PayloadEvent, Scenario, build
 from sim_bus.sensors import SensorParams, Sensors
+from sim_bus.server import LOCKSTEP_STALL_S, SimServer
 from sim_bus.terrain import Terrain
+from sim_bus.world import payload_of
 
 REPO = Path(__file__).resolve().parent.parent
 C = CodecSet.from_dbc()  # the fake firmware's codecs (the server compiles its own)

@@ -12,8 +12,8 @@ from firmware_py.controller import Controller
 from firmware_py.loop import FirmwareLoop
 from firmware_py.params import ControllerParams
 from hal.bus import NodeBus
-from sim_bus.nodes import SimServer
 from sim_bus.scenarios import build
+from sim_bus.server import SimServer
 from tools import inprocess
 
 pytestmark = pytest.mark.slow

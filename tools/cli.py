@@ -8,12 +8,9 @@ import argparse
 import sys
 
 from . import cmd_bench, cmd_busload, cmd_compare, cmd_faults, cmd_gains, cmd_run, cmd_scenarios
+from .errors import UsageError
 
 COMMANDS = (cmd_scenarios, cmd_compare, cmd_gains, cmd_run, cmd_faults, cmd_busload, cmd_bench)
-
-
-class UsageError(Exception):
-    """Bad input from the user: printed as one line, exit code 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,7 +32,7 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"twip {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except RuntimeError as e:  # a run over the bus failed (tools.cmd_run.RunError)
+    except RuntimeError as e:  # a run over the bus failed (tools.busrun.RunError)
         print(f"twip {args.command}: error: {e}", file=sys.stderr)
         return 1
     except ValueError as e:  # parameter and scenario validation errors name the field

@@ -5,7 +5,10 @@ import json
 import shlex
 import sys
 
-from . import bench as B
+from .bench.common import SECTIONS
+from .bench.report import format_report
+from .bench.suite import run_all
+from .errors import UsageError
 
 
 def add_subparser(sub) -> None:
@@ -23,19 +26,18 @@ def add_subparser(sub) -> None:
     p.add_argument("--rt-options", default="", metavar="'OPTS'",
                    help="extra twip-fw options for the real-time runs, e.g. \"--gc-freeze --spin-us 200\": each "
                         "real-time case runs without and with them (a single option: --rt-options=--gc-freeze)")
-    p.add_argument("--sections", default=",".join(B.SECTIONS), metavar="LIST",
-                   help=f"comma-separated subset of {','.join(B.SECTIONS)} (default: all)")
+    p.add_argument("--sections", default=",".join(SECTIONS), metavar="LIST",
+                   help=f"comma-separated subset of {','.join(SECTIONS)} (default: all)")
     p.add_argument("--realtime-s", type=float, metavar="S",
                    help="duration of each real-time case and of the sleep baseline (default 20 s, --quick 3 s)")
     p.set_defaults(func=_do_bench)
 
 
 def _do_bench(args) -> int:
-    from .cli import UsageError
     sections = tuple(s.strip() for s in args.sections.split(",") if s.strip())
-    bad = [s for s in sections if s not in B.SECTIONS]
+    bad = [s for s in sections if s not in SECTIONS]
     if bad or not sections:
-        raise UsageError(f"--sections: unknown {', '.join(bad) or '(none)'}; choose from {', '.join(B.SECTIONS)}")
+        raise UsageError(f"--sections: unknown {', '.join(bad) or '(none)'}; choose from {', '.join(SECTIONS)}")
     try:
         opts = shlex.split(args.rt_options)
     except ValueError as e:
@@ -46,10 +48,10 @@ def _do_bench(args) -> int:
     def progress(msg: str) -> None:
         print(f"twip bench: {msg} ...", file=sys.stderr, flush=True)
 
-    res = B.run_all(quick=args.quick, rt_options=opts, sections=sections, progress=progress,
-                    realtime_s=args.realtime_s)
+    res = run_all(quick=args.quick, rt_options=opts, sections=sections, progress=progress,
+                  realtime_s=args.realtime_s)
     if args.json:
         print(json.dumps(res, indent=2, default=str))
     else:
-        print(B.format_report(res))
+        print(format_report(res))
     return 0

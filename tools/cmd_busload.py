@@ -6,6 +6,8 @@ import math
 
 from hal import busload as BL
 
+from .errors import UsageError
+
 
 def add_subparser(sub) -> None:
     p = sub.add_parser(
@@ -49,7 +51,6 @@ def format_summary(s: dict) -> str:
 
 
 def _do_busload(args) -> int:
-    from .cli import UsageError
     if not (math.isfinite(args.rate) and args.rate > 0):
         raise UsageError(f"--rate: must be a positive number of Hz, got {args.rate:g}")
     if args.status_every < 1:

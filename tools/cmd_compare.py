@@ -9,7 +9,9 @@ from firmware_py.params import MODES
 from sim_bus.scenarios import BUILDERS, build
 
 from . import inprocess
+from .busrun import BusUnavailable, default_out_dir, resolve_bus, run_over_bus
 from .compare import compare, format_table
+from .errors import UsageError
 
 
 def _scenario_options(p) -> None:
@@ -53,29 +55,25 @@ def _modes(text: str) -> tuple:
     modes = tuple(m.strip() for m in text.split(",") if m.strip())
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
-        from .cli import UsageError
         raise UsageError(f"--controllers: unknown {', '.join(bad) or '(none)'}; choose from {', '.join(MODES)}")
     return modes
 
 
 class BusRunner:
-    """A bus run per controller (fresh udp channel each) via cmd_run.run_over_bus, each run's logs
+    """A bus run per controller (fresh udp channel each) via busrun.run_over_bus, each run's logs
     in its own directory under ``runs_dir``; ``records`` keeps each run's record verdict (a run
     whose record is incomplete raises RunError: no figures from it, docs/record.md)."""
 
     def __init__(self, bus: str, runs_dir="runs") -> None:
-        from .cmd_run import BusUnavailable, resolve_bus
         try:
             resolve_bus(bus)  # an unavailable transport is bad input (exit 2) before any run
         except BusUnavailable as e:
-            from .cli import UsageError
             raise UsageError(str(e)) from None
         self.bus = bus
         self.runs_dir = runs_dir
         self.records: list[dict] = []
 
     def __call__(self, sc, mode):
-        from .cmd_run import default_out_dir, run_over_bus
         rec, info = run_over_bus(sc, mode, bus=self.bus, out_dir=default_out_dir(sc.name, mode, self.runs_dir))
         self.records.append(info["record"])
         return rec
@@ -124,7 +122,6 @@ def _do_demo(args) -> int:
         names = [n.strip() for n in args.scenarios.split(",") if n.strip()]
         bad = [n for n in names if n not in BUILDERS]
         if bad:
-            from .cli import UsageError
             raise UsageError(f"--scenarios: unknown {', '.join(bad)}; known: {', '.join(BUILDERS)}")
     where = "in one process" if args.bus == "inprocess" else "over the bus (twip-sim + twip-fw, lockstep)"
     print(f"twip demo: {len(names)} scenarios x {len(MODES)} controllers, {where}\n", flush=True)

@@ -25,7 +25,8 @@ from firmware_py.params import ControllerParams
 from hal.dbc import load_database
 from sim_bus.scenarios import build
 
-from .cmd_run import RunError, run_over_bus
+from .busrun import RunError, run_over_bus
+from .errors import UsageError
 
 KEYS = ("fault", "severity", "scenario", "detected", "ticks_to_detect", "final_state", "fell",
         "torque_out_of_limits", "bad_frames_used", "record")
@@ -209,7 +210,6 @@ def format_rows(rows) -> str:
 
 
 def _do_faults(args) -> int:
-    from .cli import UsageError
     scen = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     bad = [s for s in scen if s not in ONSET]
     if bad or not scen:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 
+from .errors import UsageError
 from .gains import lqr, pid_gains
 
 
@@ -17,7 +18,6 @@ def add_subparser(sub) -> None:
 
 
 def _do_gains(args) -> int:
-    from .cli import UsageError
     try:
         q = tuple(float(x) for x in args.q.split(","))
     except ValueError:

@@ -5,7 +5,7 @@ Three independent counts meet here:
 * what each node says it sent, per arbitration ID (``tx_frames`` in ``twip-fw``'s status line and
   in ``twip-sim``'s ``{"sim": ...}`` line: every frame python-can accepted, counted by
   :class:`hal.bus.NodeBus`);
-* what the recorder holds, per ID (:class:`tools.logrecord.BusLogger`'s summary), and what the
+* what the recorder holds, per ID (:class:`tools.buslog.BusLogger`'s summary), and what the
   kernel says it dropped from the recorder's socket (``SO_MEMINFO`` drops);
 * the per-tick counters inside the frames: every tick of the run must have its truth frames and
   its motor commands (``record_from_log``'s ``missing``), where no fault was injected to withhold

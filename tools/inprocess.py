@@ -9,28 +9,11 @@ import math
 
 from firmware_py.controller import Controller
 from firmware_py.params import ControllerParams, RobotParams
-from sim_bus.plant import Payload, Plant, PlantParams
 from sim_bus.scenarios import Scenario
-from sim_bus.sensors import SensorParams, Sensors
-from sim_bus.terrain import Terrain
+from sim_bus.sensors import SensorParams
+from sim_bus.world import make_world, payload_of
 
 from .record import Record
-
-
-def make_world(sc: Scenario, physics_rate_hz: float = 2000.0,
-               sensor_params: SensorParams | None = None, jit: bool | None = None) -> tuple[Plant, Sensors]:
-    """The plant (at rest on the scenario's terrain) and its sensors; ``jit`` as in :class:`Plant`."""
-    terrain = Terrain.from_segments(sc.terrain)
-    plant = Plant(PlantParams(friction_enabled=sc.friction, physics_rate_hz=physics_rate_hz), terrain, jit=jit)
-    plant.reset()
-    return plant, Sensors(sensor_params or SensorParams(), seed=sc.seed)
-
-
-def payload_of(ev) -> Payload | None:
-    if ev.mass_kg <= 0:
-        return None
-    return Payload(mass_kg=ev.mass_kg, forward_m=ev.forward_m, lateral_m=ev.lateral_m,
-                   height_m=ev.height_m)
 
 
 def run(sc: Scenario, mode: str, params: ControllerParams | None = None,

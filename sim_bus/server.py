@@ -1,5 +1,5 @@
-"""Simulated bus nodes of ``twip-sim``: motor drivers, IMU, scenario (HOST) node, truth frames,
-heartbeats, and :class:`SimServer` that runs them against a python-can bus.
+"""The simulator on one bus (``twip-sim``): :class:`SimServer` runs the plant, its sensors and every
+simulated device (``sim_bus/devices.py``) against a python-can bus; :class:`SimStats` its counters.
 
 The protocol is ``docs/bus-protocol.md``; every frame is in ``dbc/twip.dbc``. One control tick k:
 FW sends ``Sync(k)``; the simulator answers with ``DriveCmd`` (at its 20 ms DBC cycle and on each
@@ -18,8 +18,8 @@ Two clocks:
   physics substeps before each sample, before each torque change and on receive timeouts; a Sync
   makes the devices sample now.
 
-Hot path: every node holds its own compiled codecs (one reusable ``can.Message`` per frame ID) and
-E2E protectors; no cantools call and no message construction per frame.
+The world (plant and sensors) is :func:`sim_bus.world.make_world`'s, as for the one-process run.
+Fault injection (``sim_bus/faults.py``) is imported here; it never imports the server.
 
 Never imports ``firmware_py``.
 """
@@ -29,414 +29,37 @@ from __future__ import annotations
 import logging
 import math
 import time
-from functools import lru_cache
 from typing import Any, Callable
 
 from hal.bus import NodeBus
-from hal.codec import CodecSet
-from hal.e2e import VALID, E2EChecker, E2EProtector, E2EStatus
 
-from .plant import Payload, Plant, PlantParams
+from .devices import (
+    DRIVE_PERIOD_S,
+    SIM_TX_NAMES,
+    STATE_OPERATIONAL,
+    STATE_STOPPED,
+    HeartbeatNode,
+    ImuNode,
+    MotorDriverNode,
+    ScenarioNode,
+    TruthNode,
+    make_codecs,
+)
+from .faults import FaultInjector, format_counts  # fault injection hook
 from .scenarios import Scenario
-from .sensors import SensorParams, SensorReading, Sensors
-from .terrain import Terrain
+from .sensors import SensorParams
+from .world import make_world
 
-__all__ = [
-    "MotorDriverNode",
-    "ImuNode",
-    "ScenarioNode",
-    "TruthNode",
-    "HeartbeatNode",
-    "SimServer",
-    "SimStats",
-    "make_codecs",
-    "payload_of",
-    "wrap_int24",
-    "SIM_TX_NAMES",
-    "STATE_PRE_OPERATIONAL",
-    "STATE_OPERATIONAL",
-    "STATE_STOPPED",
-]
+__all__ = ["SimServer", "SimStats"]
 
-# NMT-like heartbeat states (Heartbeat_*_State)
-STATE_STOPPED = 4
-STATE_OPERATIONAL = 5
-STATE_PRE_OPERATIONAL = 127
-
-# MotorFb_*_State
-DRV_OFF = 0
-DRV_TORQUE = 1
-DRV_WATCHDOG = 2
-
-# MotorStatus_*_Faults bit of a tripped command watchdog (docs/bus-protocol.md, "Watchdog": bit 0)
 STATUS_EVERY_TICKS = 5  # MotorStatus_R/L on every 5th Sync
 LOCKSTEP_STALL_S = 1.0  # lockstep: wall time without a Sync before the drives' watchdog clock runs on
-FAULT_WATCHDOG = 1 << 5  # bit 5: command watchdog (dbc/twip.dbc, MotorStatus_*_Faults)
 
 HEARTBEAT_PERIOD_S = 0.1  # 10 Hz of wall time
 STATUS_PERIOD_S = 0.05  # MotorStatus while the watchdog is tripped: 20 Hz of wall time
-IMU_ACCEL_DECIMATION = 5  # ImuAccel every 5th tick
-DRIVE_PERIOD_S = 0.02  # DriveCmd's DBC cycle time (GenMsgCycleTime 20 ms)
 FAST_FRAMES = 8  # frames the simulator takes back to back before its loop's bookkeeping again
 DEFAULT_PERIOD_US = 2000
 _MAX_GAP_TICKS = 1000  # a Sync jump beyond this is a re-numbering, not lost Syncs: advance one tick
-_TWO_PI = 2.0 * math.pi
-
-#: Every frame the simulator sends (its TX IDs are registered in the NodeBus to drop the echo).
-SIM_TX_NAMES = (
-    "DriveCmd", "MotorFb_R", "MotorFb_L", "ImuMotion", "ImuAccel", "MotorStatus_R", "MotorStatus_L",
-    "TruthPose", "TruthVel", "TruthTerrain", "TruthTorque", "TruthDist",
-    "Heartbeat_DRV_R", "Heartbeat_DRV_L", "Heartbeat_IMU", "Heartbeat_SIM", "Heartbeat_HOST",
-)
-
-Send = Callable[[Any], None]
-
-
-@lru_cache(maxsize=1)
-def _database():
-    from hal.dbc import load_database
-
-    return load_database()
-
-
-def make_codecs() -> CodecSet:
-    """A fresh compiled codec set (its reusable messages belong to one sender only)."""
-    return CodecSet(_database())
-
-
-def wrap_int24(counts: int) -> int:
-    """Encoder counts wrapped into the int24 two's-complement range of MotorFb_*_Position."""
-    return ((int(counts) + 0x800000) & 0xFFFFFF) - 0x800000
-
-
-def payload_of(ev) -> Payload | None:
-    """The plant payload of a scenario PayloadEvent (mass 0: taken off)."""
-    if ev.mass_kg <= 0:
-        return None
-    return Payload(mass_kg=ev.mass_kg, forward_m=ev.forward_m, lateral_m=ev.lateral_m,
-                   height_m=ev.height_m)
-
-
-# --------------------------------------------------------------------------------------------------
-# devices
-
-
-class MotorDriverNode:
-    """One simulated wheel motor driver (``side`` "R" or "L").
-
-    Receives ``MotorCmd_<side>`` (E2E checked: a frame whose status is not INITIAL/OK/OK_SOME_LOST
-    is ignored; WRONG_CRC, WRONG_SEQUENCE, WRONG_LENGTH and unknown modes count in ``bad_frames``,
-    REPEATED in ``repeated``). Holds the commanded torque ``torque_nm``. The command watchdog
-    (wall clock, ``watchdog_s``) arms on the first valid command; when it trips the torque drops to
-    zero, ``state`` becomes 2 and bit 5 (command watchdog) of the faults is set; the next valid command re-arms it.
-    """
-
-    __slots__ = (
-        "side", "watchdog_s",
-        # codecs
-        "_cmd", "_fb", "_status", "checker", "_fb_tx",
-        # States
-        "torque_nm", "state", "faults", "armed", "tripped", "last_cmd_s", "cmd_tick", "sync_tick",
-        # Counters
-        "good_frames", "bad_frames", "repeated", "trips",
-        # constants reported in MotorStatus
-        "bus_voltage_v", "temperature_degc",
-    )
-
-    def __init__(self, side: str, codecs: CodecSet | None = None, watchdog_s: float = 0.1) -> None:
-        if side not in ("R", "L"):
-            raise ValueError(f"MotorDriverNode.side: must be 'R' or 'L', got {side!r}")
-        if not (watchdog_s > 0.0 and math.isfinite(watchdog_s)):
-            raise ValueError(f"MotorDriverNode.watchdog_s: must be a finite number > 0 s, got {watchdog_s!r}")
-        codecs = make_codecs() if codecs is None else codecs
-        self.side = side
-        self.watchdog_s = float(watchdog_s)
-        self._cmd = codecs[f"MotorCmd_{side}"]
-        self._fb = codecs[f"MotorFb_{side}"]
-        self._status = codecs[f"MotorStatus_{side}"]
-        self.checker = E2EChecker(self._cmd)
-        self._fb_tx = E2EProtector(self._fb)
-        self.bus_voltage_v = 24.0  # [V] nominal supply
-        self.temperature_degc = 25.0  # [degC]
-        self.good_frames = 0
-        self.bad_frames = 0
-        self.repeated = 0
-        self.trips = 0
-        self.reset()
-
-    def reset(self) -> None:
-        self.torque_nm = 0.0
-        self.state = DRV_OFF
-        self.faults = 0
-        self.armed = False
-        self.tripped = False
-        self.last_cmd_s = 0.0
-        self.cmd_tick = -1
-        self.sync_tick = 0
-
-    @property
-    def cmd_id(self) -> int:
-        return self._cmd.frame_id
-
-    def on_cmd(self, data: Any, now: float) -> bool:
-        """Handle one received MotorCmd payload at wall time ``now`` [s]; True if applied."""
-        st = self.checker.check(data)
-        if st not in VALID:
-            if st is E2EStatus.REPEATED:
-                self.repeated += 1
-            else:
-                self.bad_frames += 1
-            return False
-        v = self._cmd.decode(data)
-        mode = v[2]
-        if mode == 1:
-            self.torque_nm = v[3]
-            self.state = DRV_TORQUE
-        elif mode == 0:
-            self.torque_nm = 0.0
-            self.state = DRV_OFF
-        else:
-            self.bad_frames += 1
-            return False
-        self.cmd_tick = v[4]
-        self.last_cmd_s = now
-        self.armed = True
-        if self.tripped:
-            self.tripped = False
-            self.faults &= ~FAULT_WATCHDOG
-        self.good_frames += 1
-        return True
-
-    def poll(self, now: float) -> bool:
-        """Check the command watchdog at wall time ``now`` [s]; True when it trips now."""
-        if self.armed and not self.tripped and now - self.last_cmd_s >= self.watchdog_s:
-            self.tripped = True
-            self.torque_nm = 0.0
-            self.state = DRV_WATCHDOG
-            self.faults |= FAULT_WATCHDOG
-            self.trips += 1
-            return True
-        return False
-
-    def deadline(self) -> float:
-        """Wall time [s] at which the watchdog would trip (inf when not armed or tripped)."""
-        if self.armed and not self.tripped:
-            return self.last_cmd_s + self.watchdog_s
-        return math.inf
-
-    def send_feedback(self, send: Send, reading: SensorReading, tick: int) -> None:
-        """MotorFb_<side> of the sample ``reading`` for Sync tick ``tick``."""
-        if self.side == "R":
-            pos, vel = reading.enc_r_counts, reading.wheel_vel_r_rps
-        else:
-            pos, vel = reading.enc_l_counts, reading.wheel_vel_l_rps
-        msg = self._fb.encode(0, 0, self.state, ((pos + 0x800000) & 0xFFFFFF) - 0x800000, vel,
-                              tick & 0xFF)
-        self._fb_tx.protect(msg.data)
-        send(msg)
-
-    def send_status(self, send: Send, applied_torque_nm: float) -> None:
-        """MotorStatus_<side>: measured (= applied) torque, faults, supply, temperature, tick."""
-        send(self._status.encode(applied_torque_nm, self.faults, self.bus_voltage_v,
-                                 self.temperature_degc, self.sync_tick & 0xFFFF))
-
-
-class ImuNode:
-    """The simulated IMU: ``ImuMotion`` every tick, ``ImuAccel`` every 5th tick (k % 5 == 0).
-
-    The plant has no roll and no lateral specific force model: ``AccY`` and ``Roll`` are 0.
-    ``ImuMotion_Status`` is 2 (SATURATED) when a value exceeds its field, else 0 (OK).
-    """
-
-    __slots__ = ("_motion", "_accel", "_motion_tx", "_accel_tx", "decimation")
-
-    def __init__(self, codecs: CodecSet | None = None, decimation: int = IMU_ACCEL_DECIMATION) -> None:
-        codecs = make_codecs() if codecs is None else codecs
-        self._motion = codecs["ImuMotion"]
-        self._accel = codecs["ImuAccel"]
-        self._motion_tx = E2EProtector(self._motion)
-        self._accel_tx = E2EProtector(self._accel)
-        self.decimation = int(decimation)
-
-    def send_motion(self, send: Send, reading: SensorReading, tick: int) -> None:
-        p = reading.imu_pitch_rad
-        w = reading.imu_pitch_rate_rps
-        q = reading.imu_yaw_rate_rps
-        status = 2 if (abs(w) > 8.19 or abs(q) > 8.19 or abs(p) > 3.2767) else 0
-        msg = self._motion.encode(0, 0, status, p, w, q, tick & 0xFF)
-        self._motion_tx.protect(msg.data)
-        send(msg)
-
-    def send_accel(self, send: Send, reading: SensorReading, tick: int) -> None:
-        if tick % self.decimation:
-            return
-        msg = self._accel.encode(0, 0, reading.imu_acc_x_mps2, 0.0, reading.imu_acc_z_mps2, 0.0)
-        self._accel_tx.protect(msg.data)
-        send(msg)
-
-
-class ScenarioNode:
-    """The HOST played by the scenario: payload events and drive commands on sim time.
-
-    ``update(plant, t_s)`` applies the payload events with ``t_ev <= t_s`` and selects the command
-    in force at ``t_s`` (the same 1e-9 s tolerance and order as ``tools/inprocess.py``);
-    ``send_drive`` sends ``DriveCmd`` (Enable 1, Mode 0, VelRef, YawRateRef, E2E).
-    """
-
-    __slots__ = ("scenario", "events", "ev_i", "cmds", "cmd_i", "v_ref_mps", "yaw_rate_ref_rps",
-                 "_drive", "_drive_tx", "mode", "_sent_v", "_sent_q", "_next_drive_s", "drive_period_s")
-
-    def __init__(self, scenario: Scenario, codecs: CodecSet | None = None,
-                 drive_period_s: float = DRIVE_PERIOD_S) -> None:
-        codecs = make_codecs() if codecs is None else codecs
-        if not drive_period_s >= 0.0:
-            raise ValueError(f"drive_period_s must be >= 0 s, got {drive_period_s!r}")
-        self.drive_period_s = float(drive_period_s)
-        self.scenario = scenario
-        self.events = tuple(sorted(scenario.payload_events, key=lambda e: e.t_s))
-        self.cmds = tuple(scenario.commands)
-        if not self.cmds:
-            raise ValueError(f"scenario {scenario.name!r} has no commands")
-        self._drive = codecs["DriveCmd"]
-        self._drive_tx = E2EProtector(self._drive)
-        self.mode = 0
-        self.reset()
-
-    def reset(self) -> None:
-        self.ev_i = 0
-        self.cmd_i = 0
-        self._sent_v = self._sent_q = math.nan  # nothing sent yet: the first answer sends
-        self._next_drive_s = -math.inf
-        self.v_ref_mps = self.cmds[0].v_ref_mps
-        self.yaw_rate_ref_rps = self.cmds[0].yaw_rate_ref_rps
-
-    def update(self, plant: Plant, t_s: float) -> None:
-        events = self.events
-        while self.ev_i < len(events) and events[self.ev_i].t_s <= t_s + 1e-9:
-            plant.set_payload(payload_of(events[self.ev_i]))
-            self.ev_i += 1
-        cmds = self.cmds
-        while self.cmd_i + 1 < len(cmds) and cmds[self.cmd_i + 1].t_s <= t_s + 1e-9:
-            self.cmd_i += 1
-        c = cmds[self.cmd_i]
-        self.v_ref_mps = c.v_ref_mps
-        self.yaw_rate_ref_rps = c.yaw_rate_ref_rps
-
-    def send_drive(self, send: Send, t_s: float, always: bool = False) -> None:
-        """``DriveCmd`` every ``drive_period_s`` of sim time (default its DBC cycle time,
-        ``DRIVE_PERIOD_S``; 0: on every Sync) and at once whenever the command changes
-        (cycle-and-on-change), so the firmware applies a new reference on the tick it takes effect,
-        as ``tools/inprocess.py`` does. ``always``: send now regardless."""
-        v, q = self.v_ref_mps, self.yaw_rate_ref_rps
-        if not always and v == self._sent_v and q == self._sent_q and t_s < self._next_drive_s:
-            return
-        self._sent_v, self._sent_q = v, q
-        self._next_drive_s = t_s + self.drive_period_s - 1e-9
-        msg = self._drive.encode(0, 0, self.mode, 1, 0, v, q, 0)
-        self._drive_tx.protect(msg.data)
-        send(msg)
-
-
-class TruthNode:
-    """Simulator-only truth frames: TruthPose, TruthVel, TruthTerrain, TruthTorque, TruthDist.
-
-    TruthDist is the true lumped disturbance D of ``M0(theta) q'' + N0(theta, q') = B tau + D`` in
-    the coordinates [x, theta, psi] of the firmware's NDOB: M0, N0 the flat-ground model of the
-    robot without payload (the plant's own base parameters, alpha = 0), q'' the plant's true
-    accelerations at the sample and tau the torques actually applied. So D collects slope,
-    payload, friction and the motor lag's part of the applied torque.
-    """
-
-    __slots__ = ("_pose", "_vel", "_terrain", "_torque", "_dist",
-                 "_m11", "_m22", "_m33_0", "_dd", "_mbl", "_mbgl", "_inv_r", "_hd_r")
-
-    def __init__(self, params: PlantParams = PlantParams(), codecs: CodecSet | None = None) -> None:
-        codecs = make_codecs() if codecs is None else codecs
-        self._pose = codecs["TruthPose"]
-        self._vel = codecs["TruthVel"]
-        self._terrain = codecs["TruthTerrain"]
-        self._torque = codecs["TruthTorque"]
-        self._dist = codecs["TruthDist"]
-        p = params
-        r = p.r_wheel_m
-        self._m11 = p.m_body_kg + 2.0 * p.m_wheel_kg + 2.0 * p.j_wheel_kgm2 / (r * r)
-        self._m22 = p.m_body_kg * p.l_com_m ** 2 + p.i2_kgm2
-        self._m33_0 = p.i3_kgm2 + 2.0 * p.k_wheel_kgm2 + 0.5 * p.d_track_m ** 2 * (p.m_wheel_kg + p.j_wheel_kgm2 / (r * r))
-        self._dd = p.i3_kgm2 - p.i1_kgm2 - p.m_body_kg * p.l_com_m ** 2
-        self._mbl = p.m_body_kg * p.l_com_m
-        self._mbgl = p.m_body_kg * p.g_mps2 * p.l_com_m
-        self._inv_r = 1.0 / r
-        self._hd_r = 0.5 * p.d_track_m / r
-
-    def disturbance(self, plant: Plant) -> tuple[float, float, float]:
-        """(D1 [N], D2 [N m], D3 [N m]) at the plant's current state."""
-        th = plant.theta_rad
-        xd = plant.v_mps
-        thd = plant.theta_rate_rps
-        psd = plant.yaw_rate_rps
-        s = math.sin(th)
-        c = math.cos(th)
-        mbl = self._mbl
-        dd = self._dd
-        m12 = mbl * c
-        m33 = self._m33_0 - dd * s * s
-        n1 = -mbl * s * (thd * thd + psd * psd)
-        n2 = dd * s * c * psd * psd - self._mbgl * s
-        n3 = mbl * s * xd * psd - 2.0 * dd * s * c * thd * psd
-        tr = plant.tau_r_applied_nm
-        tl = plant.tau_l_applied_nm
-        ts = tr + tl
-        xdd = plant.xdd_mps2
-        thdd = plant.thetadd_rps2
-        d1 = self._m11 * xdd + m12 * thdd + n1 - ts * self._inv_r
-        d2 = m12 * xdd + self._m22 * thdd + n2 + ts
-        d3 = m33 * plant.psidd_rps2 + n3 - self._hd_r * (tr - tl)
-        return d1, d2, d3
-
-    def send_truth(self, send: Send, plant: Plant, tick: int, sim_time_us: int) -> None:
-        psi = plant.psi_rad
-        if not -math.pi <= psi < math.pi:
-            psi = (psi + math.pi) % _TWO_PI - math.pi
-        send(self._pose.encode(plant.x_m, plant.theta_rad, psi))
-        t16 = tick & 0xFFFF
-        send(self._vel.encode(plant.v_mps, plant.theta_rate_rps, plant.yaw_rate_rps, t16))
-        s = plant.s_m
-        send(self._terrain.encode(plant.alpha_rad, s, plant.terrain.height_m(s)))
-        send(self._torque.encode(plant.tau_r_applied_nm, plant.tau_l_applied_nm,
-                                 sim_time_us & 0xFFFFFFFF))
-        d1, d2, d3 = self.disturbance(plant)
-        send(self._dist.encode(d1, d2, d3, t16))
-
-
-class HeartbeatNode:
-    """Heartbeats of the simulated nodes DRV_R, DRV_L, IMU, SIM, HOST (one state for all)."""
-
-    NODES = ("DRV_R", "DRV_L", "IMU", "SIM", "HOST")
-
-    __slots__ = ("_codecs", "counter", "state")
-
-    def __init__(self, codecs: CodecSet | None = None) -> None:
-        codecs = make_codecs() if codecs is None else codecs
-        self._codecs = tuple(codecs[f"Heartbeat_{n}"] for n in self.NODES)
-        self.counter = 0
-        self.state = STATE_PRE_OPERATIONAL
-
-    def send_all(self, send: Send, state: int | None = None) -> None:
-        st = self.state if state is None else state
-        c = self.counter
-        for codec in self._codecs:
-            send(codec.encode(st, c))
-        self.counter = (c + 1) & 0xFFFF
-
-
-# --------------------------------------------------------------------------------------------------
-# server
-
-
-def _format_fault_counts(counts: dict) -> str:
-    from .faults import format_counts  # fault injection hook
-
-    return format_counts(counts)
 
 
 class SimStats:
@@ -474,7 +97,7 @@ class SimStats:
                 f"frames sent={self.frames_sent} received={self.frames_received} "
                 f"bad={self.bad_frames} repeats={self.repeats} tx_errors={self.tx_errors} "
                 f"wall={self.wall_s:.2f}s"
-                + (f" {_format_fault_counts(self.faults)}" if self.faults else ""))  # fault hook
+                + (f" {format_counts(self.faults)}" if self.faults else ""))  # fault hook
 
 
 class SimServer:
@@ -536,12 +159,9 @@ class SimServer:
         self.max_wall_s = max_wall_s
         self.clock = clock
         self.codecs = codecs = make_codecs()
-        # the world, exactly as tools/inprocess.make_world builds it
-        terrain = Terrain.from_segments(scenario.terrain)
-        params = PlantParams(friction_enabled=scenario.friction, physics_rate_hz=self.physics_rate_hz)
-        self.plant = Plant(params, terrain)
-        self.plant.reset()
-        self.sensors = Sensors(sensor_params or SensorParams(), seed=scenario.seed)
+        # the world: sim_bus.world.make_world, as tools/inprocess builds it
+        self.plant, self.sensors = make_world(scenario, self.physics_rate_hz, sensor_params)
+        params = self.plant.params
         self.reading = self.sensors.reading
         # nodes
         self.drv_r = MotorDriverNode("R", codecs, watchdog_s)
@@ -575,8 +195,6 @@ class SimServer:
         # --- fault injection hook (sim_bus/faults.py): None without faults (no behaviour change) ---
         self.faults = None
         if faults:
-            from .faults import FaultInjector
-
             self.faults = FaultInjector(faults, seed=scenario.seed, codecs=codecs, out=self._bus_send,
                                         sensors=self.sensors)
             if self.faults.extra_tx_ids:

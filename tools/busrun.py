@@ -1,0 +1,321 @@
+"""One scenario with one controller over a real bus, as three processes' worth of nodes: the
+library behind ``twip run``, ``twip compare --bus``, ``twip faults`` and ``twip bench``.
+
+``twip-sim`` (plant, drivers, IMU, scenario host), a logger in this process (python-can's candump
+and BLF writers) and ``twip-fw`` (the controller) share one bus: socketcan ``vcan0`` where the
+kernel has it, else udp_multicast on loopback with a fresh group and port. The metrics are computed
+from the recorded log alone (:func:`tools.logparse.record_from_log`), so they measure what went
+over the bus. :func:`run_over_bus` is the same run as a ``tools.compare`` runner; the ``twip run``
+command line is ``tools/cmd_run.py``.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from firmware_py.params import MODES, ControllerParams
+from hal.bus import BusConfig, unique_udp_channel, vcan_available
+from sim_bus.scenarios import Scenario, build
+
+from .buslog import BusLogger
+from .completeness import Completeness
+from .completeness import check as check_completeness
+from .logparse import record_from_log
+from .procs import ProcessGroup, ProcTimeout
+
+BUS_CHOICES = ("auto", "udp", "socketcan")
+SIM_IDLE_TIMEOUT_S = 3.0
+
+
+class RunError(RuntimeError):
+    """A bus run produced no usable log. ``.info`` holds what is known (paths, stderr tails)."""
+
+    def __init__(self, message: str, info: dict | None = None) -> None:
+        super().__init__(message)
+        self.info = info or {}
+
+
+class BusUnavailable(ValueError):
+    """The requested transport cannot be used here (bad input: exit 2)."""
+
+
+# --------------------------------------------------------------------------------------------------
+# bus selection
+
+
+def resolve_bus(bus: Any = None, channel: str | None = None) -> BusConfig:
+    """``bus``: a BusConfig (used as is), or "auto"/None (vcan0 if up, else udp), "udp", "socketcan".
+
+    udp always gets a fresh group and port (:func:`hal.bus.unique_udp_channel`); ``channel``
+    overrides the group (udp) or the device (socketcan, default vcan0).
+    """
+    if isinstance(bus, BusConfig):
+        return bus
+    kind = (bus or "auto").lower()
+    if kind in ("udp_multicast",):
+        kind = "udp"
+    if kind not in BUS_CHOICES:
+        raise BusUnavailable(f"--bus: unknown transport {bus!r}; choose from {', '.join(BUS_CHOICES)}")
+    if kind == "auto":
+        dev = channel or "vcan0"
+        kind = "socketcan" if vcan_available(dev)[0] else "udp"
+        if kind == "udp":
+            channel = None
+    if kind == "socketcan":
+        dev = channel or "vcan0"
+        ok, why = vcan_available(dev)
+        if not ok:
+            raise BusUnavailable(f"--bus socketcan: {why}")
+        return BusConfig("socketcan", dev)
+    cfg = unique_udp_channel()
+    return cfg.replace(channel=channel) if channel else cfg
+
+
+def bus_info(cfg: BusConfig) -> dict:
+    d = {"interface": cfg.interface, "channel": cfg.channel}
+    port = cfg.kwargs.get("port")
+    if port is not None:
+        d["port"] = port
+    return d
+
+
+def bus_args(cfg: BusConfig) -> list[str]:
+    out = []
+    if cfg.interface is not None:
+        out += ["--interface", str(cfg.interface)]
+    if cfg.channel is not None:
+        out += ["--channel", str(cfg.channel)]
+    port = cfg.kwargs.get("port")
+    if port is not None:
+        out += ["--port", str(port)]
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# the run
+
+
+def scenario_args(sc: Scenario) -> list[str]:
+    """twip-sim's arguments that rebuild ``sc`` (name and the builder overrides it was made with)."""
+    p = sc.params or {}
+    out = [sc.name]
+    for key, opt in (("slope_deg", "--slope"), ("speed_mps", "--speed"), ("payload_kg", "--payload")):
+        if p.get(key) is not None:
+            out += [opt, repr(float(p[key]))]
+    if not sc.friction:
+        out.append("--no-friction")
+    out += ["--seed", str(int(sc.seed))]
+    return out
+
+
+def default_out_dir(scenario: str, mode: str, root: str | Path = "runs") -> Path:
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = Path(root) / f"{scenario}-{mode}-{stamp}"
+    out, i = base, 1
+    while out.exists():
+        out = base.with_name(f"{base.name}-{i}")
+        i += 1
+    return out
+
+
+def default_timeout(duration_s: float, realtime: bool) -> float:
+    return 2.0 * duration_s + 30.0 if realtime else max(120.0, 20.0 * duration_s)
+
+
+def last_json(stdout: str, key: str) -> dict | None:
+    """The last ``{key: {...}}`` JSON line of a program's stdout."""
+    found = None
+    for line in stdout.splitlines():
+        line = line.strip()
+        if not line.startswith("{"):
+            continue
+        try:
+            obj = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(obj, dict) and isinstance(obj.get(key), dict):
+            found = obj[key]
+    return found
+
+
+def parse_status(stdout: str) -> dict | None:
+    """The last ``{"status": {...}}`` JSON line of the firmware's stdout."""
+    return last_json(stdout, "status")
+
+
+def parse_sim_report(stdout: str) -> dict | None:
+    """The ``{"sim": {...}}`` line of the simulator's stdout (counters, ``tx_frames``)."""
+    return last_json(stdout, "sim")
+
+
+def check_record(logger: BusLogger, procs: dict, rec=None, faults: bool = False) -> Completeness:
+    """The completeness of a run's record (:func:`tools.completeness.check`): ``procs`` maps
+    "fw"/"sim" to finished processes (their stdout holds the transmit counters); ``rec`` (the
+    Record rebuilt from the log) adds the per-tick check unless ``faults`` were injected."""
+    sent = {}
+    if "fw" in procs:
+        st = parse_status(procs["fw"].stdout)
+        sent["twip-fw"] = (st or {}).get("tx_frames")
+    if "sim" in procs:
+        sent["twip-sim"] = (parse_sim_report(procs["sim"].stdout) or {}).get("tx_frames")
+    gaps = None
+    if rec is not None and not faults:
+        gaps = {k: v for k, v in getattr(rec, "missing", {}).items() if v}
+    return check_completeness(logger.per_id, sent, logger.kernel_drops, gaps)
+
+
+def _tail(text: str, n: int = 8) -> str:
+    return "\n".join(text.rstrip().splitlines()[-n:])
+
+
+def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
+                 out_dir: str | Path | None = None, timeout: float | None = None,
+                 rate_hz: float | None = None, echo_stderr=None, fw_args=(), sim_args=(),
+                 record: bool = True) -> tuple:
+    """Run ``scenario`` (a Scenario or a name) with controller ``mode`` over the bus.
+
+    Returns ``(Record, info)``; the Record is rebuilt from the candump log alone. ``info``:
+    ``bus``, ``log`` (candump/blf paths), ``out_dir``, ``status`` (the firmware's final counters,
+    or None), ``rtf`` (simulated time / firmware process wall time), ``wall_s``, ``returncodes``,
+    ``frames``, ``missing`` (frames missing per message), ``errors`` (empty when both processes
+    ended by themselves with exit code 0). Raises :class:`RunError` when the log holds no tick.
+    For ``tools.compare.compare`` use ``lambda sc, m: run_over_bus(sc, m, ...)[0]``.
+    ``record=False``: no bus logger (the firmware and the simulator alone on the bus, as
+    ``twip bench`` times them); the Record is then None and ``info`` has no ``log``/``frames``.
+    """
+    sc = scenario if isinstance(scenario, Scenario) else build(str(scenario))
+    if mode not in MODES:
+        raise ValueError(f"controller: must be one of {', '.join(MODES)}, got {mode!r}")
+    cfg = resolve_bus(bus)
+    rate = float(rate_hz or ControllerParams().rate_hz)
+    ticks = int(round(sc.duration_s * rate))
+    timeout = default_timeout(sc.duration_s, realtime) if timeout is None else float(timeout)
+    out = Path(out_dir) if out_dir is not None else default_out_dir(sc.name, mode)
+    out.mkdir(parents=True, exist_ok=True)
+    py = sys.executable
+    bargs = bus_args(cfg)
+    rt = ["--realtime"] if realtime else []
+    sim_argv = [py, "-m", "sim_bus.main", *scenario_args(sc), *rt, *bargs, *sim_args,
+                "--idle-timeout", f"{SIM_IDLE_TIMEOUT_S:g}", "--max-wall", f"{timeout + 15:g}"]
+    fw_argv = [py, "-m", "firmware_py.main", "--controller", mode, "--ticks", str(ticks),
+               "--rate", f"{rate:g}", *rt, *bargs, *fw_args]
+    info: dict[str, Any] = {"scenario": sc.name, "controller": mode, "bus": bus_info(cfg),
+                            "realtime": realtime, "ticks": ticks, "out_dir": str(out),
+                            "argv": {"sim": sim_argv, "fw": fw_argv}, "errors": []}
+    errors: list[str] = info["errors"]
+    t0 = time.monotonic()
+    logger = BusLogger(cfg, out) if record else None
+    if logger is not None:
+        info["log"] = {k: str(v) for k, v in logger.paths.items()}
+    procs = {}
+    with logger or contextlib.nullcontext():  # up before any node sends; closed after the processes
+        with ProcessGroup(grace_s=3.0, echo_stderr=echo_stderr) as pg:
+            procs["sim"] = pg.start("sim", sim_argv)
+            procs["fw"] = pg.start("fw", fw_argv)
+            try:
+                pg.wait("fw", timeout)
+            except ProcTimeout:
+                errors.append(f"twip-fw did not finish within --timeout {timeout:g} s (stopped)")
+            if not pg.wait("sim", SIM_IDLE_TIMEOUT_S + 5.0, raise_on_timeout=False):
+                errors.append("twip-sim did not exit after the firmware ended (stopped)")
+        time.sleep(0.05)  # the notifier's last reads
+    info["wall_s"] = round(time.monotonic() - t0, 3)
+    if logger is not None:
+        info["frames"] = logger.frames
+        info["recorder"] = {k: v for k, v in (logger.summary or {}).items() if k != "per_id"}
+        if logger.errors:
+            errors.append("recorder: " + "; ".join(logger.errors[:3]))
+    fw = procs["fw"]
+    info["returncodes"] = {n: p.returncode for n, p in procs.items()}
+    for n, p in procs.items():
+        (out / f"{n}.stderr.log").write_text(p.stderr)
+        (out / f"{n}.stdout.log").write_text(p.stdout)
+    status = parse_status(fw.stdout)
+    info["status"] = status
+    fw_wall = fw.wall_s
+    info["fw_wall_s"] = None if fw_wall is None else round(fw_wall, 3)
+    done = status.get("ticks", ticks) if status else ticks
+    sim_s = done / rate
+    info["sim_s"] = sim_s
+    info["rtf"] = round(sim_s / fw_wall, 3) if fw_wall else None
+    for n, p in procs.items():
+        rc = p.returncode
+        if rc not in (0, None) and not p.stopped_by_us:
+            what = "twip-fw" if n == "fw" else "twip-sim"
+            errors.append(f"{what} exited with code {rc}: {_tail(p.stderr, 3) or '(no stderr)'}")
+    if fw.returncode == 0 and status is None:
+        errors.append("twip-fw printed no status line")
+    info["stderr_tail"] = {n: _tail(p.stderr) for n, p in procs.items()}
+    if logger is None:
+        (out / "info.json").write_text(json.dumps(info, indent=2, default=str))
+        return None, info
+    rec = None
+    try:
+        rec = record_from_log(logger.paths["candump"], sc)
+    except Exception as e:  # noqa: BLE001 - an unreadable log is a failed run
+        errors.append(f"cannot read the bus log {logger.paths['candump']}: {e}")
+    if rec is not None:
+        info["missing"] = {k: v for k, v in getattr(rec, "missing", {}).items() if v}
+        if 0 < rec.n < done:
+            info["missing"]["ticks"] = done - rec.n
+    # the record against the nodes' own transmit counters (and the ticks, without faults)
+    faults = "--fault" in sim_args
+    comp = check_record(logger, procs, rec, faults=faults)
+    if rec is not None and not faults and 0 < rec.n < done:
+        comp.tick_gaps["ticks"] = done - rec.n
+        comp.complete = False
+    info["record"] = comp.as_dict()
+    if not comp.complete:
+        errors.append(comp.message() + _drop_hint(comp, info.get("recorder") or {}))
+    elif rec is not None and rec.n == 0:
+        errors.append(f"the bus log holds no tick ({logger.frames} frames)")
+    (out / "info.json").write_text(json.dumps(info, indent=2, default=str))
+    if rec is None or rec.n == 0 or not comp.complete:
+        # no metrics from a record that is missing or may be incomplete (docs/record.md)
+        raise RunError("; ".join(errors), info)
+    return rec, info
+
+
+def speed_args(poll_us: float = 0.0, cpus: str | None = None, qos_us: int | None = None) -> tuple:
+    """(twip-sim, twip-fw) arguments of ``twip run``'s lockstep speed options; ValueError on bad
+    values."""
+    if not (math.isfinite(poll_us) and 0.0 <= poll_us <= 1e6):
+        raise ValueError(f"--lockstep-poll-us: must be in 0..1000000, got {poll_us:g}")
+    sim: list[str] = []
+    fw: list[str] = []
+    if poll_us:
+        sim += ["--lockstep-poll-us", f"{poll_us:g}"]
+        fw += ["--lockstep-poll-us", f"{poll_us:g}"]
+    if cpus is not None:
+        parts = cpus.split(",")
+        try:
+            ids = [int(x) for x in parts]
+        except ValueError:
+            ids = []
+        if len(ids) != 2 or min(ids) < 0:
+            raise ValueError(f"--cpus: must be two CPU numbers SIM,FW such as 0,1, got {cpus!r}")
+        sim += ["--cpu", str(ids[0])]
+        fw += ["--cpu", str(ids[1])]
+    if qos_us is not None:
+        if not 0 <= qos_us <= 10_000_000:
+            raise ValueError(f"--cpu-dma-latency-us: must be in 0..10000000, got {qos_us}")
+        fw += ["--cpu-dma-latency-us", str(int(qos_us))]
+    return tuple(sim), tuple(fw)
+
+
+def _drop_hint(comp: Completeness, recorder: dict) -> str:
+    """What to do about kernel drops: a bigger receive buffer (docs/record.md)."""
+    if not comp.kernel_drops:
+        return ""
+    buf = recorder.get("rcvbuf_bytes") or 0
+    how = recorder.get("rcvbuf_how") or ""
+    hint = f" (the recorder's receive buffer was {buf / 1024:.0f} KiB"
+    if not how.startswith("SO_RCVBUFFORCE"):
+        hint += ", capped by net.core.rmem_max: run as root or raise it, e.g. sysctl -w net.core.rmem_max=33554432"
+    return hint + ")"
