@@ -1,13 +1,14 @@
 # Two commands on a fresh machine with python3 (venv, pip), gcc and make:
 #   make demo   - create .venv, install, run the comparison of the three controllers
 #   make test   - create .venv, install, run the test suite
+#   make lint   - ruff: lint and format check (configured in pyproject.toml)
 PYTHON ?= python3
 VENV   ?= .venv
 PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
 OUT    ?= out
 
-.PHONY: demo test venv clean
+.PHONY: demo test lint format venv clean
 
 venv: $(STAMP)
 
@@ -22,6 +23,14 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+
+format: $(STAMP)
+	$(PY) -m ruff check --fix .
+	$(PY) -m ruff format .
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

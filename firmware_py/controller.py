@@ -20,7 +20,7 @@ from .observer import AuxNdob, FilteredNdob
 from .params import MODES, ControllerParams, ParamError, RobotParams
 from .pid import Pid
 
-MODE_PID, MODE_NDOB, MODE_PITCHREF = 0, 1, 2
+MODE_PID, MODE_NDOB, MODE_PITCHREF = 0, 1, 2  # checked against the DBC (firmware_py/loop.py)
 
 
 class Controller:

@@ -1,4 +1,4 @@
-"""The fixed-rate firmware loop: SYNC, collect the tick's feedback, control step, commands, status.
+"""The fixed-rate firmware loop: one tick is collect, supervise, control, send (:meth:`FirmwareLoop.step`).
 
 Two clocks drive the same tick (docs/bus-protocol.md):
 - lockstep: the tick advances when the simulator's feedback for it has arrived (deterministic,
@@ -6,6 +6,12 @@ Two clocks drive the same tick (docs/bus-protocol.md):
   the simulator marks complete without it) counts as missing feedback;
 - wall clock: ticks start on deadlines t0 + k/rate; feedback is awaited until a fraction of the
   period; lateness, period jitter, overruns and missed feedback are measured and reported.
+
+One tick k (:meth:`FirmwareLoop.step`): send ``Sync(k)`` and the previous status tick's status and
+telemetry, and the heartbeat when due; **collect** the tick's feedback from the bus (or take the
+frames given); **supervise** (watchdogs, plausibility, the state machine:
+:class:`firmware_py.supervision.Supervisor`); **control** (the controller's step, or hold the last
+torques when feedback is missing); **send** the two torque commands, zero unless BALANCING.
 
 Per tick nothing is built but the python-can message objects the bus returns: devices decode into
 preallocated fields, commands reuse one message per frame, histograms are fixed arrays.
@@ -16,16 +22,26 @@ import time
 
 from hal.codec import CodecSet
 from hal.devices import HostLink, Imu, MotorDriver
+from hal.e2e import E2EStatus
+from hal.protocol import ControlMode, NmtState
 
 from . import safety as S
 from .controller import Controller
-from .monitor import EncoderMonitor, ImuMonitor, TorqueMonitor
-from .params import SafetyParams
+from .params import MODES, SafetyParams
+from .supervision import FB_ALL, FB_IMU, FB_L, FB_R, Supervisor
 from .timing import Histogram
 
 HB_PERIOD_S = 0.1  # heartbeat at 10 Hz (CANopen style)
-WALL_CHECK_TICKS = 5  # host and heartbeat timeouts are checked every 5 ticks (10 ms at 500 Hz)
-NMT_PREOP, NMT_OPERATIONAL, NMT_STOPPED = 127, 5, 4
+TRUTH_DIST_FIELDS = ("D1", "D2", "D3", "Tick")  # the simulator's end-of-answer marker, as decoded
+NMT_PREOP, NMT_OPERATIONAL, NMT_STOPPED = (int(NmtState[n]) for n in ("PRE_OPERATIONAL", "OPERATIONAL", "STOPPED"))
+# E2E check results, as indices into each checker's counts
+E2E_REPEATED, E2E_SOME_LOST, E2E_WRONG_SEQ, E2E_WRONG_CRC = (
+    int(E2EStatus.REPEATED), int(E2EStatus.OK_SOME_LOST), int(E2EStatus.WRONG_SEQUENCE), int(E2EStatus.WRONG_CRC))
+# the controller core numbers its modes as MODES does; FwStatus_Mode carries that number
+for _i, _m in enumerate(MODES):
+    if ControlMode[_m.upper().replace("-", "_")] != _i:
+        raise ImportError(f"controller mode {_m!r} is {_i} in firmware_py.params.MODES but "
+                          f"{int(ControlMode[_m.upper().replace('-', '_')])} in the DBC (DriveCmd_Mode)")
 _perf = time.perf_counter
 
 
@@ -40,6 +56,7 @@ class FirmwareLoop:
         self.codecs = codecs = codecs or CodecSet.from_dbc()
         self.rate_hz = rate_hz
         self.period = 1.0 / rate_hz
+        self.period_us = int(round(self.period * 1e6))
         self.realtime = realtime
         self.status_every = max(1, int(status_every))
         self.lockstep_timeout_s = lockstep_timeout_s
@@ -53,30 +70,16 @@ class FirmwareLoop:
             from dataclasses import replace
             sp = replace(sp, max_missed_ticks=max_missed)
         self.sp = sp
-        self.max_missed = sp.max_missed_ticks
-        self.safety = S.SafetyStateMachine()
         self.drv_r = MotorDriver(codecs, "R", counts_per_rev, sp.max_wheel_rate_rps)
         self.drv_l = MotorDriver(codecs, "L", counts_per_rev, sp.max_wheel_rate_rps)
         self.imu = Imu(codecs, sp.max_pitch_rad, sp.max_rate_rps)
         self.host = HostLink(codecs, sp.max_speed_mps, sp.max_yaw_rate_rps)
-        robot = controller.robot
-        self.imu_monitor = ImuMonitor(sp, self.period)
-        self.enc_monitor = EncoderMonitor(sp, robot.r_wheel_m, robot.d_track_m, self.period)
-        self.tq_r = TorqueMonitor(sp)
-        self.tq_l = TorqueMonitor(sp)
         self.id_st_r, self.id_st_l = codecs["MotorStatus_R"].frame_id, codecs["MotorStatus_L"].frame_id
         self.id_marker = codecs["TruthDist"].frame_id  # the simulator's last frame of a tick's answer
         self.marker = codecs["TruthDist"]
+        self.marker.require_fields(*TRUTH_DIST_FIELDS)
         self.answer_done = False
         self.k16 = -1
-        self.miss_r = self.miss_l = self.miss_imu = 0
-        self.imu_gap = self.enc_gap = 1
-        self.host_seen_tick = -1
-        self.host_lost = False
-        self.host_timeout_ticks = int(round(sp.host_timeout_s * rate_hz))
-        self.host_timeouts = 0
-        self.heartbeat_timeouts = 0
-        self.wall_check = 0
         self.last_cmd_r = self.last_cmd_l = 0.0
         c = codecs
         self.sync = c["Sync"]
@@ -101,11 +104,14 @@ class FirmwareLoop:
         self.tick = 0
         self.overruns = 0
         self.skipped_ticks = 0
-        self.missed_feedback = 0
-        self.consecutive_missed = 0
         self.unknown_frames = 0
         self.bad_length = 0
         self.hb_seen = {n: 0.0 for n in self.hb_ids.values()}
+        robot = controller.robot
+        self.sup = sup = Supervisor(sp, self.drv_r, self.drv_l, self.imu, self.host, self.hb_seen, self.period,
+                                    robot.r_wheel_m, robot.d_track_m, rate_hz)
+        self.safety = sup.safety
+        self.status_tick = -1  # a tick whose status frames are due (sent after the next Sync)
         self.hb_counter = 0
         self.next_hb = 0.0
         self.lateness = Histogram(5.0, 100_000.0)
@@ -119,6 +125,11 @@ class FirmwareLoop:
         self.rt_applied: dict = {}
         self.stopped = False
 
+    @property
+    def missed_feedback(self) -> int:
+        """Ticks whose feedback was not complete (the supervisor counts them)."""
+        return self.sup.missed_feedback
+
     # -- I/O helpers --------------------------------------------------------------------------
     def _heartbeat(self, state: int, now: float) -> None:
         if now >= self.next_hb:
@@ -126,8 +137,9 @@ class FirmwareLoop:
             self.hb_counter = (self.hb_counter + 1) & 0xFFFF
             self.bus.send(self.hb.encode(state, self.hb_counter))
 
-    def _dispatch(self, msg, k8: int) -> int:
-        """Route one received frame; returns the feedback bit it completes for tick k8 (0 if none)."""
+    def take(self, msg, k8: int) -> int:
+        """Route one received frame; returns the Feedback bit it completes for tick ``k8`` (0 if
+        none; ``k8`` -1: no tick is being collected)."""
         aid = msg.arbitration_id
         data = msg.data
         if msg.dlc != 8 or msg.is_extended_id:
@@ -136,33 +148,31 @@ class FirmwareLoop:
         # Feedback is taken only for the tick being collected: a late, delayed or replayed frame
         # of another tick is stale and counted, whatever its E2E status.
         if aid == self.id_fb_r:
-            return 1 if self.drv_r.on_feedback(data, k8) else 0
+            return FB_R if self.drv_r.on_feedback(data, k8) else 0
         if aid == self.id_fb_l:
-            return 2 if self.drv_l.on_feedback(data, k8) else 0
+            return FB_L if self.drv_l.on_feedback(data, k8) else 0
         if aid == self.id_imu:
-            return 4 if self.imu.on_motion(data, k8) else 0
+            return FB_IMU if self.imu.on_motion(data, k8) else 0
         if aid == self.id_drive:
             if self.host.on_drive(data):
-                self.host_seen_tick = self.tick
-                self.host_lost = False
+                self.sup.host_seen(self.tick)
             return 0
         if aid == self.id_marker:
             # Lockstep with the simulator: its answer to Sync(k) is complete; what did not come
             # with it is lost (no need to wait for the timeout).
-            if self.marker.decode(data)[3] == self.k16:
+            _d1, _d2, _d3, tick16 = self.marker.decode(data)  # TRUTH_DIST_FIELDS
+            if tick16 == self.k16:
                 self.answer_done = True
             return 0
         if aid == self.id_st_r:
             d = self.drv_r
             d.on_status(data)
-            if self.safety.state == S.BALANCING and self.tq_r.update(self.last_cmd_r, d.torque_meas_nm):
-                self.safety.trip(S.F_DRIVER_NO_TORQUE)
+            self.sup.drive_status(self.sup.tq_r, self.last_cmd_r, d.torque_meas_nm)
             return 0
         if aid == self.id_st_l:
             d = self.drv_l
             d.on_status(data)
-            if self.safety.state == S.BALANCING and self.tq_l.update(self.last_cmd_l, d.torque_meas_nm):
-                self.safety.trip(S.F_DRIVER_NO_TORQUE)
+            self.sup.drive_status(self.sup.tq_l, self.last_cmd_l, d.torque_meas_nm)
             return 0
         name = self.hb_ids.get(aid)
         if name is not None:
@@ -186,10 +196,12 @@ class FirmwareLoop:
                 return False
             msg = self.bus.recv(min(0.05, max(0.0, t_end - now)))
             if msg is not None:
-                self._dispatch(msg, -1)
+                self.take(msg, -1)
 
-    # -- one tick -----------------------------------------------------------------------------
-    def _collect(self, k8: int, deadline: float) -> int:
+    # -- one tick: collect, supervise, control, send ------------------------------------------
+    def collect(self, k8: int, deadline: float) -> int:
+        """Read the bus until tick ``k8``'s feedback is complete, the simulator's answer is
+        (lockstep), or ``deadline`` (perf_counter s); returns the Feedback bits collected."""
         got = 0
         bus = self.bus
         self.answer_done = False
@@ -197,7 +209,7 @@ class FirmwareLoop:
         hb_timeout = self.sp.heartbeat_timeout_s
         seen = self.hb_seen
         poll_end = _perf() + self.lockstep_poll_s if lockstep else 0.0
-        while got != 7 and not self.answer_done:
+        while got != FB_ALL and not self.answer_done:
             now = _perf()
             remaining = deadline - now
             if remaining <= 0.0:
@@ -205,7 +217,7 @@ class FirmwareLoop:
             if now < poll_end:
                 msg = bus.recv(0.0)  # busy-poll: the CPU never idles, so no wake-up latency
                 if msg is not None:
-                    got |= self._dispatch(msg, k8)
+                    got |= self.take(msg, k8)
                 continue
             if lockstep and remaining > 0.05:
                 # a long lockstep wait keeps an eye on the devices' heartbeats: a dead simulator
@@ -216,144 +228,103 @@ class FirmwareLoop:
                 if lockstep and now - min(seen["DRV_R"], seen["DRV_L"], seen["IMU"]) > hb_timeout:
                     break
                 continue
-            got |= self._dispatch(msg, k8)
+            got |= self.take(msg, k8)
         return got
 
-    def _control(self, got: int) -> None:
-        """Watchdogs, plausibility, the safety state machine and the control step of one tick.
+    def decide(self, got: int) -> None:
+        """Supervise and control one tick whose fresh feedback is ``got`` (Feedback bits).
 
-        ``got``: bits of the tick's fresh feedback (1 MotorFb_R, 2 MotorFb_L, 4 ImuMotion).
-        Missing feedback is tolerated for ``max_missed_ticks`` per device, the last torques
-        held; beyond that, or on any other fault, the torque goes to zero and FAULT latches.
+        Missing feedback is tolerated for ``max_missed_ticks`` per device, the last torques held;
+        beyond that, or on any other fault, FAULT latches and :meth:`send_commands` sends zero.
         """
         sm = self.safety
-        mx = self.max_missed
-        self.miss_r = 0 if got & 1 else self.miss_r + 1
-        self.miss_l = 0 if got & 2 else self.miss_l + 1
-        self.miss_imu = 0 if got & 4 else self.miss_imu + 1
-        if got != 7:
-            self.missed_feedback += 1
-            self.consecutive_missed += 1
-            # an expected cycle without a frame widens the E2E counter window (Profile 1's
-            # MaxDeltaCounter), so the frame after a loss is OK_SOME_LOST, not a sequence error
-            if not got & 1:
-                self.drv_r.checker.timeout_tick()
-            if not got & 2:
-                self.drv_l.checker.timeout_tick()
-            if not got & 4:
-                self.imu.checker.timeout_tick()
-            if self.miss_imu > mx:
-                sm.trip(S.F_IMU_TIMEOUT)
-            elif self.miss_r > mx or self.miss_l > mx:
-                sm.trip(S.F_FEEDBACK_TIMEOUT)
-        else:
-            self.consecutive_missed = 0
-        h = self.host
-        self.wall_check -= 1
-        if self.wall_check <= 0:
-            # wall-clock timeouts (host 0.5 s, heartbeats 0.35 s) are checked every
-            # WALL_CHECK_TICKS ticks, not on every one
-            self.wall_check = WALL_CHECK_TICKS
-            now = _perf()
-            # the host's silence is counted in ticks (control time: the same in lockstep and in
-            # real time); the references go to zero and the robot keeps balancing
-            if self.host_seen_tick >= 0 and self.tick - self.host_seen_tick > self.host_timeout_ticks:
-                if not self.host_lost:
-                    self.host_lost = True
-                    self.host_timeouts += 1
-                h.stop()
-            hb_old = now - self.sp.heartbeat_timeout_s
-            seen = self.hb_seen
-            if seen["DRV_R"] < hb_old or seen["DRV_L"] < hb_old or seen["IMU"] < hb_old:
-                if sm.state in (S.READY, S.BALANCING):
-                    self.heartbeat_timeouts += 1
-                    sm.trip(S.F_HEARTBEAT_TIMEOUT)
-        was = sm.state
-        sm.host(h.enable, h.estop, h.fault_reset)
-        m, r, l = self.imu, self.drv_r, self.drv_l
-        if sm.state == S.BALANCING:
-            if got & 4:
-                if self.imu_monitor.update(m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps,
-                                           r.position_rad + l.position_rad, self.imu_gap):
-                    sm.trip(S.F_IMU_IMPLAUSIBLE)
-                self.imu_gap = 1
-            else:
-                self.imu_gap += 1
-            if got & 7 == 7:
-                if self.enc_monitor.update(r.position_rad, l.position_rad, m.yaw_rate_rps, self.enc_gap):
-                    sm.trip(S.F_ENCODER_IMPLAUSIBLE)
-                self.enc_gap = 1
-            else:
-                self.enc_gap += 1
-            if (r.state >= 2 and self.miss_r == 0) or (l.state >= 2 and self.miss_l == 0):
-                if was == S.BALANCING:  # drive reports watchdog trip or fault while we command it
-                    sm.trip(S.F_DRIVER_FAULT)
-        if sm.state == S.BALANCING:
-            c = self.ctrl
-            if was != S.BALANCING:
-                c.reset()
-                self.imu_monitor.reset()
-                self.enc_monitor.reset()
-                self.tq_r.reset()
-                self.tq_l.reset()
-            if got != 7 and was == S.BALANCING:
-                # lost feedback, tolerated: hold the last torques rather than step on stale data
-                c.hold()
-                return
-            c.step(m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps, r.position_rad, l.position_rad,
-                   h.v_ref_mps, h.yaw_rate_ref_rps)
-            if c.input_fault:
-                sm.trip(S.F_NON_FINITE)
-            elif c.tipped:
-                sm.trip(S.F_TIP_OVER)
-        if sm.state == S.BALANCING:
+        was = self.sup.supervise(got, self.tick)
+        if sm.state != S.BALANCING:
+            return
+        c = self.ctrl
+        if was != S.BALANCING:
+            c.reset()
+            self.sup.reset_monitors()
+        if got != FB_ALL and was == S.BALANCING:
+            # lost feedback, tolerated: hold the last torques rather than step on stale data
+            c.hold()
+            return
+        m, r, l, h = self.imu, self.drv_r, self.drv_l, self.host
+        c.step(m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps, r.position_rad, l.position_rad,
+               h.v_ref_mps, h.yaw_rate_ref_rps)
+        if c.input_fault:
+            sm.trip(S.F_NON_FINITE)
+        elif c.tipped:
+            sm.trip(S.F_TIP_OVER)
+
+    def send_commands(self, k: int) -> None:
+        """The two torque commands of tick ``k``: the controller's torques while BALANCING, zero
+        (torque mode off) in every other state. The one place that decides it."""
+        on = self.safety.state == S.BALANCING
+        if on:
             self.torque_r = self.ctrl.torque_r_nm
             self.torque_l = self.ctrl.torque_l_nm
         else:
-            self.torque_r = self.torque_l = 0.0
-
-    def _send_commands(self, k: int) -> None:
-        on = self.safety.state == S.BALANCING
-        if not on:
             self.torque_r = self.torque_l = 0.0
         self.last_cmd_r = self.torque_r
         self.last_cmd_l = self.torque_l
         self.bus.send(self.drv_r.command(self.torque_r, k, on))
         self.bus.send(self.drv_l.command(self.torque_l, k, on))
 
-    def _send_status(self, k: int) -> None:
-        c, sm, bus = self.ctrl, self.safety, self.bus
-        bus.send(self.st_status.encode(sm.state, sm.fault, c.mode_id, 1 if sm.state == S.BALANCING else 0,
-                                       k & 0xFFFF, self.overruns & 0xFFFF, self.missed_feedback & 0xFFFF))
-        lat = self.lateness
-        bus.send(self.st_timing.encode(lat.percentile(50), lat.percentile(99), lat.max_seen,
-                                       self.jitter.percentile(99)))
-        r, l, m, h = self.drv_r, self.drv_l, self.imu, self.host
-        # E2E status counts (index = E2EStatus), summed without generators: nothing allocated here
-        cr, cl, cm, ch = r.checker.counts, l.checker.counts, m.checker.counts, h.checker.counts
-        crc = cr[4] + cl[4] + cm[4] + ch[4]  # WRONG_CRC
-        seq = cr[3] + cl[3] + cm[3] + ch[3] + r.stale + l.stale + m.stale  # WRONG_SEQUENCE + stale ticks
-        rep = cr[1] + cl[1] + cm[1] + ch[1]  # REPEATED
-        lost = cr[2] + cl[2] + cm[2] + ch[2]  # OK_SOME_LOST
-        bad = self.bad_length + self.unknown_frames + r.out_of_range + l.out_of_range + m.out_of_range + h.out_of_range
-        timeouts = self.missed_feedback + self.host_timeouts + self.heartbeat_timeouts
-        bus.send(self.st_counters.encode(crc, seq, rep, timeouts, bad,
-                                         lost, c.asin_clamp_count))
-        bus.send(self.tm_ref.encode(c.theta_ref_rad, c.v_ref_mps, c.v_est_mps, c.estimator.theta_rad))
-        bus.send(self.tm_dist.encode(c.d1, c.d2, c.d3, k & 0xFFFF))
-        bus.send(self.tm_torque.encode(self.torque_r, self.torque_l, c.comp_r_nm, c.comp_l_nm))
+    def step(self, k: int, deadline: float = 0.0, frames=None) -> int:
+        """One tick ``k``: Sync, collect, supervise, control, send. Returns the Feedback bits.
+
+        ``deadline``: perf_counter time until which the bus is read for the tick's feedback.
+        ``frames``: take these frames instead of reading the bus (a recorded or made-up tick:
+        the benchmark and the tests). Any exception inside: FAULT, zero torque, re-raised.
+        """
+        t = _perf()
+        self.tick = k
+        self.k16 = k & 0xFFFF
+        k8 = k & 0xFF
+        try:
+            self.bus.send(self.sync.encode(k & 0xFFFFFFFF, self.period_us))
+            # the previous tick's status and telemetry, and the heartbeat, go out while the
+            # devices prepare their answer: off the Sync -> feedback -> command path
+            if self.status_tick >= 0:
+                self._send_status(self.status_tick)
+                self.status_tick = -1
+            self._heartbeat(NMT_OPERATIONAL, t)
+            if frames is None:
+                got = self.collect(k8, deadline)
+            else:
+                got = 0
+                take = self.take
+                for msg in frames:
+                    got |= take(msg, k8)
+            c0 = _perf()
+            if got == FB_ALL:
+                self.feedback.add((c0 - t) * 1e6)
+            self.decide(got)
+            self.send_commands(k)
+            self.compute.add((_perf() - c0) * 1e6)
+            if k % self.status_every == 0:
+                self.status_tick = k
+        except Exception:
+            # Any exception inside a tick: zero torque and FAULT, latched.
+            self.safety.trip(S.F_EXCEPTION)
+            self.send_commands(k)
+            raise
+        return got
+
+    # TEMPORARY (removed in this change once tools/bench calls step): the old private names
+    _dispatch = take
+    _control = decide
+    _send_commands = send_commands
 
     def run(self, ticks: int = 0) -> dict:
         """Tick until ``ticks`` ticks are done (0: until stopped). Returns the final status."""
         period = self.period
-        period_us = int(round(period * 1e6))
         t0 = _perf()
         self.t_start = t0
         prev_start = t0
         k = 0
-        sync_enc = self.sync.encode
-        bus = self.bus
-        status_tick = -1  # a tick whose status frames are due (sent after the next Sync)
+        step = self.step
         try:
             while not self.stopped and (ticks <= 0 or k < ticks):
                 if self.realtime:
@@ -375,8 +346,7 @@ class FirmwareLoop:
                         self.skipped_ticks += skip
                         self.ctrl.hold(skip)
                         # the plausibility checks must know the samples are further apart too
-                        self.imu_gap += skip
-                        self.enc_gap += skip
+                        self.sup.skipped(skip)
                         t0 += skip * period
                         sched += skip * period
                     if k:
@@ -386,42 +356,19 @@ class FirmwareLoop:
                 else:
                     start = _perf()
                     deadline = start + self.lockstep_timeout_s
-                self.tick = k
-                self.k16 = k & 0xFFFF
-                try:
-                    bus.send(sync_enc(k & 0xFFFFFFFF, period_us))
-                    # the previous tick's status and telemetry, and the heartbeat, go out while the
-                    # devices prepare their answer: off the Sync -> feedback -> command path
-                    if status_tick >= 0:
-                        self._send_status(status_tick)
-                        status_tick = -1
-                    self._heartbeat(NMT_OPERATIONAL, start)
-                    got = self._collect(k & 0xFF, deadline)
-                    c0 = _perf()
-                    if got == 7:
-                        self.feedback.add((c0 - start) * 1e6)
-                    self._control(got)
-                    self._send_commands(k)
-                    self.compute.add((_perf() - c0) * 1e6)
-                    if k % self.status_every == 0:
-                        status_tick = k
-                except Exception:
-                    # Any exception inside a tick: zero torque and FAULT, latched.
-                    self.safety.trip(S.F_EXCEPTION)
-                    self.torque_r = self.torque_l = 0.0
-                    self._send_commands(k)
-                    raise
+                step(k, deadline)
                 if self.realtime and _perf() > t0 + (k + 1) * period:
                     self.overruns += 1
                 k += 1
         finally:
             self.wall_s = _perf() - t0
             self.tick = k
-            if status_tick >= 0:
+            if self.status_tick >= 0:
                 try:
-                    self._send_status(status_tick)
+                    self._send_status(self.status_tick)
                 except Exception:  # noqa: BLE001 - the bus may be gone; shutdown_commands tries too
                     pass
+                self.status_tick = -1
             self.shutdown_commands(k)
         return self.status()
 
@@ -437,6 +384,32 @@ class FirmwareLoop:
         except Exception:  # the bus may be gone already; nothing more can be sent
             pass
 
+    def _send_status(self, k: int) -> None:
+        c, sm, bus, sup = self.ctrl, self.safety, self.bus, self.sup
+        bus.send(self.st_status.encode(sm.state, sm.fault, c.mode_id, 1 if sm.state == S.BALANCING else 0,
+                                       k & 0xFFFF, self.overruns & 0xFFFF, sup.missed_feedback & 0xFFFF))
+        lat = self.lateness
+        bus.send(self.st_timing.encode(lat.percentile(50), lat.percentile(99), lat.max_seen,
+                                       self.jitter.percentile(99)))
+        r, l, m, h = self.drv_r, self.drv_l, self.imu, self.host
+        # E2E status counts (index = E2EStatus), summed without generators: nothing allocated here
+        cr, cl, cm, ch = r.checker.counts, l.checker.counts, m.checker.counts, h.checker.counts
+        i = E2E_WRONG_CRC
+        crc = cr[i] + cl[i] + cm[i] + ch[i]
+        i = E2E_WRONG_SEQ
+        seq = cr[i] + cl[i] + cm[i] + ch[i] + r.stale + l.stale + m.stale  # and stale ticks
+        i = E2E_REPEATED
+        rep = cr[i] + cl[i] + cm[i] + ch[i]
+        i = E2E_SOME_LOST
+        lost = cr[i] + cl[i] + cm[i] + ch[i]
+        bad = self.bad_length + self.unknown_frames + r.out_of_range + l.out_of_range + m.out_of_range + h.out_of_range
+        timeouts = sup.missed_feedback + sup.host_timeouts + sup.heartbeat_timeouts
+        bus.send(self.st_counters.encode(crc, seq, rep, timeouts, bad,
+                                         lost, c.asin_clamp_count))
+        bus.send(self.tm_ref.encode(c.theta_ref_rad, c.v_ref_mps, c.v_est_mps, c.estimator.theta_rad))
+        bus.send(self.tm_dist.encode(c.d1, c.d2, c.d3, k & 0xFFFF))
+        bus.send(self.tm_torque.encode(self.torque_r, self.torque_l, c.comp_r_nm, c.comp_l_nm))
+
     def status(self) -> dict:
         sm, c = self.safety, self.ctrl
         devs = {"drv_r": self.drv_r, "drv_l": self.drv_l, "imu": self.imu, "host": self.host}
@@ -449,15 +422,16 @@ class FirmwareLoop:
             "ticks": self.tick, "rate_hz": self.rate_hz, "clock": "wall" if self.realtime else "lockstep",
             "state": sm.name, "fault": S.FAULT_NAMES[sm.fault], "mode": c.mode,
             "overruns": self.overruns, "skipped_ticks": self.skipped_ticks,
-            "missed_feedback": self.missed_feedback,
+            "missed_feedback": self.sup.missed_feedback,
             "lateness_us": self.lateness.summary(), "period_jitter_us": self.jitter.summary(),
             "compute_us": self.compute.summary(), "feedback_us": self.feedback.summary(),
             "unknown_frames": self.unknown_frames, "bad_length": self.bad_length,
             "out_of_range": {n: d.out_of_range for n, d in devs.items()},
-            "host_timeouts": self.host_timeouts, "heartbeat_timeouts": self.heartbeat_timeouts,
-            "plausibility": {"imu_jumps": self.imu_monitor.jump_count, "imu_stuck": self.imu_monitor.stuck_count,
-                             "encoder_mismatch": self.enc_monitor.mismatch_count,
-                             "driver_low_torque": int(self.tq_r.implausible) + int(self.tq_l.implausible)},
+            "host_timeouts": self.sup.host_timeouts, "heartbeat_timeouts": self.sup.heartbeat_timeouts,
+            "plausibility": {"imu_jumps": self.sup.imu_monitor.jump_count,
+                             "imu_stuck": self.sup.imu_monitor.stuck_count,
+                             "encoder_mismatch": self.sup.enc_monitor.mismatch_count,
+                             "driver_low_torque": int(self.sup.tq_r.implausible) + int(self.sup.tq_l.implausible)},
             "own_echo_dropped": getattr(self.bus, "own_dropped", 0),
             # frames sent per ID (a NodeBus counts them): what the run's record is checked against
             "tx_frames": self.bus.tx_report() if hasattr(self.bus, "tx_report") else None,

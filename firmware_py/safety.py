@@ -3,20 +3,33 @@
 BOOT -> WAIT_DEVICES (until the heartbeats of both drivers and the IMU are seen) -> READY
 (torque off) -> BALANCING (host enables) ; any fault -> FAULT (zero torque, latched until the
 host sends FaultReset with Enable off); e-stop from the host -> ESTOP (zero torque) until the
-e-stop is released and the host enables again. Values match FwStatus_State / FwStatus_Fault.
+e-stop is released and the host enables again.
+
+States and fault codes are the DBC's (FwStatus_State, FwStatus_Fault: :mod:`hal.protocol`),
+bound here to plain ints once, for the tick's comparisons.
 """
 from __future__ import annotations
 
-BOOT, WAIT_DEVICES, READY, BALANCING, FAULT, ESTOP = range(6)
-STATE_NAMES = ("BOOT", "WAIT_DEVICES", "READY", "BALANCING", "FAULT", "ESTOP")
+from hal.protocol import Fault, FwState, fault_text
 
-# Fault codes (FwStatus_Fault, the VAL_ table of dbc/twip.dbc)
-(F_NONE, F_TIP_OVER, F_FEEDBACK_TIMEOUT, F_IMU_TIMEOUT, F_EXCEPTION, F_NON_FINITE, F_E2E, F_HOST_TIMEOUT,
- F_DRIVER_FAULT, F_DEADLINE_OVERRUN, F_BAD_CONFIG, F_HEARTBEAT_TIMEOUT, F_IMU_IMPLAUSIBLE,
- F_ENCODER_IMPLAUSIBLE, F_DRIVER_NO_TORQUE) = range(15)
-FAULT_NAMES = ("none", "tip-over", "feedback timeout", "imu timeout", "exception", "non-finite input",
-               "e2e error", "host timeout", "driver fault", "deadline overrun", "bad config",
-               "heartbeat timeout", "imu implausible", "encoder implausible", "driver not applying torque")
+BOOT, WAIT_DEVICES, READY, BALANCING, FAULT, ESTOP = (
+    int(FwState[n]) for n in ("BOOT", "WAIT_DEVICES", "READY", "BALANCING", "FAULT", "ESTOP"))
+STATE_NAMES = {int(s): s.name for s in FwState}
+
+# Fault codes
+F_NONE = int(Fault.NONE)
+F_TIP_OVER = int(Fault.TIP_OVER)
+F_FEEDBACK_TIMEOUT = int(Fault.FEEDBACK_TIMEOUT)
+F_IMU_TIMEOUT = int(Fault.IMU_TIMEOUT)
+F_EXCEPTION = int(Fault.EXCEPTION)
+F_NON_FINITE = int(Fault.NON_FINITE_INPUT)
+F_HOST_TIMEOUT = int(Fault.HOST_TIMEOUT)
+F_DRIVER_FAULT = int(Fault.DRIVER_FAULT)
+F_HEARTBEAT_TIMEOUT = int(Fault.HEARTBEAT_TIMEOUT)
+F_IMU_IMPLAUSIBLE = int(Fault.IMU_IMPLAUSIBLE)
+F_ENCODER_IMPLAUSIBLE = int(Fault.ENCODER_IMPLAUSIBLE)
+F_DRIVER_NO_TORQUE = int(Fault.DRIVER_NO_TORQUE)
+FAULT_NAMES = {int(f): fault_text(f) for f in Fault}  # code -> "imu timeout" (the status line's text)
 
 
 class SafetyStateMachine:

@@ -391,6 +391,19 @@ class MessageCodec:
         self.decode = ns["decode"]
         self.decode_raw = ns["decode_raw"]
 
+    def require_fields(self, *names: str) -> None:
+        """Check that ``decode`` returns exactly these signals in this order (names without the
+        message prefix: ``"State"`` for ``MotorFb_R_State``), so that a caller may unpack the
+        decoded values into named variables: ``_crc, _alive, state, ... = codec.decode(data)``.
+
+        :raises CodecError: naming the message and both orders, when the DBC differs.
+        """
+        prefix = self.name + "_"
+        have = tuple(n[len(prefix):] if n.startswith(prefix) else n for n in self.signal_names)
+        if have != tuple(names):
+            raise CodecError(f"message {self.name}: signals are {', '.join(have)} in the DBC; "
+                             f"the code unpacks {', '.join(names)}")
+
     # --- E2E layout -------------------------------------------------------------------------------
     def _e2e_fields(self, where: str) -> tuple[int | None, int | None]:
         crc = self.index.get(f"{self.name}_Crc")
@@ -506,9 +519,9 @@ class CodecSet:
     @classmethod
     def from_dbc(cls, path: Any = None, range_mode: str = "clamp") -> "CodecSet":
         """Load ``path`` (default: the repository's DBC) and compile it."""
-        from .dbc import DBC_PATH, load_database
+        from .dbc import default_database, load_database
 
-        return cls(load_database(DBC_PATH if path is None else path), range_mode)
+        return cls(default_database() if path is None else load_database(path), range_mode)
 
     def __getitem__(self, key: str | int) -> MessageCodec:
         return self.by_id[key] if isinstance(key, int) else self.by_name[key]

@@ -9,12 +9,13 @@ line and column for syntax errors).
 from __future__ import annotations
 
 import os
+from functools import lru_cache
 from pathlib import Path
 
 import cantools
 from cantools.database.can import Database
 
-__all__ = ["DBC_PATH", "DbcError", "load_database"]
+__all__ = ["DBC_PATH", "DbcError", "load_database", "default_database"]
 
 #: The repository's DBC file, located relative to this package (works from a checkout or an
 #: editable install).
@@ -50,3 +51,10 @@ def load_database(path: os.PathLike | str = DBC_PATH) -> Database:
     if not isinstance(db, Database):  # pragma: no cover - database_format="dbc" guarantees it
         raise DbcError(p, f"not a CAN database ({type(db).__name__})")
     return db
+
+
+@lru_cache(maxsize=1)
+def default_database() -> Database:
+    """The repository's DBC, loaded once per process and shared (read it, never change it): the
+    protocol's enums (:mod:`hal.protocol`) and the default codecs come from the same parse."""
+    return load_database(DBC_PATH)

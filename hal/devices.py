@@ -10,8 +10,18 @@ import math
 
 from .codec import CodecSet
 from .e2e import E2EChecker, E2EProtector, E2EStatus, e2e_crc
+from .protocol import ControlMode, DriveMode, DriveState, ImuStatus
 
 _GOOD = (E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.INITIAL)
+_MODE_OFF, _MODE_TORQUE = int(DriveMode.OFF), int(DriveMode.TORQUE)
+_IMU_SATURATED = int(ImuStatus.SATURATED)
+_DRIVE_OFF, _IMU_OK, _MODE_PID = int(DriveState.OFF), int(ImuStatus.OK), int(ControlMode.PID)  # before any frame
+# the signals each frame decodes to, in the DBC's order (checked at start-up: require_fields)
+MOTOR_CMD_FIELDS = ("Crc", "Alive", "Mode", "TorqueCmd", "Tick")
+MOTOR_FB_FIELDS = ("Crc", "Alive", "State", "Position", "Velocity", "Tick")
+MOTOR_STATUS_FIELDS = ("TorqueMeas", "Faults", "BusVoltage", "Temperature", "Tick")
+IMU_MOTION_FIELDS = ("Crc", "Alive", "Status", "Pitch", "PitchRate", "YawRate", "Tick")
+DRIVE_CMD_FIELDS = ("Crc", "Alive", "Mode", "Enable", "EStop", "VelRef", "YawRateRef", "FaultReset")
 _TWO_PI = 2.0 * math.pi
 _INT24 = 1 << 24
 _HALF24 = 1 << 23
@@ -36,6 +46,9 @@ class MotorDriver:
         self.fb = codecs[f"MotorFb_{side}"]
         self.checker = E2EChecker(self.fb)
         self.status_codec = codecs[f"MotorStatus_{side}"]
+        self.cmd.require_fields(*MOTOR_CMD_FIELDS)
+        self.fb.require_fields(*MOTOR_FB_FIELDS)
+        self.status_codec.require_fields(*MOTOR_STATUS_FIELDS)
         self.rad_per_count = _TWO_PI / counts_per_rev
         self.max_rate = max_wheel_rate_rps
         self.updates = 0
@@ -52,21 +65,24 @@ class MotorDriver:
         self.counts = 0
         self.position_rad = 0.0
         self.velocity_rps = 0.0
-        self.state = 0
+        self.state = _DRIVE_OFF
         self.tick8 = -1
         self.primed = False
 
     def command(self, torque_nm: float, tick: int, enabled: bool):
         """Encode the torque command for ``tick`` (E2E protected); returns the message to send."""
-        self.cmd.encode(0, 0, 1 if enabled else 0, torque_nm if enabled else 0.0, tick & 0xFFFF)
+        if enabled:
+            self.cmd.encode(0, 0, _MODE_TORQUE, torque_nm, tick & 0xFFFF)
+        else:
+            self.cmd.encode(0, 0, _MODE_OFF, 0.0, tick & 0xFFFF)
         self.protector.protect(self.cmd_msg.data)
         return self.cmd_msg
 
     def on_feedback(self, data, tick8: int = -1) -> bool:
         """Take a MotorFb frame; False (and counted) if E2E rejects it, if it answers another tick
         than ``tick8`` (a late or replayed frame: stale), or if a value is out of range."""
-        v = self.fb.decode(data)  # Crc, Alive, State, Position, Velocity, Tick
-        if tick8 >= 0 and v[5] != tick8 and data[0] == e2e_crc(data, self.fb.frame_id):
+        _crc, _alive, state, raw, velocity, tick = self.fb.decode(data)  # MOTOR_FB_FIELDS
+        if tick8 >= 0 and tick != tick8 and data[0] == e2e_crc(data, self.fb.frame_id):
             # a genuine frame of another tick (late, delayed, replayed): not used, and it must not
             # move the alive-counter reference either, or the next fresh frame would be rejected
             self.stale += 1
@@ -74,10 +90,9 @@ class MotorDriver:
         if self.checker.check(data) not in _GOOD:
             self.rejected += 1
             return False
-        if not -self.max_rate <= v[4] <= self.max_rate:
+        if not -self.max_rate <= velocity <= self.max_rate:
             self.out_of_range += 1
             return False
-        raw = v[3]
         if self.primed:
             d = (raw - self.last_raw) % _INT24
             if d >= _HALF24:
@@ -88,17 +103,17 @@ class MotorDriver:
             self.primed = True
         self.last_raw = raw
         self.position_rad = self.counts * self.rad_per_count
-        self.velocity_rps = v[4]
-        self.state = v[2]
-        self.tick8 = v[5]
+        self.velocity_rps = velocity
+        self.state = state
+        self.tick8 = tick
         self.updates += 1
         return True
 
     def on_status(self, data) -> None:
         """MotorStatus (not E2E protected): measured torque and fault bits."""
-        v = self.status_codec.decode(data)  # TorqueMeas, Faults, BusVoltage, Temperature, Tick
-        self.torque_meas_nm = v[0]
-        self.faults = v[1]
+        torque, faults, _volts, _temp, _tick = self.status_codec.decode(data)  # MOTOR_STATUS_FIELDS
+        self.torque_meas_nm = torque
+        self.faults = faults
         self.status_updates += 1
 
 
@@ -110,6 +125,7 @@ class Imu:
 
     def __init__(self, codecs: CodecSet, max_pitch_rad: float = 1.5, max_rate_rps: float = 8.0) -> None:
         self.motion = codecs["ImuMotion"]
+        self.motion.require_fields(*IMU_MOTION_FIELDS)
         self.checker = E2EChecker(self.motion)
         self.max_pitch = max_pitch_rad
         self.max_rate = max_rate_rps
@@ -121,28 +137,28 @@ class Imu:
 
     def reset(self) -> None:
         self.pitch_rad = self.pitch_rate_rps = self.yaw_rate_rps = 0.0
-        self.status = 0
+        self.status = _IMU_OK
         self.tick8 = -1
 
     def on_motion(self, data, tick8: int = -1) -> bool:
         """Take an ImuMotion frame; False (and counted) if E2E rejects it, if it is stale (another
         tick than ``tick8``) or out of range."""
-        v = self.motion.decode(data)  # Crc, Alive, Status, Pitch, PitchRate, YawRate, Tick
-        if tick8 >= 0 and v[6] != tick8 and data[0] == e2e_crc(data, self.motion.frame_id):
+        _crc, _alive, status, pitch, rate, yaw_rate, tick = self.motion.decode(data)  # IMU_MOTION_FIELDS
+        if tick8 >= 0 and tick != tick8 and data[0] == e2e_crc(data, self.motion.frame_id):
             self.stale += 1  # another tick's genuine frame: not used, sequence state untouched
             return False
         if self.checker.check(data) not in _GOOD:
             self.rejected += 1
             return False
         mp, mr = self.max_pitch, self.max_rate
-        if v[2] == 2 or not (-mp <= v[3] <= mp and -mr <= v[4] <= mr and -mr <= v[5] <= mr):
+        if status == _IMU_SATURATED or not (-mp <= pitch <= mp and -mr <= rate <= mr and -mr <= yaw_rate <= mr):
             self.out_of_range += 1  # saturated or beyond the plausible range: not used
             return False
-        self.status = v[2]
-        self.pitch_rad = v[3]
-        self.pitch_rate_rps = v[4]
-        self.yaw_rate_rps = v[5]
-        self.tick8 = v[6]
+        self.status = status
+        self.pitch_rad = pitch
+        self.pitch_rate_rps = rate
+        self.yaw_rate_rps = yaw_rate
+        self.tick8 = tick
         self.updates += 1
         return True
 
@@ -155,12 +171,13 @@ class HostLink:
 
     def __init__(self, codecs: CodecSet, max_speed_mps: float = 2.0, max_yaw_rate_rps: float = 2.0) -> None:
         self.codec = codecs["DriveCmd"]
+        self.codec.require_fields(*DRIVE_CMD_FIELDS)
         self.checker = E2EChecker(self.codec)
         self.max_speed = max_speed_mps
         self.max_yaw_rate = max_yaw_rate_rps
         self.out_of_range = 0
         self.v_ref_mps = self.yaw_rate_ref_rps = 0.0
-        self.mode = 0
+        self.mode = _MODE_PID
         self.enable = self.estop = self.fault_reset = False
         self.updates = 0
         self.rejected = 0
@@ -174,17 +191,17 @@ class HostLink:
         if self.checker.check(data) not in _GOOD:
             self.rejected += 1
             return False
-        v = self.codec.decode(data)  # Crc, Alive, Mode, Enable, EStop, VelRef, YawRateRef, FaultReset
-        if v[4]:
+        _crc, _alive, mode, enable, estop, v_ref, yaw_ref, fault_reset = self.codec.decode(data)  # DRIVE_CMD_FIELDS
+        if estop:
             self.estop = True  # an e-stop is acted on whatever else the frame says
-        if not (-self.max_speed <= v[5] <= self.max_speed and -self.max_yaw_rate <= v[6] <= self.max_yaw_rate):
+        if not (-self.max_speed <= v_ref <= self.max_speed and -self.max_yaw_rate <= yaw_ref <= self.max_yaw_rate):
             self.out_of_range += 1
             return False
-        self.mode = v[2]
-        self.enable = bool(v[3])
-        self.estop = bool(v[4])
-        self.v_ref_mps = v[5]
-        self.yaw_rate_ref_rps = v[6]
-        self.fault_reset = bool(v[7])
+        self.mode = mode
+        self.enable = bool(enable)
+        self.estop = bool(estop)
+        self.v_ref_mps = v_ref
+        self.yaw_rate_ref_rps = yaw_ref
+        self.fault_reset = bool(fault_reset)
         self.updates += 1
         return True

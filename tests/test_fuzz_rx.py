@@ -14,6 +14,7 @@ from firmware_py.loop import FirmwareLoop
 from firmware_py.params import ControllerParams
 from hal.codec import CodecSet
 from hal.e2e import E2EProtector
+from hal.protocol import Feedback
 
 CODECS = CodecSet.from_dbc()
 LIMIT = ControllerParams().torque_limit_nm
@@ -40,7 +41,7 @@ def make_loop():
     loop = FirmwareLoop(bus, Controller(ControllerParams()), CODECS, realtime=True)
     loop.safety.boot_done()
     loop.safety.devices_seen()
-    loop.hb_seen = {n: 1e18 for n in loop.hb_seen}  # heartbeats fresh (this test is about frames)
+    loop.hb_seen.update({n: 1e18 for n in loop.hb_seen})  # heartbeats fresh (this test is about frames)
     return loop, bus
 
 
@@ -59,9 +60,7 @@ def test_random_frames_never_raise_nor_exceed_limits(fr):
     loop, bus = make_loop()
     for k, (aid, dlc, data) in enumerate(fr):
         msg = can.Message(arbitration_id=aid, data=data[:dlc], dlc=dlc, is_extended_id=False)
-        got = loop._dispatch(msg, k & 0xFF)
-        loop._control(got)
-        loop._send_commands(k)
+        loop.step(k, frames=(msg,))
     check(bus)
 
 
@@ -86,16 +85,17 @@ def test_valid_crc_frames_with_random_values_never_exceed_limits(fr, enable):
     prot = {n: E2EProtector(CODECS[n]) for n in RX if CODECS[n].has_e2e}
     drive = CODECS["DriveCmd"].encode(0, 0, 2, 1 if enable else 0, 0, 0.5, 0.0, 0)
     prot["DriveCmd"].protect(drive.data)
-    loop._dispatch(can.Message(arbitration_id=drive.arbitration_id, data=bytes(drive.data), is_extended_id=False), 0)
+    loop.take(can.Message(arbitration_id=drive.arbitration_id, data=bytes(drive.data), is_extended_id=False), 0)
     for k, (name, values) in enumerate(fr):
         codec = CODECS[name]
         m = codec.encode(*values)
         if name in prot:
             prot[name].protect(m.data)
-        got = loop._dispatch(can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False),
-                             k & 0xFF)
-        loop._control(got | (7 if k % 3 == 0 else 0))
-        loop._send_commands(k)
+        got = loop.take(can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False),
+                        k & 0xFF)
+        # every third tick counts as complete whatever arrived: the controller steps on the values
+        loop.decide(got | (Feedback.ALL if k % 3 == 0 else 0))
+        loop.send_commands(k)
     check(bus)
     # and whatever happened, a FAULT means zero torque
     if loop.safety.state != S.BALANCING:
@@ -107,7 +107,7 @@ def test_non_finite_sensor_values_go_to_fault(bad):
     loop, bus = make_loop()
     loop.host.enable = True
     loop.imu.pitch_rad = bad
-    loop._control(7)
+    loop.decide(Feedback.ALL)
     assert loop.safety.state == S.FAULT and loop.safety.fault == S.F_NON_FINITE
-    loop._send_commands(0)
+    loop.send_commands(0)
     assert bus.sent[-1] == 0.0

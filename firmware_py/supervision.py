@@ -1,0 +1,160 @@
+"""Supervision of one tick: watchdogs, plausibility and the safety state machine.
+
+What the loop hands over each tick is which fresh feedback frames it collected
+(:class:`hal.protocol.Feedback` bits) and the devices' decoded fields; what comes back is the
+state the tick runs in (``safety.state``) and the state before the host's flags were applied
+(``was``), which tells the loop whether the controller starts afresh, holds or steps. Order:
+
+1. feedback watchdogs: a device without a fresh frame for more than ``max_missed_ticks`` ticks in a
+   row trips (IMU first); a missing frame widens its E2E counter window;
+2. every ``WALL_CHECK_TICKS`` ticks the wall-clock checks: the host's silence (references to zero,
+   the robot keeps balancing) and the devices' heartbeats (a dead device trips);
+3. the host's enable / e-stop / fault-reset flags go to the state machine;
+4. while BALANCING, plausibility: the IMU (pitch steps the gyro does not explain, frozen values),
+   the encoders against the gyro's yaw, a drive reporting a watchdog trip or a fault.
+
+The drives' measured torque is checked as their status frames arrive (:meth:`drive_status`).
+Nothing here allocates; the counters are ints, the monitors have fixed state.
+"""
+from __future__ import annotations
+
+import time
+
+from hal.protocol import DriveState, Feedback
+
+from . import safety as S
+from .monitor import EncoderMonitor, ImuMonitor, TorqueMonitor
+from .params import SafetyParams
+
+WALL_CHECK_TICKS = 5  # host and heartbeat timeouts are checked every 5 ticks (10 ms at 500 Hz)
+FB_R, FB_L, FB_IMU, FB_ALL = int(Feedback.MOTOR_R), int(Feedback.MOTOR_L), int(Feedback.IMU), int(Feedback.ALL)
+DRIVE_TRIPPED = int(DriveState.WATCHDOG_TRIPPED)  # and above (FAULT): the drive is not applying torque
+_perf = time.perf_counter
+
+
+class Supervisor:
+    """Watchdogs, plausibility checks and the safety state machine ``safety`` of one firmware."""
+
+    __slots__ = ("sp", "safety", "drv_r", "drv_l", "imu", "host", "hb_seen", "max_missed",
+                 "imu_monitor", "enc_monitor", "tq_r", "tq_l",
+                 "miss_r", "miss_l", "miss_imu", "missed_feedback", "consecutive_missed", "imu_gap", "enc_gap",
+                 "host_seen_tick", "host_lost", "host_timeout_ticks", "host_timeouts", "heartbeat_timeouts",
+                 "wall_check")
+
+    def __init__(self, sp: SafetyParams, drv_r, drv_l, imu, host, hb_seen: dict, period_s: float,
+                 r_wheel_m: float, d_track_m: float, rate_hz: float) -> None:
+        self.sp = sp
+        self.safety = S.SafetyStateMachine()
+        self.drv_r, self.drv_l, self.imu, self.host = drv_r, drv_l, imu, host
+        self.hb_seen = hb_seen  # device name -> perf_counter time of its last heartbeat (the loop writes it)
+        self.max_missed = sp.max_missed_ticks
+        self.imu_monitor = ImuMonitor(sp, period_s)
+        self.enc_monitor = EncoderMonitor(sp, r_wheel_m, d_track_m, period_s)
+        self.tq_r = TorqueMonitor(sp)
+        self.tq_l = TorqueMonitor(sp)
+        self.miss_r = self.miss_l = self.miss_imu = 0
+        self.missed_feedback = 0
+        self.consecutive_missed = 0
+        self.imu_gap = self.enc_gap = 1
+        self.host_seen_tick = -1
+        self.host_lost = False
+        self.host_timeout_ticks = int(round(sp.host_timeout_s * rate_hz))
+        self.host_timeouts = 0
+        self.heartbeat_timeouts = 0
+        self.wall_check = 0
+
+    def host_seen(self, tick: int) -> None:
+        """A valid DriveCmd arrived during ``tick``."""
+        self.host_seen_tick = tick
+        self.host_lost = False
+
+    def skipped(self, ticks: int) -> None:
+        """Ticks that could not start on time: the next samples are further apart."""
+        self.imu_gap += ticks
+        self.enc_gap += ticks
+
+    def drive_status(self, monitor: TorqueMonitor, commanded_nm: float, measured_nm: float) -> None:
+        """A drive's status frame: while BALANCING, a drive whose measured torque stays far below
+        the command trips."""
+        sm = self.safety
+        if sm.state == S.BALANCING and monitor.update(commanded_nm, measured_nm):
+            sm.trip(S.F_DRIVER_NO_TORQUE)
+
+    def supervise(self, got: int, tick: int) -> int:
+        """Supervise tick ``tick`` whose fresh feedback is ``got`` (Feedback bits); returns the
+        state before the host's flags were applied (the loop's controller reset / hold decision)."""
+        sm = self.safety
+        mx = self.max_missed
+        self.miss_r = 0 if got & FB_R else self.miss_r + 1
+        self.miss_l = 0 if got & FB_L else self.miss_l + 1
+        self.miss_imu = 0 if got & FB_IMU else self.miss_imu + 1
+        if got != FB_ALL:
+            self.missed_feedback += 1
+            self.consecutive_missed += 1
+            # an expected cycle without a frame widens the E2E counter window (Profile 1's
+            # MaxDeltaCounter), so the frame after a loss is OK_SOME_LOST, not a sequence error
+            if not got & FB_R:
+                self.drv_r.checker.timeout_tick()
+            if not got & FB_L:
+                self.drv_l.checker.timeout_tick()
+            if not got & FB_IMU:
+                self.imu.checker.timeout_tick()
+            if self.miss_imu > mx:
+                sm.trip(S.F_IMU_TIMEOUT)
+            elif self.miss_r > mx or self.miss_l > mx:
+                sm.trip(S.F_FEEDBACK_TIMEOUT)
+        else:
+            self.consecutive_missed = 0
+        h = self.host
+        self.wall_check -= 1
+        if self.wall_check <= 0:
+            self.wall_check = WALL_CHECK_TICKS
+            self._wall_checks(tick)
+        was = sm.state
+        sm.host(h.enable, h.estop, h.fault_reset)
+        if sm.state == S.BALANCING:
+            self._plausibility(got, was)
+        return was
+
+    def _wall_checks(self, tick: int) -> None:
+        sm = self.safety
+        # the host's silence is counted in ticks (control time: the same in lockstep and in real
+        # time); the references go to zero and the robot keeps balancing
+        if self.host_seen_tick >= 0 and tick - self.host_seen_tick > self.host_timeout_ticks:
+            if not self.host_lost:
+                self.host_lost = True
+                self.host_timeouts += 1
+            self.host.stop()
+        hb_old = _perf() - self.sp.heartbeat_timeout_s
+        seen = self.hb_seen
+        if seen["DRV_R"] < hb_old or seen["DRV_L"] < hb_old or seen["IMU"] < hb_old:
+            if sm.state == S.READY or sm.state == S.BALANCING:
+                self.heartbeat_timeouts += 1
+                sm.trip(S.F_HEARTBEAT_TIMEOUT)
+
+    def _plausibility(self, got: int, was: int) -> None:
+        sm = self.safety
+        m, r, l = self.imu, self.drv_r, self.drv_l
+        if got & FB_IMU:
+            if self.imu_monitor.update(m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps,
+                                       r.position_rad + l.position_rad, self.imu_gap):
+                sm.trip(S.F_IMU_IMPLAUSIBLE)
+            self.imu_gap = 1
+        else:
+            self.imu_gap += 1
+        if got == FB_ALL:
+            if self.enc_monitor.update(r.position_rad, l.position_rad, m.yaw_rate_rps, self.enc_gap):
+                sm.trip(S.F_ENCODER_IMPLAUSIBLE)
+            self.enc_gap = 1
+        else:
+            self.enc_gap += 1
+        if (r.state >= DRIVE_TRIPPED and self.miss_r == 0) or (l.state >= DRIVE_TRIPPED and self.miss_l == 0):
+            if was == S.BALANCING:  # drive reports watchdog trip or fault while we command it
+                sm.trip(S.F_DRIVER_FAULT)
+
+    def reset_monitors(self) -> None:
+        """BALANCING (re)starts: the monitors start from the next samples."""
+        self.imu_monitor.reset()
+        self.enc_monitor.reset()
+        self.tq_r.reset()
+        self.tq_l.reset()
