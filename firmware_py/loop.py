@@ -312,11 +312,6 @@ class FirmwareLoop:
             raise
         return got
 
-    # TEMPORARY (removed in this change once tools/bench calls step): the old private names
-    _dispatch = take
-    _control = decide
-    _send_commands = send_commands
-
     def run(self, ticks: int = 0) -> dict:
         """Tick until ``ticks`` ticks are done (0: until stopped). Returns the final status."""
         period = self.period

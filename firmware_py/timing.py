@@ -1,6 +1,8 @@
 """Fixed-size latency histograms: percentiles without storing samples or allocating per tick."""
 from __future__ import annotations
 
+from array import array
+
 
 class Histogram:
     """Counts of values (us) in buckets of ``bucket_us`` up to ``max_us``; one overflow bucket."""
@@ -10,7 +12,8 @@ class Histogram:
     def __init__(self, bucket_us: float = 5.0, max_us: float = 50_000.0) -> None:
         self.bucket_us = bucket_us
         self.n_buckets = int(max_us / bucket_us) + 1
-        self.counts = [0] * (self.n_buckets + 1)
+        # a C array of counts: a bucket passing 256 (the small-int cache) keeps no new int object
+        self.counts = array("q", bytes(8 * (self.n_buckets + 1)))
         self.n = 0
         self.max_seen = 0.0
 

@@ -55,7 +55,7 @@ BITRATES = (125_000, 250_000, 500_000, 1_000_000)
 DEFAULT_LIMIT = 0.60
 #: Heartbeats (CANopen style) at 10 Hz of wall time.
 HEARTBEAT_HZ = 10.0
-#: ImuAccel and MotorStatus_R/L go on every 5th tick (sim_bus.nodes: IMU_ACCEL_DECIMATION,
+#: ImuAccel and MotorStatus_R/L go on every 5th tick (sim_bus.devices.IMU_ACCEL_DECIMATION, sim_bus.server.
 #: STATUS_EVERY_TICKS; the DBC's 10 ms / 20 ms cycle times at 500 Hz).
 DEVICE_DECIMATION = 5
 

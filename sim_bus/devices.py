@@ -17,11 +17,12 @@ Never imports ``firmware_py``.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 from typing import Any, Callable
 
 from hal.codec import CodecSet
+from hal.dbc import default_database
 from hal.e2e import VALID, E2EChecker, E2EProtector, E2EStatus
+from hal.protocol import ControlMode, DriveMode, DriveState, ImuStatus, NmtState
 
 from .plant import Plant, PlantParams
 from .scenarios import Scenario
@@ -42,15 +43,15 @@ __all__ = [
     "STATE_STOPPED",
 ]
 
-# NMT-like heartbeat states (Heartbeat_*_State)
-STATE_STOPPED = 4
-STATE_OPERATIONAL = 5
-STATE_PRE_OPERATIONAL = 127
-
-# MotorFb_*_State
-DRV_OFF = 0
-DRV_TORQUE = 1
-DRV_WATCHDOG = 2
+# NMT-like heartbeat states (Heartbeat_*_State) and the drive's own state (MotorFb_*_State), as
+# plain ints from the DBC's value tables
+STATE_STOPPED, STATE_OPERATIONAL, STATE_PRE_OPERATIONAL = (
+    int(NmtState[n]) for n in ("STOPPED", "OPERATIONAL", "PRE_OPERATIONAL"))
+DRV_OFF, DRV_TORQUE, DRV_WATCHDOG = (int(DriveState[n]) for n in ("OFF", "TORQUE", "WATCHDOG_TRIPPED"))
+_CMD_OFF, _CMD_TORQUE = int(DriveMode.OFF), int(DriveMode.TORQUE)  # MotorCmd_*_Mode
+_IMU_OK, _IMU_SATURATED = int(ImuStatus.OK), int(ImuStatus.SATURATED)
+_MODE_PID = int(ControlMode.PID)  # DriveCmd_Mode the scenario host sends
+MOTOR_CMD_FIELDS = ("Crc", "Alive", "Mode", "TorqueCmd", "Tick")  # a MotorCmd as decoded (require_fields)
 
 # MotorStatus_*_Faults bit of a tripped command watchdog (docs/bus-protocol.md, "Watchdog": bit 0)
 FAULT_WATCHDOG = 1 << 5  # bit 5: command watchdog (dbc/twip.dbc, MotorStatus_*_Faults)
@@ -69,16 +70,9 @@ SIM_TX_NAMES = (
 Send = Callable[[Any], None]
 
 
-@lru_cache(maxsize=1)
-def _database():
-    from hal.dbc import load_database
-
-    return load_database()
-
-
 def make_codecs() -> CodecSet:
     """A fresh compiled codec set (its reusable messages belong to one sender only)."""
-    return CodecSet(_database())
+    return CodecSet(default_database())
 
 
 def wrap_int24(counts: int) -> int:
@@ -119,6 +113,7 @@ class MotorDriverNode:
         self._cmd = codecs[f"MotorCmd_{side}"]
         self._fb = codecs[f"MotorFb_{side}"]
         self._status = codecs[f"MotorStatus_{side}"]
+        self._cmd.require_fields(*MOTOR_CMD_FIELDS)
         self.checker = E2EChecker(self._cmd)
         self._fb_tx = E2EProtector(self._fb)
         self.bus_voltage_v = 24.0  # [V] nominal supply
@@ -152,18 +147,17 @@ class MotorDriverNode:
             else:
                 self.bad_frames += 1
             return False
-        v = self._cmd.decode(data)
-        mode = v[2]
-        if mode == 1:
-            self.torque_nm = v[3]
+        _crc, _alive, mode, torque_nm, tick = self._cmd.decode(data)  # MOTOR_CMD_FIELDS
+        if mode == _CMD_TORQUE:
+            self.torque_nm = torque_nm
             self.state = DRV_TORQUE
-        elif mode == 0:
+        elif mode == _CMD_OFF:
             self.torque_nm = 0.0
             self.state = DRV_OFF
         else:
             self.bad_frames += 1
             return False
-        self.cmd_tick = v[4]
+        self.cmd_tick = tick
         self.last_cmd_s = now
         self.armed = True
         if self.tripped:
@@ -213,7 +207,7 @@ class ImuNode:
     ``ImuMotion_Status`` is 2 (SATURATED) when a value exceeds its field, else 0 (OK).
     """
 
-    __slots__ = ("_motion", "_accel", "_motion_tx", "_accel_tx", "decimation")
+    __slots__ = ("_motion", "_accel", "_motion_tx", "_accel_tx", "decimation", "_max_pitch", "_max_rate")
 
     def __init__(self, codecs: CodecSet | None = None, decimation: int = IMU_ACCEL_DECIMATION) -> None:
         codecs = make_codecs() if codecs is None else codecs
@@ -222,12 +216,17 @@ class ImuNode:
         self._motion_tx = E2EProtector(self._motion)
         self._accel_tx = E2EProtector(self._accel)
         self.decimation = int(decimation)
+        # the fields' largest values (the DBC's ranges): beyond them the IMU reports SATURATED
+        sig = {x.name: x for x in self._motion.signals}
+        self._max_pitch = sig["ImuMotion_Pitch"].maximum
+        self._max_rate = min(sig["ImuMotion_PitchRate"].maximum, sig["ImuMotion_YawRate"].maximum)
 
     def send_motion(self, send: Send, reading: SensorReading, tick: int) -> None:
         p = reading.imu_pitch_rad
         w = reading.imu_pitch_rate_rps
         q = reading.imu_yaw_rate_rps
-        status = 2 if (abs(w) > 8.19 or abs(q) > 8.19 or abs(p) > 3.2767) else 0
+        r = self._max_rate
+        status = _IMU_SATURATED if (abs(w) > r or abs(q) > r or abs(p) > self._max_pitch) else _IMU_OK
         msg = self._motion.encode(0, 0, status, p, w, q, tick & 0xFF)
         self._motion_tx.protect(msg.data)
         send(msg)
@@ -264,7 +263,7 @@ class ScenarioNode:
             raise ValueError(f"scenario {scenario.name!r} has no commands")
         self._drive = codecs["DriveCmd"]
         self._drive_tx = E2EProtector(self._drive)
-        self.mode = 0
+        self.mode = _MODE_PID
         self.reset()
 
     def reset(self) -> None:

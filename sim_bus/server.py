@@ -52,6 +52,7 @@ from .world import make_world
 
 __all__ = ["SimServer", "SimStats"]
 
+SYNC_FIELDS = ("Tick", "PeriodUs")  # a Sync as decoded (require_fields)
 STATUS_EVERY_TICKS = 5  # MotorStatus_R/L on every 5th Sync
 LOCKSTEP_STALL_S = 1.0  # lockstep: wall time without a Sync before the drives' watchdog clock runs on
 
@@ -171,6 +172,7 @@ class SimServer:
         self.truth = TruthNode(params, codecs)
         self.heartbeat = HeartbeatNode(codecs)
         self._sync = codecs["Sync"]
+        self._sync.require_fields(*SYNC_FIELDS)
         self._hb_fw = codecs["Heartbeat_FW"]
         self._id_sync = self._sync.frame_id
         self._id_cmd_r = self.drv_r.cmd_id
@@ -486,10 +488,10 @@ class SimServer:
             if len(data) != 8:
                 st.bad_other += 1
                 return ""
-            v = self._sync.decode(data)
+            tick, period_us = self._sync.decode(data)  # SYNC_FIELDS
             now = self.clock()
             self._poll_watchdogs(now)  # a trip due before this Sync acts before it
-            self._on_sync(v[0], v[1], now)
+            self._on_sync(tick, period_us, now)
         elif aid == self._id_cmd_r or aid == self._id_cmd_l:
             drv = self.drv_r if aid == self._id_cmd_r else self.drv_l
             now = self.clock()

@@ -23,6 +23,7 @@ import can
 
 from firmware_py.params import ControllerParams
 from hal.dbc import load_database
+from hal.protocol import FwState
 from sim_bus.scenarios import build
 
 from .busrun import RunError, run_over_bus
@@ -115,7 +116,7 @@ def analyse(log_path: str, onset_tick: int, torque_limit: float, tip_over: float
                 prev16 = t16
                 last_status_tick = wrap + t16
                 state = d["FwStatus_State"]
-                if detect_tick is None and last_status_tick >= onset_tick and state == 4:
+                if detect_tick is None and last_status_tick >= onset_tick and state == FwState.FAULT:
                     detect_tick = last_status_tick
             elif name == "FwCounters":
                 vals = tuple(d[c] for c in counters)
@@ -128,7 +129,7 @@ def analyse(log_path: str, onset_tick: int, torque_limit: float, tip_over: float
                 if abs(tq) > torque_limit + 1e-3:
                     out_of_limits = True
                 if detect_tick is not None and d[f"{name}_Tick"] > (detect_tick & 0xFFFF) and tq != 0.0 \
-                        and state == 4:
+                        and state == FwState.FAULT:
                     torque_after_detect += 1
             elif name == "TruthPose" and abs(d["TruthPose_Pitch"]) > tip_over:
                 fell = True
@@ -136,7 +137,6 @@ def analyse(log_path: str, onset_tick: int, torque_limit: float, tip_over: float
             "torque_after_detect": torque_after_detect}
 
 
-STATE_NAMES = ("BOOT", "WAIT_DEVICES", "READY", "BALANCING", "FAULT", "ESTOP")
 
 
 def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults") -> dict:
@@ -173,7 +173,7 @@ def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults") -
         bad_used = 0  # nothing bad was sent: frames were withheld, or unknown IDs (counted, ignored)
     else:
         bad_used = a["torque_after_detect"]
-    state = st.get("state") or (STATE_NAMES[a["state"]] if a["state"] is not None else None)
+    state = st.get("state") or (FwState(a["state"]).name if a["state"] is not None else None)
     return {"fault": case.fault if case.spec else "none", "severity": case.severity, "scenario": scenario,
             "detected": detected if case.spec else None,
             "ticks_to_detect": (a["detect_tick"] - onset_tick) if detected else None,

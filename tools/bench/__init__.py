@@ -7,11 +7,11 @@ Sections (each a function, run in this order by :func:`run_all`):
   clock's own cost (median of back-to-back reads, ``timer_overhead_ns``) is subtracted from every
   sample; a batched run (one clock read around the whole loop, minus the empty loop) gives the
   mean without any per-call timer. Inputs: those of the recorded closed loop (below).
-* ``tick``: the firmware's full tick compute, bus system calls excluded: :class:`FirmwareLoop`'s
-  own methods (``Sync`` encode, ``_dispatch`` of DriveCmd, MotorFb_R, MotorFb_L, ImuMotion:
-  decode from bytes, E2E check, ``_control``: watchdogs, plausibility, safety, state estimate,
-  control step, ``_send_commands``: two E2E-protected commands, every ``status_every`` ticks
-  ``_send_status``: six frames) on a bus whose ``send`` does nothing (:class:`FastTick`). The
+* ``tick``: the firmware's full tick compute, bus system calls excluded: :meth:`FirmwareLoop.step`
+  with the tick's frames given (``Sync`` encode, DriveCmd, MotorFb_R, MotorFb_L, ImuMotion taken:
+  decode from bytes, E2E check; supervision: watchdogs, plausibility, safety; state estimate,
+  control step, two E2E-protected commands, every ``status_every`` ticks six status frames) on a
+  bus whose ``send`` does nothing (:class:`FastTick`). The
   frames are pre-encoded (DriveCmd in every tick: the worst case; on the bus it comes at 50 Hz and
   on change): :func:`record_feedback` runs the closed loop (plant, the simulator's own
   node encoders, this firmware) in lockstep without a bus and keeps the bytes, so the alive

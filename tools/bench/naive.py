@@ -16,6 +16,7 @@ from firmware_py.observer import AuxNdob
 from firmware_py.params import RobotParams
 from hal.codec import MessageCodec
 from hal.devices import MotorDriver
+from hal.protocol import DriveMode
 
 from .common import MODE
 from .replay import FastTick, Recording
@@ -105,10 +106,13 @@ class NumpyConventionalCompensation(ConventionalCompensation):
         self.tau_r, self.tau_l = float(u[0]), float(u[1])
 
 
+_MODE_OFF, _MODE_TORQUE = int(DriveMode.OFF), int(DriveMode.TORQUE)
+
+
 class CantoolsCodec:
     """A stand-in for a compiled :class:`hal.codec.MessageCodec` that does every call the obvious
     way: ``decode`` is cantools ``decode_message`` into a dict (then the values in signal order, as
-    the callers index them), ``encode`` is ``encode_message`` from a dict into a new
+    the callers unpack them), ``encode`` is ``encode_message`` from a dict into a new
     ``can.Message``."""
 
     def __init__(self, db: Any, name: str) -> None:
@@ -118,6 +122,9 @@ class CantoolsCodec:
         self.frame_id = m.frame_id
         self.signal_names = tuple(s.name for s in m.signals)
         self.is_extended_id = bool(m.is_extended_frame)
+
+    def require_fields(self, *names: str) -> None:
+        MessageCodec.require_fields(self, *names)
 
     def encode(self, *values):
         data = self.db.encode_message(self.frame_id, dict(zip(self.signal_names, values)))
@@ -140,7 +147,10 @@ class _NaiveMotorDriver(MotorDriver):
     __slots__ = ()
 
     def command(self, torque_nm: float, tick: int, enabled: bool):
-        msg = self.cmd.encode(0, 0, 1 if enabled else 0, torque_nm if enabled else 0.0, tick & 0xFFFF)
+        if enabled:
+            msg = self.cmd.encode(0, 0, _MODE_TORQUE, torque_nm, tick & 0xFFFF)
+        else:
+            msg = self.cmd.encode(0, 0, _MODE_OFF, 0.0, tick & 0xFFFF)
         self.protector.protect(msg.data)
         return msg
 

@@ -75,8 +75,7 @@ def _fault_onset(log_path: str) -> dict:
             v = st.decode(m.data)
             if v[i_state] == S.FAULT:
                 code = int(v[i_fault])
-                return {"fault_at_tick": int(v[i_tick]), "fault": S.FAULT_NAMES[code] if code < len(S.FAULT_NAMES)
-                        else code, "missed_feedback_before": int(v[i_missed])}
+                return {"fault_at_tick": int(v[i_tick]), "fault": S.FAULT_NAMES.get(code, code), "missed_feedback_before": int(v[i_missed])}
             last = v
     except Exception as e:  # noqa: BLE001
         return {"error": str(e)}

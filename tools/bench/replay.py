@@ -178,16 +178,19 @@ def heartbeat_frames(codecs: CodecSet | None = None) -> tuple:
 
 
 class FastTick:
-    """The firmware's tick (``FirmwareLoop``'s own methods) on a :class:`NullBus`, fed from a
-    :class:`Recording`; ``run(k0, n)`` does ticks k0 .. k0+n-1, ``timed(k0, n, out)`` also times each.
+    """The firmware's tick (:meth:`FirmwareLoop.step`, the method its ``run`` calls) on a
+    :class:`NullBus`, fed from a :class:`Recording`; ``run(k0, n)`` does ticks k0 .. k0+n-1,
+    ``timed(k0, n, out)`` also times each.
 
-    Per tick k: ``Sync`` encoded and sent, ``_dispatch`` of DriveCmd, MotorFb_R, MotorFb_L and
-    ImuMotion (E2E check, decode, range checks), ``_control`` (watchdogs, plausibility, safety,
-    state estimate, controller step), ``_send_commands`` (two E2E-protected commands), every
-    ``status_every`` ticks ``_send_status`` (six frames); every rate/10 ticks (10 Hz) the device
-    heartbeats are dispatched too, as they come on a bus (and once before each run, untimed, so that
-    a pause between runs trips no heartbeat timeout). The frames are four reusable ``can.Message``
-    whose data is copied from the recording before each tick (outside the timed region).
+    Per tick k, ``step(k, frames=...)``: ``Sync`` encoded and sent (and, after it, the status and
+    telemetry of the last status tick: six frames every ``status_every`` ticks), DriveCmd,
+    MotorFb_R, MotorFb_L and ImuMotion taken (E2E check, decode, range checks), supervision
+    (watchdogs, plausibility, safety), state estimate and controller step, two E2E-protected
+    commands, the tick's feedback and compute times into their histograms; every rate/10 ticks (10
+    Hz) the device heartbeats are taken too, as they come on a bus (and once before each run,
+    untimed, so that a pause between runs trips no heartbeat timeout). The frames are four reusable
+    ``can.Message`` whose data is copied from the recording before each tick (outside the timed
+    region).
     """
 
     def __init__(self, recording: Recording | None, mode: str = MODE, rate_hz: float = 500.0,
@@ -205,13 +208,14 @@ class FastTick:
                                       data=bytearray(8), dlc=8) for n in FEEDBACK)
         self.datas = tuple(m.data for m in self.msgs)
         self.heartbeats = heartbeat_frames(self.codecs)
+        self.msgs_hb = self.msgs + self.heartbeats  # a tick on which the heartbeats come too
         self.hb_every = max(1, int(round(rate_hz / 10.0)))
         self.period_us = int(round(1e6 / rate_hz))
         self._refresh()
 
     def _refresh(self) -> None:
         for m in self.heartbeats:
-            self.loop._dispatch(m, -1)
+            self.loop.take(m, -1)
 
     def _need(self, k0: int, n: int) -> bytes:
         rec = self.rec
@@ -231,34 +235,13 @@ class FastTick:
 
     def tick(self, k: int) -> None:
         """One tick on the frames loaded (the body of :meth:`run`, for the recorder)."""
-        lp = self.loop
-        m0, m1, m2, m3 = self.msgs
-        lp.k16 = k & 0xFFFF
-        lp.bus.send(lp.sync.encode(k & 0xFFFFFFFF, self.period_us))
-        k8 = k & 0xFF
-        got = lp._dispatch(m0, k8)
-        got |= lp._dispatch(m1, k8)
-        got |= lp._dispatch(m2, k8)
-        got |= lp._dispatch(m3, k8)
-        if k % self.hb_every == 0:
-            for m in self.heartbeats:
-                lp._dispatch(m, k8)
-        lp._control(got)
-        lp._send_commands(k)
-        if k % lp.status_every == 0:
-            lp._send_status(k)
-        lp.tick = k + 1
+        self.loop.step(k, frames=self.msgs_hb if k % self.hb_every == 0 else self.msgs)
 
     def run(self, k0: int, n: int) -> None:
         blob = self._need(k0, n)
         self._refresh()
-        lp = self.loop
-        send = lp.bus.send
-        sync_enc = lp.sync.encode
-        dispatch, control, commands, status = lp._dispatch, lp._control, lp._send_commands, lp._send_status
-        se, pus = lp.status_every, self.period_us
-        hbs, hbe = self.heartbeats, self.hb_every
-        m0, m1, m2, m3 = self.msgs
+        step = self.loop.step
+        hbe, fr, fr_hb = self.hb_every, self.msgs, self.msgs_hb
         d0, d1, d2, d3 = self.datas
         for k in range(k0, k0 + n):
             o = 32 * k
@@ -266,32 +249,13 @@ class FastTick:
             d1[:] = blob[o + 8:o + 16]
             d2[:] = blob[o + 16:o + 24]
             d3[:] = blob[o + 24:o + 32]
-            lp.k16 = k & 0xFFFF
-            send(sync_enc(k & 0xFFFFFFFF, pus))
-            k8 = k & 0xFF
-            got = dispatch(m0, k8)
-            got |= dispatch(m1, k8)
-            got |= dispatch(m2, k8)
-            got |= dispatch(m3, k8)
-            if k % hbe == 0:
-                for m in hbs:
-                    dispatch(m, k8)
-            control(got)
-            commands(k)
-            if k % se == 0:
-                status(k)
-        lp.tick = k0 + n
+            step(k, 0.0, fr_hb if k % hbe == 0 else fr)
 
     def timed(self, k0: int, n: int, out: array) -> None:
         blob = self._need(k0, n)
         self._refresh()
-        lp = self.loop
-        send = lp.bus.send
-        sync_enc = lp.sync.encode
-        dispatch, control, commands, status = lp._dispatch, lp._control, lp._send_commands, lp._send_status
-        se, pus = lp.status_every, self.period_us
-        hbs, hbe = self.heartbeats, self.hb_every
-        m0, m1, m2, m3 = self.msgs
+        step = self.loop.step
+        hbe, fr, fr_hb = self.hb_every, self.msgs, self.msgs_hb
         d0, d1, d2, d3 = self.datas
         pc = _pc
         i = 0
@@ -301,25 +265,12 @@ class FastTick:
             d1[:] = blob[o + 8:o + 16]
             d2[:] = blob[o + 16:o + 24]
             d3[:] = blob[o + 24:o + 32]
+            frames = fr_hb if k % hbe == 0 else fr
             t0 = pc()
-            lp.k16 = k & 0xFFFF
-            send(sync_enc(k & 0xFFFFFFFF, pus))
-            k8 = k & 0xFF
-            got = dispatch(m0, k8)
-            got |= dispatch(m1, k8)
-            got |= dispatch(m2, k8)
-            got |= dispatch(m3, k8)
-            if k % hbe == 0:
-                for m in hbs:
-                    dispatch(m, k8)
-            control(got)
-            commands(k)
-            if k % se == 0:
-                status(k)
+            step(k, 0.0, frames)
             t1 = pc()
             out[i] = t1 - t0
             i += 1
-        lp.tick = k0 + n
 
     def check(self) -> dict:
         lp = self.loop
