@@ -111,7 +111,9 @@ class FirmwareLoop:
         self.sup = sup = Supervisor(sp, self.drv_r, self.drv_l, self.imu, self.host, self.hb_seen, self.period,
                                     robot.r_wheel_m, robot.d_track_m, rate_hz)
         self.safety = sup.safety
+        self._supervise = sup.supervise
         self.status_tick = -1  # a tick whose status frames are due (sent after the next Sync)
+        self.t_feedback = 0.0  # perf_counter when the last collected tick's feedback was in
         self.hb_counter = 0
         self.next_hb = 0.0
         self.lateness = Histogram(5.0, 100_000.0)
@@ -155,7 +157,9 @@ class FirmwareLoop:
             return FB_IMU if self.imu.on_motion(data, k8) else 0
         if aid == self.id_drive:
             if self.host.on_drive(data):
-                self.sup.host_seen(self.tick)
+                sup = self.sup  # the host is alive (Supervisor.host_seen, inline: every tick)
+                sup.host_seen_tick = self.tick
+                sup.host_lost = False
             return 0
         if aid == self.id_marker:
             # Lockstep with the simulator: its answer to Sync(k) is complete; what did not come
@@ -229,6 +233,7 @@ class FirmwareLoop:
                     break
                 continue
             got |= self.take(msg, k8)
+        self.t_feedback = _perf()  # the tick's feedback is in: compute starts (run() times it)
         return got
 
     def decide(self, got: int) -> None:
@@ -238,7 +243,7 @@ class FirmwareLoop:
         beyond that, or on any other fault, FAULT latches and :meth:`send_commands` sends zero.
         """
         sm = self.safety
-        was = self.sup.supervise(got, self.tick)
+        was = self._supervise(got, self.tick)
         if sm.state != S.BALANCING:
             return
         c = self.ctrl
@@ -277,8 +282,9 @@ class FirmwareLoop:
         ``deadline``: perf_counter time until which the bus is read for the tick's feedback.
         ``frames``: take these frames instead of reading the bus (a recorded or made-up tick:
         the benchmark and the tests). Any exception inside: FAULT, zero torque, re-raised.
+        :meth:`collect` notes when the feedback was in (``t_feedback``); :meth:`run` fills the
+        latency histograms from it, outside the tick.
         """
-        t = _perf()
         self.tick = k
         self.k16 = k & 0xFFFF
         k8 = k & 0xFF
@@ -286,10 +292,13 @@ class FirmwareLoop:
             self.bus.send(self.sync.encode(k & 0xFFFFFFFF, self.period_us))
             # the previous tick's status and telemetry, and the heartbeat, go out while the
             # devices prepare their answer: off the Sync -> feedback -> command path
-            if self.status_tick >= 0:
-                self._send_status(self.status_tick)
+            st = self.status_tick
+            if st >= 0:
+                self._send_status(st)
                 self.status_tick = -1
-            self._heartbeat(NMT_OPERATIONAL, t)
+            t = _perf()
+            if t >= self.next_hb:
+                self._heartbeat(NMT_OPERATIONAL, t)
             if frames is None:
                 got = self.collect(k8, deadline)
             else:
@@ -297,12 +306,8 @@ class FirmwareLoop:
                 take = self.take
                 for msg in frames:
                     got |= take(msg, k8)
-            c0 = _perf()
-            if got == FB_ALL:
-                self.feedback.add((c0 - t) * 1e6)
             self.decide(got)
             self.send_commands(k)
-            self.compute.add((_perf() - c0) * 1e6)
             if k % self.status_every == 0:
                 self.status_tick = k
         except Exception:
@@ -351,8 +356,12 @@ class FirmwareLoop:
                 else:
                     start = _perf()
                     deadline = start + self.lockstep_timeout_s
-                step(k, deadline)
-                if self.realtime and _perf() > t0 + (k + 1) * period:
+                got = step(k, deadline)
+                end = _perf()
+                if got == FB_ALL:
+                    self.feedback.add((self.t_feedback - start) * 1e6)
+                self.compute.add((end - self.t_feedback) * 1e6)
+                if self.realtime and end > t0 + (k + 1) * period:
                     self.overruns += 1
                 k += 1
         finally:

@@ -112,28 +112,9 @@ class Supervisor:
             self._wall_checks(tick)
         was = sm.state
         sm.host(h.enable, h.estop, h.fault_reset)
-        if sm.state == S.BALANCING:
-            self._plausibility(got, was)
-        return was
-
-    def _wall_checks(self, tick: int) -> None:
-        sm = self.safety
-        # the host's silence is counted in ticks (control time: the same in lockstep and in real
-        # time); the references go to zero and the robot keeps balancing
-        if self.host_seen_tick >= 0 and tick - self.host_seen_tick > self.host_timeout_ticks:
-            if not self.host_lost:
-                self.host_lost = True
-                self.host_timeouts += 1
-            self.host.stop()
-        hb_old = _perf() - self.sp.heartbeat_timeout_s
-        seen = self.hb_seen
-        if seen["DRV_R"] < hb_old or seen["DRV_L"] < hb_old or seen["IMU"] < hb_old:
-            if sm.state == S.READY or sm.state == S.BALANCING:
-                self.heartbeat_timeouts += 1
-                sm.trip(S.F_HEARTBEAT_TIMEOUT)
-
-    def _plausibility(self, got: int, was: int) -> None:
-        sm = self.safety
+        if sm.state != S.BALANCING:
+            return was
+        # plausibility, while BALANCING (inline: this runs every tick)
         m, r, l = self.imu, self.drv_r, self.drv_l
         if got & FB_IMU:
             if self.imu_monitor.update(m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps,
@@ -151,6 +132,23 @@ class Supervisor:
         if (r.state >= DRIVE_TRIPPED and self.miss_r == 0) or (l.state >= DRIVE_TRIPPED and self.miss_l == 0):
             if was == S.BALANCING:  # drive reports watchdog trip or fault while we command it
                 sm.trip(S.F_DRIVER_FAULT)
+        return was
+
+    def _wall_checks(self, tick: int) -> None:
+        sm = self.safety
+        # the host's silence is counted in ticks (control time: the same in lockstep and in real
+        # time); the references go to zero and the robot keeps balancing
+        if self.host_seen_tick >= 0 and tick - self.host_seen_tick > self.host_timeout_ticks:
+            if not self.host_lost:
+                self.host_lost = True
+                self.host_timeouts += 1
+            self.host.stop()
+        hb_old = _perf() - self.sp.heartbeat_timeout_s
+        seen = self.hb_seen
+        if seen["DRV_R"] < hb_old or seen["DRV_L"] < hb_old or seen["IMU"] < hb_old:
+            if sm.state == S.READY or sm.state == S.BALANCING:
+                self.heartbeat_timeouts += 1
+                sm.trip(S.F_HEARTBEAT_TIMEOUT)
 
     def reset_monitors(self) -> None:
         """BALANCING (re)starts: the monitors start from the next samples."""
