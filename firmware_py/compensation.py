@@ -12,6 +12,7 @@ cancels D is u = u_nom - (its preimage of D^):
   Worked check (docs/model.md): an uphill 10 deg ramp gives d1 = -Mt g sin(alpha) = -37.48 N, so
   +2.38 N m per wheel and theta_ref = +10.59 deg, Eq. 3's equilibrium.
 """
+
 from __future__ import annotations
 
 import math
@@ -50,11 +51,21 @@ class ConventionalCompensation:
 
 
 class ModulatedCompensation:
-    __slots__ = ("half_r", "r", "r_over_d", "inv_mbgl", "sin_max", "limiter",
-                 "tau_r", "tau_l", "theta_ref_target", "theta_ref", "clamp_count")
+    __slots__ = (
+        "half_r",
+        "r",
+        "r_over_d",
+        "inv_mbgl",
+        "sin_max",
+        "limiter",
+        "tau_r",
+        "tau_l",
+        "theta_ref_target",
+        "theta_ref",
+        "clamp_count",
+    )
 
-    def __init__(self, robot: RobotParams, theta_ref_limit_rad: float, rate_limit_rps: float,
-                 dt_s: float) -> None:
+    def __init__(self, robot: RobotParams, theta_ref_limit_rad: float, rate_limit_rps: float, dt_s: float) -> None:
         self.r = robot.r_wheel_m
         self.half_r = 0.5 * robot.r_wheel_m
         self.r_over_d = robot.r_wheel_m / robot.d_track_m

@@ -10,6 +10,7 @@ Modes (the seed's three cases), one shared nominal PID, only the compensation di
 - ``ndob-pitchref``: + modulated compensation -B~^-1 D^ and the real-time theta_ref (Eq. 10-12).
 The observer runs in every mode, so its estimates are reported even where they are not used.
 """
+
 from __future__ import annotations
 
 from .compensation import ConventionalCompensation, ModulatedCompensation
@@ -25,12 +26,34 @@ MODE_PID, MODE_NDOB, MODE_PITCHREF = 0, 1, 2  # checked against the DBC (firmwar
 
 class Controller:
     __slots__ = (
-        "params", "robot", "mode_id", "limit", "tip_over",
-        "model", "estimator", "observer", "conventional", "modulated", "v_ref_limiter",
-        "pid_vel", "pid_pitch", "pid_yaw",
+        "params",
+        "robot",
+        "mode_id",
+        "limit",
+        "tip_over",
+        "model",
+        "estimator",
+        "observer",
+        "conventional",
+        "modulated",
+        "v_ref_limiter",
+        "pid_vel",
+        "pid_pitch",
+        "pid_yaw",
         # Outputs of the last step
-        "torque_r_nm", "torque_l_nm", "comp_r_nm", "comp_l_nm", "theta_ref_rad",
-        "d1", "d2", "d3", "v_ref_mps", "saturated", "tipped", "input_fault", "steps",
+        "torque_r_nm",
+        "torque_l_nm",
+        "comp_r_nm",
+        "comp_l_nm",
+        "theta_ref_rad",
+        "d1",
+        "d2",
+        "d3",
+        "v_ref_mps",
+        "saturated",
+        "tipped",
+        "input_fault",
+        "steps",
     )
 
     def __init__(self, params: ControllerParams | None = None, robot: RobotParams | None = None) -> None:
@@ -45,19 +68,30 @@ class Controller:
         if params.observer == "aux":
             self.observer = AuxNdob(self.model, params.observer_bandwidth_radps, dt)
         else:
-            self.observer = FilteredNdob(self.model, params.observer_bandwidth_radps,
-                                         params.accel_cutoff_hz, dt)
+            self.observer = FilteredNdob(self.model, params.observer_bandwidth_radps, params.accel_cutoff_hz, dt)
         self.conventional = ConventionalCompensation(robot)
-        self.modulated = ModulatedCompensation(robot, params.theta_ref_limit_rad,
-                                               params.theta_ref_rate_limit_rps, dt)
+        self.modulated = ModulatedCompensation(robot, params.theta_ref_limit_rad, params.theta_ref_rate_limit_rps, dt)
         self.v_ref_limiter = RateLimiter(params.accel_limit_mps2, dt)
         fc = params.derivative_cutoff_hz
-        self.pid_vel = Pid(params.kp_vel_nms_per_m, params.ki_vel_nm_per_m, params.kd_vel_nms2_per_m,
-                           dt, params.i_vel_limit_nm, fc)
-        self.pid_pitch = Pid(params.kp_pitch_nm_per_rad, params.ki_pitch_nm_per_rads,
-                             params.kd_pitch_nms_per_rad, dt, params.i_pitch_limit_nm, fc)
-        self.pid_yaw = Pid(params.kp_yaw_nms_per_rad, params.ki_yaw_nm_per_rad, params.kd_yaw_nms2_per_rad,
-                           dt, params.i_yaw_limit_nm, fc)
+        self.pid_vel = Pid(
+            params.kp_vel_nms_per_m, params.ki_vel_nm_per_m, params.kd_vel_nms2_per_m, dt, params.i_vel_limit_nm, fc
+        )
+        self.pid_pitch = Pid(
+            params.kp_pitch_nm_per_rad,
+            params.ki_pitch_nm_per_rads,
+            params.kd_pitch_nms_per_rad,
+            dt,
+            params.i_pitch_limit_nm,
+            fc,
+        )
+        self.pid_yaw = Pid(
+            params.kp_yaw_nms_per_rad,
+            params.ki_yaw_nm_per_rad,
+            params.kd_yaw_nms2_per_rad,
+            dt,
+            params.i_yaw_limit_nm,
+            fc,
+        )
         self.reset()
 
     @property
@@ -100,9 +134,16 @@ class Controller:
         self.torque_r_nm = self.torque_l_nm = 0.0
         self.comp_r_nm = self.comp_l_nm = 0.0
 
-    def step(self, pitch_rad: float, pitch_rate_rps: float, yaw_rate_rps: float,
-             wheel_r_rad: float, wheel_l_rad: float,
-             v_ref_mps: float, yaw_rate_ref_rps: float) -> None:
+    def step(
+        self,
+        pitch_rad: float,
+        pitch_rate_rps: float,
+        yaw_rate_rps: float,
+        wheel_r_rad: float,
+        wheel_l_rad: float,
+        v_ref_mps: float,
+        yaw_rate_ref_rps: float,
+    ) -> None:
         """One control period. Outputs: ``torque_r_nm``, ``torque_l_nm`` and the rest.
 
         pitch in rad from the gravity vertical, rates in rad/s, wheel angles in rad relative to
@@ -113,8 +154,7 @@ class Controller:
         # all seven finite, in one test: a NaN or an infinity anywhere makes the sum NaN or
         # infinite, and s - s is then NaN (never 0.0); finite inputs (range-checked by the HAL,
         # far below 1e308) cannot overflow the sum
-        s = (pitch_rad + pitch_rate_rps + yaw_rate_rps + wheel_r_rad + wheel_l_rad
-             + v_ref_mps + yaw_rate_ref_rps)
+        s = pitch_rad + pitch_rate_rps + yaw_rate_rps + wheel_r_rad + wheel_l_rad + v_ref_mps + yaw_rate_ref_rps
         if s - s != 0.0:
             self.input_fault = True
             self._zero()

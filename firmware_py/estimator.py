@@ -6,14 +6,27 @@ controller: ths' is taken as the gyro pitch rate theta' (they differ by alpha' o
 slope changes). The encoder difference and the gyro term pass the same low-pass, so they carry
 the same lag.
 """
+
 from __future__ import annotations
 
 from .filters import LowPass
 
 
 class StateEstimator:
-    __slots__ = ("r", "inv_dt", "v_filter", "prev_r", "prev_l", "primed", "gap",
-                 "theta_rad", "theta_rate_rps", "yaw_rate_rps", "v_mps", "x_m")
+    __slots__ = (
+        "r",
+        "inv_dt",
+        "v_filter",
+        "prev_r",
+        "prev_l",
+        "primed",
+        "gap",
+        "theta_rad",
+        "theta_rate_rps",
+        "yaw_rate_rps",
+        "v_mps",
+        "x_m",
+    )
 
     def __init__(self, r_wheel_m: float, dt_s: float, velocity_cutoff_hz: float) -> None:
         self.r = r_wheel_m
@@ -30,8 +43,9 @@ class StateEstimator:
         self.v_mps = 0.0
         self.x_m = 0.0
 
-    def update(self, pitch_rad: float, pitch_rate_rps: float, yaw_rate_rps: float,
-               wheel_r_rad: float, wheel_l_rad: float) -> None:
+    def update(
+        self, pitch_rad: float, pitch_rate_rps: float, yaw_rate_rps: float, wheel_r_rad: float, wheel_l_rad: float
+    ) -> None:
         """Angles in rad (wheel angles relative to the body, unwrapped), rates in rad/s."""
         if self.primed:
             # the encoder difference spans 1 + gap periods when feedback was lost in between

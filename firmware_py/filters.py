@@ -1,4 +1,5 @@
 """Fixed-step scalar filters used by the estimator, PID and observer (plain floats, in place)."""
+
 from __future__ import annotations
 
 import math

@@ -16,6 +16,7 @@ torques when feedback is missing); **send** the two torque commands, zero unless
 Per tick nothing is built but the python-can message objects the bus returns: devices decode into
 preallocated fields, commands reuse one message per frame, histograms are fixed arrays.
 """
+
 from __future__ import annotations
 
 import time
@@ -36,21 +37,38 @@ TRUTH_DIST_FIELDS = ("D1", "D2", "D3", "Tick")  # the simulator's end-of-answer 
 NMT_PREOP, NMT_OPERATIONAL, NMT_STOPPED = (int(NmtState[n]) for n in ("PRE_OPERATIONAL", "OPERATIONAL", "STOPPED"))
 # E2E check results, as indices into each checker's counts
 E2E_REPEATED, E2E_SOME_LOST, E2E_WRONG_SEQ, E2E_WRONG_CRC = (
-    int(E2EStatus.REPEATED), int(E2EStatus.OK_SOME_LOST), int(E2EStatus.WRONG_SEQUENCE), int(E2EStatus.WRONG_CRC))
+    int(E2EStatus.REPEATED),
+    int(E2EStatus.OK_SOME_LOST),
+    int(E2EStatus.WRONG_SEQUENCE),
+    int(E2EStatus.WRONG_CRC),
+)
 # the controller core numbers its modes as MODES does; FwStatus_Mode carries that number
 for _i, _m in enumerate(MODES):
     if ControlMode[_m.upper().replace("-", "_")] != _i:
-        raise ImportError(f"controller mode {_m!r} is {_i} in firmware_py.params.MODES but "
-                          f"{int(ControlMode[_m.upper().replace('-', '_')])} in the DBC (DriveCmd_Mode)")
+        raise ImportError(
+            f"controller mode {_m!r} is {_i} in firmware_py.params.MODES but "
+            f"{int(ControlMode[_m.upper().replace('-', '_')])} in the DBC (DriveCmd_Mode)"
+        )
 _perf = time.perf_counter
 
 
 class FirmwareLoop:
-    def __init__(self, bus, controller: Controller, codecs: CodecSet | None = None, *,
-                 rate_hz: float = 500.0, realtime: bool = False, status_every: int = 5,
-                 lockstep_timeout_s: float = 1.0, feedback_deadline: float = 0.75,
-                 max_missed: int | None = None, counts_per_rev: int = 16384,
-                 safety: SafetyParams | None = None, lockstep_poll_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        bus,
+        controller: Controller,
+        codecs: CodecSet | None = None,
+        *,
+        rate_hz: float = 500.0,
+        realtime: bool = False,
+        status_every: int = 5,
+        lockstep_timeout_s: float = 1.0,
+        feedback_deadline: float = 0.75,
+        max_missed: int | None = None,
+        counts_per_rev: int = 16384,
+        safety: SafetyParams | None = None,
+        lockstep_poll_s: float = 0.0,
+    ) -> None:
         self.bus = bus
         self.ctrl = controller
         self.codecs = codecs = codecs or CodecSet.from_dbc()
@@ -68,6 +86,7 @@ class FirmwareLoop:
         sp = safety or SafetyParams()
         if max_missed is not None:
             from dataclasses import replace
+
             sp = replace(sp, max_missed_ticks=max_missed)
         self.sp = sp
         self.drv_r = MotorDriver(codecs, "R", counts_per_rev, sp.max_wheel_rate_rps)
@@ -91,8 +110,16 @@ class FirmwareLoop:
         self.hb_ids = {c[f"Heartbeat_{n}"].frame_id: n for n in ("DRV_R", "DRV_L", "IMU", "SIM", "HOST")}
         self.known_ids = frozenset(m.frame_id for m in c)
         own = [m.frame_id for m in c if "FW" in (m.senders or ())]
-        used = {self.id_fb_r, self.id_fb_l, self.id_imu, self.id_drive, self.id_marker, self.id_st_r,
-                self.id_st_l, *self.hb_ids}
+        used = {
+            self.id_fb_r,
+            self.id_fb_l,
+            self.id_imu,
+            self.id_drive,
+            self.id_marker,
+            self.id_st_r,
+            self.id_st_l,
+            *self.hb_ids,
+        }
         #: DBC frames the firmware never reads (the simulator's truth but its end-of-answer
         #: marker, ImuAccel, ...): a NodeBus drops them in the kernel where it can
         self.ignored_ids = frozenset(self.known_ids - used - set(own))
@@ -108,8 +135,18 @@ class FirmwareLoop:
         self.bad_length = 0
         self.hb_seen = {n: 0.0 for n in self.hb_ids.values()}
         robot = controller.robot
-        self.sup = sup = Supervisor(sp, self.drv_r, self.drv_l, self.imu, self.host, self.hb_seen, self.period,
-                                    robot.r_wheel_m, robot.d_track_m, rate_hz)
+        self.sup = sup = Supervisor(
+            sp,
+            self.drv_r,
+            self.drv_l,
+            self.imu,
+            self.host,
+            self.hb_seen,
+            self.period,
+            robot.r_wheel_m,
+            robot.d_track_m,
+            rate_hz,
+        )
         self.safety = sup.safety
         self._supervise = sup.supervise
         self.status_tick = -1  # a tick whose status frames are due (sent after the next Sync)
@@ -255,8 +292,15 @@ class FirmwareLoop:
             c.hold()
             return
         m, r, l, h = self.imu, self.drv_r, self.drv_l, self.host
-        c.step(m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps, r.position_rad, l.position_rad,
-               h.v_ref_mps, h.yaw_rate_ref_rps)
+        c.step(
+            m.pitch_rad,
+            m.pitch_rate_rps,
+            m.yaw_rate_rps,
+            r.position_rad,
+            l.position_rad,
+            h.v_ref_mps,
+            h.yaw_rate_ref_rps,
+        )
         if c.input_fault:
             sm.trip(S.F_NON_FINITE)
         elif c.tipped:
@@ -385,16 +429,26 @@ class FirmwareLoop:
             self._send_status(k)
             self.next_hb = 0.0
             self._heartbeat(NMT_STOPPED, _perf())
-        except Exception:  # the bus may be gone already; nothing more can be sent
+        except Exception:  # noqa: BLE001 - the bus may be gone already; nothing more can be sent
             pass
 
     def _send_status(self, k: int) -> None:
         c, sm, bus, sup = self.ctrl, self.safety, self.bus, self.sup
-        bus.send(self.st_status.encode(sm.state, sm.fault, c.mode_id, 1 if sm.state == S.BALANCING else 0,
-                                       k & 0xFFFF, self.overruns & 0xFFFF, sup.missed_feedback & 0xFFFF))
+        bus.send(
+            self.st_status.encode(
+                sm.state,
+                sm.fault,
+                c.mode_id,
+                1 if sm.state == S.BALANCING else 0,
+                k & 0xFFFF,
+                self.overruns & 0xFFFF,
+                sup.missed_feedback & 0xFFFF,
+            )
+        )
         lat = self.lateness
-        bus.send(self.st_timing.encode(lat.percentile(50), lat.percentile(99), lat.max_seen,
-                                       self.jitter.percentile(99)))
+        bus.send(
+            self.st_timing.encode(lat.percentile(50), lat.percentile(99), lat.max_seen, self.jitter.percentile(99))
+        )
         r, l, m, h = self.drv_r, self.drv_l, self.imu, self.host
         # E2E status counts (index = E2EStatus), summed without generators: nothing allocated here
         cr, cl, cm, ch = r.checker.counts, l.checker.counts, m.checker.counts, h.checker.counts
@@ -408,8 +462,7 @@ class FirmwareLoop:
         lost = cr[i] + cl[i] + cm[i] + ch[i]
         bad = self.bad_length + self.unknown_frames + r.out_of_range + l.out_of_range + m.out_of_range + h.out_of_range
         timeouts = sup.missed_feedback + sup.host_timeouts + sup.heartbeat_timeouts
-        bus.send(self.st_counters.encode(crc, seq, rep, timeouts, bad,
-                                         lost, c.asin_clamp_count))
+        bus.send(self.st_counters.encode(crc, seq, rep, timeouts, bad, lost, c.asin_clamp_count))
         bus.send(self.tm_ref.encode(c.theta_ref_rad, c.v_ref_mps, c.v_est_mps, c.estimator.theta_rad))
         bus.send(self.tm_dist.encode(c.d1, c.d2, c.d3, k & 0xFFFF))
         bus.send(self.tm_torque.encode(self.torque_r, self.torque_l, c.comp_r_nm, c.comp_l_nm))
@@ -417,30 +470,51 @@ class FirmwareLoop:
     def status(self) -> dict:
         sm, c = self.safety, self.ctrl
         devs = {"drv_r": self.drv_r, "drv_l": self.drv_l, "imu": self.imu, "host": self.host}
-        e2e = {name: {"rejected": d.rejected, "updates": d.updates, "stale": getattr(d, "stale", 0),
-                      "wrong_crc": d.checker.count(4), "wrong_sequence": d.checker.count(3),
-                      "repeated": d.checker.count(1), "some_lost": d.checker.count(2)}
-               for name, d in devs.items()}
+        e2e = {
+            name: {
+                "rejected": d.rejected,
+                "updates": d.updates,
+                "stale": getattr(d, "stale", 0),
+                "wrong_crc": d.checker.count(4),
+                "wrong_sequence": d.checker.count(3),
+                "repeated": d.checker.count(1),
+                "some_lost": d.checker.count(2),
+            }
+            for name, d in devs.items()
+        }
         sim_s = self.tick * self.period
         return {
-            "ticks": self.tick, "rate_hz": self.rate_hz, "clock": "wall" if self.realtime else "lockstep",
-            "state": sm.name, "fault": S.FAULT_NAMES[sm.fault], "mode": c.mode,
-            "overruns": self.overruns, "skipped_ticks": self.skipped_ticks,
+            "ticks": self.tick,
+            "rate_hz": self.rate_hz,
+            "clock": "wall" if self.realtime else "lockstep",
+            "state": sm.name,
+            "fault": S.FAULT_NAMES[sm.fault],
+            "mode": c.mode,
+            "overruns": self.overruns,
+            "skipped_ticks": self.skipped_ticks,
             "missed_feedback": self.sup.missed_feedback,
-            "lateness_us": self.lateness.summary(), "period_jitter_us": self.jitter.summary(),
-            "compute_us": self.compute.summary(), "feedback_us": self.feedback.summary(),
-            "unknown_frames": self.unknown_frames, "bad_length": self.bad_length,
+            "lateness_us": self.lateness.summary(),
+            "period_jitter_us": self.jitter.summary(),
+            "compute_us": self.compute.summary(),
+            "feedback_us": self.feedback.summary(),
+            "unknown_frames": self.unknown_frames,
+            "bad_length": self.bad_length,
             "out_of_range": {n: d.out_of_range for n, d in devs.items()},
-            "host_timeouts": self.sup.host_timeouts, "heartbeat_timeouts": self.sup.heartbeat_timeouts,
-            "plausibility": {"imu_jumps": self.sup.imu_monitor.jump_count,
-                             "imu_stuck": self.sup.imu_monitor.stuck_count,
-                             "encoder_mismatch": self.sup.enc_monitor.mismatch_count,
-                             "driver_low_torque": int(self.sup.tq_r.implausible) + int(self.sup.tq_l.implausible)},
+            "host_timeouts": self.sup.host_timeouts,
+            "heartbeat_timeouts": self.sup.heartbeat_timeouts,
+            "plausibility": {
+                "imu_jumps": self.sup.imu_monitor.jump_count,
+                "imu_stuck": self.sup.imu_monitor.stuck_count,
+                "encoder_mismatch": self.sup.enc_monitor.mismatch_count,
+                "driver_low_torque": int(self.sup.tq_r.implausible) + int(self.sup.tq_l.implausible),
+            },
             "own_echo_dropped": getattr(self.bus, "own_dropped", 0),
             # frames sent per ID (a NodeBus counts them): what the run's record is checked against
             "tx_frames": self.bus.tx_report() if hasattr(self.bus, "tx_report") else None,
             "kernel_filter": getattr(self.bus, "kernel_filter_state", "none"),
-            "asin_clamps": c.asin_clamp_count, "e2e": e2e,
+            "asin_clamps": c.asin_clamp_count,
+            "e2e": e2e,
             "rt": self.rt_applied,
-            "wall_s": round(self.wall_s, 3), "rtf": round(sim_s / self.wall_s, 3) if self.wall_s > 0 else None,
+            "wall_s": round(self.wall_s, 3),
+            "rtf": round(sim_s / self.wall_s, 3) if self.wall_s > 0 else None,
         }

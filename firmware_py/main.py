@@ -3,6 +3,7 @@
 Exit codes: 0 the run ended (ticks done or SIGTERM), 1 the loop ended in FAULT or the devices
 never appeared, 2 bad configuration or a bus that cannot be opened.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,59 +20,97 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="twip-fw",
         description="TWIP balancing firmware: a fixed-rate control loop over CAN (frames in dbc/twip.dbc). "
-                    "Sends SYNC, collects the tick's motor feedback and IMU frames, runs the controller, "
-                    "sends the torque commands; status and telemetry every --status-every ticks.",
+        "Sends SYNC, collects the tick's motor feedback and IMU frames, runs the controller, "
+        "sends the torque commands; status and telemetry every --status-every ticks.",
         epilog="Bus options follow python-can: without --interface/--channel, CAN_INTERFACE / CAN_CHANNEL / "
-               "CAN_BITRATE and python-can's config files (~/.canrc, can.ini) apply; with none of them, "
-               "socketcan vcan0 where it exists, else udp_multicast on loopback.")
+        "CAN_BITRATE and python-can's config files (~/.canrc, can.ini) apply; with none of them, "
+        "socketcan vcan0 where it exists, else udp_multicast on loopback.",
+    )
     b = p.add_argument_group("bus")
     b.add_argument("--interface", help="python-can interface: socketcan, udp_multicast, virtual, slcan, ...")
-    b.add_argument("--channel", help="channel: can0 / vcan0 (socketcan), a multicast group (udp_multicast), "
-                                     "a serial port (slcan)")
+    b.add_argument(
+        "--channel", help="channel: can0 / vcan0 (socketcan), a multicast group (udp_multicast), a serial port (slcan)"
+    )
     b.add_argument("--port", type=int, help="UDP port (udp_multicast only)")
     b.add_argument("--bitrate", type=int, help="bit rate in bit/s (hardware interfaces)")
     c = p.add_argument_group("controller")
-    c.add_argument("--controller", choices=MODES, default="ndob-pitchref",
-                   help="compensation mode: pid, ndob (conventional, Eq. 6) or ndob-pitchref (proposed; default)")
+    c.add_argument(
+        "--controller",
+        choices=MODES,
+        default="ndob-pitchref",
+        help="compensation mode: pid, ndob (conventional, Eq. 6) or ndob-pitchref (proposed; default)",
+    )
     c.add_argument("--observer", choices=OBSERVERS, help="disturbance observer form (default: aux)")
     c.add_argument("--dbc", metavar="FILE", help="the CAN database (default: the package's dbc/twip.dbc)")
-    c.add_argument("--config", metavar="FILE",
-                   help="JSON object of ControllerParams overrides, e.g. {\"kp_pitch_nm_per_rad\": 40}")
+    c.add_argument(
+        "--config", metavar="FILE", help='JSON object of ControllerParams overrides, e.g. {"kp_pitch_nm_per_rad": 40}'
+    )
     t = p.add_argument_group("loop")
     t.add_argument("--rate", type=float, default=500.0, help="control rate in Hz (default 500)")
-    t.add_argument("--realtime", action="store_true",
-                   help="wall-clock deadlines (default: lockstep with the simulator)")
+    t.add_argument(
+        "--realtime", action="store_true", help="wall-clock deadlines (default: lockstep with the simulator)"
+    )
     t.add_argument("--ticks", type=int, default=0, help="stop after N ticks (default 0: run until SIGTERM)")
     t.add_argument("--status-every", type=int, default=5, help="status and telemetry every N ticks (default 5)")
-    t.add_argument("--bus-limit", type=float, default=0.6,
-                   help="refuse to start when the configuration's worst-case CAN load (twip busload) exceeds "
-                        "this fraction of the bit rate (--bitrate, else 1 Mbit/s) (default 0.6; 0: no check, "
-                        "for a transport without a CAN bit rate such as udp_multicast)")
-    t.add_argument("--lockstep-timeout", type=float, default=1.0,
-                   help="lockstep: seconds to wait for a tick's answer before counting it missing (default 1.0; "
-                        "a simulator whose heartbeats stop is a fault after the heartbeat timeout, 0.35 s)")
-    t.add_argument("--lockstep-poll-us", type=float, default=0.0, metavar="US",
-                   help="lockstep: busy-poll the bus this many microseconds before blocking while waiting "
-                        "for the simulator's answer (default 0: block at once). Saves the wake-up "
-                        "latency of an idle CPU (about 80 us per tick on a VM without guest halt polling) "
-                        "at the price of a busy core; use it only with a core to spare")
-    t.add_argument("--device-timeout", type=float, default=10.0,
-                   help="seconds to wait for the devices' heartbeats at start-up (default 10)")
-    t.add_argument("--max-missed", type=int, default=5,
-                   help="consecutive ticks a device's feedback may be missing (last torques held) before "
-                        "FAULT (default 5)")
+    t.add_argument(
+        "--bus-limit",
+        type=float,
+        default=0.6,
+        help="refuse to start when the configuration's worst-case CAN load (twip busload) exceeds "
+        "this fraction of the bit rate (--bitrate, else 1 Mbit/s) (default 0.6; 0: no check, "
+        "for a transport without a CAN bit rate such as udp_multicast)",
+    )
+    t.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=1.0,
+        help="lockstep: seconds to wait for a tick's answer before counting it missing (default 1.0; "
+        "a simulator whose heartbeats stop is a fault after the heartbeat timeout, 0.35 s)",
+    )
+    t.add_argument(
+        "--lockstep-poll-us",
+        type=float,
+        default=0.0,
+        metavar="US",
+        help="lockstep: busy-poll the bus this many microseconds before blocking while waiting "
+        "for the simulator's answer (default 0: block at once). Saves the wake-up "
+        "latency of an idle CPU (about 80 us per tick on a VM without guest halt polling) "
+        "at the price of a busy core; use it only with a core to spare",
+    )
+    t.add_argument(
+        "--device-timeout",
+        type=float,
+        default=10.0,
+        help="seconds to wait for the devices' heartbeats at start-up (default 10)",
+    )
+    t.add_argument(
+        "--max-missed",
+        type=int,
+        default=5,
+        help="consecutive ticks a device's feedback may be missing (last torques held) before FAULT (default 5)",
+    )
     r = p.add_argument_group("real-time options (each degrades to a warning where not permitted)")
     r.add_argument("--rt-priority", type=int, default=0, metavar="N", help="SCHED_FIFO priority 1..99")
     r.add_argument("--cpu", type=int, default=-1, metavar="N", help="pin the process to CPU N")
     r.add_argument("--gc-freeze", action="store_true", help="gc.freeze() after start-up")
     r.add_argument("--gc-disable", action="store_true", help="no automatic garbage collection in the loop")
     r.add_argument("--mlock", action="store_true", help="lock the process's memory (mlockall)")
-    r.add_argument("--spin-us", type=float, default=0.0, metavar="US",
-                   help="sleep until US microseconds before each deadline, then spin (default 0: sleep only)")
-    r.add_argument("--cpu-dma-latency-us", type=int, default=-1, metavar="US",
-                   help="hold a PM QoS request on /dev/cpu_dma_latency while running: idle CPUs use no "
-                        "sleep state slower than US to wake (0: they poll; wake-ups take microseconds, "
-                        "idle cores stay busy). Needs root. Default: no request")
+    r.add_argument(
+        "--spin-us",
+        type=float,
+        default=0.0,
+        metavar="US",
+        help="sleep until US microseconds before each deadline, then spin (default 0: sleep only)",
+    )
+    r.add_argument(
+        "--cpu-dma-latency-us",
+        type=int,
+        default=-1,
+        metavar="US",
+        help="hold a PM QoS request on /dev/cpu_dma_latency while running: idle CPUs use no "
+        "sleep state slower than US to wake (0: they poll; wake-ups take microseconds, "
+        "idle cores stay busy). Needs root. Default: no request",
+    )
     return p
 
 
@@ -100,11 +139,20 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from hal.bus import BusOpenError, open_node_bus
     from hal.dbc import DbcError
+
     from .rt import RtOptions
+
     try:
         params = load_params(args)
-        rt_opts = RtOptions(args.rt_priority, args.cpu, args.gc_freeze, args.gc_disable, args.mlock, args.spin_us,
-                            args.cpu_dma_latency_us)
+        rt_opts = RtOptions(
+            args.rt_priority,
+            args.cpu,
+            args.gc_freeze,
+            args.gc_disable,
+            args.mlock,
+            args.spin_us,
+            args.cpu_dma_latency_us,
+        )
         if not 0.0 <= args.lockstep_poll_us <= 1e6:
             raise ValueError(f"--lockstep-poll-us must be in 0..1000000, got {args.lockstep_poll_us:g}")
     except (ParamError, TypeError, ValueError) as e:
@@ -112,11 +160,13 @@ def main(argv=None) -> int:
         return 2
     try:
         from hal.codec import CodecSet
+
         codecs = CodecSet.from_dbc(args.dbc) if args.dbc else CodecSet.from_dbc()
     except DbcError as e:
         print(f"twip-fw: error: {e}", file=sys.stderr)
         return 2
     from hal.busload import BusBudgetError, check_budget
+
     try:
         if args.bus_limit:
             check_budget(args.rate, args.bitrate or 1_000_000, args.bus_limit, status_every=args.status_every)
@@ -125,36 +175,48 @@ def main(argv=None) -> int:
         return 2
     extra = {"port": args.port} if args.port else {}
     try:
-        bus = open_node_bus(None, (), interface=args.interface, channel=args.channel,
-                            bitrate=args.bitrate, **extra)
+        bus = open_node_bus(None, (), interface=args.interface, channel=args.channel, bitrate=args.bitrate, **extra)
     except BusOpenError as e:
         print(f"twip-fw: error: {e}", file=sys.stderr)
         return 2
     from .loop import FirmwareLoop
-    loop = FirmwareLoop(bus, Controller(params, RobotParams()), codecs, rate_hz=args.rate,
-                        realtime=args.realtime, status_every=args.status_every,
-                        lockstep_timeout_s=args.lockstep_timeout, max_missed=args.max_missed,
-                        lockstep_poll_s=args.lockstep_poll_us * 1e-6)
+
+    loop = FirmwareLoop(
+        bus,
+        Controller(params, RobotParams()),
+        codecs,
+        rate_hz=args.rate,
+        realtime=args.realtime,
+        status_every=args.status_every,
+        lockstep_timeout_s=args.lockstep_timeout,
+        max_missed=args.max_missed,
+        lockstep_poll_s=args.lockstep_poll_us * 1e-6,
+    )
 
     def stop(signum, frame):
         loop.stopped = True
+
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     rc = 0
     try:
         if not loop.wait_devices(args.device_timeout):
             missing = [n for n in ("DRV_R", "DRV_L", "IMU") if not loop.hb_seen[n]]
-            print(f"twip-fw: error: no heartbeat from {', '.join(missing)} within {args.device_timeout:g} s "
-                  f"on {bus.channel_info}", file=sys.stderr)
+            print(
+                f"twip-fw: error: no heartbeat from {', '.join(missing)} within {args.device_timeout:g} s "
+                f"on {bus.channel_info}",
+                file=sys.stderr,
+            )
             loop.shutdown_commands(0)
             return 1
         from .rt import apply as apply_rt
+
         loop.rt_applied = apply_rt(rt_opts, lambda w: print(f"twip-fw: warning: {w}", file=sys.stderr))
         loop.spin_s = rt_opts.spin_us * 1e-6
         status = loop.run(args.ticks)
         if status["state"] == "FAULT":
             rc = 1
-    except Exception as e:  # the loop already commanded zero torque and latched FAULT
+    except Exception as e:  # noqa: BLE001 - the loop already commanded zero torque and latched FAULT
         status = loop.status()
         status["error"] = f"{type(e).__name__}: {e}"
         rc = 1
@@ -162,9 +224,12 @@ def main(argv=None) -> int:
         bus.shutdown()
     print(json.dumps({"status": status}), flush=True)
     st = status
-    print(f"twip-fw: {st['ticks']} ticks, state {st['state']} ({st['fault']}), overruns {st['overruns']}, "
-          f"missed feedback {st['missed_feedback']}, lateness p50/p99/max {st['lateness_us']['p50']}/"
-          f"{st['lateness_us']['p99']}/{st['lateness_us']['max']} us, rtf {st['rtf']}", file=sys.stderr)
+    print(
+        f"twip-fw: {st['ticks']} ticks, state {st['state']} ({st['fault']}), overruns {st['overruns']}, "
+        f"missed feedback {st['missed_feedback']}, lateness p50/p99/max {st['lateness_us']['p50']}/"
+        f"{st['lateness_us']['p99']}/{st['lateness_us']['max']} us, rtf {st['rtf']}",
+        file=sys.stderr,
+    )
     return rc
 
 

@@ -9,14 +9,29 @@ driver). Pure: numbers in, a flag out; fixed-size state, nothing allocated per t
 - ``TorqueMonitor``: a driver whose measured torque stays below 20 % of a command above
   ``driver_torque_min_nm`` for ``driver_torque_frames`` status frames.
 """
+
 from __future__ import annotations
 
 from .params import SafetyParams
 
 
 class ImuMonitor:
-    __slots__ = ("p", "dt", "prev_pitch", "prev_rate", "prev_yaw", "primed", "same", "gyro_int",
-                 "wheel_int", "jumps", "jump_age", "jump_count", "stuck_count", "implausible")
+    __slots__ = (
+        "p",
+        "dt",
+        "prev_pitch",
+        "prev_rate",
+        "prev_yaw",
+        "primed",
+        "same",
+        "gyro_int",
+        "wheel_int",
+        "jumps",
+        "jump_age",
+        "jump_count",
+        "stuck_count",
+        "implausible",
+    )
 
     def __init__(self, params: SafetyParams, dt_s: float) -> None:
         self.p = params
@@ -54,8 +69,9 @@ class ImuMonitor:
                 self.same += 1
                 self.gyro_int += (rate if rate > 0.0 else -rate) * self.dt * periods
                 self.wheel_int += wheel_step_rad if wheel_step_rad > 0.0 else -wheel_step_rad
-                if self.same >= p.imu_stuck_ticks and (self.gyro_int > p.imu_stuck_rad
-                                                       or self.wheel_int > 5.0 * p.imu_stuck_rad):
+                if self.same >= p.imu_stuck_ticks and (
+                    self.gyro_int > p.imu_stuck_rad or self.wheel_int > 5.0 * p.imu_stuck_rad
+                ):
                     self.stuck_count += 1
                     self.implausible = True
             else:
@@ -70,8 +86,19 @@ class ImuMonitor:
 
 
 class EncoderMonitor:
-    __slots__ = ("p", "dt", "k", "prev_r", "prev_l", "primed", "n", "wheel_yaw", "gyro_yaw", "implausible",
-                 "mismatch_count")
+    __slots__ = (
+        "p",
+        "dt",
+        "k",
+        "prev_r",
+        "prev_l",
+        "primed",
+        "n",
+        "wheel_yaw",
+        "gyro_yaw",
+        "implausible",
+        "mismatch_count",
+    )
 
     def __init__(self, params: SafetyParams, r_wheel_m: float, d_track_m: float, dt_s: float) -> None:
         self.p = params

@@ -12,6 +12,7 @@ Two forms, one interface (``reset()``, ``update(theta, xd, thd, psid, tau_r, tau
 tau is the torque that acted over the last control period (the previous command), as Eq. 4's
 tau(t - lambda) says. Both integrate with the control loop's fixed step.
 """
+
 from __future__ import annotations
 
 import math
@@ -34,8 +35,7 @@ class AuxNdob:
         self.d1 = self.d2 = self.d3 = 0.0
         self.primed = False
 
-    def update(self, theta: float, xd: float, thd: float, psid: float,
-               tau_r: float, tau_l: float) -> None:
+    def update(self, theta: float, xd: float, thd: float, psid: float, tau_r: float, tau_l: float) -> None:
         m = self.m
         y = self.y
         m11 = m.m11
@@ -72,8 +72,7 @@ class AuxNdob:
 class FilteredNdob:
     __slots__ = ("m", "acc_x", "acc_th", "acc_psi", "q1", "q2", "q3", "d1", "d2", "d3")
 
-    def __init__(self, model: NominalModel, bandwidth_radps: float, accel_cutoff_hz: float,
-                 dt_s: float) -> None:
+    def __init__(self, model: NominalModel, bandwidth_radps: float, accel_cutoff_hz: float, dt_s: float) -> None:
         self.m = model
         self.acc_x = FilteredDerivative(accel_cutoff_hz, dt_s)
         self.acc_th = FilteredDerivative(accel_cutoff_hz, dt_s)
@@ -91,8 +90,7 @@ class FilteredNdob:
             f.reset(0.0, primed=True)
         self.d1 = self.d2 = self.d3 = 0.0
 
-    def update(self, theta: float, xd: float, thd: float, psid: float,
-               tau_r: float, tau_l: float) -> None:
+    def update(self, theta: float, xd: float, thd: float, psid: float, tau_r: float, tau_l: float) -> None:
         m = self.m
         ax = self.acc_x.update(xd)
         ath = self.acc_th.update(thd)

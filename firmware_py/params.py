@@ -11,6 +11,7 @@ lean forward, so the torque responds to a velocity *excess* with more forward to
 [x, x', theta, theta'] with u = -K x is exactly this PID with ki_vel = -K[0], kp_vel = -K[1],
 kp_pitch = -K[2], kd_pitch = -K[3] (``tools/gains.py``; the velocity integral is the position).
 """
+
 from __future__ import annotations
 
 import math
@@ -59,24 +60,31 @@ class RobotParams:
     g_mps2: float = 9.81  # gravitational acceleration, in m/s^2
 
     def __post_init__(self) -> None:
-        _check(self, {
-            "m_body_kg": (0.1, 1000.0, "kg"),
-            "m_wheel_kg": (0.01, 100.0, "kg"),
-            "l_com_m": (0.001, 5.0, "m"),
-            "d_track_m": (0.01, 5.0, "m"),
-            "r_wheel_m": (0.005, 2.0, "m"),
-            "i1_kgm2": (1e-6, 1000.0, "kg m^2"),
-            "i2_kgm2": (1e-6, 1000.0, "kg m^2"),
-            "i3_kgm2": (1e-6, 1000.0, "kg m^2"),
-            "k_wheel_kgm2": (1e-7, 100.0, "kg m^2"),
-            "j_wheel_kgm2": (1e-7, 100.0, "kg m^2"),
-            "g_mps2": (0.1, 30.0, "m/s^2"),
-        })
+        _check(
+            self,
+            {
+                "m_body_kg": (0.1, 1000.0, "kg"),
+                "m_wheel_kg": (0.01, 100.0, "kg"),
+                "l_com_m": (0.001, 5.0, "m"),
+                "d_track_m": (0.01, 5.0, "m"),
+                "r_wheel_m": (0.005, 2.0, "m"),
+                "i1_kgm2": (1e-6, 1000.0, "kg m^2"),
+                "i2_kgm2": (1e-6, 1000.0, "kg m^2"),
+                "i3_kgm2": (1e-6, 1000.0, "kg m^2"),
+                "k_wheel_kgm2": (1e-7, 100.0, "kg m^2"),
+                "j_wheel_kgm2": (1e-7, 100.0, "kg m^2"),
+                "g_mps2": (0.1, 30.0, "m/s^2"),
+            },
+        )
 
     def theta_eq_rad(self, slope_rad: float) -> float:
         """Eq. 3: static equilibrium pitch from vertical on a slope (point contact)."""
-        arg = (self.m_body_kg + 2.0 * self.m_wheel_kg) * self.r_wheel_m / (
-            self.m_body_kg * self.l_com_m) * math.sin(slope_rad)
+        arg = (
+            (self.m_body_kg + 2.0 * self.m_wheel_kg)
+            * self.r_wheel_m
+            / (self.m_body_kg * self.l_com_m)
+            * math.sin(slope_rad)
+        )
         if abs(arg) > 1.0:
             raise ParamError(f"no static equilibrium on a slope of {math.degrees(slope_rad):.1f} deg")
         return math.asin(arg)
@@ -141,44 +149,48 @@ class ControllerParams:
         if self.mode not in MODES:
             raise ParamError(f"ControllerParams.mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.observer not in OBSERVERS:
-            raise ParamError(
-                f"ControllerParams.observer: must be one of {', '.join(OBSERVERS)}, got {self.observer!r}")
-        _check(self, {
-            "rate_hz": (10.0, 10000.0, "Hz"),
-            "kp_vel_nms_per_m": (0.0, 1000.0, "N m s/m"),
-            "ki_vel_nm_per_m": (0.0, 1000.0, "N m/m"),
-            "kd_vel_nms2_per_m": (0.0, 100.0, "N m s^2/m"),
-            "i_vel_limit_nm": (0.0, 1000.0, "N m"),
-            "accel_limit_mps2": (0.01, 50.0, "m/s^2"),
-            "kp_pitch_nm_per_rad": (0.0, 10000.0, "N m/rad"),
-            "kd_pitch_nms_per_rad": (0.0, 1000.0, "N m s/rad"),
-            "ki_pitch_nm_per_rads": (0.0, 10000.0, "N m/(rad s)"),
-            "i_pitch_limit_nm": (0.0, 1000.0, "N m"),
-            "kp_yaw_nms_per_rad": (0.0, 1000.0, "N m s/rad"),
-            "ki_yaw_nm_per_rad": (0.0, 1000.0, "N m/rad"),
-            "kd_yaw_nms2_per_rad": (0.0, 100.0, "N m s^2/rad"),
-            "i_yaw_limit_nm": (0.0, 1000.0, "N m"),
-            "derivative_cutoff_hz": (0.1, None, "Hz"),
-            "velocity_cutoff_hz": (0.1, None, "Hz"),
-            "torque_limit_nm": (0.01, 1000.0, "N m"),
-            "observer_bandwidth_radps": (0.1, 1000.0, "rad/s"),
-            "accel_cutoff_hz": (0.1, None, "Hz"),
-            "theta_ref_rate_limit_rps": (0.001, 100.0, "rad/s"),
-            "theta_ref_limit_rad": (0.0, 1.3, "rad"),
-            "tip_over_rad": (0.05, 1.5, "rad"),
-            "encoder_counts_per_rev": (1, 1 << 24, "counts"),
-        })
+            raise ParamError(f"ControllerParams.observer: must be one of {', '.join(OBSERVERS)}, got {self.observer!r}")
+        _check(
+            self,
+            {
+                "rate_hz": (10.0, 10000.0, "Hz"),
+                "kp_vel_nms_per_m": (0.0, 1000.0, "N m s/m"),
+                "ki_vel_nm_per_m": (0.0, 1000.0, "N m/m"),
+                "kd_vel_nms2_per_m": (0.0, 100.0, "N m s^2/m"),
+                "i_vel_limit_nm": (0.0, 1000.0, "N m"),
+                "accel_limit_mps2": (0.01, 50.0, "m/s^2"),
+                "kp_pitch_nm_per_rad": (0.0, 10000.0, "N m/rad"),
+                "kd_pitch_nms_per_rad": (0.0, 1000.0, "N m s/rad"),
+                "ki_pitch_nm_per_rads": (0.0, 10000.0, "N m/(rad s)"),
+                "i_pitch_limit_nm": (0.0, 1000.0, "N m"),
+                "kp_yaw_nms_per_rad": (0.0, 1000.0, "N m s/rad"),
+                "ki_yaw_nm_per_rad": (0.0, 1000.0, "N m/rad"),
+                "kd_yaw_nms2_per_rad": (0.0, 100.0, "N m s^2/rad"),
+                "i_yaw_limit_nm": (0.0, 1000.0, "N m"),
+                "derivative_cutoff_hz": (0.1, None, "Hz"),
+                "velocity_cutoff_hz": (0.1, None, "Hz"),
+                "torque_limit_nm": (0.01, 1000.0, "N m"),
+                "observer_bandwidth_radps": (0.1, 1000.0, "rad/s"),
+                "accel_cutoff_hz": (0.1, None, "Hz"),
+                "theta_ref_rate_limit_rps": (0.001, 100.0, "rad/s"),
+                "theta_ref_limit_rad": (0.0, 1.3, "rad"),
+                "tip_over_rad": (0.05, 1.5, "rad"),
+                "encoder_counts_per_rev": (1, 1 << 24, "counts"),
+            },
+        )
         # Filters are discretised at the control rate: keep their cutoffs below Nyquist.
         nyq = self.rate_hz / 2.0
         for name in ("derivative_cutoff_hz", "velocity_cutoff_hz", "accel_cutoff_hz"):
             if getattr(self, name) >= nyq:
                 raise ParamError(
                     f"ControllerParams.{name}: must be below the Nyquist rate {nyq:g} Hz at rate_hz="
-                    f"{self.rate_hz:g}, got {getattr(self, name)!r}")
+                    f"{self.rate_hz:g}, got {getattr(self, name)!r}"
+                )
         if self.observer_bandwidth_radps / self.rate_hz > 0.5:
             raise ParamError(
                 f"ControllerParams.observer_bandwidth_radps: must be at most rate_hz/2 = {self.rate_hz / 2:g}"
-                f" rad/s for the fixed-step observer to be stable, got {self.observer_bandwidth_radps!r}")
+                f" rad/s for the fixed-step observer to be stable, got {self.observer_bandwidth_radps!r}"
+            )
 
     @property
     def dt_s(self) -> float:
@@ -210,22 +222,25 @@ class SafetyParams:
     driver_torque_frames: int = 4  # MotorStatus frames in a row below 20 % of the command: a dead driver
 
     def __post_init__(self) -> None:
-        _check(self, {
-            "max_missed_ticks": (0, 100000, "ticks"),
-            "heartbeat_timeout_s": (0.01, 60.0, "s"),
-            "host_timeout_s": (0.01, 60.0, "s"),
-            "max_speed_mps": (0.0, 20.0, "m/s"),
-            "max_yaw_rate_rps": (0.0, 20.0, "rad/s"),
-            "max_pitch_rad": (0.1, 3.2, "rad"),
-            "max_rate_rps": (0.1, 100.0, "rad/s"),
-            "max_wheel_rate_rps": (1.0, 10000.0, "rad/s"),
-            "imu_stuck_ticks": (2, 100000, "ticks"),
-            "imu_stuck_rad": (1e-6, 1.0, "rad"),
-            "imu_jump_rad": (1e-4, 1.0, "rad"),
-            "imu_jump_ticks": (1, 1000, "ticks"),
-            "imu_jump_window": (1, 100000, "ticks"),
-            "encoder_window_ticks": (2, 100000, "ticks"),
-            "encoder_mismatch_rad": (1e-4, 10.0, "rad"),
-            "driver_torque_min_nm": (0.0, 100.0, "N m"),
-            "driver_torque_frames": (1, 1000, "frames"),
-        })
+        _check(
+            self,
+            {
+                "max_missed_ticks": (0, 100000, "ticks"),
+                "heartbeat_timeout_s": (0.01, 60.0, "s"),
+                "host_timeout_s": (0.01, 60.0, "s"),
+                "max_speed_mps": (0.0, 20.0, "m/s"),
+                "max_yaw_rate_rps": (0.0, 20.0, "rad/s"),
+                "max_pitch_rad": (0.1, 3.2, "rad"),
+                "max_rate_rps": (0.1, 100.0, "rad/s"),
+                "max_wheel_rate_rps": (1.0, 10000.0, "rad/s"),
+                "imu_stuck_ticks": (2, 100000, "ticks"),
+                "imu_stuck_rad": (1e-6, 1.0, "rad"),
+                "imu_jump_rad": (1e-4, 1.0, "rad"),
+                "imu_jump_ticks": (1, 1000, "ticks"),
+                "imu_jump_window": (1, 100000, "ticks"),
+                "encoder_window_ticks": (2, 100000, "ticks"),
+                "encoder_mismatch_rad": (1e-4, 10.0, "rad"),
+                "driver_torque_min_nm": (0.0, 100.0, "N m"),
+                "driver_torque_frames": (1, 1000, "frames"),
+            },
+        )

@@ -1,4 +1,5 @@
 """A fixed-step PID with clamping anti-windup and a filtered derivative."""
+
 from __future__ import annotations
 
 from .filters import FilteredDerivative
@@ -15,8 +16,9 @@ class Pid:
 
     __slots__ = ("kp", "ki", "kd", "dt", "i_limit", "integral", "deriv", "out", "p_term", "d_term")
 
-    def __init__(self, kp: float, ki: float, kd: float, dt_s: float, i_limit: float,
-                 derivative_cutoff_hz: float) -> None:
+    def __init__(
+        self, kp: float, ki: float, kd: float, dt_s: float, i_limit: float, derivative_cutoff_hz: float
+    ) -> None:
         self.kp = kp
         self.ki = ki
         self.kd = kd

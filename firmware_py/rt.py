@@ -16,6 +16,7 @@ clear warning and the loop runs without it. What was applied is reported in the 
   of the tens a halted CPU (or a virtual machine's halted vCPU) takes; the price is idle CPUs that
   stay busy for as long as the process runs. Needs write access to the device (root).
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -117,7 +118,9 @@ def apply(opts: RtOptions, warn) -> dict:
         try:
             done["cpu_dma_latency_us"] = request_cpu_dma_latency(opts.cpu_dma_latency_us)
         except OSError as e:
-            warn(f"--cpu-dma-latency-us {opts.cpu_dma_latency_us}: not permitted here ({e}); "
-                 "idle CPUs keep their sleep states")
+            warn(
+                f"--cpu-dma-latency-us {opts.cpu_dma_latency_us}: not permitted here ({e}); "
+                "idle CPUs keep their sleep states"
+            )
             done["cpu_dma_latency_us"] = False
     return done

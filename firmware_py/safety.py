@@ -8,12 +8,14 @@ e-stop is released and the host enables again.
 States and fault codes are the DBC's (FwStatus_State, FwStatus_Fault: :mod:`hal.protocol`),
 bound here to plain ints once, for the tick's comparisons.
 """
+
 from __future__ import annotations
 
 from hal.protocol import Fault, FwState, fault_text
 
 BOOT, WAIT_DEVICES, READY, BALANCING, FAULT, ESTOP = (
-    int(FwState[n]) for n in ("BOOT", "WAIT_DEVICES", "READY", "BALANCING", "FAULT", "ESTOP"))
+    int(FwState[n]) for n in ("BOOT", "WAIT_DEVICES", "READY", "BALANCING", "FAULT", "ESTOP")
+)
 STATE_NAMES = {int(s): s.name for s in FwState}
 
 # Fault codes

@@ -16,6 +16,7 @@ state the tick runs in (``safety.state``) and the state before the host's flags 
 The drives' measured torque is checked as their status frames arrive (:meth:`drive_status`).
 Nothing here allocates; the counters are ints, the monitors have fixed state.
 """
+
 from __future__ import annotations
 
 import time
@@ -35,14 +36,47 @@ _perf = time.perf_counter
 class Supervisor:
     """Watchdogs, plausibility checks and the safety state machine ``safety`` of one firmware."""
 
-    __slots__ = ("sp", "safety", "drv_r", "drv_l", "imu", "host", "hb_seen", "max_missed",
-                 "imu_monitor", "enc_monitor", "tq_r", "tq_l",
-                 "miss_r", "miss_l", "miss_imu", "missed_feedback", "consecutive_missed", "imu_gap", "enc_gap",
-                 "host_seen_tick", "host_lost", "host_timeout_ticks", "host_timeouts", "heartbeat_timeouts",
-                 "wall_check")
+    __slots__ = (
+        "sp",
+        "safety",
+        "drv_r",
+        "drv_l",
+        "imu",
+        "host",
+        "hb_seen",
+        "max_missed",
+        "imu_monitor",
+        "enc_monitor",
+        "tq_r",
+        "tq_l",
+        "miss_r",
+        "miss_l",
+        "miss_imu",
+        "missed_feedback",
+        "consecutive_missed",
+        "imu_gap",
+        "enc_gap",
+        "host_seen_tick",
+        "host_lost",
+        "host_timeout_ticks",
+        "host_timeouts",
+        "heartbeat_timeouts",
+        "wall_check",
+    )
 
-    def __init__(self, sp: SafetyParams, drv_r, drv_l, imu, host, hb_seen: dict, period_s: float,
-                 r_wheel_m: float, d_track_m: float, rate_hz: float) -> None:
+    def __init__(
+        self,
+        sp: SafetyParams,
+        drv_r,
+        drv_l,
+        imu,
+        host,
+        hb_seen: dict,
+        period_s: float,
+        r_wheel_m: float,
+        d_track_m: float,
+        rate_hz: float,
+    ) -> None:
         self.sp = sp
         self.safety = S.SafetyStateMachine()
         self.drv_r, self.drv_l, self.imu, self.host = drv_r, drv_l, imu, host
@@ -117,8 +151,9 @@ class Supervisor:
         # plausibility, while BALANCING (inline: this runs every tick)
         m, r, l = self.imu, self.drv_r, self.drv_l
         if got & FB_IMU:
-            if self.imu_monitor.update(m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps,
-                                       r.position_rad + l.position_rad, self.imu_gap):
+            if self.imu_monitor.update(
+                m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps, r.position_rad + l.position_rad, self.imu_gap
+            ):
                 sm.trip(S.F_IMU_IMPLAUSIBLE)
             self.imu_gap = 1
         else:

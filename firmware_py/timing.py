@@ -1,4 +1,5 @@
 """Fixed-size latency histograms: percentiles without storing samples or allocating per tick."""
+
 from __future__ import annotations
 
 from array import array
@@ -47,5 +48,10 @@ class Histogram:
         return self.max_seen
 
     def summary(self) -> dict:
-        return {"p50": round(self.percentile(50), 1), "p99": round(self.percentile(99), 1),
-                "p999": round(self.percentile(99.9), 1), "max": round(self.max_seen, 1), "n": self.n}
+        return {
+            "p50": round(self.percentile(50), 1),
+            "p99": round(self.percentile(99), 1),
+            "p999": round(self.percentile(99.9), 1),
+            "max": round(self.max_seen, 1),
+            "n": self.n,
+        }

@@ -181,8 +181,7 @@ def vcan_available(name: str = "vcan0") -> tuple[bool, str]:
     dev = _SYS_NET / name
     if not dev.exists():
         return False, (
-            f"{name} does not exist (modprobe vcan; ip link add dev {name} type vcan; "
-            f"ip link set up {name})"
+            f"{name} does not exist (modprobe vcan; ip link add dev {name} type vcan; ip link set up {name})"
         )
     try:
         flags = int((dev / "flags").read_text().strip(), 16)
@@ -308,8 +307,14 @@ def open_bus(config: BusConfig | None = None, **overrides: Any) -> can.BusABC:
     return bus
 
 
-def open_node_bus(config: BusConfig | None = None, tx_ids: Iterable[int] = (), *,
-                  ignore_ids: Iterable[int] = (), kernel_filter: bool = True, **overrides: Any) -> "NodeBus":
+def open_node_bus(
+    config: BusConfig | None = None,
+    tx_ids: Iterable[int] = (),
+    *,
+    ignore_ids: Iterable[int] = (),
+    kernel_filter: bool = True,
+    **overrides: Any,
+) -> "NodeBus":
     """:func:`open_bus` wrapped in a :class:`NodeBus` that drops the node's own TX IDs (and
     ``ignore_ids``, in the kernel where it can)."""
     return NodeBus(open_bus(config, **overrides), tx_ids, ignore_ids, kernel_filter)
@@ -337,11 +342,20 @@ class NodeBus:
     itself: the kernel filter only saves work, it never decides what a node accepts.
     """
 
-    __slots__ = ("bus", "tx_ids", "ignore_ids", "own_dropped", "use_kernel_filter", "kernel_filter_state",
-                 "tx_counts", "__weakref__")
+    __slots__ = (
+        "bus",
+        "tx_ids",
+        "ignore_ids",
+        "own_dropped",
+        "use_kernel_filter",
+        "kernel_filter_state",
+        "tx_counts",
+        "__weakref__",
+    )
 
-    def __init__(self, bus: can.BusABC, tx_ids: Iterable[int] = (), ignore_ids: Iterable[int] = (),
-                 kernel_filter: bool = True) -> None:
+    def __init__(
+        self, bus: can.BusABC, tx_ids: Iterable[int] = (), ignore_ids: Iterable[int] = (), kernel_filter: bool = True
+    ) -> None:
         self.bus = bus
         self.tx_ids: frozenset[int] = frozenset(int(i) for i in tx_ids)
         self.ignore_ids: frozenset[int] = frozenset(int(i) for i in ignore_ids)
@@ -435,5 +449,7 @@ class NodeBus:
 
     def __repr__(self) -> str:
         ids = ",".join(f"0x{i:X}" for i in sorted(self.tx_ids))
-        return (f"<NodeBus {self.bus.channel_info} own=[{ids}] dropped={self.own_dropped} "
-                f"kernel filter {self.kernel_filter_state}>")
+        return (
+            f"<NodeBus {self.bus.channel_info} own=[{ids}] dropped={self.own_dropped} "
+            f"kernel filter {self.kernel_filter_state}>"
+        )

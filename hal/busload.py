@@ -30,6 +30,7 @@ Load = bits per second / bit rate. All frame rates are linear in R plus a consta
 the highest rate that fits under a load limit is solved for exactly (:func:`max_rate`).
 :func:`check_budget` refuses a configuration that does not fit (:class:`BusBudgetError`).
 """
+
 from __future__ import annotations
 
 from functools import lru_cache
@@ -69,8 +70,17 @@ class BusBudgetError(ValueError):
     """A configuration whose bus load exceeds the limit. Attributes: ``rate_hz``, ``bitrate``,
     ``load``, ``limit``, ``max_rate_hz``, ``status_every``, ``include_sim``, ``stuffing``."""
 
-    def __init__(self, rate_hz: float, bitrate: int, load: float, limit: float, max_rate_hz: float,
-                 status_every: int = 5, include_sim: bool = False, stuffing: str = "worst") -> None:
+    def __init__(
+        self,
+        rate_hz: float,
+        bitrate: int,
+        load: float,
+        limit: float,
+        max_rate_hz: float,
+        status_every: int = 5,
+        include_sim: bool = False,
+        stuffing: str = "worst",
+    ) -> None:
         self.rate_hz = rate_hz
         self.bitrate = bitrate
         self.load = load
@@ -84,7 +94,8 @@ class BusBudgetError(ValueError):
         super().__init__(
             f"bus load {100.0 * load:.1f} % at control rate {rate_hz:g} Hz on a {bitrate / 1000:g} kbit/s "
             f"CAN bus exceeds the limit {100.0 * limit:g} % ({what}, status every {status_every} ticks{sim}); "
-            f"at most {max_rate_hz:.1f} Hz fits")
+            f"at most {max_rate_hz:.1f} Hz fits"
+        )
 
 
 def frame_bits(n_bytes: int = 8, extended: bool = False, stuffing: str = "worst") -> int:
@@ -139,11 +150,19 @@ def schedule(status_every: int = 5, include_sim: bool = False, db: Any = None) -
             per_tick, rule = 1.0, "tick"
         elif m.cycle_time:
             fixed, rule = 1000.0 / m.cycle_time, "dbc"
-        out.append({
-            "name": name, "frame_id": m.frame_id, "extended": bool(m.is_extended_frame),
-            "dlc": int(m.length), "senders": list(m.senders or ()), "rule": rule,
-            "per_tick": per_tick, "fixed_hz": fixed, "dbc_cycle_ms": m.cycle_time,
-        })
+        out.append(
+            {
+                "name": name,
+                "frame_id": m.frame_id,
+                "extended": bool(m.is_extended_frame),
+                "dlc": int(m.length),
+                "senders": list(m.senders or ()),
+                "rule": rule,
+                "per_tick": per_tick,
+                "fixed_hz": fixed,
+                "dbc_cycle_ms": m.cycle_time,
+            }
+        )
     return out
 
 
@@ -157,8 +176,14 @@ def _check_bitrate(bitrate: int) -> None:
         raise ValueError(f"bitrate: must be a positive number of bit/s, got {bitrate!r}")
 
 
-def bus_load(rate_hz: float, bitrate: int, status_every: int = 5, include_sim: bool = False,
-             db: Any = None, stuffing: str = "worst") -> dict:
+def bus_load(
+    rate_hz: float,
+    bitrate: int,
+    status_every: int = 5,
+    include_sim: bool = False,
+    db: Any = None,
+    stuffing: str = "worst",
+) -> dict:
     """Frames and bits per second per message and the load of ``bitrate`` at control rate ``rate_hz``.
 
     Returns ``rate_hz, bitrate, status_every, include_sim, stuffing, messages`` (a list of dicts:
@@ -179,19 +204,39 @@ def bus_load(rate_hz: float, bitrate: int, status_every: int = 5, include_sim: b
             continue
         worst = frame_bits(s["dlc"], s["extended"], "worst")
         nominal = frame_bits(s["dlc"], s["extended"], "none")
-        rows.append({"name": s["name"], "frame_id": s["frame_id"], "dlc": s["dlc"], "rule": s["rule"],
-                     "frames_per_s": f, "bits_per_frame": worst, "bits_per_frame_nominal": nominal,
-                     "bits_per_s": f * worst, "bits_per_s_nominal": f * nominal,
-                     "dbc_cycle_ms": s["dbc_cycle_ms"]})
+        rows.append(
+            {
+                "name": s["name"],
+                "frame_id": s["frame_id"],
+                "dlc": s["dlc"],
+                "rule": s["rule"],
+                "frames_per_s": f,
+                "bits_per_frame": worst,
+                "bits_per_frame_nominal": nominal,
+                "bits_per_s": f * worst,
+                "bits_per_s_nominal": f * nominal,
+                "dbc_cycle_ms": s["dbc_cycle_ms"],
+            }
+        )
         fps += f
         bw += f * worst
         bn += f * nominal
     bits = bw if stuffing == "worst" else bn
-    return {"rate_hz": float(rate_hz), "bitrate": int(bitrate), "status_every": int(status_every),
-            "include_sim": bool(include_sim), "stuffing": stuffing, "messages": rows,
-            "frames_per_s": fps, "bits_per_s": bits, "load": bits / bitrate,
-            "bits_per_s_worst": bw, "bits_per_s_nominal": bn,
-            "load_worst": bw / bitrate, "load_nominal": bn / bitrate}
+    return {
+        "rate_hz": float(rate_hz),
+        "bitrate": int(bitrate),
+        "status_every": int(status_every),
+        "include_sim": bool(include_sim),
+        "stuffing": stuffing,
+        "messages": rows,
+        "frames_per_s": fps,
+        "bits_per_s": bits,
+        "load": bits / bitrate,
+        "bits_per_s_worst": bw,
+        "bits_per_s_nominal": bn,
+        "load_worst": bw / bitrate,
+        "load_nominal": bn / bitrate,
+    }
 
 
 def _linear(status_every: int, include_sim: bool, db: Any, stuffing: str) -> tuple[float, float]:
@@ -204,8 +249,14 @@ def _linear(status_every: int, include_sim: bool, db: Any, stuffing: str) -> tup
     return a, b
 
 
-def max_rate(bitrate: int, limit: float = DEFAULT_LIMIT, status_every: int = 5, include_sim: bool = False,
-             db: Any = None, stuffing: str = "worst") -> float:
+def max_rate(
+    bitrate: int,
+    limit: float = DEFAULT_LIMIT,
+    status_every: int = 5,
+    include_sim: bool = False,
+    db: Any = None,
+    stuffing: str = "worst",
+) -> float:
     """The highest control rate (Hz) whose bus load stays within ``limit`` (0 if none does)."""
     _check_bitrate(bitrate)
     if not 0.0 < limit <= 1.0:
@@ -216,8 +267,16 @@ def max_rate(bitrate: int, limit: float = DEFAULT_LIMIT, status_every: int = 5, 
     return max(0.0, (limit * bitrate - b) / a)
 
 
-def check_budget(rate_hz: float, bitrate: int, limit: float = DEFAULT_LIMIT, *, status_every: int = 5,
-                 include_sim: bool = False, db: Any = None, stuffing: str = "worst") -> None:
+def check_budget(
+    rate_hz: float,
+    bitrate: int,
+    limit: float = DEFAULT_LIMIT,
+    *,
+    status_every: int = 5,
+    include_sim: bool = False,
+    db: Any = None,
+    stuffing: str = "worst",
+) -> None:
     """Refuse a configuration whose bus load exceeds ``limit``.
 
     :raises BusBudgetError: naming the rate, the load and the limit (and the highest rate that fits).
@@ -226,13 +285,26 @@ def check_budget(rate_hz: float, bitrate: int, limit: float = DEFAULT_LIMIT, *, 
         raise ValueError(f"limit: must be a fraction in (0, 1], got {limit!r}")
     r = bus_load(rate_hz, bitrate, status_every, include_sim, db, stuffing)
     if r["load"] > limit:
-        raise BusBudgetError(rate_hz, int(bitrate), r["load"], limit,
-                             max_rate(bitrate, limit, status_every, include_sim, db, stuffing),
-                             int(status_every), bool(include_sim), stuffing)
+        raise BusBudgetError(
+            rate_hz,
+            int(bitrate),
+            r["load"],
+            limit,
+            max_rate(bitrate, limit, status_every, include_sim, db, stuffing),
+            int(status_every),
+            bool(include_sim),
+            stuffing,
+        )
 
 
-def summary(rate_hz: float, limit: float = DEFAULT_LIMIT, status_every: int = 5, include_sim: bool = False,
-            bitrates=BITRATES, db: Any = None) -> dict:
+def summary(
+    rate_hz: float,
+    limit: float = DEFAULT_LIMIT,
+    status_every: int = 5,
+    include_sim: bool = False,
+    bitrates=BITRATES,
+    db: Any = None,
+) -> dict:
     """What ``twip busload`` prints: the per-message table at ``rate_hz`` (bits/s with worst-case
     stuffing) and, per bit rate, the load (worst case and without stuffing), whether it fits under
     ``limit`` and the highest rate that does."""
@@ -240,11 +312,24 @@ def summary(rate_hz: float, limit: float = DEFAULT_LIMIT, status_every: int = 5,
     per = []
     for br in bitrates:
         r = bus_load(rate_hz, br, status_every, include_sim, db)
-        per.append({"bitrate": int(br), "load": r["load_worst"], "load_nominal": r["load_nominal"],
-                    "fits": r["load_worst"] <= limit,
-                    "max_rate_hz": max_rate(br, limit, status_every, include_sim, db, "worst"),
-                    "max_rate_hz_nominal": max_rate(br, limit, status_every, include_sim, db, "none")})
-    return {"rate_hz": float(rate_hz), "status_every": int(status_every), "include_sim": bool(include_sim),
-            "limit": float(limit), "messages": base["messages"], "frames_per_s": base["frames_per_s"],
-            "bits_per_s": base["bits_per_s_worst"], "bits_per_s_nominal": base["bits_per_s_nominal"],
-            "bitrates": per}
+        per.append(
+            {
+                "bitrate": int(br),
+                "load": r["load_worst"],
+                "load_nominal": r["load_nominal"],
+                "fits": r["load_worst"] <= limit,
+                "max_rate_hz": max_rate(br, limit, status_every, include_sim, db, "worst"),
+                "max_rate_hz_nominal": max_rate(br, limit, status_every, include_sim, db, "none"),
+            }
+        )
+    return {
+        "rate_hz": float(rate_hz),
+        "status_every": int(status_every),
+        "include_sim": bool(include_sim),
+        "limit": float(limit),
+        "messages": base["messages"],
+        "frames_per_s": base["frames_per_s"],
+        "bits_per_s": base["bits_per_s_worst"],
+        "bits_per_s_nominal": base["bits_per_s_nominal"],
+        "bitrates": per,
+    }

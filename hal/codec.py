@@ -223,6 +223,7 @@ def _gen_source(name: str, sigs: Sequence[SignalLayout], range_mode: str) -> str
             ]
     if range_mode == "clamp":
         enc += ["    if c:", "        codec.clamps += c"]
+
     # after a clamp, unsigned raws lie in [raw_min, raw_max], a subset of [0, 2^len): no mask
     def field_of(s: SignalLayout) -> str:
         r = f"r{s.index}" if range_mode == "clamp" and not s.signed else f"(r{s.index} & {s.mask:#x})"
@@ -250,10 +251,12 @@ def _gen_source(name: str, sigs: Sequence[SignalLayout], range_mode: str) -> str
         else:
             dec.append(f"    v[{i}] = {raw} * {_num(s.scale)}")
 
-    raw_enc = " | ".join(
-        f"((r{s.index} & {s.mask:#x}) << {s.start})" if s.start else f"(r{s.index} & {s.mask:#x})"
-        for s in sigs
-    ) or "0"
+    raw_enc = (
+        " | ".join(
+            f"((r{s.index} & {s.mask:#x}) << {s.start})" if s.start else f"(r{s.index} & {s.mask:#x})" for s in sigs
+        )
+        or "0"
+    )
     rargs = ", ".join(f"r{s.index}" for s in sigs)
     src = [
         f"# generated codec of message {name}",
@@ -399,10 +402,11 @@ class MessageCodec:
         :raises CodecError: naming the message and both orders, when the DBC differs.
         """
         prefix = self.name + "_"
-        have = tuple(n[len(prefix):] if n.startswith(prefix) else n for n in self.signal_names)
+        have = tuple(n[len(prefix) :] if n.startswith(prefix) else n for n in self.signal_names)
         if have != tuple(names):
-            raise CodecError(f"message {self.name}: signals are {', '.join(have)} in the DBC; "
-                             f"the code unpacks {', '.join(names)}")
+            raise CodecError(
+                f"message {self.name}: signals are {', '.join(have)} in the DBC; the code unpacks {', '.join(names)}"
+            )
 
     # --- E2E layout -------------------------------------------------------------------------------
     def _e2e_fields(self, where: str) -> tuple[int | None, int | None]:
@@ -500,9 +504,7 @@ class CodecSet:
     ID order.
     """
 
-    def __init__(
-        self, db: Any, range_mode: str = "clamp", names: Iterable[str] | None = None
-    ) -> None:
+    def __init__(self, db: Any, range_mode: str = "clamp", names: Iterable[str] | None = None) -> None:
         wanted = None if names is None else set(names)
         messages = [m for m in db.messages if wanted is None or m.name in wanted]
         if wanted is not None:

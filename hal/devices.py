@@ -4,6 +4,7 @@ Each device owns its compiled codecs, its reusable TX message and its E2E state.
 received frame data (``on_*``) and reads plain attributes; the device checks E2E, decodes into
 preallocated fields and never lets a bad frame change them.
 """
+
 from __future__ import annotations
 
 import math
@@ -30,13 +31,35 @@ _HALF24 = 1 << 23
 class MotorDriver:
     """One wheel's motor driver: torque command out, wheel angle and velocity (relative to the body) in."""
 
-    __slots__ = ("side", "cmd", "cmd_msg", "protector", "fb", "checker", "status_codec", "rad_per_count",
-                 "max_rate", "last_raw", "counts", "position_rad", "velocity_rps", "state", "tick8",
-                 "torque_meas_nm", "faults", "status_updates", "updates", "rejected", "out_of_range", "stale",
-                 "primed")
+    __slots__ = (
+        "side",
+        "cmd",
+        "cmd_msg",
+        "protector",
+        "fb",
+        "checker",
+        "status_codec",
+        "rad_per_count",
+        "max_rate",
+        "last_raw",
+        "counts",
+        "position_rad",
+        "velocity_rps",
+        "state",
+        "tick8",
+        "torque_meas_nm",
+        "faults",
+        "status_updates",
+        "updates",
+        "rejected",
+        "out_of_range",
+        "stale",
+        "primed",
+    )
 
-    def __init__(self, codecs: CodecSet, side: str, counts_per_rev: int = 16384,
-                 max_wheel_rate_rps: float = 300.0) -> None:
+    def __init__(
+        self, codecs: CodecSet, side: str, counts_per_rev: int = 16384, max_wheel_rate_rps: float = 300.0
+    ) -> None:
         if side not in ("R", "L"):
             raise ValueError(f"side must be 'R' or 'L', got {side!r}")
         self.side = side
@@ -120,8 +143,21 @@ class MotorDriver:
 class Imu:
     """The IMU: pitch from the gravity vertical (rad), pitch and yaw rates (rad/s)."""
 
-    __slots__ = ("motion", "checker", "max_pitch", "max_rate", "pitch_rad", "pitch_rate_rps", "yaw_rate_rps",
-                 "status", "tick8", "updates", "rejected", "out_of_range", "stale")
+    __slots__ = (
+        "motion",
+        "checker",
+        "max_pitch",
+        "max_rate",
+        "pitch_rad",
+        "pitch_rate_rps",
+        "yaw_rate_rps",
+        "status",
+        "tick8",
+        "updates",
+        "rejected",
+        "out_of_range",
+        "stale",
+    )
 
     def __init__(self, codecs: CodecSet, max_pitch_rad: float = 1.5, max_rate_rps: float = 8.0) -> None:
         self.motion = codecs["ImuMotion"]
@@ -166,8 +202,21 @@ class Imu:
 class HostLink:
     """The host's drive command: velocity and yaw-rate references, enable, e-stop, fault reset."""
 
-    __slots__ = ("codec", "checker", "max_speed", "max_yaw_rate", "v_ref_mps", "yaw_rate_ref_rps", "mode",
-                 "enable", "estop", "fault_reset", "updates", "rejected", "out_of_range")
+    __slots__ = (
+        "codec",
+        "checker",
+        "max_speed",
+        "max_yaw_rate",
+        "v_ref_mps",
+        "yaw_rate_ref_rps",
+        "mode",
+        "enable",
+        "estop",
+        "fault_reset",
+        "updates",
+        "rejected",
+        "out_of_range",
+    )
 
     def __init__(self, codecs: CodecSet, max_speed_mps: float = 2.0, max_yaw_rate_rps: float = 2.0) -> None:
         self.codec = codecs["DriveCmd"]

@@ -211,8 +211,11 @@ class E2EChecker:
         t = CRC8_TABLE  # _crc_from, inlined: this runs for every feedback frame
         if len(data) != 8:
             st = WRONG_LENGTH
-        elif data[0] != t[t[t[t[t[t[t[self._start ^ data[1]] ^ data[2]] ^ data[3]] ^ data[4]] ^ data[5]]
-                                ^ data[6]] ^ data[7]] ^ _XOROUT:
+        elif (
+            data[0]
+            != t[t[t[t[t[t[t[self._start ^ data[1]] ^ data[2]] ^ data[3]] ^ data[4]] ^ data[5]] ^ data[6]] ^ data[7]]
+            ^ _XOROUT
+        ):
             st = WRONG_CRC
         else:
             alive = data[1] & 0x0F

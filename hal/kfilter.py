@@ -19,6 +19,7 @@ filter (:class:`hal.bus.NodeBus`) stays in place either way, so correctness neve
 
 Frames dropped here are not seen by the process at all, so they are not counted by it.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -27,8 +28,17 @@ import socket
 from dataclasses import dataclass
 from typing import Any, Iterable
 
-__all__ = ["Layout", "layout", "drop_program", "attach_drop_filter", "detach", "KernelFilterError",
-           "SO_ATTACH_FILTER", "SO_DETACH_FILTER", "UDP_HEADER_B"]
+__all__ = [
+    "Layout",
+    "layout",
+    "drop_program",
+    "attach_drop_filter",
+    "detach",
+    "KernelFilterError",
+    "SO_ATTACH_FILTER",
+    "SO_DETACH_FILTER",
+    "UDP_HEADER_B",
+]
 
 SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)  # asm-generic/socket.h
 SO_DETACH_FILTER = getattr(socket, "SO_DETACH_FILTER", 27)
@@ -63,8 +73,7 @@ class Layout:
 
 
 class _Filter(ctypes.Structure):
-    _fields_ = [("code", ctypes.c_uint16), ("jt", ctypes.c_uint8), ("jf", ctypes.c_uint8),
-                ("k", ctypes.c_uint32)]
+    _fields_ = [("code", ctypes.c_uint16), ("jt", ctypes.c_uint8), ("jf", ctypes.c_uint8), ("k", ctypes.c_uint32)]
 
 
 class _Prog(ctypes.Structure):
@@ -75,8 +84,9 @@ def _pack(arbitration_id: int, is_extended_id: bool = False) -> bytes:
     import can
     from can.interfaces.udp_multicast.utils import pack_message
 
-    return pack_message(can.Message(arbitration_id=arbitration_id, is_extended_id=is_extended_id,
-                                    data=bytes(8), timestamp=1234.5))
+    return pack_message(
+        can.Message(arbitration_id=arbitration_id, is_extended_id=is_extended_id, data=bytes(8), timestamp=1234.5)
+    )
 
 
 def _id_bytes(i: int) -> bytes:
@@ -106,9 +116,9 @@ def layout() -> Layout:
     ext_after = None
     for i, b in probes.items():
         enc = _id_bytes(i)
-        if b[:id_off] != prefix or b[id_off:id_off + len(enc)] != enc:
+        if b[:id_off] != prefix or b[id_off : id_off + len(enc)] != enc:
             raise KernelFilterError(f"python-can packs ID 0x{i:X} in an unexpected layout")
-        rest = b[id_off + len(enc):]
+        rest = b[id_off + len(enc) :]
         key = rest.find(b"is_extended_id")
         if key < 0:
             raise KernelFilterError("python-can's packed frame has no 'is_extended_id' key")

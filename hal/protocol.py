@@ -1,8 +1,9 @@
 """Protocol values, one source: the DBC's value tables (``VAL_`` in ``dbc/twip.dbc``) as enums.
 
 Loaded once, when this module is imported (start-up, never in a tick), with cantools
-(:func:`hal.dbc.default_database`, the same parse the default codecs compile). Every state, fault code, drive state, IMU status, controller mode
-and NMT state that the firmware, the simulator and the tools compare or send comes from here; a
+(:func:`hal.dbc.default_database`, the same parse the default codecs compile). Every state, fault
+code, drive state, IMU status, controller mode and NMT state that the firmware, the simulator and
+the tools compare or send comes from here; a
 value table that is missing or that two frames give differently (the right and left drives) is an
 error at import, naming the signal.
 
@@ -13,14 +14,25 @@ that test a state every tick bind the members they need to module-level names on
 Not in the DBC, because they are no signal values: the E2E check results (:class:`hal.e2e.E2EStatus`,
 AUTOSAR Profile 1's names) and which feedback frames a tick collected (:class:`Feedback`).
 """
+
 from __future__ import annotations
 
 from enum import IntEnum, IntFlag
 
 from .dbc import default_database
 
-__all__ = ["FwState", "Fault", "DriveState", "DriveMode", "ImuStatus", "ControlMode", "NmtState", "Feedback",
-           "fault_text", "value_table"]
+__all__ = [
+    "FwState",
+    "Fault",
+    "DriveState",
+    "DriveMode",
+    "ImuStatus",
+    "ControlMode",
+    "NmtState",
+    "Feedback",
+    "fault_text",
+    "value_table",
+]
 
 
 def value_table(db, message: str, signal: str) -> dict[str, int]:
@@ -34,7 +46,7 @@ def value_table(db, message: str, signal: str) -> dict[str, int]:
 
 def _same(db, message_signals) -> dict[str, int]:
     tables = [value_table(db, m, s) for m, s in message_signals]
-    for (m, s), t in zip(message_signals[1:], tables[1:]):
+    for (_m, s), t in zip(message_signals[1:], tables[1:]):
         if t != tables[0]:
             raise ValueError(f"{s}: value table differs from {message_signals[0][1]}'s: {t} != {tables[0]}")
     return tables[0]
@@ -55,8 +67,12 @@ ImuStatus = IntEnum("ImuStatus", value_table(_db, "ImuMotion", "ImuMotion_Status
 #: The controller mode (DriveCmd_Mode and FwStatus_Mode).
 ControlMode = IntEnum("ControlMode", _same(_db, (("DriveCmd", "DriveCmd_Mode"), ("FwStatus", "FwStatus_Mode"))))
 #: CANopen NMT state in every heartbeat (Heartbeat_*_State).
-NmtState = IntEnum("NmtState", _same(_db, tuple((f"Heartbeat_{n}", f"Heartbeat_{n}_State")
-                                                for n in ("FW", "DRV_R", "DRV_L", "IMU", "SIM", "HOST"))))
+NmtState = IntEnum(
+    "NmtState",
+    _same(
+        _db, tuple((f"Heartbeat_{n}", f"Heartbeat_{n}_State") for n in ("FW", "DRV_R", "DRV_L", "IMU", "SIM", "HOST"))
+    ),
+)
 del _db
 
 

@@ -46,7 +46,8 @@ __all__ = [
 # NMT-like heartbeat states (Heartbeat_*_State) and the drive's own state (MotorFb_*_State), as
 # plain ints from the DBC's value tables
 STATE_STOPPED, STATE_OPERATIONAL, STATE_PRE_OPERATIONAL = (
-    int(NmtState[n]) for n in ("STOPPED", "OPERATIONAL", "PRE_OPERATIONAL"))
+    int(NmtState[n]) for n in ("STOPPED", "OPERATIONAL", "PRE_OPERATIONAL")
+)
 DRV_OFF, DRV_TORQUE, DRV_WATCHDOG = (int(DriveState[n]) for n in ("OFF", "TORQUE", "WATCHDOG_TRIPPED"))
 _CMD_OFF, _CMD_TORQUE = int(DriveMode.OFF), int(DriveMode.TORQUE)  # MotorCmd_*_Mode
 _IMU_OK, _IMU_SATURATED = int(ImuStatus.OK), int(ImuStatus.SATURATED)
@@ -62,9 +63,23 @@ _TWO_PI = 2.0 * math.pi
 
 #: Every frame the simulator sends (its TX IDs are registered in the NodeBus to drop the echo).
 SIM_TX_NAMES = (
-    "DriveCmd", "MotorFb_R", "MotorFb_L", "ImuMotion", "ImuAccel", "MotorStatus_R", "MotorStatus_L",
-    "TruthPose", "TruthVel", "TruthTerrain", "TruthTorque", "TruthDist",
-    "Heartbeat_DRV_R", "Heartbeat_DRV_L", "Heartbeat_IMU", "Heartbeat_SIM", "Heartbeat_HOST",
+    "DriveCmd",
+    "MotorFb_R",
+    "MotorFb_L",
+    "ImuMotion",
+    "ImuAccel",
+    "MotorStatus_R",
+    "MotorStatus_L",
+    "TruthPose",
+    "TruthVel",
+    "TruthTerrain",
+    "TruthTorque",
+    "TruthDist",
+    "Heartbeat_DRV_R",
+    "Heartbeat_DRV_L",
+    "Heartbeat_IMU",
+    "Heartbeat_SIM",
+    "Heartbeat_HOST",
 )
 
 Send = Callable[[Any], None]
@@ -91,15 +106,31 @@ class MotorDriverNode:
     """
 
     __slots__ = (
-        "side", "watchdog_s",
+        "side",
+        "watchdog_s",
         # codecs
-        "_cmd", "_fb", "_status", "checker", "_fb_tx",
+        "_cmd",
+        "_fb",
+        "_status",
+        "checker",
+        "_fb_tx",
         # States
-        "torque_nm", "state", "faults", "armed", "tripped", "last_cmd_s", "cmd_tick", "sync_tick",
+        "torque_nm",
+        "state",
+        "faults",
+        "armed",
+        "tripped",
+        "last_cmd_s",
+        "cmd_tick",
+        "sync_tick",
         # Counters
-        "good_frames", "bad_frames", "repeated", "trips",
+        "good_frames",
+        "bad_frames",
+        "repeated",
+        "trips",
         # constants reported in MotorStatus
-        "bus_voltage_v", "temperature_degc",
+        "bus_voltage_v",
+        "temperature_degc",
     )
 
     def __init__(self, side: str, codecs: CodecSet | None = None, watchdog_s: float = 0.1) -> None:
@@ -189,15 +220,17 @@ class MotorDriverNode:
             pos, vel = reading.enc_r_counts, reading.wheel_vel_r_rps
         else:
             pos, vel = reading.enc_l_counts, reading.wheel_vel_l_rps
-        msg = self._fb.encode(0, 0, self.state, ((pos + 0x800000) & 0xFFFFFF) - 0x800000, vel,
-                              tick & 0xFF)
+        msg = self._fb.encode(0, 0, self.state, ((pos + 0x800000) & 0xFFFFFF) - 0x800000, vel, tick & 0xFF)
         self._fb_tx.protect(msg.data)
         send(msg)
 
     def send_status(self, send: Send, applied_torque_nm: float) -> None:
         """MotorStatus_<side>: measured (= applied) torque, faults, supply, temperature, tick."""
-        send(self._status.encode(applied_torque_nm, self.faults, self.bus_voltage_v,
-                                 self.temperature_degc, self.sync_tick & 0xFFFF))
+        send(
+            self._status.encode(
+                applied_torque_nm, self.faults, self.bus_voltage_v, self.temperature_degc, self.sync_tick & 0xFFFF
+            )
+        )
 
 
 class ImuNode:
@@ -247,11 +280,26 @@ class ScenarioNode:
     ``send_drive`` sends ``DriveCmd`` (Enable 1, Mode 0, VelRef, YawRateRef, E2E).
     """
 
-    __slots__ = ("scenario", "events", "ev_i", "cmds", "cmd_i", "v_ref_mps", "yaw_rate_ref_rps",
-                 "_drive", "_drive_tx", "mode", "_sent_v", "_sent_q", "_next_drive_s", "drive_period_s")
+    __slots__ = (
+        "scenario",
+        "events",
+        "ev_i",
+        "cmds",
+        "cmd_i",
+        "v_ref_mps",
+        "yaw_rate_ref_rps",
+        "_drive",
+        "_drive_tx",
+        "mode",
+        "_sent_v",
+        "_sent_q",
+        "_next_drive_s",
+        "drive_period_s",
+    )
 
-    def __init__(self, scenario: Scenario, codecs: CodecSet | None = None,
-                 drive_period_s: float = DRIVE_PERIOD_S) -> None:
+    def __init__(
+        self, scenario: Scenario, codecs: CodecSet | None = None, drive_period_s: float = DRIVE_PERIOD_S
+    ) -> None:
         codecs = make_codecs() if codecs is None else codecs
         if not drive_period_s >= 0.0:
             raise ValueError(f"drive_period_s must be >= 0 s, got {drive_period_s!r}")
@@ -311,10 +359,24 @@ class TruthNode:
     payload, friction and the motor lag's part of the applied torque.
     """
 
-    __slots__ = ("_pose", "_vel", "_terrain", "_torque", "_dist",
-                 "_m11", "_m22", "_m33_0", "_dd", "_mbl", "_mbgl", "_inv_r", "_hd_r")
+    __slots__ = (
+        "_pose",
+        "_vel",
+        "_terrain",
+        "_torque",
+        "_dist",
+        "_m11",
+        "_m22",
+        "_m33_0",
+        "_dd",
+        "_mbl",
+        "_mbgl",
+        "_inv_r",
+        "_hd_r",
+    )
 
-    def __init__(self, params: PlantParams = PlantParams(), codecs: CodecSet | None = None) -> None:
+    def __init__(self, params: PlantParams | None = None, codecs: CodecSet | None = None) -> None:
+        params = PlantParams() if params is None else params
         codecs = make_codecs() if codecs is None else codecs
         self._pose = codecs["TruthPose"]
         self._vel = codecs["TruthVel"]
@@ -324,9 +386,11 @@ class TruthNode:
         p = params
         r = p.r_wheel_m
         self._m11 = p.m_body_kg + 2.0 * p.m_wheel_kg + 2.0 * p.j_wheel_kgm2 / (r * r)
-        self._m22 = p.m_body_kg * p.l_com_m ** 2 + p.i2_kgm2
-        self._m33_0 = p.i3_kgm2 + 2.0 * p.k_wheel_kgm2 + 0.5 * p.d_track_m ** 2 * (p.m_wheel_kg + p.j_wheel_kgm2 / (r * r))
-        self._dd = p.i3_kgm2 - p.i1_kgm2 - p.m_body_kg * p.l_com_m ** 2
+        self._m22 = p.m_body_kg * p.l_com_m**2 + p.i2_kgm2
+        self._m33_0 = (
+            p.i3_kgm2 + 2.0 * p.k_wheel_kgm2 + 0.5 * p.d_track_m**2 * (p.m_wheel_kg + p.j_wheel_kgm2 / (r * r))
+        )
+        self._dd = p.i3_kgm2 - p.i1_kgm2 - p.m_body_kg * p.l_com_m**2
         self._mbl = p.m_body_kg * p.l_com_m
         self._mbgl = p.m_body_kg * p.g_mps2 * p.l_com_m
         self._inv_r = 1.0 / r
@@ -366,8 +430,7 @@ class TruthNode:
         send(self._vel.encode(plant.v_mps, plant.theta_rate_rps, plant.yaw_rate_rps, t16))
         s = plant.s_m
         send(self._terrain.encode(plant.alpha_rad, s, plant.terrain.height_m(s)))
-        send(self._torque.encode(plant.tau_r_applied_nm, plant.tau_l_applied_nm,
-                                 sim_time_us & 0xFFFFFFFF))
+        send(self._torque.encode(plant.tau_r_applied_nm, plant.tau_l_applied_nm, sim_time_us & 0xFFFFFFFF))
         d1, d2, d3 = self.disturbance(plant)
         send(self._dist.encode(d1, d2, d3, t16))
 

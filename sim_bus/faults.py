@@ -162,15 +162,15 @@ class FaultSpec:
         items: list[tuple[str, Any]] = []
         seen: set[str] = set()
         if sep and not tail.strip():
-            raise ValueError(f"fault {src!r}: empty key list after ':'; allowed keys for {kind}: "
-                             f"{', '.join(allowed)}")
-        for part in (tail.split(",") if sep else ()):
+            raise ValueError(f"fault {src!r}: empty key list after ':'; allowed keys for {kind}: {', '.join(allowed)}")
+        for part in tail.split(",") if sep else ():
             key, eq, val = part.partition("=")
             key = key.strip().lower()
             val = val.strip()
             if not eq or not key:
-                raise ValueError(f"fault {src!r}: {part.strip()!r} is not key=value; allowed keys for "
-                                 f"{kind}: {', '.join(allowed)}")
+                raise ValueError(
+                    f"fault {src!r}: {part.strip()!r} is not key=value; allowed keys for {kind}: {', '.join(allowed)}"
+                )
             if key not in allowed:
                 raise ValueError(f"fault {src!r}: unknown key {key!r} for {kind}; allowed: {', '.join(allowed)}")
             if key in seen:
@@ -182,8 +182,7 @@ class FaultSpec:
                 raise ValueError(f"fault {src!r}: {key}={val!r}: {exc}") from None
         missing = [k for k in required if k not in seen]
         if missing:
-            raise ValueError(f"fault {src!r}: missing key {missing[0]!r} (required for {kind}: "
-                             f"{', '.join(required)})")
+            raise ValueError(f"fault {src!r}: missing key {missing[0]!r} (required for {kind}: {', '.join(required)})")
         return cls(kind, items)
 
     # -- access -------------------------------------------------------------------------------
@@ -357,13 +356,14 @@ def _parse_msg(kind: str, val: str) -> tuple[str, ...]:
             tok_n = names[low]
             members = (tok_n,)
         else:
-            raise _Bad(f"unknown message {t!r}; allowed: groups {', '.join(GROUPS)} or "
-                       f"{', '.join(allowed_names)}")
+            raise _Bad(f"unknown message {t!r}; allowed: groups {', '.join(GROUPS)} or {', '.join(allowed_names)}")
         if e2e_only:
             bad = [m for m in members if m not in allowed_names]
             if bad:
-                raise _Bad(f"{bad[0]} carries no E2E CRC/alive counter; allowed for {kind}: groups "
-                           f"{', '.join(GROUPS)} or {', '.join(allowed_names)}")
+                raise _Bad(
+                    f"{bad[0]} carries no E2E CRC/alive counter; allowed for {kind}: groups "
+                    f"{', '.join(GROUPS)} or {', '.join(allowed_names)}"
+                )
         if tok_n not in out:
             out.append(tok_n)
     return tuple(out)
@@ -380,10 +380,32 @@ def _frame(aid: int, data: Any) -> can.Message:
 class _Fault:
     """Runtime state of one fault: spec, window, RNG and counters."""
 
-    __slots__ = ("spec", "kind", "at_s", "end_s", "rng", "counts", "inj", "ids",
-                 # kind-specific
-                 "rate", "burst", "left", "ticks", "age", "bits", "hist", "frozen", "keep",
-                 "codec_by_id", "n", "aid", "side", "rad", "enc")
+    __slots__ = (
+        "spec",
+        "kind",
+        "at_s",
+        "end_s",
+        "rng",
+        "counts",
+        "inj",
+        "ids",
+        # kind-specific
+        "rate",
+        "burst",
+        "left",
+        "ticks",
+        "age",
+        "bits",
+        "hist",
+        "frozen",
+        "keep",
+        "codec_by_id",
+        "n",
+        "aid",
+        "side",
+        "rad",
+        "enc",
+    )
 
     def __init__(self, spec: FaultSpec, index: int, scenario_seed: int, inj: "FaultInjector") -> None:
         self.spec = spec
@@ -392,8 +414,13 @@ class _Fault:
         self.end_s = spec.end_s + _EPS_S
         self.rng = random.Random(f"twip-fault:{int(scenario_seed)}:{index}:{spec.kind}:{spec['seed']}")
         self.inj = inj
-        self.counts: dict[str, Any] = {"kind": spec.kind, spec.action: 0, "frames": 0,
-                                       "first_tick": None, "first_t_s": None}
+        self.counts: dict[str, Any] = {
+            "kind": spec.kind,
+            spec.action: 0,
+            "frames": 0,
+            "first_tick": None,
+            "first_t_s": None,
+        }
         codecs = inj.codecs
         self.codec_by_id = {codecs[n].frame_id: codecs[n] for n in spec.messages()}
         self.ids = tuple(self.codec_by_id)
@@ -532,8 +559,14 @@ class FaultInjector:
     Bus faults act in this order: silence, stuck, then the others in the order given.
     """
 
-    def __init__(self, specs: Iterable[str | FaultSpec], seed: int = 0, codecs: Any = None,
-                 out: Callable[[Any], None] | None = None, sensors: Any = None) -> None:
+    def __init__(
+        self,
+        specs: Iterable[str | FaultSpec],
+        seed: int = 0,
+        codecs: Any = None,
+        out: Callable[[Any], None] | None = None,
+        sensors: Any = None,
+    ) -> None:
         self.specs = tuple(parse_fault(s) for s in specs)
         self.codecs = _codecs() if codecs is None else codecs
         self.out = out if out is not None else (lambda m: None)
@@ -611,8 +644,7 @@ class FaultInjector:
                 continue
             f.counts["frames"] += 1
             if f.kind == "encoder-stuck":
-                names = (f"enc_{f.side.lower()}_counts", f"enc_{f.side.lower()}_rad",
-                         f"wheel_vel_{f.side.lower()}_rps")
+                names = (f"enc_{f.side.lower()}_counts", f"enc_{f.side.lower()}_rad", f"wheel_vel_{f.side.lower()}_rps")
                 if f.enc is None:
                     f.enc = tuple(getattr(reading, n) for n in names)
                 else:

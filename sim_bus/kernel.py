@@ -28,12 +28,40 @@ import os
 import sys
 import warnings
 
-__all__ = ["JIT", "JIT_STATUS", "K_NAMES", "plain", "pack_constants", "slope_lookup", "blend_slope",
-           "accelerations", "accelerations_at", "rk4_substeps"]
+__all__ = [
+    "JIT",
+    "JIT_STATUS",
+    "K_NAMES",
+    "plain",
+    "pack_constants",
+    "slope_lookup",
+    "blend_slope",
+    "accelerations",
+    "accelerations_at",
+    "rk4_substeps",
+]
 
 #: names of the entries of the constants tuple ``k``, in order
-K_NAMES = ("m11", "m22", "dd", "m33_0", "mlc", "mglc", "mtg", "inv_r", "hd", "hd_r", "friction",
-           "bv", "tc", "inv_ec", "inv_ev", "n_r0", "n_l0", "beta")
+K_NAMES = (
+    "m11",
+    "m22",
+    "dd",
+    "m33_0",
+    "mlc",
+    "mglc",
+    "mtg",
+    "inv_r",
+    "hd",
+    "hd_r",
+    "friction",
+    "bv",
+    "tc",
+    "inv_ec",
+    "inv_ev",
+    "n_r0",
+    "n_l0",
+    "beta",
+)
 
 
 def _plain(*args, **_kwargs):
@@ -51,11 +79,15 @@ def _load_njit():
         return _plain, False, "off (TWIP_JIT=0)"
     try:
         from numba import njit
-    except Exception as exc:  # numba missing or broken (e.g. no wheel for this platform)
-        warnings.warn(f"sim_bus.kernel: numba unavailable ({exc}); the plant runs as plain Python, "
-                      "about 7 to 10 times slower", RuntimeWarning, stacklevel=3)
+    except Exception as exc:  # noqa: BLE001 - numba missing or broken (e.g. no wheel for this platform)
+        warnings.warn(
+            f"sim_bus.kernel: numba unavailable ({exc}); the plant runs as plain Python, about 7 to 10 times slower",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return _plain, False, f"off (numba unavailable: {exc})"
     import numba
+
     return njit, True, f"numba {numba.__version__}"
 
 
@@ -85,6 +117,7 @@ def plain():
         return sys.modules[__name__]
     if _plain_copy is None:
         import importlib.util
+
         spec = importlib.util.spec_from_file_location(__name__ + "_plain", __file__)
         mod = importlib.util.module_from_spec(spec)
         mod._PLAIN_COPY = True
@@ -94,8 +127,9 @@ def plain():
     return _plain_copy
 
 
-def pack_constants(*, m11, m22, dd, m33_0, mlc, mglc, mtg, inv_r, hd, hd_r, friction, bv, tc,
-                   inv_ec, inv_ev, n_r0, n_l0, beta) -> tuple:
+def pack_constants(
+    *, m11, m22, dd, m33_0, mlc, mglc, mtg, inv_r, hd, hd_r, friction, bv, tc, inv_ec, inv_ev, n_r0, n_l0, beta
+) -> tuple:
     """The constants tuple ``k`` in :data:`K_NAMES` order, all floats (one compiled signature)."""
     v = locals()
     return tuple(float(v[name]) for name in K_NAMES)
@@ -128,8 +162,7 @@ def slope_lookup(edges, slopes, width, s):
             lo = mid + 1
     i = lo
     if i % 2 == 0:
-        return (slopes[i // 2], 0.0, edges[i - 1] if i > 0 else -math.inf,
-                edges[i] if i < n else math.inf)
+        return (slopes[i // 2], 0.0, edges[i - 1] if i > 0 else -math.inf, edges[i] if i < n else math.inf)
     k = (i + 1) // 2
     a, da = blend_slope(slopes[k - 1], slopes[k], width, s - edges[i - 1])
     return a, da, math.nan, math.nan
@@ -142,8 +175,7 @@ def accelerations(k, th, ps, v, w, q, u_r, u_l, a, sa, ca, da):
     ``th`` pitch from vertical, ``ps`` heading [rad]; ``v, w, q`` = x', theta', psi'; ``u_r, u_l``
     wheel torques [N m]; ``a, sa, ca, da`` the local slope [rad], its sine, cosine and d/ds [rad/m].
     """
-    (m11, m22, dd, m33_0, mlc, mglc, mtg, inv_r, hd, hd_r, fric, bv, tc, inv_ec, inv_ev,
-     n_r0, n_l0, beta) = k
+    (m11, m22, dd, m33_0, mlc, mglc, mtg, inv_r, hd, hd_r, fric, bv, tc, inv_ec, inv_ev, n_r0, n_l0, beta) = k
     cps = math.cos(ps)
     sps = math.sin(ps)
     phi = th + a + beta
@@ -173,8 +205,7 @@ def accelerations(k, th, ps, v, w, q, u_r, u_l, a, sa, ca, da):
     rhs3 = q3 - mlsb * v * q + 2.0 * dsc * w * q + mglc * sa * sps * sb
     m12 = mlc * cb
     det = m11 * m22 - m12 * m12
-    return ((m22 * rhs1 - m12 * rhs2) / det, (m11 * rhs2 - m12 * rhs1) / det,
-            rhs3 / (m33_0 - dd * sb * sb), cps, sps)
+    return ((m22 * rhs1 - m12 * rhs2) / det, (m11 * rhs2 - m12 * rhs1) / det, rhs3 / (m33_0 - dd * sb * sb), cps, sps)
 
 
 @_jit(f"{_F5}({_K}, {_ARR}, {_ARR}, {', '.join(['float64'] * 9)})")
@@ -219,20 +250,23 @@ def rk4_substeps(k, edges, slopes, width, state, n, h, cmd_r, cmd_l, lag_e, lag_
         w2 = w + h2 * b1
         q2 = q + h2 * g1
         reg = _slope_cached(edges, slopes, width, sp + h2 * v * c1, reg)
-        a2, b2, g2, c2, s2 = accelerations(k, th + h2 * w, ps + h2 * q, v2, w2, q2, ur, ul,
-                                           reg[2], reg[3], reg[4], reg[5])
+        a2, b2, g2, c2, s2 = accelerations(
+            k, th + h2 * w, ps + h2 * q, v2, w2, q2, ur, ul, reg[2], reg[3], reg[4], reg[5]
+        )
         v3 = v + h2 * a2
         w3 = w + h2 * b2
         q3 = q + h2 * g2
         reg = _slope_cached(edges, slopes, width, sp + h2 * v2 * c2, reg)
-        a3, b3, g3, c3, s3 = accelerations(k, th + h2 * w2, ps + h2 * q2, v3, w3, q3, ur, ul,
-                                           reg[2], reg[3], reg[4], reg[5])
+        a3, b3, g3, c3, s3 = accelerations(
+            k, th + h2 * w2, ps + h2 * q2, v3, w3, q3, ur, ul, reg[2], reg[3], reg[4], reg[5]
+        )
         v4 = v + h * a3
         w4 = w + h * b3
         q4 = q + h * g3
         reg = _slope_cached(edges, slopes, width, sp + h * v3 * c3, reg)
-        a4, b4, g4, c4, s4 = accelerations(k, th + h * w3, ps + h * q3, v4, w4, q4, ur, ul,
-                                           reg[2], reg[3], reg[4], reg[5])
+        a4, b4, g4, c4, s4 = accelerations(
+            k, th + h * w3, ps + h * q3, v4, w4, q4, ur, ul, reg[2], reg[3], reg[4], reg[5]
+        )
         vs = v + 2.0 * (v2 + v3) + v4
         qs = q + 2.0 * (q2 + q3) + q4
         x += h6 * vs

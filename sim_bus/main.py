@@ -41,6 +41,7 @@ def _positive(kind):
         if not v > 0:
             raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
         return v
+
     return parse
 
 
@@ -53,6 +54,7 @@ def _range(kind, lo, hi):
         if not lo <= v <= hi:
             raise argparse.ArgumentTypeError(f"must be in {lo:g}..{hi:g}, got {text}")
         return v
+
     return parse
 
 
@@ -67,59 +69,98 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="twip-sim",
         description="TWIP plant simulator on a CAN bus: plays the motor drivers DRV_R/DRV_L, the IMU, "
-                    "the HOST (scenario drive commands) and SIM (truth frames), answering each "
-                    "Sync of the firmware (docs/bus-protocol.md).",
+        "the HOST (scenario drive commands) and SIM (truth frames), answering each "
+        "Sync of the firmware (docs/bus-protocol.md).",
         epilog="Scenarios: " + ", ".join(BUILDERS) + ". "
-               "Bus: flags beat python-can's own configuration (CAN_INTERFACE, CAN_CHANNEL, "
-               "CAN_BITRATE, CAN_CONFIG env, ~/can.conf, ...); with none of them, socketcan vcan0 if "
-               "it is up, else udp_multicast kept on this host. "
-               "Exit: 0 normal end (Heartbeat_FW State 4, idle timeout, --max-wall, SIGTERM), "
-               "2 usage/unknown scenario/bus error, 130 SIGINT, 1 unexpected error. "
-               "A summary line goes to stderr at exit. " + FAULT_HELP,  # fault injection hook
+        "Bus: flags beat python-can's own configuration (CAN_INTERFACE, CAN_CHANNEL, "
+        "CAN_BITRATE, CAN_CONFIG env, ~/can.conf, ...); with none of them, socketcan vcan0 if "
+        "it is up, else udp_multicast kept on this host. "
+        "Exit: 0 normal end (Heartbeat_FW State 4, idle timeout, --max-wall, SIGTERM), "
+        "2 usage/unknown scenario/bus error, 130 SIGINT, 1 unexpected error. "
+        "A summary line goes to stderr at exit. " + FAULT_HELP,  # fault injection hook
     )
     p.add_argument("scenario", metavar="SCENARIO", help="scenario name (listed below)")
     g = p.add_argument_group("scenario overrides (default: the scenario's own values)")
     g.add_argument("--slope", type=float, metavar="DEG", help="ramp slope [deg], within +-30")
     g.add_argument("--speed", type=float, metavar="MPS", help="driving speed [m/s], within +-3")
     g.add_argument("--payload", type=float, metavar="KG", help="payload mass [kg], 0..20")
-    g.add_argument("--no-friction", action="store_true",
-                   help="disable axle friction and rolling resistance")
+    g.add_argument("--no-friction", action="store_true", help="disable axle friction and rolling resistance")
     g.add_argument("--seed", type=int, metavar="N", help="sensor noise seed (integer)")
     s = p.add_argument_group("simulation")
-    s.add_argument("--realtime", action="store_true",
-                   help="physics on the wall clock (devices sample on Sync); default: lockstep, "
-                        "one Sync_PeriodUs of physics per new Sync tick")
-    s.add_argument("--physics-rate", type=_positive(float), default=2000.0, metavar="HZ",
-                   help="RK4 substep rate of the plant [Hz] (default 2000)")
-    s.add_argument("--watchdog-ms", type=_positive(float), default=100.0, metavar="MS",
-                   help="motor drivers' command watchdog [ms of wall time] (default 100)")
-    s.add_argument("--idle-timeout", type=_positive(float), default=2.0, metavar="S",
-                   help="exit after this many seconds without Sync once ticking has started "
-                        "(default 2.0)")
-    s.add_argument("--lockstep-poll-us", type=_range(float, 0.0, 1e6), default=0.0, metavar="US",
-                   help="lockstep: busy-poll the bus this many microseconds before blocking while waiting "
-                        "for the firmware's commands (default 0: block at once); saves an idle CPU's "
-                        "wake-up latency per tick at the price of a busy core")
-    s.add_argument("--cpu", type=_range(int, 0, 4095), default=None, metavar="N",
-                   help="pin the process to CPU N (lockstep: with --lockstep-poll-us give the firmware "
-                        "another CPU; blocking, the same CPU is faster, see docs/bus-protocol.md)")
-    s.add_argument("--max-wall", type=_positive(float), default=None, metavar="S",
-                   help="exit after this many seconds of wall time (default: no limit)")
+    s.add_argument(
+        "--realtime",
+        action="store_true",
+        help="physics on the wall clock (devices sample on Sync); default: lockstep, "
+        "one Sync_PeriodUs of physics per new Sync tick",
+    )
+    s.add_argument(
+        "--physics-rate",
+        type=_positive(float),
+        default=2000.0,
+        metavar="HZ",
+        help="RK4 substep rate of the plant [Hz] (default 2000)",
+    )
+    s.add_argument(
+        "--watchdog-ms",
+        type=_positive(float),
+        default=100.0,
+        metavar="MS",
+        help="motor drivers' command watchdog [ms of wall time] (default 100)",
+    )
+    s.add_argument(
+        "--idle-timeout",
+        type=_positive(float),
+        default=2.0,
+        metavar="S",
+        help="exit after this many seconds without Sync once ticking has started (default 2.0)",
+    )
+    s.add_argument(
+        "--lockstep-poll-us",
+        type=_range(float, 0.0, 1e6),
+        default=0.0,
+        metavar="US",
+        help="lockstep: busy-poll the bus this many microseconds before blocking while waiting "
+        "for the firmware's commands (default 0: block at once); saves an idle CPU's "
+        "wake-up latency per tick at the price of a busy core",
+    )
+    s.add_argument(
+        "--cpu",
+        type=_range(int, 0, 4095),
+        default=None,
+        metavar="N",
+        help="pin the process to CPU N (lockstep: with --lockstep-poll-us give the firmware "
+        "another CPU; blocking, the same CPU is faster, see docs/bus-protocol.md)",
+    )
+    s.add_argument(
+        "--max-wall",
+        type=_positive(float),
+        default=None,
+        metavar="S",
+        help="exit after this many seconds of wall time (default: no limit)",
+    )
     # --- fault injection hook ---
     p.add_argument_group("fault injection").add_argument(
-        "--fault", type=_fault, action="append", default=None, metavar="SPEC",
-        help="inject a fault, KIND[:key=value,...] (repeatable; kinds and keys below)")
+        "--fault",
+        type=_fault,
+        action="append",
+        default=None,
+        metavar="SPEC",
+        help="inject a fault, KIND[:key=value,...] (repeatable; kinds and keys below)",
+    )
     # --- end fault injection hook ---
     b = p.add_argument_group("bus (python-can)")
-    b.add_argument("--interface", metavar="NAME",
-                   help="python-can interface: socketcan, udp_multicast, virtual, slcan, ... "
-                        "(udp_multicast from this flag is kept on this host: hop_limit 0)")
-    b.add_argument("--channel", metavar="CH",
-                   help="channel: can0, vcan0, a udp_multicast group address, /dev/ttyACM0@115200, ...")
+    b.add_argument(
+        "--interface",
+        metavar="NAME",
+        help="python-can interface: socketcan, udp_multicast, virtual, slcan, ... "
+        "(udp_multicast from this flag is kept on this host: hop_limit 0)",
+    )
+    b.add_argument(
+        "--channel", metavar="CH", help="channel: can0, vcan0, a udp_multicast group address, /dev/ttyACM0@115200, ..."
+    )
     b.add_argument("--port", type=int, metavar="PORT", help="udp_multicast UDP port")
     b.add_argument("--bitrate", type=int, metavar="BPS", help="CAN bitrate [bit/s]")
-    p.add_argument("-v", "--verbose", action="count", default=0,
-                   help="log to stderr (-v info, -vv debug)")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="log to stderr (-v info, -vv debug)")
     return p
 
 
@@ -144,12 +185,19 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=(logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)],
-        format="twip-sim: %(levelname)s: %(message)s", stream=sys.stderr)
+        format="twip-sim: %(levelname)s: %(message)s",
+        stream=sys.stderr,
+    )
     log = logging.getLogger("twip.sim")
     try:
-        sc = build(args.scenario, slope_deg=args.slope, speed_mps=args.speed,
-                   payload_kg=args.payload, friction=False if args.no_friction else None,
-                   seed=args.seed)
+        sc = build(
+            args.scenario,
+            slope_deg=args.slope,
+            speed_mps=args.speed,
+            payload_kg=args.payload,
+            friction=False if args.no_friction else None,
+            seed=args.seed,
+        )
     except ScenarioError as exc:
         print(f"twip-sim: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -167,15 +215,27 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     got: list[int] = []
     with bus:
-        log.info("scenario %s on %s (%s; plant kernel %s)", sc.name, bus.channel_info,
-                 "real time" if args.realtime else "lockstep", kernel.JIT_STATUS)
+        log.info(
+            "scenario %s on %s (%s; plant kernel %s)",
+            sc.name,
+            bus.channel_info,
+            "real time" if args.realtime else "lockstep",
+            kernel.JIT_STATUS,
+        )
         for spec in args.fault or ():  # fault injection hook
             log.info("fault: %s", spec)
-        server = SimServer(sc, bus, realtime=args.realtime, watchdog_s=args.watchdog_ms * 1e-3,
-                           idle_timeout_s=args.idle_timeout, physics_rate_hz=args.physics_rate,
-                           log=log, max_wall_s=args.max_wall,
-                           lockstep_poll_s=args.lockstep_poll_us * 1e-6,
-                           faults=args.fault)  # fault injection hook
+        server = SimServer(
+            sc,
+            bus,
+            realtime=args.realtime,
+            watchdog_s=args.watchdog_ms * 1e-3,
+            idle_timeout_s=args.idle_timeout,
+            physics_rate_hz=args.physics_rate,
+            log=log,
+            max_wall_s=args.max_wall,
+            lockstep_poll_s=args.lockstep_poll_us * 1e-6,
+            faults=args.fault,
+        )  # fault injection hook
 
         def on_signal(signum, _frame):
             got.append(signum)

@@ -88,13 +88,27 @@ class PlantParams:
 
     def __post_init__(self) -> None:
         positive = (
-            "m_body_kg", "m_wheel_kg", "l_com_m", "d_track_m", "r_wheel_m", "i1_kgm2", "i2_kgm2",
-            "i3_kgm2", "g_mps2", "coulomb_smoothing_radps", "rolling_smoothing_mps",
-            "motor_torque_limit_nm", "physics_rate_hz",
+            "m_body_kg",
+            "m_wheel_kg",
+            "l_com_m",
+            "d_track_m",
+            "r_wheel_m",
+            "i1_kgm2",
+            "i2_kgm2",
+            "i3_kgm2",
+            "g_mps2",
+            "coulomb_smoothing_radps",
+            "rolling_smoothing_mps",
+            "motor_torque_limit_nm",
+            "physics_rate_hz",
         )
         non_negative = (
-            "k_wheel_kgm2", "j_wheel_kgm2", "axle_viscous_nms_per_rad", "axle_coulomb_nm",
-            "rolling_resistance", "motor_lag_s",
+            "k_wheel_kgm2",
+            "j_wheel_kgm2",
+            "axle_viscous_nms_per_rad",
+            "axle_coulomb_nm",
+            "rolling_resistance",
+            "motor_lag_s",
         )
         for f in fields(self):
             v = getattr(self, f.name)
@@ -142,8 +156,15 @@ def composite_body(params: PlantParams, payload: Payload | None) -> dict:
     p = params
     mb, l = p.m_body_kg, p.l_com_m
     if payload is None or payload.mass_kg == 0.0:
-        return dict(m_body_kg=mb, com_l_m=l, com_beta_rad=0.0, com_y_m=0.0,
-                    i1_kgm2=p.i1_kgm2, i2_kgm2=p.i2_kgm2, i3_kgm2=p.i3_kgm2)
+        return dict(
+            m_body_kg=mb,
+            com_l_m=l,
+            com_beta_rad=0.0,
+            com_y_m=0.0,
+            i1_kgm2=p.i1_kgm2,
+            i2_kgm2=p.i2_kgm2,
+            i3_kgm2=p.i3_kgm2,
+        )
     mp = payload.mass_kg
     m = mb + mp
     cx = mp * payload.forward_m / m
@@ -151,8 +172,10 @@ def composite_body(params: PlantParams, payload: Payload | None) -> dict:
     cz = (mb * l + mp * payload.height_m) / m
     # inertia tensor about the composite COM, body axes (forward, left, body axis)
     t = [[p.i1_kgm2, 0.0, 0.0], [0.0, p.i2_kgm2, 0.0], [0.0, 0.0, p.i3_kgm2]]
-    for mass, r in ((mb, (0.0 - cx, 0.0 - cy, l - cz)),
-                    (mp, (payload.forward_m - cx, payload.lateral_m - cy, payload.height_m - cz))):
+    for mass, r in (
+        (mb, (0.0 - cx, 0.0 - cy, l - cz)),
+        (mp, (payload.forward_m - cx, payload.lateral_m - cy, payload.height_m - cz)),
+    ):
         r2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
         for i in range(3):
             for j in range(3):
@@ -163,8 +186,7 @@ def composite_body(params: PlantParams, payload: Payload | None) -> dict:
     # u_c = (sin b, 0, cos b) along the COM direction, u_p = (cos b, 0, -sin b) forward of it
     i3c = sb * sb * t[0][0] + 2.0 * sb * cb * t[0][2] + cb * cb * t[2][2]
     i1c = cb * cb * t[0][0] - 2.0 * sb * cb * t[0][2] + sb * sb * t[2][2]
-    return dict(m_body_kg=m, com_l_m=lc, com_beta_rad=beta, com_y_m=cy,
-                i1_kgm2=i1c, i2_kgm2=t[1][1], i3_kgm2=i3c)
+    return dict(m_body_kg=m, com_l_m=lc, com_beta_rad=beta, com_y_m=cy, i1_kgm2=i1c, i2_kgm2=t[1][1], i3_kgm2=i3c)
 
 
 def input_matrix(params: PlantParams) -> tuple:
@@ -173,10 +195,21 @@ def input_matrix(params: PlantParams) -> tuple:
     return ((1.0 / r, 1.0 / r), (-1.0, -1.0), (d / (2.0 * r), -d / (2.0 * r)))
 
 
-def dynamics_terms(params: PlantParams, ths: float, psi: float, alpha: float, xd: float, thd: float,
-                   psid: float, com_l_m: float | None = None, com_beta_rad: float = 0.0,
-                   m_body_kg: float | None = None, i2_kgm2: float | None = None,
-                   i1_kgm2: float | None = None, i3_kgm2: float | None = None) -> tuple:
+def dynamics_terms(
+    params: PlantParams,
+    ths: float,
+    psi: float,
+    alpha: float,
+    xd: float,
+    thd: float,
+    psid: float,
+    com_l_m: float | None = None,
+    com_beta_rad: float = 0.0,
+    m_body_kg: float | None = None,
+    i2_kgm2: float | None = None,
+    i1_kgm2: float | None = None,
+    i3_kgm2: float | None = None,
+) -> tuple:
     """(M, c, G) of ``M(ths) q'' + c + G = B tau`` as nested tuples (3x3, 3, 3).
 
     ``ths`` is the pitch from the slope normal (theta + alpha), ``thd`` = theta'. With the ``com_*``
@@ -225,23 +258,57 @@ class Plant:
     """
 
     __slots__ = (
-        "params", "terrain", "payload",
+        "params",
+        "terrain",
+        "payload",
         # States
-        "t_s", "x_m", "theta_rad", "psi_rad", "v_mps", "theta_rate_rps", "yaw_rate_rps", "s_m", "y_m",
-        "_roll_r", "_roll_l", "tau_r_applied_nm", "tau_l_applied_nm",
+        "t_s",
+        "x_m",
+        "theta_rad",
+        "psi_rad",
+        "v_mps",
+        "theta_rate_rps",
+        "yaw_rate_rps",
+        "s_m",
+        "y_m",
+        "_roll_r",
+        "_roll_l",
+        "tau_r_applied_nm",
+        "tau_l_applied_nm",
         # Input
-        "_cmd_r", "_cmd_l",
+        "_cmd_r",
+        "_cmd_l",
         # Output (derived truth)
-        "alpha_rad", "phi_rel_r_rad", "phi_rel_l_rad", "wheel_rate_rel_r_rps", "wheel_rate_rel_l_rps",
-        "xdd_mps2", "thetadd_rps2", "psidd_rps2",
+        "alpha_rad",
+        "phi_rel_r_rad",
+        "phi_rel_l_rad",
+        "wheel_rate_rel_r_rps",
+        "wheel_rate_rel_l_rps",
+        "xdd_mps2",
+        "thetadd_rps2",
+        "psidd_rps2",
         # Composite body
-        "m_body_kg", "com_l_m", "com_beta_rad", "com_y_m", "i1_kgm2", "i2_kgm2", "i3_kgm2",
+        "m_body_kg",
+        "com_l_m",
+        "com_beta_rad",
+        "com_y_m",
+        "i1_kgm2",
+        "i2_kgm2",
+        "i3_kgm2",
         # Precomputed
-        "jit", "_rk4", "_acc_at", "_k", "_terrain", "_lag_h", "_lag_e", "_lag_mean",
+        "jit",
+        "_rk4",
+        "_acc_at",
+        "_k",
+        "_terrain",
+        "_lag_h",
+        "_lag_e",
+        "_lag_mean",
     )
 
-    def __init__(self, params: PlantParams = PlantParams(), terrain: Terrain | None = None,
-                 jit: bool | None = None) -> None:
+    def __init__(
+        self, params: PlantParams = PlantParams(), terrain: Terrain | None = None, jit: bool | None = None
+    ) -> None:
         if not isinstance(params, PlantParams):
             raise TypeError(f"Plant.params: must be a PlantParams, got {type(params).__name__}")
         if jit is None:
@@ -305,16 +372,28 @@ class Plant:
             m22=mb * lc * lc + self.i2_kgm2,
             dd=self.i3_kgm2 - self.i1_kgm2 - mb * lc * lc,
             m33_0=self.i3_kgm2 + 2.0 * kw + 0.5 * d * d * (mw + jw / (r * r)),
-            mlc=mb * lc, mglc=mb * g * lc, mtg=mtg, inv_r=1.0 / r, hd=0.5 * d, hd_r=0.5 * d / r,
+            mlc=mb * lc,
+            mglc=mb * g * lc,
+            mtg=mtg,
+            inv_r=1.0 / r,
+            hd=0.5 * d,
+            hd_r=0.5 * d / r,
             friction=1.0 if p.friction_enabled else 0.0,
-            bv=p.axle_viscous_nms_per_rad, tc=p.axle_coulomb_nm,
-            inv_ec=1.0 / p.coulomb_smoothing_radps, inv_ev=1.0 / p.rolling_smoothing_mps,
-            n_r0=crr * max(0.0, 0.5 * mtg - shift), n_l0=crr * max(0.0, 0.5 * mtg + shift),
-            beta=self.com_beta_rad)
+            bv=p.axle_viscous_nms_per_rad,
+            tc=p.axle_coulomb_nm,
+            inv_ec=1.0 / p.coulomb_smoothing_radps,
+            inv_ev=1.0 / p.rolling_smoothing_mps,
+            n_r0=crr * max(0.0, 0.5 * mtg - shift),
+            n_l0=crr * max(0.0, 0.5 * mtg + shift),
+            beta=self.com_beta_rad,
+        )
         t = self.terrain
         if self.jit:  # compiled: one signature, float64 arrays
-            self._terrain = (np.asarray(t.edges_m, dtype=np.float64),
-                             np.asarray(t.slopes_rad, dtype=np.float64), t.transition_m)
+            self._terrain = (
+                np.asarray(t.edges_m, dtype=np.float64),
+                np.asarray(t.slopes_rad, dtype=np.float64),
+                t.transition_m,
+            )
         else:  # plain Python indexes tuples faster
             self._terrain = (t.edges_m, t.slopes_rad, t.transition_m)
 
@@ -336,16 +415,28 @@ class Plant:
         delta = math.atan2(sa * cp, ca)
         return delta + math.asin(k / amp) - self.com_beta_rad - a
 
-    def reset(self, s_m: float = 0.0, v_mps: float = 0.0, theta_rad: float | None = None,
-              psi_rad: float = 0.0, theta_rate_rps: float = 0.0, yaw_rate_rps: float = 0.0) -> None:
+    def reset(
+        self,
+        s_m: float = 0.0,
+        v_mps: float = 0.0,
+        theta_rad: float | None = None,
+        psi_rad: float = 0.0,
+        theta_rate_rps: float = 0.0,
+        yaw_rate_rps: float = 0.0,
+    ) -> None:
         """Start at profile position ``s_m`` with speed ``v_mps`` and heading ``psi_rad``.
 
         ``theta_rad=None`` puts the body at its static equilibrium pitch for the local slope. Rates
         default to zero; applied and commanded torques are zero; x, y, t and the encoders restart
         at zero.
         """
-        for name, v in (("s_m", s_m), ("v_mps", v_mps), ("psi_rad", psi_rad),
-                        ("theta_rate_rps", theta_rate_rps), ("yaw_rate_rps", yaw_rate_rps)):
+        for name, v in (
+            ("s_m", s_m),
+            ("v_mps", v_mps),
+            ("psi_rad", psi_rad),
+            ("theta_rate_rps", theta_rate_rps),
+            ("yaw_rate_rps", yaw_rate_rps),
+        ):
             if not _is_number(v):
                 raise ValueError(f"Plant.reset: {name} must be a finite number, got {v!r}")
         if theta_rad is None:
@@ -404,21 +495,60 @@ class Plant:
         else:
             e = 0.0
             mf = 0.0
-        (self.x_m, self.theta_rad, self.psi_rad, self.s_m, self.y_m, self._roll_r, self._roll_l,
-         self.v_mps, self.theta_rate_rps, self.yaw_rate_rps, self.tau_r_applied_nm,
-         self.tau_l_applied_nm) = self._rk4(
-            self._k, *self._terrain,
-            (self.x_m, self.theta_rad, self.psi_rad, self.s_m, self.y_m, self._roll_r, self._roll_l,
-             self.v_mps, self.theta_rate_rps, self.yaw_rate_rps, self.tau_r_applied_nm,
-             self.tau_l_applied_nm), n, h, cr, cl, e, mf)
+        (
+            self.x_m,
+            self.theta_rad,
+            self.psi_rad,
+            self.s_m,
+            self.y_m,
+            self._roll_r,
+            self._roll_l,
+            self.v_mps,
+            self.theta_rate_rps,
+            self.yaw_rate_rps,
+            self.tau_r_applied_nm,
+            self.tau_l_applied_nm,
+        ) = self._rk4(
+            self._k,
+            *self._terrain,
+            (
+                self.x_m,
+                self.theta_rad,
+                self.psi_rad,
+                self.s_m,
+                self.y_m,
+                self._roll_r,
+                self._roll_l,
+                self.v_mps,
+                self.theta_rate_rps,
+                self.yaw_rate_rps,
+                self.tau_r_applied_nm,
+                self.tau_l_applied_nm,
+            ),
+            n,
+            h,
+            cr,
+            cl,
+            e,
+            mf,
+        )
         self.t_s += dt_s
         self._update_outputs()
 
     def _update_outputs(self) -> None:
         """Derived truth at the current state: slope, encoders, accelerations."""
         a, da, self.xdd_mps2, self.thetadd_rps2, self.psidd_rps2 = self._acc_at(
-            self._k, *self._terrain, self.theta_rad, self.psi_rad, self.s_m, self.v_mps,
-            self.theta_rate_rps, self.yaw_rate_rps, self.tau_r_applied_nm, self.tau_l_applied_nm)
+            self._k,
+            *self._terrain,
+            self.theta_rad,
+            self.psi_rad,
+            self.s_m,
+            self.v_mps,
+            self.theta_rate_rps,
+            self.yaw_rate_rps,
+            self.tau_r_applied_nm,
+            self.tau_l_applied_nm,
+        )
         self.alpha_rad = a
         ths = self.theta_rad + a
         ths_d = self.theta_rate_rps + da * self.v_mps * math.cos(self.psi_rad)
@@ -439,9 +569,20 @@ class Plant:
         p = self.params
         a = self.terrain.slope_rad(self.s_m)
         m, _, _ = dynamics_terms(
-            p, self.theta_rad + a, self.psi_rad, a, self.v_mps, self.theta_rate_rps, self.yaw_rate_rps,
-            com_l_m=self.com_l_m, com_beta_rad=self.com_beta_rad, m_body_kg=self.m_body_kg,
-            i1_kgm2=self.i1_kgm2, i2_kgm2=self.i2_kgm2, i3_kgm2=self.i3_kgm2)
+            p,
+            self.theta_rad + a,
+            self.psi_rad,
+            a,
+            self.v_mps,
+            self.theta_rate_rps,
+            self.yaw_rate_rps,
+            com_l_m=self.com_l_m,
+            com_beta_rad=self.com_beta_rad,
+            m_body_kg=self.m_body_kg,
+            i1_kgm2=self.i1_kgm2,
+            i2_kgm2=self.i2_kgm2,
+            i3_kgm2=self.i3_kgm2,
+        )
         u = (self.v_mps, self.theta_rate_rps, self.yaw_rate_rps)
         kin = 0.5 * sum(u[i] * m[i][j] * u[j] for i in range(3) for j in range(3))
         phi = self.theta_rad + a + self.com_beta_rad

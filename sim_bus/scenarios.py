@@ -5,6 +5,7 @@ seed). Distances are along the terrain profile from the robot's start, in m; tim
 start of the run. A scenario knows nothing of the controller: it is the world and the host's
 commands.
 """
+
 from __future__ import annotations
 
 import math
@@ -93,73 +94,113 @@ def _ramp(start_m: float, length_m: float, slope_deg: float) -> tuple:
 
 def fig3_slopes(slope_deg: float = 10.0, speed_mps: float = 1.0, payload_kg: float = 0.0) -> Scenario:
     return Scenario(
-        name="fig3-slopes", figure="Fig. 3",
+        name="fig3-slopes",
+        figure="Fig. 3",
         description="1 m/s onto slopes of 0, 5, 10, 15 deg (seed: PID only)",
-        duration_s=22.0, terrain=_ramp(RUN_UP_S * speed_mps, 40.0, slope_deg),
-        commands=(Command(0.0, speed_mps),), payload_events=_static_payload(payload_kg),
-        ramp_start_m=RUN_UP_S * speed_mps, ramp_end_m=RUN_UP_S * speed_mps + 40.0, slope_deg=slope_deg, speed_mps=speed_mps,
-        variants=(0.0, 5.0, 10.0, 15.0))
+        duration_s=22.0,
+        terrain=_ramp(RUN_UP_S * speed_mps, 40.0, slope_deg),
+        commands=(Command(0.0, speed_mps),),
+        payload_events=_static_payload(payload_kg),
+        ramp_start_m=RUN_UP_S * speed_mps,
+        ramp_end_m=RUN_UP_S * speed_mps + 40.0,
+        slope_deg=slope_deg,
+        speed_mps=speed_mps,
+        variants=(0.0, 5.0, 10.0, 15.0),
+    )
 
 
 def ramp_climb(slope_deg: float = 10.0, speed_mps: float = 1.5, payload_kg: float = 0.0) -> Scenario:
     return Scenario(
-        name="ramp-climb", figure="Fig. 7-8",
+        name="ramp-climb",
+        figure="Fig. 7-8",
         description="1.5 m/s onto an unknown 10 deg ramp",
-        duration_s=22.0, terrain=_ramp(RUN_UP_S * speed_mps, 60.0, slope_deg),
-        commands=(Command(0.0, speed_mps),), payload_events=_static_payload(payload_kg),
-        ramp_start_m=RUN_UP_S * speed_mps, ramp_end_m=RUN_UP_S * speed_mps + 60.0, slope_deg=slope_deg, speed_mps=speed_mps)
+        duration_s=22.0,
+        terrain=_ramp(RUN_UP_S * speed_mps, 60.0, slope_deg),
+        commands=(Command(0.0, speed_mps),),
+        payload_events=_static_payload(payload_kg),
+        ramp_start_m=RUN_UP_S * speed_mps,
+        ramp_end_m=RUN_UP_S * speed_mps + 60.0,
+        slope_deg=slope_deg,
+        speed_mps=speed_mps,
+    )
 
 
 def ramp_standstill(slope_deg: float = 10.0, speed_mps: float = 1.5, payload_kg: float = 0.0) -> Scenario:
     return Scenario(
-        name="ramp-standstill", figure="Fig. 9-10",
+        name="ramp-standstill",
+        figure="Fig. 9-10",
         description="climb the 10 deg ramp at 1.5 m/s, v_ref = 0 for 3 s about 7 s after entry, restart",
-        duration_s=22.0, terrain=_ramp(RUN_UP_S * speed_mps, 60.0, slope_deg),
+        duration_s=22.0,
+        terrain=_ramp(RUN_UP_S * speed_mps, 60.0, slope_deg),
         commands=(Command(0.0, speed_mps), Command(14.0, 0.0), Command(17.0, speed_mps)),
         payload_events=_static_payload(payload_kg),
-        ramp_start_m=RUN_UP_S * speed_mps, ramp_end_m=RUN_UP_S * speed_mps + 60.0, slope_deg=slope_deg, speed_mps=speed_mps)
+        ramp_start_m=RUN_UP_S * speed_mps,
+        ramp_end_m=RUN_UP_S * speed_mps + 60.0,
+        slope_deg=slope_deg,
+        speed_mps=speed_mps,
+    )
 
 
 def payload_longitudinal(slope_deg: float = 0.0, speed_mps: float = 0.0, payload_kg: float = 3.0) -> Scenario:
     return Scenario(
-        name="payload-longitudinal", figure="Fig. 12",
+        name="payload-longitudinal",
+        figure="Fig. 12",
         description="standing still, a dummy weight put on the body ahead of the axle at 2 s",
-        duration_s=12.0, terrain=((0.0, slope_deg),),
+        duration_s=12.0,
+        terrain=((0.0, slope_deg),),
         commands=(Command(0.0, speed_mps),),
         payload_events=(PayloadEvent(2.0, payload_kg, forward_m=0.12, height_m=0.25),),
-        slope_deg=slope_deg, speed_mps=speed_mps)
+        slope_deg=slope_deg,
+        speed_mps=speed_mps,
+    )
 
 
 def payload_lateral(slope_deg: float = 0.0, speed_mps: float = 1.0, payload_kg: float = 5.0) -> Scenario:
     return Scenario(
-        name="payload-lateral", figure="Fig. 13",
+        name="payload-lateral",
+        figure="Fig. 13",
         description="driving straight at 1 m/s, a weight put on the body's left side at 8 s",
-        duration_s=20.0, terrain=((0.0, slope_deg),),
+        duration_s=20.0,
+        terrain=((0.0, slope_deg),),
         commands=(Command(0.0, speed_mps),),
         payload_events=(PayloadEvent(8.0, payload_kg, lateral_m=0.2, height_m=0.2),),
-        slope_deg=slope_deg, speed_mps=speed_mps)
+        slope_deg=slope_deg,
+        speed_mps=speed_mps,
+    )
 
 
 def uphill_downhill(slope_deg: float = 10.0, speed_mps: float = 0.5, payload_kg: float = 0.0) -> Scenario:
     up = RUN_UP_S * speed_mps
     top, down = up + 4.0, up + 5.0
     return Scenario(
-        name="uphill-downhill", figure="Fig. 14-15",
+        name="uphill-downhill",
+        figure="Fig. 14-15",
         description="0.5 m/s up a 4 m 10 deg ramp, over a 1 m top and down the other side",
         duration_s=36.0,
         terrain=((0.0, 0.0), (up, slope_deg), (top, 0.0), (down, -slope_deg), (down + 4.0, 0.0)),
-        commands=(Command(0.0, speed_mps),), payload_events=_static_payload(payload_kg),
-        ramp_start_m=up, ramp_end_m=top, slope_deg=slope_deg, speed_mps=speed_mps)
+        commands=(Command(0.0, speed_mps),),
+        payload_events=_static_payload(payload_kg),
+        ramp_start_m=up,
+        ramp_end_m=top,
+        slope_deg=slope_deg,
+        speed_mps=speed_mps,
+    )
 
 
 def climb_stop(slope_deg: float = 10.0, speed_mps: float = 0.5, payload_kg: float = 0.0) -> Scenario:
     return Scenario(
-        name="climb-stop", figure="Fig. 16-17",
+        name="climb-stop",
+        figure="Fig. 16-17",
         description="0.5 m/s up a 10 deg ramp, a 10 s zero-velocity command in the middle of the climb",
-        duration_s=30.0, terrain=_ramp(RUN_UP_S * speed_mps, 30.0, slope_deg),
+        duration_s=30.0,
+        terrain=_ramp(RUN_UP_S * speed_mps, 30.0, slope_deg),
         commands=(Command(0.0, speed_mps), Command(13.0, 0.0), Command(23.0, speed_mps)),
         payload_events=_static_payload(payload_kg),
-        ramp_start_m=RUN_UP_S * speed_mps, ramp_end_m=RUN_UP_S * speed_mps + 30.0, slope_deg=slope_deg, speed_mps=speed_mps)
+        ramp_start_m=RUN_UP_S * speed_mps,
+        ramp_end_m=RUN_UP_S * speed_mps + 30.0,
+        slope_deg=slope_deg,
+        speed_mps=speed_mps,
+    )
 
 
 def _static_payload(mass_kg: float) -> tuple:
@@ -184,9 +225,14 @@ class ScenarioError(ValueError):
     pass
 
 
-def build(name: str, slope_deg: float | None = None, speed_mps: float | None = None,
-          payload_kg: float | None = None, friction: bool | None = None,
-          seed: int | None = None) -> Scenario:
+def build(
+    name: str,
+    slope_deg: float | None = None,
+    speed_mps: float | None = None,
+    payload_kg: float | None = None,
+    friction: bool | None = None,
+    seed: int | None = None,
+) -> Scenario:
     """The scenario ``name`` with the given overrides (None keeps the scenario's own value)."""
     if name not in BUILDERS:
         raise ScenarioError(f"unknown scenario {name!r}; known: {', '.join(BUILDERS)}")
@@ -216,6 +262,12 @@ def build(name: str, slope_deg: float | None = None, speed_mps: float | None = N
 
 def variant(sc: Scenario, slope_deg: float) -> Scenario:
     """One of fig3-slopes' slopes as a scenario of its own."""
-    out = build(sc.name, slope_deg=slope_deg, speed_mps=sc.speed_mps,
-                payload_kg=sc.params.get("payload_kg"), friction=sc.friction, seed=sc.seed)
+    out = build(
+        sc.name,
+        slope_deg=slope_deg,
+        speed_mps=sc.speed_mps,
+        payload_kg=sc.params.get("payload_kg"),
+        friction=sc.friction,
+        seed=sc.seed,
+    )
     return out

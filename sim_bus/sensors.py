@@ -66,8 +66,7 @@ class SensorParams:
                     raise ValueError(f"SensorParams.enabled: must be True or False, got {v!r}")
             elif f.name == "encoder_counts_per_rev":
                 if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 1 << 24:
-                    raise ValueError(
-                        f"SensorParams.encoder_counts_per_rev: must be an int in [1, 2^24], got {v!r}")
+                    raise ValueError(f"SensorParams.encoder_counts_per_rev: must be an int in [1, 2^24], got {v!r}")
             elif f.name == "imu_height_m":
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or abs(v) > 2.0:
                     raise ValueError(f"SensorParams.imu_height_m: must be a finite number within +-2 m, got {v!r}")
@@ -80,9 +79,18 @@ class SensorReading:
     """One sample of every sensor (preallocated by ``Sensors``, overwritten on each ``sample``)."""
 
     __slots__ = (
-        "t_s", "imu_pitch_rad", "imu_pitch_rate_rps", "imu_yaw_rate_rps", "imu_acc_x_mps2",
-        "imu_acc_z_mps2", "enc_r_counts", "enc_l_counts", "enc_r_rad", "enc_l_rad",
-        "wheel_vel_r_rps", "wheel_vel_l_rps",
+        "t_s",
+        "imu_pitch_rad",
+        "imu_pitch_rate_rps",
+        "imu_yaw_rate_rps",
+        "imu_acc_x_mps2",
+        "imu_acc_z_mps2",
+        "enc_r_counts",
+        "enc_l_counts",
+        "enc_r_rad",
+        "enc_l_rad",
+        "wheel_vel_r_rps",
+        "wheel_vel_l_rps",
     )
 
     def __init__(self) -> None:
@@ -108,10 +116,19 @@ class Sensors:
     """Samples a ``Plant`` into one reused ``SensorReading``."""
 
     __slots__ = (
-        "params", "reading", "_rng", "_buf", "_i",
-        "pitch_bias_rad", "gyro_pitch_bias_rps", "gyro_yaw_bias_rps",
-        "imu_bias_extra_rad", "encoder_stuck_r", "encoder_stuck_l",
-        "_cpr_per_rad", "_rad_per_count",
+        "params",
+        "reading",
+        "_rng",
+        "_buf",
+        "_i",
+        "pitch_bias_rad",
+        "gyro_pitch_bias_rps",
+        "gyro_yaw_bias_rps",
+        "imu_bias_extra_rad",
+        "encoder_stuck_r",
+        "encoder_stuck_l",
+        "_cpr_per_rad",
+        "_rad_per_count",
     )
 
     def __init__(self, params: SensorParams = SensorParams(), seed: int = 0) -> None:

@@ -3,8 +3,9 @@ simulated device (``sim_bus/devices.py``) against a python-can bus; :class:`SimS
 
 The protocol is ``docs/bus-protocol.md``; every frame is in ``dbc/twip.dbc``. One control tick k:
 FW sends ``Sync(k)``; the simulator answers with ``DriveCmd`` (at its 20 ms DBC cycle and on each
-change of the command), ``MotorFb_R``, ``MotorFb_L``, ``ImuMotion``, every 5th tick ``ImuAccel``, ``MotorStatus_R/L``, then ``TruthPose``, ``TruthVel``,
-``TruthTerrain``, ``TruthTorque``, ``TruthDist``; FW answers with ``MotorCmd_R/L`` for tick k.
+change of the command), ``MotorFb_R``, ``MotorFb_L``, ``ImuMotion``, every 5th tick ``ImuAccel``,
+``MotorStatus_R/L``, then ``TruthPose``, ``TruthVel``, ``TruthTerrain``, ``TruthTorque``,
+``TruthDist``; FW answers with ``MotorCmd_R/L`` for tick k.
 
 Two clocks:
 
@@ -66,10 +67,25 @@ _MAX_GAP_TICKS = 1000  # a Sync jump beyond this is a re-numbering, not lost Syn
 class SimStats:
     """Counters of one :meth:`SimServer.run`."""
 
-    __slots__ = ("ticks", "repeats", "sync_backwards", "sync_gaps", "last_tick", "sim_time_s",
-                 "frames_sent", "frames_received", "bad_frames", "bad_other", "tx_errors", "own_dropped",
-                 "wall_s", "exit_reason", "codec_clamps", "lag_skipped_s",
-                 "faults")  # fault injection hook: counts per fault (sim_bus/faults.py)
+    __slots__ = (
+        "ticks",
+        "repeats",
+        "sync_backwards",
+        "sync_gaps",
+        "last_tick",
+        "sim_time_s",
+        "frames_sent",
+        "frames_received",
+        "bad_frames",
+        "bad_other",
+        "tx_errors",
+        "own_dropped",
+        "wall_s",
+        "exit_reason",
+        "codec_clamps",
+        "lag_skipped_s",
+        "faults",
+    )  # fault injection hook: counts per fault (sim_bus/faults.py)
 
     def __init__(self) -> None:
         self.ticks = 0  # distinct Sync ticks answered
@@ -94,11 +110,12 @@ class SimStats:
         return {k: getattr(self, k) for k in self.__slots__}
 
     def summary(self) -> str:
-        return (f"twip-sim: {self.exit_reason}: ticks={self.ticks} sim_time={self.sim_time_s:.3f}s "
-                f"frames sent={self.frames_sent} received={self.frames_received} "
-                f"bad={self.bad_frames} repeats={self.repeats} tx_errors={self.tx_errors} "
-                f"wall={self.wall_s:.2f}s"
-                + (f" {format_counts(self.faults)}" if self.faults else ""))  # fault hook
+        return (
+            f"twip-sim: {self.exit_reason}: ticks={self.ticks} sim_time={self.sim_time_s:.3f}s "
+            f"frames sent={self.frames_sent} received={self.frames_received} "
+            f"bad={self.bad_frames} repeats={self.repeats} tx_errors={self.tx_errors} "
+            f"wall={self.wall_s:.2f}s" + (f" {format_counts(self.faults)}" if self.faults else "")
+        )  # fault hook
 
 
 class SimServer:
@@ -130,20 +147,66 @@ class SimServer:
     """
 
     __slots__ = (
-        "scenario", "bus", "realtime", "watchdog_s", "idle_timeout_s", "physics_rate_hz", "log",
-        "max_wall_s", "clock", "codecs", "plant", "sensors", "reading",
-        "drv_r", "drv_l", "imu", "host", "truth", "heartbeat", "stats",
-        "_sync", "_hb_fw", "_id_sync", "_id_cmd_r", "_id_cmd_l", "_id_hb_fw",
-        "_started", "_last_tick", "_period_us", "_seg_t0", "_seg_n", "_sim_us", "_t_s",
-        "_rt_t0", "_rt_sub", "_rt_h", "_last_sync_wall", "_stop_reason", "_tx_fail_run", "_next_status",
-        "lockstep_poll_s", "faults",  # fault injection hook
+        "scenario",
+        "bus",
+        "realtime",
+        "watchdog_s",
+        "idle_timeout_s",
+        "physics_rate_hz",
+        "log",
+        "max_wall_s",
+        "clock",
+        "codecs",
+        "plant",
+        "sensors",
+        "reading",
+        "drv_r",
+        "drv_l",
+        "imu",
+        "host",
+        "truth",
+        "heartbeat",
+        "stats",
+        "_sync",
+        "_hb_fw",
+        "_id_sync",
+        "_id_cmd_r",
+        "_id_cmd_l",
+        "_id_hb_fw",
+        "_started",
+        "_last_tick",
+        "_period_us",
+        "_seg_t0",
+        "_seg_n",
+        "_sim_us",
+        "_t_s",
+        "_rt_t0",
+        "_rt_sub",
+        "_rt_h",
+        "_last_sync_wall",
+        "_stop_reason",
+        "_tx_fail_run",
+        "_next_status",
+        "lockstep_poll_s",
+        "faults",  # fault injection hook
     )
 
-    def __init__(self, scenario: Scenario, bus: Any, realtime: bool = False, watchdog_s: float = 0.1,
-                 idle_timeout_s: float = 2.0, physics_rate_hz: float = 2000.0, log: Any = None,
-                 max_wall_s: float | None = None, clock: Callable[[], float] = time.perf_counter,
-                 sensor_params: SensorParams | None = None, faults: Any = None,
-                 lockstep_poll_s: float = 0.0, drive_period_s: float = DRIVE_PERIOD_S) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        bus: Any,
+        realtime: bool = False,
+        watchdog_s: float = 0.1,
+        idle_timeout_s: float = 2.0,
+        physics_rate_hz: float = 2000.0,
+        log: Any = None,
+        max_wall_s: float | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+        sensor_params: SensorParams | None = None,
+        faults: Any = None,
+        lockstep_poll_s: float = 0.0,
+        drive_period_s: float = DRIVE_PERIOD_S,
+    ) -> None:
         if not (idle_timeout_s > 0.0):
             raise ValueError(f"SimServer.idle_timeout_s: must be > 0 s, got {idle_timeout_s!r}")
         if max_wall_s is not None and not (max_wall_s > 0.0):
@@ -197,8 +260,9 @@ class SimServer:
         # --- fault injection hook (sim_bus/faults.py): None without faults (no behaviour change) ---
         self.faults = None
         if faults:
-            self.faults = FaultInjector(faults, seed=scenario.seed, codecs=codecs, out=self._bus_send,
-                                        sensors=self.sensors)
+            self.faults = FaultInjector(
+                faults, seed=scenario.seed, codecs=codecs, out=self._bus_send, sensors=self.sensors
+            )
             if self.faults.extra_tx_ids:
                 bus.add_tx_ids(self.faults.extra_tx_ids)
             self.stats.faults = self.faults.counts
@@ -267,8 +331,7 @@ class SimServer:
     # -- physics ------------------------------------------------------------------------------
     def _apply_torques(self) -> None:
         if self.faults is not None:  # fault injection hook: driver-dead
-            self.plant.command_torque(*self.faults.torques(self.drv_r.torque_nm, self.drv_l.torque_nm,
-                                                           self._t_s))
+            self.plant.command_torque(*self.faults.torques(self.drv_r.torque_nm, self.drv_l.torque_nm, self._t_s))
             return
         self.plant.command_torque(self.drv_r.torque_nm, self.drv_l.torque_nm)
 
@@ -292,8 +355,12 @@ class SimServer:
         tr = self.drv_r.poll(dnow)
         tl = self.drv_l.poll(dnow)
         if tr or tl:
-            self.log.warning("command watchdog tripped (R=%s L=%s) after tick %d",
-                             self.drv_r.tripped, self.drv_l.tripped, self._last_tick)
+            self.log.warning(
+                "command watchdog tripped (R=%s L=%s) after tick %d",
+                self.drv_r.tripped,
+                self.drv_l.tripped,
+                self._last_tick,
+            )
             if self.realtime:
                 self._rt_advance(now)
             self._apply_torques()

@@ -73,7 +73,8 @@ class Terrain:
                 raise ValueError(f"Terrain.segments: start_m of segment {i} must be finite, got {s0!r}")
             if not (math.isfinite(deg) and abs(deg) < _MAX_SLOPE_DEG):
                 raise ValueError(
-                    f"Terrain.segments: slope_deg of segment {i} must satisfy |slope| < {_MAX_SLOPE_DEG} deg, got {deg!r}"
+                    f"Terrain.segments: slope_deg of segment {i} must satisfy |slope| < {_MAX_SLOPE_DEG} deg, "
+                    f"got {deg!r}"
                 )
             if i and not (s0 - segs[i - 1][0] >= w and s0 > segs[i - 1][0]):
                 raise ValueError(

@@ -1,4 +1,5 @@
 """Fixtures shared by the test modules."""
+
 import pytest
 
 from hal.bus import open_buses
@@ -18,5 +19,6 @@ def no_leaked_buses():
 def run_twip(argv, capsys):
     """Run the ``twip`` command line in-process: (exit code, stdout)."""
     from tools import cli
+
     rc = cli.main(argv)
     return rc, capsys.readouterr().out

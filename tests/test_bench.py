@@ -3,13 +3,13 @@
 Nothing here asserts a speed (these machines stall processes for tens of ms): only shapes, keys,
 finite numbers and the correctness of what is timed (the replayed tick reproduces the recorded
 closed loop, the naive tick sends the same frames)."""
+
 from __future__ import annotations
 
 import json
 import math
 
 import pytest
-
 from conftest import run_twip
 
 from sim_bus import kernel
@@ -138,6 +138,7 @@ def test_bench_plant():
 
 def test_lockstep_in_one_process():
     import os
+
     before = os.sched_getaffinity(0)
     r = B.bench_lockstep(0.5, transports=("inprocess", "virtual", "virtual_one_cpu", "socketcan"))
     assert os.sched_getaffinity(0) == before  # the pinned case gives the CPUs back
@@ -153,6 +154,7 @@ def test_lockstep_in_one_process():
     assert len(r["virtual"]["rtf_runs"]) == 1
     assert r["virtual"]["state"] == "BALANCING" and r["virtual"]["missed_feedback"] == 0
     from hal.bus import vcan_available
+
     if not vcan_available("vcan0")[0]:
         assert "skipped" in r["socketcan"]
 
@@ -164,23 +166,56 @@ def test_sleep_baseline():
 
 
 def test_report_renders_every_section(rec):
-    res = {"quick": True, "machine": B.machine(), "timer_overhead_ns": B.timer_overhead_ns(100),
-           "step_us": B.bench_step(100, warmup=10), "recording": {"ticks": rec.n}}
+    res = {
+        "quick": True,
+        "machine": B.machine(),
+        "timer_overhead_ns": B.timer_overhead_ns(100),
+        "step_us": B.bench_step(100, warmup=10),
+        "recording": {"ticks": rec.n},
+    }
     res.update(B.bench_tick(rec, 200, 50, warmup=50, verify_ticks=50))
     res["alloc"] = B.bench_alloc(rec, 200, 50, warmup=100, start_tick=100)
     res["plant"] = B.bench_plant(50)
     res["plant_steps_per_s"] = res["plant"]["plant_steps_per_s"]
-    res["lockstep_rtf"] = {"scenario": "ramp-climb", "duration_s": 4.0, "mode": "ndob-pitchref",
-                           "inprocess": {"rtf": 40.0, "sim_s": 4.0, "wall_s": 0.1},
-                           "udp_multicast": {"error": "boom"}, "socketcan": {"skipped": "no CAN"}}
-    res["realtime"] = {"duration_s": 3.0, "transport": "udp_multicast", "rt_options": [],
-                       "baseline_sleep_1ms_us": B.sleep_baseline(0.02),
-                       "cases": [{"rate_hz": 500.0, "options": "", "state": "BALANCING", "ticks": 1500,
-                                  "lateness_us": {"p50": 100.0, "p99": 900.0, "p999": 2000.0, "max": 3000.0},
-                                  "period_jitter_us": None, "sync_period_us": {"n": 0}, "errors": ["x"]}]}
+    res["lockstep_rtf"] = {
+        "scenario": "ramp-climb",
+        "duration_s": 4.0,
+        "mode": "ndob-pitchref",
+        "inprocess": {"rtf": 40.0, "sim_s": 4.0, "wall_s": 0.1},
+        "udp_multicast": {"error": "boom"},
+        "socketcan": {"skipped": "no CAN"},
+    }
+    res["realtime"] = {
+        "duration_s": 3.0,
+        "transport": "udp_multicast",
+        "rt_options": [],
+        "baseline_sleep_1ms_us": B.sleep_baseline(0.02),
+        "cases": [
+            {
+                "rate_hz": 500.0,
+                "options": "",
+                "state": "BALANCING",
+                "ticks": 1500,
+                "lateness_us": {"p50": 100.0, "p99": 900.0, "p999": 2000.0, "max": 3000.0},
+                "period_jitter_us": None,
+                "sync_period_us": {"n": 0},
+                "errors": ["x"],
+            }
+        ],
+    }
     text = B.format_report(res)
-    for word in ("controller step", "full tick", "tick_speedup", "allocation", "plant", "lockstep",
-                 "skipped: no CAN", "error: boom", "baseline time.sleep(0.001)", "500 Hz"):
+    for word in (
+        "controller step",
+        "full tick",
+        "tick_speedup",
+        "allocation",
+        "plant",
+        "lockstep",
+        "skipped: no CAN",
+        "error: boom",
+        "baseline time.sleep(0.001)",
+        "500 Hz",
+    ):
         assert word in text
     json.dumps(res)  # JSON-ready
 
@@ -216,8 +251,18 @@ def test_cli_quick_everything(capsys):
     rc, out = twip(["bench", "--quick", "--json"], capsys)
     assert rc == 0
     d = json.loads(out)
-    for k in ("step_us", "tick_us", "naive_tick_us", "tick_speedup", "heap_growth_blocks", "gc_collections",
-              "lockstep_rtf", "realtime", "plant_steps_per_s", "machine"):
+    for k in (
+        "step_us",
+        "tick_us",
+        "naive_tick_us",
+        "tick_speedup",
+        "heap_growth_blocks",
+        "gc_collections",
+        "lockstep_rtf",
+        "realtime",
+        "plant_steps_per_s",
+        "machine",
+    ):
         assert k in d, k
     ls = d["lockstep_rtf"]
     for t in ("inprocess", "virtual", "udp_multicast"):

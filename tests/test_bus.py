@@ -3,6 +3,7 @@ the kernel has it), run isolation, own-echo filtering and clean open errors."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import select
 import subprocess
@@ -43,8 +44,6 @@ def clean_can_config(monkeypatch, tmp_path):
     yield
 
 
-
-
 def virtual_cfg() -> BusConfig:
     return BusConfig("virtual", f"twip-test-{uuid.uuid4().hex}")
 
@@ -57,7 +56,7 @@ def test_bus_config_is_frozen_and_hashable():
     assert cfg.kwargs == {"port": 5000, "hop_limit": 0}
     assert cfg == BusConfig("udp_multicast", "ff11::1", None, {"hop_limit": 0, "port": 5000})
     assert hash(cfg) == hash(BusConfig("udp_multicast", "ff11::1", None, {"hop_limit": 0, "port": 5000}))
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.channel = "x"  # type: ignore[misc]
     assert cfg.as_kwargs() == {"interface": "udp_multicast", "channel": "ff11::1", "port": 5000, "hop_limit": 0}
     assert cfg.replace(channel="ff11::2").channel == "ff11::2"
@@ -192,8 +191,7 @@ def test_two_unique_channels_do_not_hear_each_other():
 def test_udp_echoes_own_frames_and_nodebus_drops_them():
     """The software path (kernel filter off): echoes reach python-can and NodeBus counts them."""
     cfg = unique_udp_channel()
-    with open_bus(cfg) as raw, open_node_bus(cfg, tx_ids=[0x010], kernel_filter=False) as node, \
-            open_bus(cfg) as other:
+    with open_bus(cfg) as raw, open_node_bus(cfg, tx_ids=[0x010], kernel_filter=False) as node, open_bus(cfg) as other:
         assert node.kernel_filter_state.startswith("off")
         # python-can's udp_multicast delivers a bus's own frames back to it
         raw.send(can.Message(arbitration_id=0x7FF, data=bytes(8), is_extended_id=False))
@@ -272,8 +270,12 @@ def test_udp_multicast_lockstep_between_two_processes():
     env = {**os.environ, **cfg.to_env(), "PYTHONPATH": str(REPO)}
     with open_node_bus(cfg, tx_ids=[sync.frame_id], kernel_filter=False) as fw:
         proc = subprocess.Popen(
-            [sys.executable, "-c", CHILD, str(n)], cwd=REPO, env=env,
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            [sys.executable, "-c", CHILD, str(n)],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         try:
             assert _readline(proc, 20.0) == "ready"

@@ -8,6 +8,7 @@ metrics come from quantised truth frames (v 1e-3 m/s, x 1e-4 m), so the two clos
 noise of that size: RMSE and drop within 10 % + 0.005 m/s, pitch and theta_ref within 0.2 deg,
 standstill drift within 10 % + 5 mm.
 """
+
 from __future__ import annotations
 
 import os
@@ -70,10 +71,28 @@ def test_standstill_over_bus_agrees_and_holds(tmp_path):
     assert pid >= 10 * prop
 
 
-DETERMINISTIC = ("Sync", "MotorCmd_R", "MotorCmd_L", "MotorFb_R", "MotorFb_L", "ImuMotion", "ImuAccel",
-                 "DriveCmd", "MotorStatus_R", "MotorStatus_L", "FwStatus", "FwCounters", "TelemRef",
-                 "TelemDist", "TelemTorque", "TruthPose", "TruthVel", "TruthTerrain", "TruthTorque",
-                 "TruthDist")
+DETERMINISTIC = (
+    "Sync",
+    "MotorCmd_R",
+    "MotorCmd_L",
+    "MotorFb_R",
+    "MotorFb_L",
+    "ImuMotion",
+    "ImuAccel",
+    "DriveCmd",
+    "MotorStatus_R",
+    "MotorStatus_L",
+    "FwStatus",
+    "FwCounters",
+    "TelemRef",
+    "TelemDist",
+    "TelemTorque",
+    "TruthPose",
+    "TruthVel",
+    "TruthTerrain",
+    "TruthTorque",
+    "TruthDist",
+)
 
 
 def decoded_sequences(path):
@@ -117,10 +136,22 @@ def test_killing_twip_fw_makes_the_drivers_drop_torque(tmp_path):
     py = sys.executable
     with BusLogger(cfg, tmp_path) as logger:
         with ProcessGroup(grace_s=2.0) as pg:
-            sim = pg.start("sim", [py, "-m", "sim_bus.main", *scenario_args(sc), "--realtime", *bus_args(cfg),
-                                   "--idle-timeout", "30", "--max-wall", "60"])
-            fw = pg.start("fw", [py, "-m", "firmware_py.main", "--realtime", "--max-missed", "25",
-                                 *bus_args(cfg)])
+            sim = pg.start(
+                "sim",
+                [
+                    py,
+                    "-m",
+                    "sim_bus.main",
+                    *scenario_args(sc),
+                    "--realtime",
+                    *bus_args(cfg),
+                    "--idle-timeout",
+                    "30",
+                    "--max-wall",
+                    "60",
+                ],
+            )
+            fw = pg.start("fw", [py, "-m", "firmware_py.main", "--realtime", "--max-missed", "25", *bus_args(cfg)])
             time.sleep(4.0)
             os.kill(fw.pid, signal.SIGKILL)
             time.sleep(1.0)

@@ -1,6 +1,7 @@
 """Faults over the bus (real twip-sim and twip-fw on udp_multicast, lockstep unless said), judged
 from the recorded log: loss tolerated, silence and a dead simulator detected within their
 timeouts, the log complete and readable after a FAULT or a kill."""
+
 from __future__ import annotations
 
 import os
@@ -8,7 +9,6 @@ import signal
 import subprocess
 import sys
 import time
-
 
 import can
 import pytest
@@ -38,8 +38,9 @@ def decode(m):
 
 def test_climb_with_5_percent_feedback_loss_does_not_fault(tmp_path):
     sc = build("ramp-climb")
-    rec, info = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "run",
-                             sim_args=("--fault", "drop:msg=feedback,rate=0.05"))
+    rec, info = run_over_bus(
+        sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "run", sim_args=("--fault", "drop:msg=feedback,rate=0.05")
+    )
     st = info["status"]
     assert st["state"] == "BALANCING", st["fault"]
     assert st["missed_feedback"] > 0.05 * st["ticks"]  # the loss happened (3 frames a tick at 5 %)
@@ -48,8 +49,7 @@ def test_climb_with_5_percent_feedback_loss_does_not_fault(tmp_path):
 
 
 def test_imu_silence_of_100_ms_faults_with_zero_torque_within_the_timeout(tmp_path):
-    row = run_case(Case("silence", "IMU 100 ms", "silence:node=IMU,duration=0.1"), "climb",
-                   out_root=str(tmp_path))
+    row = run_case(Case("silence", "IMU 100 ms", "silence:node=IMU,duration=0.1"), "climb", out_root=str(tmp_path))
     assert row["detected"] and row["final_state"] == "FAULT" and row["fault_code"] == "imu timeout"
     assert not row["torque_out_of_limits"] and row["bad_frames_used"] == 0
     # from the log: the first zero-torque command comes max_missed + 1 = 6 ticks after the
@@ -73,8 +73,21 @@ def _run_and_kill(tmp_path, victim: str, realtime: bool):
     with BusLogger(cfg, tmp_path) as logger:
         with ProcessGroup(grace_s=2.0) as pg:
             procs = {
-                "sim": pg.start("sim", [py, "-m", "sim_bus.main", *scenario_args(sc), *rt, *bus_args(cfg),
-                                        "--idle-timeout", "30", "--max-wall", "60"]),
+                "sim": pg.start(
+                    "sim",
+                    [
+                        py,
+                        "-m",
+                        "sim_bus.main",
+                        *scenario_args(sc),
+                        *rt,
+                        *bus_args(cfg),
+                        "--idle-timeout",
+                        "30",
+                        "--max-wall",
+                        "60",
+                    ],
+                ),
                 "fw": pg.start("fw", [py, "-m", "firmware_py.main", *rt, "--max-missed", "25", *bus_args(cfg)]),
             }
             time.sleep(4.0)
@@ -114,13 +127,23 @@ def test_log_of_a_killed_run_is_complete_and_readable(tmp_path):
     blf = frames(paths["blf"])
     assert len(fr) > 10_000 and abs(len(blf) - len(fr)) <= 1
     # every candump line is whole: cantools decodes the whole file
-    r = subprocess.run([sys.executable, "-m", "cantools", "decode", "dbc/twip.dbc"], stdin=open(paths["candump"]),
-                       capture_output=True, text=True, timeout=300,
-                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    r = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", "dbc/twip.dbc"],
+        stdin=open(paths["candump"]),
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+    )
     assert r.returncode == 0, r.stderr[-500:]
     assert "MotorStatus_R(" in r.stdout and "Sync(" in r.stdout
     # and the kill is in it: the watchdog trip after the last command
     last_cmd = max(m.timestamp for m in fr if m.arbitration_id == ID["MotorCmd_R"])
-    trips = [m for m in fr if m.arbitration_id == ID["MotorStatus_R"] and m.timestamp > last_cmd
-             and decode(m)["MotorStatus_R_Faults"] & (1 << 5)]
+    trips = [
+        m
+        for m in fr
+        if m.arbitration_id == ID["MotorStatus_R"]
+        and m.timestamp > last_cmd
+        and decode(m)["MotorStatus_R_Faults"] & (1 << 5)
+    ]
     assert trips

@@ -1,12 +1,12 @@
 """hal.busload: frames and bits per second from the DBC and the rates; load, max rate, budget check;
 ``twip busload``. The expected numbers are computed here from the frame rules and the bit formula,
 never typed in (except the classic 135 / 111 bits of an 8-byte frame)."""
+
 from __future__ import annotations
 
 import json
 
 import pytest
-
 from conftest import run_twip
 
 from hal import busload as BL
@@ -92,8 +92,9 @@ def test_bits_and_load_sum_up():
             bits = sum(m["frames_per_s"] * worst_bits(m["dlc"]) for m in r["messages"])
             assert r["bits_per_s"] == pytest.approx(bits)
             assert r["load"] == pytest.approx(bits / br) == pytest.approx(r["load_worst"])
-            assert r["load_nominal"] == pytest.approx(sum(m["frames_per_s"] * (47 + 8 * m["dlc"])
-                                                          for m in r["messages"]) / br)
+            assert r["load_nominal"] == pytest.approx(
+                sum(m["frames_per_s"] * (47 + 8 * m["dlc"]) for m in r["messages"]) / br
+            )
             # every frame of this DBC is 8 bytes: load = frames/s * 135 / bit rate
             assert r["load"] == pytest.approx(expected_frames_per_s(500.0, sim=sim) * 135 / br)
 
@@ -142,7 +143,8 @@ def test_default_configuration_against_the_60_percent_limit():
             BL.check_budget(500.0, 1_000_000, 0.6)
     # without stuffing the same configuration is far below the limit
     assert BL.bus_load(500.0, 1_000_000, stuffing="none")["load"] == pytest.approx(
-        expected_frames_per_s(500.0) * 111 / 1e6)
+        expected_frames_per_s(500.0) * 111 / 1e6
+    )
 
 
 def test_1khz_with_simulator_frames_does_not_fit_1mbit():
@@ -160,8 +162,11 @@ def test_1khz_with_simulator_frames_does_not_fit_1mbit():
 
 def test_check_budget_passes_and_validates():
     BL.check_budget(100.0, 1_000_000, 0.6)
-    for bad in (dict(rate_hz=0.0, bitrate=1_000_000), dict(rate_hz=500.0, bitrate=0),
-                dict(rate_hz=500.0, bitrate=1_000_000, limit=1.5)):
+    for bad in (
+        dict(rate_hz=0.0, bitrate=1_000_000),
+        dict(rate_hz=500.0, bitrate=0),
+        dict(rate_hz=500.0, bitrate=1_000_000, limit=1.5),
+    ):
         with pytest.raises(ValueError):
             BL.check_budget(**bad)
     with pytest.raises(ValueError):
@@ -191,8 +196,9 @@ def test_cli_json(capsys):
 
 
 def test_cli_options_and_table(capsys):
-    rc, out = twip(["busload", "--rate", "1000", "--status-every", "10", "--limit", "0.7", "--with-sim", "--json"],
-                   capsys)
+    rc, out = twip(
+        ["busload", "--rate", "1000", "--status-every", "10", "--limit", "0.7", "--with-sim", "--json"], capsys
+    )
     assert rc == 0
     d = json.loads(out)
     assert d["frames_per_s"] == pytest.approx(expected_frames_per_s(1000.0, 10, sim=True))

@@ -3,6 +3,7 @@
 Runs whole scenarios (a few seconds each). Thresholds are the issue's; the margins our runs show
 are in the README's results table.
 """
+
 import math
 
 import pytest
@@ -82,6 +83,7 @@ def test_lateral_payload_heading_drift_without_a_yaw_integral():
     # Fig. 13 with the seed's yaw-rate loop (no integral): the yaw disturbance of the lateral
     # weight is compensated through d3, PID alone drifts off the line
     from dataclasses import replace
+
     sc = build("payload-lateral")
     p = replace(ControllerParams(), ki_yaw_nm_per_rad=0.0)
     r = {m: metrics.compute(inprocess.run(sc, m, params=p), sc) for m in MODES}
@@ -91,6 +93,7 @@ def test_lateral_payload_heading_drift_without_a_yaw_integral():
 def test_heading_held_on_a_steep_ramp():
     # the default yaw-rate integral holds the heading of every mode on 15 deg (fig3-slopes)
     from sim_bus.scenarios import variant
+
     sc = variant(build("fig3-slopes"), 15.0)
     for m in MODES:
         rec = inprocess.run(sc, m)
@@ -110,6 +113,7 @@ def test_no_controller_falls(name):
 def test_filtered_observer_form_gives_the_same_steady_estimate():
     # docs/model.md: both observer forms give the same steady d1 on a ramp, -Mt g sin(alpha)
     from dataclasses import replace
+
     sc = build("ramp-climb", friction=False)
     p = RobotParams()
     expect = -(p.m_body_kg + 2 * p.m_wheel_kg) * p.g_mps2 * math.sin(math.radians(10))

@@ -28,16 +28,81 @@ GOLDEN = [
     ("Sync", {"Tick": 123456789, "PeriodUs": 2000}, "15cd5b07d0070000"),
     ("MotorCmd_R", {"Crc": 165, "Alive": 7, "Mode": "TORQUE", "TorqueCmd": -1.234, "Tick": 4660}, "a5172efb34120000"),
     ("MotorCmd_L", {"Crc": 0, "Alive": 15, "Mode": "OFF", "TorqueCmd": 0.5, "Tick": 65535}, "000ff401ffff0000"),
-    ("MotorFb_R", {"Crc": 60, "Alive": 1, "State": "TORQUE", "Position": -16384, "Velocity": 12.34, "Tick": 200}, "3c1100c0ffd204c8"),
-    ("MotorFb_L", {"Crc": 255, "Alive": 14, "State": "WATCHDOG_TRIPPED", "Position": 8388607, "Velocity": -327.68, "Tick": 0}, "ff2effff7f008000"),
-    ("ImuMotion", {"Crc": 18, "Alive": 3, "Status": "OK", "Pitch": 0.0523, "PitchRate": -0.25, "YawRate": 1.5, "Tick": 77}, "12c382c0e077174d"),
-    ("ImuAccel", {"Crc": 52, "Alive": 4, "AccX": 0.51, "AccY": -0.02, "AccZ": 9.81, "Roll": -0.0125}, "343403fc7ff538ff"),
-    ("DriveCmd", {"Crc": 86, "Alive": 5, "Mode": "NDOB_PITCHREF", "Enable": 1, "EStop": 0, "VelRef": 0.8, "YawRateRef": -0.3, "FaultReset": 0}, "56652003d4fe0000"),
-    ("MotorStatus_R", {"TorqueMeas": 1.2, "Faults": 33, "BusVoltage": 24.35, "Temperature": 41, "Tick": 1000}, "b00421830929e803"),
-    ("MotorStatus_L", {"TorqueMeas": -0.001, "Faults": 0, "BusVoltage": 23.9, "Temperature": -5, "Tick": 1001}, "ffff005609fbe903"),
-    ("FwStatus", {"State": "BALANCING", "Fault": "NONE", "Mode": "NDOB", "Enabled": 1, "Tick": 5000, "Overruns": 3, "MissedFb": 12}, "0350881303000c00"),
-    ("FwTiming", {"LatenessP50Us": 45, "LatenessP99Us": 310, "LatenessMaxUs": 1250, "PeriodJitterUs": 95}, "2d003601e2045f00"),
-    ("FwCounters", {"CrcErrors": 1, "SeqErrors": 2, "Repeated": 3, "Timeouts": 4, "BadFrames": 5, "SomeLost": 6, "AsinClamps": 700}, "010203040506bc02"),
+    (
+        "MotorFb_R",
+        {"Crc": 60, "Alive": 1, "State": "TORQUE", "Position": -16384, "Velocity": 12.34, "Tick": 200},
+        "3c1100c0ffd204c8",
+    ),
+    (
+        "MotorFb_L",
+        {"Crc": 255, "Alive": 14, "State": "WATCHDOG_TRIPPED", "Position": 8388607, "Velocity": -327.68, "Tick": 0},
+        "ff2effff7f008000",
+    ),
+    (
+        "ImuMotion",
+        {"Crc": 18, "Alive": 3, "Status": "OK", "Pitch": 0.0523, "PitchRate": -0.25, "YawRate": 1.5, "Tick": 77},
+        "12c382c0e077174d",
+    ),
+    (
+        "ImuAccel",
+        {"Crc": 52, "Alive": 4, "AccX": 0.51, "AccY": -0.02, "AccZ": 9.81, "Roll": -0.0125},
+        "343403fc7ff538ff",
+    ),
+    (
+        "DriveCmd",
+        {
+            "Crc": 86,
+            "Alive": 5,
+            "Mode": "NDOB_PITCHREF",
+            "Enable": 1,
+            "EStop": 0,
+            "VelRef": 0.8,
+            "YawRateRef": -0.3,
+            "FaultReset": 0,
+        },
+        "56652003d4fe0000",
+    ),
+    (
+        "MotorStatus_R",
+        {"TorqueMeas": 1.2, "Faults": 33, "BusVoltage": 24.35, "Temperature": 41, "Tick": 1000},
+        "b00421830929e803",
+    ),
+    (
+        "MotorStatus_L",
+        {"TorqueMeas": -0.001, "Faults": 0, "BusVoltage": 23.9, "Temperature": -5, "Tick": 1001},
+        "ffff005609fbe903",
+    ),
+    (
+        "FwStatus",
+        {
+            "State": "BALANCING",
+            "Fault": "NONE",
+            "Mode": "NDOB",
+            "Enabled": 1,
+            "Tick": 5000,
+            "Overruns": 3,
+            "MissedFb": 12,
+        },
+        "0350881303000c00",
+    ),
+    (
+        "FwTiming",
+        {"LatenessP50Us": 45, "LatenessP99Us": 310, "LatenessMaxUs": 1250, "PeriodJitterUs": 95},
+        "2d003601e2045f00",
+    ),
+    (
+        "FwCounters",
+        {
+            "CrcErrors": 1,
+            "SeqErrors": 2,
+            "Repeated": 3,
+            "Timeouts": 4,
+            "BadFrames": 5,
+            "SomeLost": 6,
+            "AsinClamps": 700,
+        },
+        "010203040506bc02",
+    ),
     ("TelemRef", {"ThetaRef": -0.0312, "VelRef": 0.75, "VelEst": 0.731, "PitchEst": -0.0298}, "c8feee02db02d6fe"),
     ("TelemDist", {"D1": -3.5, "D2": 0.42, "D3": -0.07, "Tick": 42}, "a2fe2a00f9ff2a00"),
     ("TelemTorque", {"TorqueR": 2.345, "TorqueL": 2.301, "CompR": 0.612, "CompL": 0.598}, "2909fd0864025602"),
@@ -209,8 +274,16 @@ def test_raise_mode_matches_cantools_strict():
         with pytest.raises(EncodeRangeError, match="MotorCmd_R_TorqueCmd"):
             c.encode_into(buf, 0, 0, 1, bad, 0)
     with pytest.raises(cantools.database.EncodeError):
-        DB.encode_message("MotorCmd_R", {"MotorCmd_R_Crc": 0, "MotorCmd_R_Alive": 0, "MotorCmd_R_Mode": 1,
-                                         "MotorCmd_R_TorqueCmd": 32.768 + 1e-3, "MotorCmd_R_Tick": 0})
+        DB.encode_message(
+            "MotorCmd_R",
+            {
+                "MotorCmd_R_Crc": 0,
+                "MotorCmd_R_Alive": 0,
+                "MotorCmd_R_Mode": 1,
+                "MotorCmd_R_TorqueCmd": 32.768 + 1e-3,
+                "MotorCmd_R_Tick": 0,
+            },
+        )
     with pytest.raises(EncodeRangeError):
         RAISING["Sync"].encode_into(buf, -1, 2000)
     with pytest.raises(ValueError):
@@ -255,8 +328,12 @@ def test_encode_dict_errors():
     with pytest.raises(KeyError, match="unknown"):
         c.encode_dict({"Sync_Tick": 1, "Sync_PeriodUs": 2, "Sync_Nope": 3})
     with pytest.raises(KeyError):
-        CODECS["FwStatus"].encode_dict(full("FwStatus", {"State": "FLYING", "Fault": 0, "Mode": 0, "Enabled": 0,
-                                                          "Tick": 0, "Overruns": 0, "MissedFb": 0}))
+        CODECS["FwStatus"].encode_dict(
+            full(
+                "FwStatus",
+                {"State": "FLYING", "Fault": 0, "Mode": 0, "Enabled": 0, "Tick": 0, "Overruns": 0, "MissedFb": 0},
+            )
+        )
 
 
 def test_hot_path_does_not_grow_the_heap():
@@ -294,12 +371,16 @@ def _one(body: str):
     [
         ('BO_ 1 Big: 8 A\n SG_ Big_S : 7|16@0+ (1,0) [0|65535] "" B\n', "big-endian"),
         ('BO_ 2 Short: 4 A\n SG_ Short_S : 0|16@1+ (1,0) [0|65535] "" B\n', "length 4"),
-        ('BO_ 3 Mux: 8 A\n SG_ Mux_M M : 0|8@1+ (1,0) [0|255] "" B\n SG_ Mux_S m0 : 8|8@1+ (1,0) [0|255] "" B\n',
-         "multiplexed"),
+        (
+            'BO_ 3 Mux: 8 A\n SG_ Mux_M M : 0|8@1+ (1,0) [0|255] "" B\n SG_ Mux_S m0 : 8|8@1+ (1,0) [0|255] "" B\n',
+            "multiplexed",
+        ),
         ('BO_ 4 Flt: 8 A\n SG_ Flt_S : 0|32@1- (1,0) [0|0] "" B\n\nSIG_VALTYPE_ 4 Flt_S : 1;\n', "float"),
         ('BO_ 5 Half: 8 A\n SG_ Half_Crc : 0|8@1+ (1,0) [0|255] "" B\n', "E2E needs both"),
-        ('BO_ 6 Odd: 8 A\n SG_ Odd_Crc : 0|8@1+ (1,0) [0|255] "" B\n SG_ Odd_Alive : 12|4@1+ (1,0) [0|15] "" B\n',
-         "8\\|4"),
+        (
+            'BO_ 6 Odd: 8 A\n SG_ Odd_Crc : 0|8@1+ (1,0) [0|255] "" B\n SG_ Odd_Alive : 12|4@1+ (1,0) [0|15] "" B\n',
+            "8\\|4",
+        ),
     ],
 )
 def test_unsupported_layouts_raise_codec_error(body, match):

@@ -1,4 +1,5 @@
 """The controller step is allocation-free: nothing it creates outlives it."""
+
 import gc
 import math
 import sys
@@ -48,7 +49,6 @@ def test_step_allocation_free(mode, observer):
     diff = snap1.filter_traces(filt).compare_to(snap0.filter_traces(filt), "filename")
     growth = sum(s.size_diff for s in diff)
     assert growth <= 10 * 24, f"traced growth in firmware_py: {growth} B"
-
 
 
 def _live_blocks() -> int:

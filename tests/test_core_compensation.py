@@ -1,4 +1,5 @@
 """Compensation (Eq. 6, 10-12): signs checked against docs/model.md's worked example and numpy."""
+
 import math
 
 import numpy as np

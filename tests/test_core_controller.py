@@ -1,4 +1,5 @@
 """Controller signs, modes, saturation and anti-windup, bad input, parameter validation."""
+
 import math
 
 import pytest
@@ -112,10 +113,17 @@ def test_set_mode_switches_and_validates():
         c.set_mode("lqr")
 
 
-@pytest.mark.parametrize("field,value", [
-    ("kp_pitch_nm_per_rad", -1.0), ("rate_hz", 0.0), ("torque_limit_nm", float("nan")),
-    ("velocity_cutoff_hz", 300.0), ("observer_bandwidth_radps", 400.0), ("theta_ref_limit_rad", 2.0),
-])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("kp_pitch_nm_per_rad", -1.0),
+        ("rate_hz", 0.0),
+        ("torque_limit_nm", float("nan")),
+        ("velocity_cutoff_hz", 300.0),
+        ("observer_bandwidth_radps", 400.0),
+        ("theta_ref_limit_rad", 2.0),
+    ],
+)
 def test_bad_parameter_names_the_field(field, value):
     with pytest.raises(ParamError, match=f"ControllerParams.{field}"):
         ControllerParams(**{field: value})
@@ -139,6 +147,7 @@ def test_theta_eq_reference_numbers():
 
 def test_lqr_design_reproduces_model_md_and_the_defaults():
     from tools.gains import lqr, pid_gains
+
     K, poles = lqr((10, 1, 100, 1), 1.0)
     assert K == pytest.approx([-3.1623, -5.7851, -37.194, -5.3512], abs=2e-3)
     g = pid_gains(lqr((3, 30, 300, 1), 1.0)[0])

@@ -3,6 +3,7 @@
 The trajectory is integrated here from docs/model.md's equations with numpy (RK4, fine step), with a
 known D and a persistently exciting torque, and fed to the observers at the control rate.
 """
+
 import math
 
 import numpy as np
@@ -21,13 +22,17 @@ def accel(q, qd, tau, D):
     th = q[1]
     s, c = math.sin(th), math.cos(th)
     Dd = I3 - I1 - mB * l * l
-    M = np.array([[mB + 2 * mw + 2 * J / r ** 2, mB * l * c, 0],
-                  [mB * l * c, mB * l * l + I2, 0],
-                  [0, 0, I3 + 2 * K + d * d / 2 * (mw + J / r ** 2) - Dd * s * s]])
+    M = np.array(
+        [
+            [mB + 2 * mw + 2 * J / r**2, mB * l * c, 0],
+            [mB * l * c, mB * l * l + I2, 0],
+            [0, 0, I3 + 2 * K + d * d / 2 * (mw + J / r**2) - Dd * s * s],
+        ]
+    )
     xd, thd, psid = qd
-    cv = np.array([-mB * l * s * (thd ** 2 + psid ** 2),
-                   Dd * s * c * psid ** 2,
-                   mB * l * s * xd * psid - 2 * Dd * s * c * thd * psid])
+    cv = np.array(
+        [-mB * l * s * (thd**2 + psid**2), Dd * s * c * psid**2, mB * l * s * xd * psid - 2 * Dd * s * c * thd * psid]
+    )
     G = np.array([0.0, -mB * g * l * s, 0.0])
     B = np.array([[1 / r, 1 / r], [-1, -1], [d / (2 * r), -d / (2 * r)]])
     return np.linalg.solve(M, B @ tau + D - cv - G)
@@ -47,10 +52,15 @@ def simulate(obs, D, seconds=2.0, dt=0.002, sub=8):
         obs.update(q[1], qd[0], qd[1], qd[2], tau[0], tau[1])
         hist.append((obs.d1, obs.d2, obs.d3))
         for _ in range(sub):
+
             def f(y):
-                return np.concatenate([y[3:], accel(y[:3], y[3:], tau, D)])
+                return np.concatenate([y[3:], accel(y[:3], y[3:], tau, D)])  # noqa: B023 - used in this iteration
+
             y = np.concatenate([q, qd])
-            k1 = f(y); k2 = f(y + h / 2 * k1); k3 = f(y + h / 2 * k2); k4 = f(y + h * k3)
+            k1 = f(y)
+            k2 = f(y + h / 2 * k1)
+            k3 = f(y + h / 2 * k2)
+            k4 = f(y + h * k3)
             y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
             q, qd = y[:3], y[3:]
         # the observer is fed the torque of the interval that just ended on the next call

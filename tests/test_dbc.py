@@ -41,8 +41,15 @@ EXPECTED_IDS = {
 }
 E2E_MESSAGES = {"MotorCmd_R", "MotorCmd_L", "MotorFb_R", "MotorFb_L", "ImuMotion", "ImuAccel", "DriveCmd"}
 ENUM_SIGNALS = {
-    "MotorCmd_R_Mode", "MotorCmd_L_Mode", "MotorFb_R_State", "MotorFb_L_State", "ImuMotion_Status",
-    "DriveCmd_Mode", "FwStatus_State", "FwStatus_Fault", "FwStatus_Mode",
+    "MotorCmd_R_Mode",
+    "MotorCmd_L_Mode",
+    "MotorFb_R_State",
+    "MotorFb_L_State",
+    "ImuMotion_Status",
+    "DriveCmd_Mode",
+    "FwStatus_State",
+    "FwStatus_Fault",
+    "FwStatus_Mode",
     *(f"Heartbeat_{n}_State" for n in NODES),
 }
 
@@ -117,7 +124,10 @@ def test_enums_have_value_tables_within_range(db):
     assert dict(fw.get_signal_by_name("FwStatus_State").choices)[3] == "BALANCING"
     assert dict(fw.get_signal_by_name("FwStatus_Fault").choices)[1] == "TIP_OVER"
     assert list(dict(db.get_message_by_name("DriveCmd").get_signal_by_name("DriveCmd_Mode").choices).values()) == [
-        "PID", "NDOB", "NDOB_PITCHREF"]
+        "PID",
+        "NDOB",
+        "NDOB_PITCHREF",
+    ]
 
 
 def test_priorities_and_reserved_ranges(db):
@@ -132,7 +142,7 @@ def test_priorities_and_reserved_ranges(db):
         if m.name.startswith("Truth"):
             assert 0x600 <= m.frame_id <= 0x6FF and m.senders == ["SIM"], m.name
         if m.name.startswith("Heartbeat_"):
-            node = m.name[len("Heartbeat_"):]
+            node = m.name[len("Heartbeat_") :]
             assert m.senders == [node] and m.frame_id >= 0x700, m.name
     assert max(ids.values()) < 0x800
 

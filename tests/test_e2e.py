@@ -76,8 +76,15 @@ def test_any_single_bit_error_is_detected(data, bit, alive):
 
 def test_protect_layout():
     c = CODECS["MotorCmd_R"]
-    buf = c.encode_dict({"MotorCmd_R_Crc": 0, "MotorCmd_R_Alive": 0, "MotorCmd_R_Mode": 1,
-                         "MotorCmd_R_TorqueCmd": -1.234, "MotorCmd_R_Tick": 4660})
+    buf = c.encode_dict(
+        {
+            "MotorCmd_R_Crc": 0,
+            "MotorCmd_R_Alive": 0,
+            "MotorCmd_R_Mode": 1,
+            "MotorCmd_R_TorqueCmd": -1.234,
+            "MotorCmd_R_Tick": 4660,
+        }
+    )
     crc = protect(buf, c.frame_id, 0x1B)  # alive taken mod 16
     d = c.decode_dict(buf)
     assert d["MotorCmd_R_Alive"] == 0xB and d["MotorCmd_R_Mode"] == 1  # high nibble kept
@@ -115,7 +122,11 @@ def test_classification_sequence():
 def test_wrap_15_to_0_is_ok():
     chk = E2EChecker(0x040)
     assert [chk.check(x) for x in frames(0x040, [14, 15, 0, 1])] == [
-        E2EStatus.INITIAL, E2EStatus.OK, E2EStatus.OK, E2EStatus.OK]
+        E2EStatus.INITIAL,
+        E2EStatus.OK,
+        E2EStatus.OK,
+        E2EStatus.OK,
+    ]
 
 
 def test_wrong_crc_and_length_leave_state_alone():

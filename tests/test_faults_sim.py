@@ -37,10 +37,15 @@ FW_TX = [ID["Sync"], ID["MotorCmd_R"], ID["MotorCmd_L"], ID["Heartbeat_FW"]]
 HEARTBEATS = {ID[f"Heartbeat_{n}"] for n in ("DRV_R", "DRV_L", "IMU", "SIM", "HOST")}
 FEEDBACK = ("MotorFb_R", "MotorFb_L", "ImuMotion")
 
-SC = Scenario(name="faults", figure="", description="flat, standing", duration_s=10.0,
-              terrain=((-1.0, 0.0),), commands=(Command(0.0, 0.0),), seed=11)
-
-
+SC = Scenario(
+    name="faults",
+    figure="",
+    description="flat, standing",
+    duration_s=10.0,
+    terrain=((-1.0, 0.0),),
+    commands=(Command(0.0, 0.0),),
+    seed=11,
+)
 
 
 class Run:
@@ -157,8 +162,15 @@ def test_without_faults_nothing_changes(baseline):
     assert baseline.server.faults is None and baseline.stats.faults == {}
     assert "faults" not in baseline.stats.summary()
     # a fault that never acts (window after the run) passes every frame through unchanged
-    idle = Run(["drop:msg=feedback,rate=1,at=100", "flood:at=100", "imu-bias:rad=0.1,at=100",
-                "driver-dead:side=R,at=100", "encoder-stuck:side=L,at=100"])
+    idle = Run(
+        [
+            "drop:msg=feedback,rate=1,at=100",
+            "flood:at=100",
+            "imu-bias:rad=0.1,at=100",
+            "driver-dead:side=R,at=100",
+            "encoder-stuck:side=L,at=100",
+        ]
+    )
     assert without_heartbeats(idle) == without_heartbeats(baseline)
     assert all(c["first_tick"] is None for c in idle.stats.faults.values())
     line = idle.stats.summary()
@@ -203,7 +215,7 @@ def test_drop_bursts_drop_n_in_a_row():
     c = run.counts(spec)
     assert runs and c["drop_events"] >= 2 and sum(runs) == c["dropped"]
     truncated = lost[-1]  # a burst cut off by the end of the run
-    for r in (runs[:-1] if truncated else runs):
+    for r in runs[:-1] if truncated else runs:
         assert r % 4 == 0, runs
     assert c["dropped"] == 4 * c["drop_events"] - (4 - runs[-1] % 4) % 4 * truncated
     assert all(run.frames(k, "MotorFb_L") for k in range(N))
@@ -217,7 +229,7 @@ def test_delay_sends_the_frame_n_ticks_later_after_that_ticks_frames(baseline):
     for k in range(N):
         if k in window:
             assert run.frames(k, "MotorFb_L") == []
-            head = run.seg[k + 4][:run.seg[k + 4].index(run.ans[k + 4][0])]  # after TruthDist(k+3)
+            head = run.seg[k + 4][: run.seg[k + 4].index(run.ans[k + 4][0])]  # after TruthDist(k+3)
             late = [d for a, d in head if a == ID["MotorFb_L"]]
             assert late == [baseline.one(k, "MotorFb_L")]
             assert C["MotorFb_L"].decode(late[0])[5] == k & 0xFF and crc_ok(ID["MotorFb_L"], late[0])
@@ -308,8 +320,10 @@ def test_silence_stops_frames_and_heartbeats_for_exactly_the_window():
         assert len(run.frames(k, "ImuAccel")) == (expect if k % 5 == 0 else 0), k
         assert len(run.frames(k, "MotorFb_R")) == 1
     # heartbeats in segment s were sent at t_{s-1}
-    hb = {name: [s - 1 for s in range(1, n) for a, d in run.seg[s] if a == ID[name] and d[0] == 5]
-          for name in ("Heartbeat_IMU", "Heartbeat_DRV_R")}
+    hb = {
+        name: [s - 1 for s in range(1, n) for a, d in run.seg[s] if a == ID[name] and d[0] == 5]
+        for name in ("Heartbeat_IMU", "Heartbeat_DRV_R")
+    }
     assert not [k for k in hb["Heartbeat_IMU"] if k in window]
     assert len([k for k in hb["Heartbeat_DRV_R"] if k in window]) >= 2
     assert [k for k in hb["Heartbeat_IMU"] if k < 50] and [k for k in hb["Heartbeat_IMU"] if k > 100]
@@ -410,6 +424,7 @@ def test_injector_rng_depends_on_scenario_and_fault_seed():
             if len(sent) == n0:
                 sent.append(None)
         return [i for i, m in enumerate(sent) if m is None]
+
     spec = "drop:msg=motorfb,rate=0.3"
     assert drops(1, spec) == drops(1, spec)
     assert drops(1, spec) != drops(2, spec)
@@ -420,21 +435,24 @@ def test_injector_rng_depends_on_scenario_and_fault_seed():
 # the spec grammar and the CLI
 
 
-@pytest.mark.parametrize("text", [
-    "drop:msg=feedback,rate=0.2",
-    "drop:msg=MotorFb_R+ImuMotion,rate=0.5,burst=3,at=1,duration=2.5,seed=7",
-    "delay:msg=imu,ticks=2,rate=0.25",
-    "duplicate:msg=drive",
-    "replay:msg=motorfb,age=5,rate=0.1",
-    "corrupt:msg=ImuAccel,rate=1,bits=4",
-    "stuck:msg=MotorFb_L,at=3",
-    "silence:node=HOST,at=2,duration=0.5",
-    "flood:id=0x001,rate=20",
-    "flood",
-    "imu-bias:rad=0.02,at=1",
-    "encoder-stuck:side=R",
-    "driver-dead:side=L,at=4",
-])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "drop:msg=feedback,rate=0.2",
+        "drop:msg=MotorFb_R+ImuMotion,rate=0.5,burst=3,at=1,duration=2.5,seed=7",
+        "delay:msg=imu,ticks=2,rate=0.25",
+        "duplicate:msg=drive",
+        "replay:msg=motorfb,age=5,rate=0.1",
+        "corrupt:msg=ImuAccel,rate=1,bits=4",
+        "stuck:msg=MotorFb_L,at=3",
+        "silence:node=HOST,at=2,duration=0.5",
+        "flood:id=0x001,rate=20",
+        "flood",
+        "imu-bias:rad=0.02,at=1",
+        "encoder-stuck:side=R",
+        "driver-dead:side=L,at=4",
+    ],
+)
 def test_spec_round_trips(text):
     spec = parse_fault(text)
     assert str(spec) == text and parse_fault(str(spec)) == spec and FaultSpec.parse(text) == spec
@@ -449,23 +467,26 @@ def test_spec_normalises_and_has_defaults():
     assert str(parse_fault("drop:msg=feedback,at=10.0,duration=1e-3")) == "drop:msg=feedback,at=10,duration=0.001"
 
 
-@pytest.mark.parametrize("text, words", [
-    ("bogus", ["bogus", "drop", "driver-dead"]),
-    ("drop:msg=feedback,rat=0.2", ["'rat'", "rate", "burst"]),
-    ("drop:rate=0.2", ["'msg'"]),
-    ("drop:msg=Nope,rate=0.2", ["msg=", "Nope", "feedback", "MotorFb_R"]),
-    ("drop:msg=feedback,rate=1.5", ["rate=", "1.5", "[0, 1]"]),
-    ("delay:msg=feedback,ticks=0", ["ticks=", "1..10000"]),
-    ("corrupt:msg=TruthPose", ["TruthPose", "E2E", "ImuMotion"]),
-    ("silence:node=FW", ["node=", "IMU", "DRV_R", "HOST"]),
-    ("encoder-stuck:side=X", ["side=", "R, L"]),
-    ("flood:id=0x010", ["id=", "Sync", "unknown to the DBC"]),
-    ("drop:msg=feedback,at=-1", ["at=", ">= 0"]),
-    ("drop:msg=feedback,msg=imu", ["'msg'", "twice"]),
-    ("imu-bias:rad=abc", ["rad=", "not a number"]),
-    ("replay:msg=feedback", ["'age'"]),
-    ("drop:msg", ["key=value", "msg"]),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("bogus", ["bogus", "drop", "driver-dead"]),
+        ("drop:msg=feedback,rat=0.2", ["'rat'", "rate", "burst"]),
+        ("drop:rate=0.2", ["'msg'"]),
+        ("drop:msg=Nope,rate=0.2", ["msg=", "Nope", "feedback", "MotorFb_R"]),
+        ("drop:msg=feedback,rate=1.5", ["rate=", "1.5", "[0, 1]"]),
+        ("delay:msg=feedback,ticks=0", ["ticks=", "1..10000"]),
+        ("corrupt:msg=TruthPose", ["TruthPose", "E2E", "ImuMotion"]),
+        ("silence:node=FW", ["node=", "IMU", "DRV_R", "HOST"]),
+        ("encoder-stuck:side=X", ["side=", "R, L"]),
+        ("flood:id=0x010", ["id=", "Sync", "unknown to the DBC"]),
+        ("drop:msg=feedback,at=-1", ["at=", ">= 0"]),
+        ("drop:msg=feedback,msg=imu", ["'msg'", "twice"]),
+        ("imu-bias:rad=abc", ["rad=", "not a number"]),
+        ("replay:msg=feedback", ["'age'"]),
+        ("drop:msg", ["key=value", "msg"]),
+    ],
+)
 def test_bad_specs_name_the_key(text, words):
     with pytest.raises(ValueError) as exc:
         parse_fault(text)
@@ -492,8 +513,19 @@ def test_cli_help_lists_the_kinds(capsys):
     assert exc.value.code == 0
     out = " ".join(capsys.readouterr().out.split()).replace("- ", "-")  # undo argparse's wrapping
     assert "--fault SPEC" in out and "KIND[:key=value[,key=value...]]" in out
-    for kind in ("drop:", "delay:", "duplicate:", "replay:", "corrupt:", "stuck:", "silence:",
-                 "flood", "imu-bias:", "encoder-stuck:", "driver-dead:"):
+    for kind in (
+        "drop:",
+        "delay:",
+        "duplicate:",
+        "replay:",
+        "corrupt:",
+        "stuck:",
+        "silence:",
+        "flood",
+        "imu-bias:",
+        "encoder-stuck:",
+        "driver-dead:",
+    ):
         assert kind in out, kind
 
 
@@ -507,6 +539,17 @@ def test_cli_passes_faults_to_the_server(monkeypatch):
 
     monkeypatch.setattr(sim_main, "SimServer", FakeServer)
     with pytest.raises(KeyboardInterrupt):
-        sim_main.main(["ramp-climb", "--interface", "virtual", "--channel", f"t-{uuid.uuid4().hex}",
-                       "--fault", "drop:msg=feedback,rate=0.1", "--fault", "flood"])
+        sim_main.main(
+            [
+                "ramp-climb",
+                "--interface",
+                "virtual",
+                "--channel",
+                f"t-{uuid.uuid4().hex}",
+                "--fault",
+                "drop:msg=feedback,rate=0.1",
+                "--fault",
+                "flood",
+            ]
+        )
     assert seen["faults"] == [parse_fault("drop:msg=feedback,rate=0.1"), parse_fault("flood")]

@@ -1,6 +1,7 @@
 """Fuzzing the firmware's receive path (hypothesis): random IDs, lengths and bytes, and random
 signal values in frames with a valid alive counter and CRC. It never raises, never commands a
 torque beyond the limit, never a NaN."""
+
 import math
 
 import can
@@ -18,8 +19,18 @@ from hal.protocol import Feedback
 
 CODECS = CodecSet.from_dbc()
 LIMIT = ControllerParams().torque_limit_nm
-RX = ("MotorFb_R", "MotorFb_L", "ImuMotion", "DriveCmd", "MotorStatus_R", "MotorStatus_L", "TruthDist",
-      "Heartbeat_DRV_R", "Heartbeat_DRV_L", "Heartbeat_IMU")
+RX = (
+    "MotorFb_R",
+    "MotorFb_L",
+    "ImuMotion",
+    "DriveCmd",
+    "MotorStatus_R",
+    "MotorStatus_L",
+    "TruthDist",
+    "Heartbeat_DRV_R",
+    "Heartbeat_DRV_L",
+    "Heartbeat_IMU",
+)
 
 
 class NullBus:
@@ -50,8 +61,9 @@ def check(bus):
         assert math.isfinite(t) and abs(t) <= LIMIT + 1e-9, t
 
 
-frames = st.lists(st.tuples(st.integers(0, 0x7FF), st.integers(0, 8), st.binary(min_size=8, max_size=8)),
-                  min_size=1, max_size=40)
+frames = st.lists(
+    st.tuples(st.integers(0, 0x7FF), st.integers(0, 8), st.binary(min_size=8, max_size=8)), min_size=1, max_size=40
+)
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -74,8 +86,9 @@ def signal_values(codec):
     return st.tuples(*parts)
 
 
-valid = st.lists(st.sampled_from(RX).flatmap(lambda n: st.tuples(st.just(n), signal_values(CODECS[n]))),
-                 min_size=1, max_size=60)
+valid = st.lists(
+    st.sampled_from(RX).flatmap(lambda n: st.tuples(st.just(n), signal_values(CODECS[n]))), min_size=1, max_size=60
+)
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -91,8 +104,9 @@ def test_valid_crc_frames_with_random_values_never_exceed_limits(fr, enable):
         m = codec.encode(*values)
         if name in prot:
             prot[name].protect(m.data)
-        got = loop.take(can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False),
-                        k & 0xFF)
+        got = loop.take(
+            can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False), k & 0xFF
+        )
         # every third tick counts as complete whatever arrived: the controller steps on the values
         loop.decide(got | (Feedback.ALL if k % 3 == 0 else 0))
         loop.send_commands(k)

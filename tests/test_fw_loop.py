@@ -1,4 +1,5 @@
 """The firmware loop against fake devices on python-can's virtual bus (one process, a thread)."""
+
 import threading
 import time
 import uuid
@@ -81,8 +82,9 @@ class FakeDevices(threading.Thread):
                 self.bus.send(m)
                 if k in self.replay and k - 5 in self.sent_imu:
                     # replay: the IMU frame of 5 ticks ago again, valid CRC, old alive counter
-                    self.bus.send(can.Message(arbitration_id=m.arbitration_id, data=self.sent_imu[k - 5],
-                                              is_extended_id=False))
+                    self.bus.send(
+                        can.Message(arbitration_id=m.arbitration_id, data=self.sent_imu[k - 5], is_extended_id=False)
+                    )
             elif aid in (c["MotorCmd_R"].frame_id, c["MotorCmd_L"].frame_id):
                 name = "MotorCmd_R" if aid == c["MotorCmd_R"].frame_id else "MotorCmd_L"
                 v = c[name].decode(msg.data)
@@ -146,8 +148,7 @@ def test_corrupted_frame_is_never_used():
     loop_d, status_d, fake_d = run_loop(30, drop={8})
     assert loop_c.imu.rejected == 1 and loop_c.imu.checker.count(4) == 1  # WRONG_CRC
     assert status_c["state"] == status_d["state"] == "BALANCING"
-    torques = lambda f: [(c[0], c[1], c[3]) for c in f.cmds]
-    assert torques(fake_c) == torques(fake_d)
+    assert _torques(fake_c) == _torques(fake_d)
 
 
 def test_replayed_frame_is_never_used():
@@ -157,5 +158,9 @@ def test_replayed_frame_is_never_used():
     loop_n, status_n, fake_n = run_loop(30)
     assert loop_r.imu.stale == 2 and loop_r.imu.rejected == 0
     assert status_r["state"] == status_n["state"] == "BALANCING"
-    torques = lambda f: [(c[0], c[1], c[3]) for c in f.cmds]
-    assert torques(fake_r) == torques(fake_n)
+    assert _torques(fake_r) == _torques(fake_n)
+
+
+def _torques(fake):
+    """(tick, side, torque) of every command a fake bus received."""
+    return [(c[0], c[1], c[3]) for c in fake.cmds]

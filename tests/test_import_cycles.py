@@ -8,6 +8,7 @@ are resolved against the importing module's package; ``from pkg import name`` is
 own: importing ``pkg.sub`` is an edge to ``pkg.sub`` only, so an ``__init__`` that re-exports its
 submodules is fine as long as none of them imports the package back.
 """
+
 from __future__ import annotations
 
 import ast
@@ -60,7 +61,7 @@ def imports_in(source: str, module: str, is_package: bool, modules) -> list[tupl
                 up = node.level - 1
                 if up > len(base):
                     continue  # beyond the top-level package: not a project module
-                base = base[:len(base) - up]
+                base = base[: len(base) - up]
                 base_name = ".".join(base + ([node.module] if node.module else []))
             else:
                 base_name = node.module or ""
@@ -152,19 +153,22 @@ def a_cycle(graph: dict[str, set], comp: list[str]) -> list[str]:
 
 def test_the_parser_sees_function_local_and_relative_imports():
     modules = {"pkg", "pkg.a", "pkg.b", "pkg.sub", "pkg.sub.b", "pkg.sub.c"}
-    src = ("import pkg.a\n"
-           "from . import b\n"
-           "def f():\n"
-           "    from .b import name\n"
-           "    if True:\n"
-           "        from ..a import other\n"
-           "from pkg.sub import c, not_a_module\n"
-           "import os\n")
+    src = (
+        "import pkg.a\n"
+        "from . import b\n"
+        "def f():\n"
+        "    from .b import name\n"
+        "    if True:\n"
+        "        from ..a import other\n"
+        "from pkg.sub import c, not_a_module\n"
+        "import os\n"
+    )
     got = sorted(imports_in(src, "pkg.sub.c", False, modules), key=lambda e: (e[1], e[0]))
-    assert got == [("pkg.a", 1), ("pkg.sub.b", 2), ("pkg.sub.b", 4), ("pkg.a", 6),
-                   ("pkg.sub", 7), ("pkg.sub.c", 7)]
+    assert got == [("pkg.a", 1), ("pkg.sub.b", 2), ("pkg.sub.b", 4), ("pkg.a", 6), ("pkg.sub", 7), ("pkg.sub.c", 7)]
     assert sorted(imports_in("from . import b\nfrom .sub import c\n", "pkg", True, modules)) == [
-        ("pkg.b", 1), ("pkg.sub.c", 2)]
+        ("pkg.b", 1),
+        ("pkg.sub.c", 2),
+    ]
 
 
 def test_the_graph_covers_the_project():

@@ -1,4 +1,5 @@
 """Layering: firmware_py and sim_bus never import each other; the control core imports no I/O."""
+
 import ast
 from pathlib import Path
 
@@ -6,8 +7,20 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CORE = ("params", "model", "observer", "compensation", "pid", "controller", "estimator", "filters")
-IO_LIBS = {"can", "cantools", "serial", "socket", "threading", "asyncio", "time", "os", "subprocess",
-           "hal", "sim_bus", "tools"}
+IO_LIBS = {
+    "can",
+    "cantools",
+    "serial",
+    "socket",
+    "threading",
+    "asyncio",
+    "time",
+    "os",
+    "subprocess",
+    "hal",
+    "sim_bus",
+    "tools",
+}
 
 
 def imports_of(path: Path) -> set:
@@ -21,8 +34,10 @@ def imports_of(path: Path) -> set:
     return out
 
 
-@pytest.mark.parametrize("pkg,forbidden", [("firmware_py", "sim_bus"), ("sim_bus", "firmware_py"),
-                                           ("hal", "sim_bus"), ("hal", "firmware_py")])
+@pytest.mark.parametrize(
+    "pkg,forbidden",
+    [("firmware_py", "sim_bus"), ("sim_bus", "firmware_py"), ("hal", "sim_bus"), ("hal", "firmware_py")],
+)
 def test_packages_do_not_import_each_other(pkg, forbidden):
     files = list((ROOT / pkg).rglob("*.py"))
     assert files
@@ -41,8 +56,11 @@ def test_the_firmware_process_loads_no_numba():
     nor the simulator."""
     import subprocess
     import sys
-    code = ("import sys, firmware_py.main, firmware_py.loop, hal.bus, hal.devices; "
-            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite', 'sim_bus')))")
+
+    code = (
+        "import sys, firmware_py.main, firmware_py.loop, hal.bus, hal.devices; "
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite', 'sim_bus')))"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"

@@ -24,7 +24,7 @@ def packed(aid: int, ext: bool = False, ts: float = 1.5) -> bytes:
 def test_layout_is_derived_from_python_can():
     lay = K.layout()
     b = packed(0x123)
-    assert b[lay.id_offset:lay.id_offset + 3] == bytes([0xCD, 0x01, 0x23])
+    assert b[lay.id_offset : lay.id_offset + 3] == bytes([0xCD, 0x01, 0x23])
     for off, byte in lay.markers:
         assert b[off] == byte
 
@@ -45,6 +45,7 @@ def test_extended_frames_and_foreign_layouts_are_accepted():
     b[0] = 0x8C  # a map of another size: not python-can's layout
     assert K.run_program(prog, bytes(b)) == K.ACCEPT
     import msgpack
+
     # an integer timestamp shifts every field: the structural check must not match it
     other = msgpack.packb({"timestamp": 0, "arbitration_id": 0x10, "is_extended_id": False}, use_bin_type=True)
     assert K.run_program(prog, other) == K.ACCEPT
@@ -68,8 +69,16 @@ def _received(rx, timeout: float = 0.3) -> list:
 
 def test_kernel_drops_what_the_program_drops_on_a_real_socket():
     cfg = unique_udp_channel()
-    sent = [(0x010, False), (0x011, False), (0x090, False), (0x091, False), (0x600, False), (0x601, False),
-            (0x010, True), (0x7FF, False)]
+    sent = [
+        (0x010, False),
+        (0x011, False),
+        (0x090, False),
+        (0x091, False),
+        (0x600, False),
+        (0x601, False),
+        (0x010, True),
+        (0x7FF, False),
+    ]
     with open_bus(cfg) as rx, open_bus(cfg) as tx:
         n = K.attach_drop_filter(rx, [0x010, 0x090, 0x600, 0x7FF])
         assert n > 10

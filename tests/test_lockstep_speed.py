@@ -12,8 +12,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sim_bus.scenarios import build
 from firmware_py import rt
+from sim_bus.scenarios import build
 from tools.busrun import run_over_bus, speed_args
 
 pytestmark = pytest.mark.bus
@@ -23,8 +23,9 @@ def test_polling_and_blocking_runs_record_the_same_run(tmp_path):
     sc = replace(build("ramp-climb"), duration_s=2.0)
     sim_fast, fw_fast = speed_args(500, "0,0", 0)  # one CPU: runs on any machine
     rec_b, info_b = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "block")
-    rec_p, info_p = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "poll",
-                                 fw_args=fw_fast, sim_args=sim_fast)
+    rec_p, info_p = run_over_bus(
+        sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "poll", fw_args=fw_fast, sim_args=sim_fast
+    )
     for info in (info_b, info_p):
         assert not info["errors"], info["errors"]
         st = info["status"]
@@ -53,8 +54,9 @@ def test_bad_poll_budget_is_refused(module):
 
 
 def test_sim_refuses_a_bad_cpu():
-    p = subprocess.run([sys.executable, "-m", "sim_bus.main", "ramp-climb", "--cpu", "-1"],
-                       capture_output=True, text=True, timeout=60)
+    p = subprocess.run(
+        [sys.executable, "-m", "sim_bus.main", "ramp-climb", "--cpu", "-1"], capture_output=True, text=True, timeout=60
+    )
     assert p.returncode == 2 and "--cpu" in p.stderr
 
 
@@ -63,8 +65,14 @@ def test_speed_args_map_and_refuse():
     sim, fw = speed_args(1000, "0,1", 0)
     assert sim == ("--lockstep-poll-us", "1000", "--cpu", "0")
     assert fw == ("--lockstep-poll-us", "1000", "--cpu", "1", "--cpu-dma-latency-us", "0")
-    for bad in ({"poll_us": -1.0}, {"poll_us": float("nan")}, {"cpus": "0"}, {"cpus": "a,b"},
-                {"cpus": "0,-1"}, {"qos_us": -1}):
+    for bad in (
+        {"poll_us": -1.0},
+        {"poll_us": float("nan")},
+        {"cpus": "0"},
+        {"cpus": "a,b"},
+        {"cpus": "0,-1"},
+        {"qos_us": -1},
+    ):
         with pytest.raises(ValueError):
             speed_args(**bad)
 

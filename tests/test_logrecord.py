@@ -1,6 +1,7 @@
 """tools.logparse, tools.buslog: a candump log of a few synthetic ticks (cantools-encoded, in the protocol's
 order) is turned back into the Record's rows; missing frames are held and counted; the BLF and
 candump writers of BusLogger produce files python-can and ``cantools decode`` read."""
+
 from __future__ import annotations
 
 import subprocess
@@ -25,9 +26,18 @@ DROP_VEL = 6  # tick whose TruthVel is "lost"
 
 def truth(k: int) -> dict:
     t = k * DT
-    return dict(x=0.01 * k - 0.02, theta=0.05 * np.sin(k), psi=-0.001 * k, v=1.0 + 0.01 * k,
-                s=0.011 * k, alpha=0.17 if k > 5 else 0.0, vref=1.5 if k >= 2 else 0.0,
-                tau_r=0.3 * np.cos(k), tau_l=-0.2 + 0.01 * k, t=t)
+    return dict(
+        x=0.01 * k - 0.02,
+        theta=0.05 * np.sin(k),
+        psi=-0.001 * k,
+        v=1.0 + 0.01 * k,
+        s=0.011 * k,
+        alpha=0.17 if k > 5 else 0.0,
+        vref=1.5 if k >= 2 else 0.0,
+        tau_r=0.3 * np.cos(k),
+        tau_l=-0.2 + 0.01 * k,
+        t=t,
+    )
 
 
 def frame(name: str, **sig) -> can.Message:
@@ -39,22 +49,29 @@ def frame(name: str, **sig) -> can.Message:
 
 def tick_frames(k: int) -> list[can.Message]:
     v = truth(k)
-    out = [frame("Sync", Tick=k, PeriodUs=2000),
-           frame("DriveCmd", Enable=1, VelRef=v["vref"]),
-           frame("MotorFb_R", Tick=k & 0xFF), frame("MotorFb_L", Tick=k & 0xFF),
-           frame("ImuMotion", Tick=k & 0xFF),
-           frame("TruthPose", X=v["x"], Pitch=v["theta"], Yaw=v["psi"])]
+    out = [
+        frame("Sync", Tick=k, PeriodUs=2000),
+        frame("DriveCmd", Enable=1, VelRef=v["vref"]),
+        frame("MotorFb_R", Tick=k & 0xFF),
+        frame("MotorFb_L", Tick=k & 0xFF),
+        frame("ImuMotion", Tick=k & 0xFF),
+        frame("TruthPose", X=v["x"], Pitch=v["theta"], Yaw=v["psi"]),
+    ]
     if k != DROP_VEL:
         out.append(frame("TruthVel", Vel=v["v"], Tick=k & 0xFFFF))
-    out += [frame("TruthTerrain", Slope=v["alpha"], S=v["s"]),
-            frame("TruthTorque", SimTime=int(round(k * DT * 1e6))),
-            frame("TruthDist", Tick=k),
-            frame("MotorCmd_R", Mode=1, TorqueCmd=v["tau_r"], Tick=k),
-            frame("MotorCmd_L", Mode=1, TorqueCmd=v["tau_l"], Tick=k)]
+    out += [
+        frame("TruthTerrain", Slope=v["alpha"], S=v["s"]),
+        frame("TruthTorque", SimTime=int(round(k * DT * 1e6))),
+        frame("TruthDist", Tick=k),
+        frame("MotorCmd_R", Mode=1, TorqueCmd=v["tau_r"], Tick=k),
+        frame("MotorCmd_L", Mode=1, TorqueCmd=v["tau_l"], Tick=k),
+    ]
     if k % 5 == 0:
-        out += [frame("TelemRef", ThetaRef=0.001 * (k + 1)),
-                frame("TelemDist", D1=0.5 * k, D2=-0.1 * k, D3=0.02, Tick=k),
-                frame("TelemTorque", TorqueR=v["tau_r"], TorqueL=v["tau_l"], CompR=0.01 * k, CompL=-0.01 * k)]
+        out += [
+            frame("TelemRef", ThetaRef=0.001 * (k + 1)),
+            frame("TelemDist", D1=0.5 * k, D2=-0.1 * k, D3=0.02, Tick=k),
+            frame("TelemTorque", TorqueR=v["tau_r"], TorqueL=v["tau_l"], CompR=0.01 * k, CompL=-0.01 * k),
+        ]
     return out
 
 
@@ -78,11 +95,31 @@ def candump(tmp_path) -> Path:
 def test_rows_reproduce_signals(candump):
     rec = record_from_log(candump)
     assert rec.n == N
-    exp = {f: np.array([truth(k)[key] for k in range(N)]) for f, key in
-           (("t_s", "t"), ("x_m", "x"), ("theta_rad", "theta"), ("psi_rad", "psi"), ("s_m", "s"),
-            ("alpha_rad", "alpha"), ("v_cmd_mps", "vref"), ("tau_r_nm", "tau_r"), ("tau_l_nm", "tau_l"))}
-    res = {"t_s": 1e-9, "x_m": 5e-5, "theta_rad": 5e-5, "psi_rad": 5e-5, "s_m": 5e-5, "alpha_rad": 5e-5,
-           "v_cmd_mps": 5e-4, "tau_r_nm": 5e-4, "tau_l_nm": 5e-4}
+    exp = {
+        f: np.array([truth(k)[key] for k in range(N)])
+        for f, key in (
+            ("t_s", "t"),
+            ("x_m", "x"),
+            ("theta_rad", "theta"),
+            ("psi_rad", "psi"),
+            ("s_m", "s"),
+            ("alpha_rad", "alpha"),
+            ("v_cmd_mps", "vref"),
+            ("tau_r_nm", "tau_r"),
+            ("tau_l_nm", "tau_l"),
+        )
+    }
+    res = {
+        "t_s": 1e-9,
+        "x_m": 5e-5,
+        "theta_rad": 5e-5,
+        "psi_rad": 5e-5,
+        "s_m": 5e-5,
+        "alpha_rad": 5e-5,
+        "v_cmd_mps": 5e-4,
+        "tau_r_nm": 5e-4,
+        "tau_l_nm": 5e-4,
+    }
     for f, e in exp.items():
         np.testing.assert_allclose(rec[f], e, atol=res[f] + 1e-12, err_msg=f)
     v = np.array([truth(k)["v"] for k in range(N)])
@@ -122,8 +159,13 @@ def test_fell_and_untagged_order(tmp_path):
 
 def test_cantools_decode_cli(candump):
     with open(candump) as f:
-        out = subprocess.run([sys.executable, "-m", "cantools", "decode", str(DBC_PATH)], stdin=f,
-                             capture_output=True, text=True, timeout=60)
+        out = subprocess.run(
+            [sys.executable, "-m", "cantools", "decode", str(DBC_PATH)],
+            stdin=f,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
     assert out.returncode == 0, out.stderr
     assert "TruthPose(" in out.stdout and "TruthPose_Pitch:" in out.stdout
     assert "MotorCmd_R(" in out.stdout
@@ -138,6 +180,7 @@ def test_bus_logger_writes_both_formats(tmp_path):
                 for m in tick_frames(k):
                     sender.send(m)
             import time
+
             t0 = time.monotonic()
             while log.frames < N * 10 and time.monotonic() - t0 < 5:
                 time.sleep(0.01)

@@ -193,9 +193,10 @@ def test_composite_body_parallel_axis():
     assert cb["i1_kgm2"] == pytest.approx(u_p @ tens @ u_p)
     assert cb["i3_kgm2"] == pytest.approx(u_c @ tens @ u_c)
     # pitch inertia about the axle equals the sum of the parts' (parallel-axis theorem)
-    m_, _, _ = dynamics_terms(p, 0.0, 0.0, 0.0, 0, 0, 0, com_l_m=cb["com_l_m"], com_beta_rad=beta,
-                              m_body_kg=m, i2_kgm2=cb["i2_kgm2"])
-    about_axle = p.i2_kgm2 + p.m_body_kg * p.l_com_m ** 2 + pay.mass_kg * (pay.forward_m ** 2 + pay.height_m ** 2)
+    m_, _, _ = dynamics_terms(
+        p, 0.0, 0.0, 0.0, 0, 0, 0, com_l_m=cb["com_l_m"], com_beta_rad=beta, m_body_kg=m, i2_kgm2=cb["i2_kgm2"]
+    )
+    about_axle = p.i2_kgm2 + p.m_body_kg * p.l_com_m**2 + pay.mass_kg * (pay.forward_m**2 + pay.height_m**2)
     assert m_[1][1] == pytest.approx(about_axle, rel=1e-12)
 
 
@@ -247,13 +248,28 @@ def test_plant_sees_the_slope_at_the_right_s():
 
 
 # -- validation ---------------------------------------------------------------------------------------
-@pytest.mark.parametrize("field, value", [
-    ("m_body_kg", 0.0), ("m_wheel_kg", -1.0), ("l_com_m", float("nan")), ("r_wheel_m", 0.0),
-    ("d_track_m", -0.1), ("i2_kgm2", 0.0), ("j_wheel_kgm2", -0.01), ("g_mps2", 0.0),
-    ("axle_coulomb_nm", -0.1), ("rolling_resistance", 1.5), ("coulomb_smoothing_radps", 0.0),
-    ("motor_torque_limit_nm", 0.0), ("motor_lag_s", -0.001), ("physics_rate_hz", 0.0),
-    ("friction_enabled", 1), ("m_body_kg", "17"), ("m_body_kg", True),
-])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("m_body_kg", 0.0),
+        ("m_wheel_kg", -1.0),
+        ("l_com_m", float("nan")),
+        ("r_wheel_m", 0.0),
+        ("d_track_m", -0.1),
+        ("i2_kgm2", 0.0),
+        ("j_wheel_kgm2", -0.01),
+        ("g_mps2", 0.0),
+        ("axle_coulomb_nm", -0.1),
+        ("rolling_resistance", 1.5),
+        ("coulomb_smoothing_radps", 0.0),
+        ("motor_torque_limit_nm", 0.0),
+        ("motor_lag_s", -0.001),
+        ("physics_rate_hz", 0.0),
+        ("friction_enabled", 1),
+        ("m_body_kg", "17"),
+        ("m_body_kg", True),
+    ],
+)
 def test_params_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=rf"PlantParams\.{field}: must be"):
         PlantParams(**{field: value})
@@ -286,7 +302,9 @@ def test_sim_bus_does_not_import_the_controller():
     import subprocess
     import sys
 
-    code = ("import sys, sim_bus.plant, sim_bus.terrain, sim_bus.sensors; "
-            "sys.exit(any(m == 'firmware_py' or m.startswith('firmware_py.') for m in sys.modules))")
+    code = (
+        "import sys, sim_bus.plant, sim_bus.terrain, sim_bus.sensors; "
+        "sys.exit(any(m == 'firmware_py' or m.startswith('firmware_py.') for m in sys.modules))"
+    )
     root = pathlib.Path(__file__).resolve().parents[1]
     assert subprocess.run([sys.executable, "-c", code], cwd=root).returncode == 0

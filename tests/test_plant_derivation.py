@@ -24,7 +24,7 @@ import random
 
 import pytest
 import sympy as sp
-from sympy.physics.vector import Point, ReferenceFrame, dynamicsymbols, dot, cross, outer
+from sympy.physics.vector import Point, ReferenceFrame, cross, dot, dynamicsymbols, outer
 
 from sim_bus.plant import Payload, Plant, PlantParams, composite_body, dynamics_terms, input_matrix
 from sim_bus.terrain import Terrain
@@ -35,8 +35,7 @@ from sim_bus.terrain import Terrain
 _t = dynamicsymbols._t
 S, Y, psi, ths, phR, phL = dynamicsymbols("S Y psi ths phR phL")
 ux, uth, ups = dynamicsymbols("u_x u_th u_psi")
-mB, mw, l, beta, I1, I2, I3, J, K, r, d, g, alpha = sp.symbols(
-    "m_B m_w l beta I_1 I_2 I_3 J K r d g alpha", real=True)
+mB, mw, l, beta, I1, I2, I3, J, K, r, d, g, alpha = sp.symbols("m_B m_w l beta I_1 I_2 I_3 J K r d g alpha", real=True)
 TR, TL, fR, fL, FR, FL = sp.symbols("T_R T_L f_R f_L F_R F_L", real=True)  # torques, frictions
 
 
@@ -47,8 +46,14 @@ def _derive():
     C = Bf.orientnew("C", "Axis", [beta, Bf.y])
     WR = H.orientnew("WR", "Axis", [phR, H.y])
     WL = H.orientnew("WL", "Axis", [phL, H.y])
-    kd = {S.diff(_t): ux * sp.cos(psi), Y.diff(_t): ux * sp.sin(psi), psi.diff(_t): ups,
-          ths.diff(_t): uth, phR.diff(_t): (ux + d / 2 * ups) / r, phL.diff(_t): (ux - d / 2 * ups) / r}
+    kd = {
+        S.diff(_t): ux * sp.cos(psi),
+        Y.diff(_t): ux * sp.sin(psi),
+        psi.diff(_t): ups,
+        ths.diff(_t): uth,
+        phR.diff(_t): (ux + d / 2 * ups) / r,
+        phL.diff(_t): (ux - d / 2 * ups) / r,
+    }
     speeds = [ux, uth, ups]
     O = Point("O")
     O.set_vel(N, 0)
@@ -97,7 +102,8 @@ def _derive():
             eqs[k] += dot(force - m * a, vr) + dot(torques[frame] - h_dot, wr)
     # plain symbols for lambdify
     x_d, th_d, ps_d, x_dd, th_dd, ps_dd, q_ths, q_psi, q_r, q_l = sp.symbols(
-        "xd thd psd xdd thdd psdd ths_ psi_ phr_ phl_")
+        "xd thd psd xdd thdd psdd ths_ psi_ phr_ phl_"
+    )
     rep = {ux.diff(_t): x_dd, uth.diff(_t): th_dd, ups.diff(_t): ps_dd}
     rep2 = {ux: x_d, uth: th_d, ups: ps_d, ths: q_ths, psi: q_psi, phR: q_r, phL: q_l}
     eqs = [sp.expand(e.subs(rep).subs(rep2)) for e in eqs]
@@ -113,8 +119,10 @@ def _derive():
     # the wheel spin angles are arguments too: the result must not depend on them (checked by
     # passing random values), as S and Y do not appear at all on a plane
     args = (mB, mw, l, beta, I1, I2, I3, J, K, r, d, g, alpha, q_ths, q_psi, x_d, th_d, ps_d, q_r, q_l)
-    return {name: sp.lambdify(args, expr.tolist(), "math") for name, expr in
-            (("M", Mm), ("c", cv), ("G", Gv), ("B", Bm), ("F", Fm))}
+    return {
+        name: sp.lambdify(args, expr.tolist(), "math")
+        for name, expr in (("M", Mm), ("c", cv), ("G", Gv), ("B", Bm), ("F", Fm))
+    }
 
 
 _FN = _derive()
@@ -123,10 +131,28 @@ _RNG = random.Random(2024)
 
 def _derived(params, ths_, psi_, alpha_, xd, thd, psd, body=None):
     body = body or composite_body(params, None)
-    args = (body["m_body_kg"], params.m_wheel_kg, body["com_l_m"], body["com_beta_rad"],
-            body["i1_kgm2"], body["i2_kgm2"], body["i3_kgm2"], params.j_wheel_kgm2,
-            params.k_wheel_kgm2, params.r_wheel_m, params.d_track_m, params.g_mps2,
-            alpha_, ths_, psi_, xd, thd, psd, _RNG.uniform(-9, 9), _RNG.uniform(-9, 9))
+    args = (
+        body["m_body_kg"],
+        params.m_wheel_kg,
+        body["com_l_m"],
+        body["com_beta_rad"],
+        body["i1_kgm2"],
+        body["i2_kgm2"],
+        body["i3_kgm2"],
+        params.j_wheel_kgm2,
+        params.k_wheel_kgm2,
+        params.r_wheel_m,
+        params.d_track_m,
+        params.g_mps2,
+        alpha_,
+        ths_,
+        psi_,
+        xd,
+        thd,
+        psd,
+        _RNG.uniform(-9, 9),
+        _RNG.uniform(-9, 9),
+    )
     return {k: [[float(v) for v in row] for row in f(*args)] for k, f in _FN.items()}
 
 
@@ -137,12 +163,21 @@ def _close(a, b, scale, rel=1e-9):
 def _random_states(n, seed):
     rng = random.Random(seed)
     for _ in range(n):
-        yield (rng.uniform(-1.2, 1.2), rng.uniform(-math.pi, math.pi), math.radians(rng.uniform(-20, 20)),
-               rng.uniform(-2, 2), rng.uniform(-3, 3), rng.uniform(-3, 3))
+        yield (
+            rng.uniform(-1.2, 1.2),
+            rng.uniform(-math.pi, math.pi),
+            math.radians(rng.uniform(-20, 20)),
+            rng.uniform(-2, 2),
+            rng.uniform(-3, 3),
+            rng.uniform(-3, 3),
+        )
 
 
-PAYLOADS = [None, Payload(5.0, forward_m=0.08, lateral_m=0.0, height_m=0.3),
-            Payload(3.0, forward_m=-0.05, lateral_m=0.1, height_m=0.2)]
+PAYLOADS = [
+    None,
+    Payload(5.0, forward_m=0.08, lateral_m=0.0, height_m=0.3),
+    Payload(3.0, forward_m=-0.05, lateral_m=0.1, height_m=0.2),
+]
 
 
 # --------------------------------------------------------------------------------------------
@@ -152,8 +187,14 @@ def test_dynamics_terms_match_independent_derivation(payload):
     module and by the derivation THEN they agree to 1e-9 relative, for the body and composites."""
     p = PlantParams()
     body = composite_body(p, payload)
-    kw = dict(com_l_m=body["com_l_m"], com_beta_rad=body["com_beta_rad"], m_body_kg=body["m_body_kg"],
-              i1_kgm2=body["i1_kgm2"], i2_kgm2=body["i2_kgm2"], i3_kgm2=body["i3_kgm2"])
+    kw = dict(
+        com_l_m=body["com_l_m"],
+        com_beta_rad=body["com_beta_rad"],
+        m_body_kg=body["m_body_kg"],
+        i1_kgm2=body["i1_kgm2"],
+        i2_kgm2=body["i2_kgm2"],
+        i3_kgm2=body["i3_kgm2"],
+    )
     for state in _random_states(20, seed=hash(str(payload)) & 0xFFFF):
         ref = _derived(p, *state, body=body)
         m, c, gv = dynamics_terms(p, *state, **(kw if payload else {}))
@@ -189,8 +230,7 @@ def test_plant_step_accelerations_match_derivation(payload, friction):
         ths_, psi_, alpha_, xd, thd, psd = state
         plant = Plant(p, Terrain.from_segments([(0.0, math.degrees(alpha_))]))
         plant.set_payload(payload)
-        plant.reset(s_m=0.0, v_mps=xd, theta_rad=ths_ - alpha_, psi_rad=psi_,
-                    theta_rate_rps=thd, yaw_rate_rps=psd)
+        plant.reset(s_m=0.0, v_mps=xd, theta_rad=ths_ - alpha_, psi_rad=psi_, theta_rate_rps=thd, yaw_rate_rps=psd)
         tr, tl = rng.uniform(-5, 5), rng.uniform(-5, 5)
         plant.command_torque(tr, tl)
         plant.tau_r_applied_nm, plant.tau_l_applied_nm = tr, tl
@@ -204,24 +244,34 @@ def test_plant_step_accelerations_match_derivation(payload, friction):
         w_l = (xd - hd * psd) / p.r_wheel_m - thd
         n_wheel = body["m_body_kg"] / 2 + p.m_wheel_kg
         if friction:
-            f = [p.axle_viscous_nms_per_rad * w + p.axle_coulomb_nm * math.tanh(w / p.coulomb_smoothing_radps)
-                 for w in (w_r, w_l)]
+            f = [
+                p.axle_viscous_nms_per_rad * w + p.axle_coulomb_nm * math.tanh(w / p.coulomb_smoothing_radps)
+                for w in (w_r, w_l)
+            ]
             shift = body["m_body_kg"] * body["com_y_m"] / p.d_track_m
-            loads = [(n_wheel - shift) * p.g_mps2 * math.cos(alpha_),
-                     (n_wheel + shift) * p.g_mps2 * math.cos(alpha_)]
-            big_f = [p.rolling_resistance * n * math.tanh(v / p.rolling_smoothing_mps)
-                     for n, v in zip(loads, (xd + hd * psd, xd - hd * psd))]
+            loads = [(n_wheel - shift) * p.g_mps2 * math.cos(alpha_), (n_wheel + shift) * p.g_mps2 * math.cos(alpha_)]
+            big_f = [
+                p.rolling_resistance * n * math.tanh(v / p.rolling_smoothing_mps)
+                for n, v in zip(loads, (xd + hd * psd, xd - hd * psd))
+            ]
         else:
             f, big_f = [0.0, 0.0], [0.0, 0.0]
         fr_vec = f + big_f
-        rhs = [ref["B"][i][0] * tr + ref["B"][i][1] * tl
-               + sum(ref["F"][i][k] * fr_vec[k] for k in range(4)) - ref["c"][i][0] - ref["G"][i][0]
-               for i in range(3)]
+        rhs = [
+            ref["B"][i][0] * tr
+            + ref["B"][i][1] * tl
+            + sum(ref["F"][i][k] * fr_vec[k] for k in range(4))
+            - ref["c"][i][0]
+            - ref["G"][i][0]
+            for i in range(3)
+        ]
         m = ref["M"]
         det = m[0][0] * m[1][1] - m[0][1] * m[1][0]
-        want = ((m[1][1] * rhs[0] - m[0][1] * rhs[1]) / det,
-                (m[0][0] * rhs[1] - m[1][0] * rhs[0]) / det,
-                rhs[2] / m[2][2])
+        want = (
+            (m[1][1] * rhs[0] - m[0][1] * rhs[1]) / det,
+            (m[0][0] * rhs[1] - m[1][0] * rhs[0]) / det,
+            rhs[2] / m[2][2],
+        )
         assert abs(m[0][2]) + abs(m[1][2]) + abs(m[2][0]) + abs(m[2][1]) < 1e-12
         for gi, wi in zip(got, want):
             assert _close(gi, wi, 1.0), (state, got, want)

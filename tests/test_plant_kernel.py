@@ -21,10 +21,27 @@ from sim_bus.terrain import Terrain
 
 needs_jit = pytest.mark.skipif(not kernel.JIT, reason=f"compiled kernel unavailable: {kernel.JIT_STATUS}")
 
-TRUTH = ("t_s", "x_m", "theta_rad", "psi_rad", "v_mps", "theta_rate_rps", "yaw_rate_rps", "s_m",
-         "y_m", "alpha_rad", "phi_rel_r_rad", "phi_rel_l_rad", "wheel_rate_rel_r_rps",
-         "wheel_rate_rel_l_rps", "tau_r_applied_nm", "tau_l_applied_nm", "xdd_mps2",
-         "thetadd_rps2", "psidd_rps2")
+TRUTH = (
+    "t_s",
+    "x_m",
+    "theta_rad",
+    "psi_rad",
+    "v_mps",
+    "theta_rate_rps",
+    "yaw_rate_rps",
+    "s_m",
+    "y_m",
+    "alpha_rad",
+    "phi_rel_r_rad",
+    "phi_rel_l_rad",
+    "wheel_rate_rel_r_rps",
+    "wheel_rate_rel_l_rps",
+    "tau_r_applied_nm",
+    "tau_l_applied_nm",
+    "xdd_mps2",
+    "thetadd_rps2",
+    "psidd_rps2",
+)
 
 # a climb through blend zones, across the slope, with friction, motor lag and an off-centre payload
 TERRAIN = Terrain.from_segments([(0.0, 0.0), (0.35, 12.0), (0.7, -8.0)], transition_m=0.2)
@@ -68,19 +85,24 @@ def test_plant_jit_argument_is_checked():
 
 
 def _subprocess(code: str, **env) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                          env={**os.environ, **env})
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env={**os.environ, **env}
+    )
 
 
-_STATE = ("from sim_bus.plant import Plant; from sim_bus.terrain import Terrain; import json; "
-          "p = Plant(terrain=Terrain.from_segments([(0.0, 0.0), (0.5, 10.0)])); p.reset(v_mps=0.5); "
-          "p.command_torque(0.4, 0.3); [p.advance(0.002) for _ in range(200)]; ")
+_STATE = (
+    "from sim_bus.plant import Plant; from sim_bus.terrain import Terrain; import json; "
+    "p = Plant(terrain=Terrain.from_segments([(0.0, 0.0), (0.5, 10.0)])); p.reset(v_mps=0.5); "
+    "p.command_torque(0.4, 0.3); [p.advance(0.002) for _ in range(200)]; "
+)
 
 
 def test_twip_jit_0_runs_plain_python_with_the_same_result():
-    r = _subprocess(_STATE + "from sim_bus import kernel; "
-                    "print(json.dumps([kernel.JIT, kernel.JIT_STATUS, p.jit, p.s_m, p.theta_rad]))",
-                    TWIP_JIT="0")
+    r = _subprocess(
+        _STATE + "from sim_bus import kernel; "
+        "print(json.dumps([kernel.JIT, kernel.JIT_STATUS, p.jit, p.s_m, p.theta_rad]))",
+        TWIP_JIT="0",
+    )
     assert r.returncode == 0, r.stderr
     jit, status, plant_jit, s_m, theta = json.loads(r.stdout)
     assert (jit, plant_jit) == (False, False) and "TWIP_JIT=0" in status
@@ -90,8 +112,10 @@ def test_twip_jit_0_runs_plain_python_with_the_same_result():
     for _ in range(200):
         ref.advance(0.002)
     assert (s_m, theta) == (ref.s_m, ref.theta_rad)  # JSON round-trips floats exactly
-    r = _subprocess("from sim_bus.plant import Plant\ntry:\n    Plant(jit=True)\n"
-                    "except ValueError as e:\n    print(e)", TWIP_JIT="0")
+    r = _subprocess(
+        "from sim_bus.plant import Plant\ntry:\n    Plant(jit=True)\nexcept ValueError as e:\n    print(e)",
+        TWIP_JIT="0",
+    )
     assert "Plant.jit: the compiled kernel is not available: off (TWIP_JIT=0)" in r.stdout, r.stderr
 
 

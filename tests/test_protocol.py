@@ -1,5 +1,6 @@
 """Protocol values have one source, the DBC's value tables (hal/protocol.py), and decoded frames
 are unpacked by name against the DBC's signal order (MessageCodec.require_fields)."""
+
 from __future__ import annotations
 
 import re
@@ -15,7 +16,7 @@ from hal.dbc import load_database
 
 ROOT = Path(__file__).resolve().parent.parent
 
-_DBC = '''VERSION ""
+_DBC = """VERSION ""
 NS_ :
 BS_:
 BU_: A B
@@ -26,19 +27,27 @@ BO_ 17 M2: 8 A
  SG_ M2_State : 0|8@1+ (1,0) [0|255] "" B
 VAL_ 16 M1_State 0 "OFF" 1 "ON" ;
 VAL_ 17 M2_State 0 "OFF" 2 "ON" ;
-'''
+"""
 
 
 def test_the_enums_are_the_dbcs_value_tables():
     db = load_database()
-    for enum, msg, sig in ((P.FwState, "FwStatus", "FwStatus_State"), (P.Fault, "FwStatus", "FwStatus_Fault"),
-                           (P.DriveState, "MotorFb_L", "MotorFb_L_State"), (P.ImuStatus, "ImuMotion", "ImuMotion_Status"),
-                           (P.NmtState, "Heartbeat_HOST", "Heartbeat_HOST_State")):
+    for enum, msg, sig in (
+        (P.FwState, "FwStatus", "FwStatus_State"),
+        (P.Fault, "FwStatus", "FwStatus_Fault"),
+        (P.DriveState, "MotorFb_L", "MotorFb_L_State"),
+        (P.ImuStatus, "ImuMotion", "ImuMotion_Status"),
+        (P.NmtState, "Heartbeat_HOST", "Heartbeat_HOST_State"),
+    ):
         choices = db.get_message_by_name(msg).get_signal_by_name(sig).choices
         assert {m.value: m.name for m in enum} == {int(k): str(v) for k, v in choices.items()}, enum
     # the firmware's ints are those values
-    assert (S.BOOT, S.READY, S.BALANCING, S.FAULT) == (P.FwState.BOOT, P.FwState.READY, P.FwState.BALANCING,
-                                                       P.FwState.FAULT)
+    assert (S.BOOT, S.READY, S.BALANCING, S.FAULT) == (
+        P.FwState.BOOT,
+        P.FwState.READY,
+        P.FwState.BALANCING,
+        P.FwState.FAULT,
+    )
     assert S.F_IMU_TIMEOUT == P.Fault.IMU_TIMEOUT and S.FAULT_NAMES[S.F_IMU_TIMEOUT] == "imu timeout"
     assert P.fault_text(99) == "unknown fault 99"
 
@@ -64,10 +73,14 @@ def test_require_fields_names_both_orders():
 # repository's top (it prints nothing):
 #   grep -rnE "\b(state|fault|status|mode)[]\"']*\s*(==|!=|>=|<=|>|<)\s*[0-9]|\b(state|status|mode)\s*=\s*[0-9]" \
 #     -i --include=*.py firmware_py hal sim_bus tools | grep -v "hal/protocol.py\|<< \|# checked against the DBC"
-#   grep -rnE "\b([A-Z]+_)*(STATE|MODE|DRV|NMT|FAULT)(_[A-Z]+)*\s*=\s*[0-9]" --include=*.py firmware_py hal sim_bus tools \
+#   grep -rnE "\b([A-Z]+_)*(STATE|MODE|DRV|NMT|FAULT)(_[A-Z]+)*\s*=\s*[0-9]" --include=*.py \
+#     firmware_py hal sim_bus tools \
 #     | grep -v "hal/protocol.py\|<< \|# checked against the DBC"
-_LITERAL = re.compile(r"\b(state|fault|status|mode)[]\"']*\s*(==|!=|>=|<=|>|<)\s*[0-9]"
-                      r"|\b(state|status|mode)\s*=\s*[0-9]", re.IGNORECASE)
+_LITERAL = re.compile(
+    r"\b(state|fault|status|mode)[]\"']*\s*(==|!=|>=|<=|>|<)\s*[0-9]"
+    r"|\b(state|status|mode)\s*=\s*[0-9]",
+    re.IGNORECASE,
+)
 _CONSTANT = re.compile(r"\b([A-Z]+_)*(STATE|MODE|DRV|NMT|FAULT)(_[A-Z]+)*\s*=\s*[0-9]")
 
 

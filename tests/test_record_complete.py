@@ -9,6 +9,7 @@
   ``twip run`` exits 1, names the loss, prints no metrics, and ``info.json`` holds the count;
 * the recorder process writes its logs when it is stopped, and when its parent dies.
 """
+
 from __future__ import annotations
 
 import json
@@ -33,6 +34,7 @@ ID = {v: k for k, v in NAMES.items()}
 
 
 # --- the check itself ----------------------------------------------------------------------------
+
 
 def test_equal_counts_are_complete():
     c = check({"0x10": 5, "0x20": 3}, {"twip-fw": {"0x10": 5}, "twip-sim": {"0x20": 3}}, kernel_drops=0)
@@ -66,6 +68,7 @@ def test_tick_gaps_fail_and_a_silent_node_cannot_be_checked():
 
 # --- real runs -----------------------------------------------------------------------------------
 
+
 @pytest.mark.bus
 def test_a_lockstep_run_logs_every_frame_the_nodes_sent(tmp_path):
     sc = replace(build("ramp-climb"), duration_s=4.0)
@@ -93,17 +96,27 @@ LOSSY = {"TWIP_CAPTURE_STALL": "3000:1.5", "TWIP_CAPTURE_RCVBUF": "65536"}
 
 
 @pytest.mark.bus
-@pytest.mark.parametrize("argv", [
-    ["compare", "payload-longitudinal", "--controllers", "pid"],
-    ["demo", "--scenarios", "payload-longitudinal"],
-    ["faults", "--only", "none", "--scenarios", "climb"],
-], ids=["compare", "demo", "faults"])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["compare", "payload-longitudinal", "--controllers", "pid"],
+        ["demo", "--scenarios", "payload-longitudinal"],
+        ["faults", "--only", "none", "--scenarios", "climb"],
+    ],
+    ids=["compare", "demo", "faults"],
+)
 def test_compare_demo_and_faults_fail_on_an_incomplete_record(tmp_path, argv):
     """The commands that print tables from bus runs: exit 1 with the loss named, no table row
     from the lossy run."""
     out = ["--out", str(tmp_path / "f")] if argv[0] == "faults" else ["--plot", str(tmp_path / "p")]
-    r = subprocess.run([sys.executable, "-m", "tools.cli", *argv, *out], capture_output=True, text=True,
-                       env={**os.environ, **LOSSY}, timeout=600, cwd=tmp_path)
+    r = subprocess.run(
+        [sys.executable, "-m", "tools.cli", *argv, *out],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **LOSSY},
+        timeout=600,
+        cwd=tmp_path,
+    )
     assert r.returncode == 1, (r.stdout[-2000:], r.stderr[-2000:])
     assert "record incomplete" in r.stderr and "frames sent are not in the log" in r.stderr, r.stderr[-2000:]
     if argv[0] == "faults":
@@ -118,8 +131,25 @@ def test_a_recorder_that_cannot_keep_up_fails_the_run_and_names_the_loss(tmp_pat
     overflow it. The run must fail (exit 1), name the loss per message, print no table."""
     env = {**os.environ, **LOSSY}
     out = tmp_path / "lossy"
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "ramp-climb", "--controller", "pid",
-                        "--bus", "udp", "--out", str(out)], capture_output=True, text=True, env=env, timeout=600)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tools.cli",
+            "run",
+            "ramp-climb",
+            "--controller",
+            "pid",
+            "--bus",
+            "udp",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
     assert r.returncode == 1, (r.stdout[-2000:], r.stderr[-2000:])
     assert "record incomplete" in r.stderr and "frames sent are not in the log" in r.stderr, r.stderr[-2000:]
     assert "kernel dropped" in r.stderr
@@ -144,7 +174,8 @@ def test_the_recorder_writes_its_logs_when_its_parent_dies(tmp_path):
         f"cfg = BusConfig('udp_multicast', {cfg.channel!r}, None, {cfg.kwargs!r})\n"
         f"log = BusLogger(cfg, {str(tmp_path / 'run')!r}).start()\n"
         "print(log.ready['pid'], flush=True)\n"
-        "time.sleep(60)\n")
+        "time.sleep(60)\n"
+    )
     parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     try:
         rec_pid = int(parent.stdout.readline())
@@ -201,6 +232,7 @@ def test_check_record_reads_the_nodes_counters_from_their_stdout():
 
 def test_bus_logger_refuses_to_start_when_the_recorder_cannot_listen(tmp_path):
     from hal.bus import BusConfig
+
     bad = BusConfig("socketcan", "nosuchcan9")
     with pytest.raises(RuntimeError, match="recorder could not listen"):
         BusLogger(bad, tmp_path).start()
@@ -247,11 +279,19 @@ def test_raw_capture_converts_to_candump_and_blf(tmp_path):
     from tools import capture as C
 
     T0 = 1.765e9  # kernel receive times are wall-clock times (BLF stores a calendar start time)
-    msgs = [can.Message(timestamp=T0 + 0.0, arbitration_id=0x10, data=bytes([1, 2, 3]), is_extended_id=False),
-            can.Message(timestamp=T0 + 0.5, arbitration_id=0x1ABCDE, data=bytes(range(8)), is_extended_id=True),
-            can.Message(timestamp=T0 + 1.0, arbitration_id=0x20, is_remote_frame=True, dlc=2, is_extended_id=False),
-            can.Message(timestamp=T0 + 1.5, arbitration_id=0x30, data=bytes(range(12)), is_fd=True,
-                        bitrate_switch=True, is_extended_id=False)]
+    msgs = [
+        can.Message(timestamp=T0 + 0.0, arbitration_id=0x10, data=bytes([1, 2, 3]), is_extended_id=False),
+        can.Message(timestamp=T0 + 0.5, arbitration_id=0x1ABCDE, data=bytes(range(8)), is_extended_id=True),
+        can.Message(timestamp=T0 + 1.0, arbitration_id=0x20, is_remote_frame=True, dlc=2, is_extended_id=False),
+        can.Message(
+            timestamp=T0 + 1.5,
+            arbitration_id=0x30,
+            data=bytes(range(12)),
+            is_fd=True,
+            bitrate_switch=True,
+            is_extended_id=False,
+        ),
+    ]
     raw = tmp_path / C.RAW_NAME
     with open(raw, "wb") as f:
         for m in msgs:

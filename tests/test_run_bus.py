@@ -9,6 +9,7 @@ velocity RMSE and velocity drop within 10 % + 0.005 m/s, steady pitch and theta_
 0.2 deg, peak torque within 10 % + 0.05 N m, same fell. The log of the lockstep run must hold
 every tick (no row missing; a udp datagram lost to the logger is held and counted, <= 0.5 %).
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -76,7 +77,8 @@ def _wait_dead(pids, timeout=5.0) -> list:
 STUBBORN = textwrap.dedent("""
     import signal, subprocess, sys, time
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    g = subprocess.Popen([sys.executable, "-c", "import signal,time; signal.signal(signal.SIGTERM, signal.SIG_IGN); time.sleep(600)"])
+    ignore_term = "import signal,time; signal.signal(signal.SIGTERM, signal.SIG_IGN); time.sleep(600)"
+    g = subprocess.Popen([sys.executable, "-c", ignore_term])
     print(g.pid, flush=True)
     print("ready", file=sys.stderr, flush=True)
     time.sleep(600)
@@ -158,14 +160,21 @@ def test_procs_orchestrator_sigint_and_sigterm(tmp_path):
 
 def _twip_run(*args, timeout=900):
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
-    return subprocess.run([sys.executable, "-m", "tools.cli", "run", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=REPO, env=env)
+    return subprocess.run(
+        [sys.executable, "-m", "tools.cli", "run", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO,
+        env=env,
+    )
 
 
 @pytest.fixture(scope="module")
 def reference():
     from sim_bus.scenarios import build
     from tools import inprocess, metrics
+
     sc = build("ramp-climb")
     return metrics.compute(inprocess.run(sc, "ndob-pitchref"), sc)
 
@@ -177,12 +186,21 @@ def _close(a, b, rel, abs_):
 @pytest.mark.bus
 @pytest.mark.slow
 @needs_nodes
-@pytest.mark.parametrize("transport", [
-    "udp",
-    pytest.param("socketcan", marks=pytest.mark.skipif(
-        not VCAN_OK, reason="vcan0 not available: kernel has no CAN support"
-        if "kernel" in VCAN_REASON else f"vcan0 not available: {VCAN_REASON}")),
-])
+@pytest.mark.parametrize(
+    "transport",
+    [
+        "udp",
+        pytest.param(
+            "socketcan",
+            marks=pytest.mark.skipif(
+                not VCAN_OK,
+                reason="vcan0 not available: kernel has no CAN support"
+                if "kernel" in VCAN_REASON
+                else f"vcan0 not available: {VCAN_REASON}",
+            ),
+        ),
+    ],
+)
 def test_run_matches_inprocess(tmp_path, reference, transport):
     out = tmp_path / "run"
     r = _twip_run("ramp-climb", "--controller", "ndob-pitchref", "--bus", transport, "--out", str(out), "--json")

@@ -12,8 +12,19 @@ from sim_bus.sensors import SensorParams, Sensors, pitch_from_vertical
 from sim_bus.terrain import Terrain
 
 IDEAL = SensorParams(enabled=False)
-FIELDS = ("imu_pitch_rad", "imu_pitch_rate_rps", "imu_yaw_rate_rps", "imu_acc_x_mps2", "imu_acc_z_mps2",
-          "enc_r_counts", "enc_l_counts", "enc_r_rad", "enc_l_rad", "wheel_vel_r_rps", "wheel_vel_l_rps")
+FIELDS = (
+    "imu_pitch_rad",
+    "imu_pitch_rate_rps",
+    "imu_yaw_rate_rps",
+    "imu_acc_x_mps2",
+    "imu_acc_z_mps2",
+    "enc_r_counts",
+    "enc_l_counts",
+    "enc_r_rad",
+    "enc_l_rad",
+    "wheel_vel_r_rps",
+    "wheel_vel_l_rps",
+)
 
 
 def _moving_plant(slope_deg=0.0, psi=0.0):
@@ -92,10 +103,10 @@ def test_accelerometer_matches_finite_differences_of_imu_position(slope_deg, psi
         ax, az = reading.imu_acc_x_mps2, reading.imu_acc_z_mps2
         plant.advance(dt)
         p2, _, _ = frame(plant)
-        sf = (p2 - 2 * p1 + p0) / dt ** 2 - gravity
+        sf = (p2 - 2 * p1 + p0) / dt**2 - gravity
         assert ax == pytest.approx(float(sf @ f), abs=2e-3)
         assert az == pytest.approx(float(sf @ b), abs=2e-3)
-        dyn = max(dyn, float(np.linalg.norm((p2 - 2 * p1 + p0) / dt ** 2)))
+        dyn = max(dyn, float(np.linalg.norm((p2 - 2 * p1 + p0) / dt**2)))
     assert dyn > 0.5  # the IMU really accelerates: the case is not trivial
 
 
@@ -124,8 +135,17 @@ def test_encoders_are_floor_quantized():
     sensors = Sensors(SensorParams(encoder_counts_per_rev=cpr))  # noisy sensors: encoders are exact
     plant = Plant()
     step = 2 * math.pi / cpr
-    cases = {0.0: 0, 0.4 * step: 0, 1.001 * step: 1, 2.7 * step: 2, -0.2 * step: -1, -0.999 * step: -1,
-             -3.5 * step: -4, 123.456: 80480, -77.7: -50653}
+    cases = {
+        0.0: 0,
+        0.4 * step: 0,
+        1.001 * step: 1,
+        2.7 * step: 2,
+        -0.2 * step: -1,
+        -0.999 * step: -1,
+        -3.5 * step: -4,
+        123.456: 80480,
+        -77.7: -50653,
+    }
     for phi, counts in cases.items():
         plant.phi_rel_r_rad = phi
         plant.phi_rel_l_rad = -phi
@@ -225,11 +245,19 @@ def test_noise_statistics_as_configured():
 
 
 # -- validation -------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("field, value", [
-    ("imu_pitch_noise_rad", -0.1), ("gyro_bias_rps", float("nan")), ("acc_noise_mps2", "0.1"),
-    ("encoder_counts_per_rev", 0), ("encoder_counts_per_rev", 100.5), ("imu_height_m", float("inf")),
-    ("wheel_vel_noise_rps", -1e-3), ("enabled", 0),
-])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("imu_pitch_noise_rad", -0.1),
+        ("gyro_bias_rps", float("nan")),
+        ("acc_noise_mps2", "0.1"),
+        ("encoder_counts_per_rev", 0),
+        ("encoder_counts_per_rev", 100.5),
+        ("imu_height_m", float("inf")),
+        ("wheel_vel_noise_rps", -1e-3),
+        ("enabled", 0),
+    ],
+)
 def test_sensor_params_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=rf"SensorParams\.{field}: must be"):
         SensorParams(**{field: value})

@@ -47,14 +47,15 @@ FW_TX = [ID["Sync"], ID["MotorCmd_R"], ID["MotorCmd_L"], ID["Heartbeat_FW"]]
 # A short world that exercises everything in 0.4 s: the robot starts inside a slope blend, carries
 # a payload from t = 0 that is taken off at 0.25 s, and the command changes at 0.2 s.
 SCENARIO = Scenario(
-    name="test", figure="", description="test", duration_s=1.0,
+    name="test",
+    figure="",
+    description="test",
+    duration_s=1.0,
     terrain=((-1.0, 0.0), (0.02, 6.0)),
     commands=(Command(0.0, 0.5), Command(0.2, 0.0, 0.3)),
     payload_events=(PayloadEvent(0.0, 2.0, forward_m=0.1, height_m=0.3), PayloadEvent(0.25, 0.0)),
     seed=7,
 )
-
-
 
 
 def virtual_cfg() -> BusConfig:
@@ -93,7 +94,7 @@ class FakeFw:
 
     def sync(self, k: int, timeout: float = 2.0, retries: int = 0) -> list[tuple[int, bytes]]:
         """Send Sync(k), return the answer frames up to and including TruthDist(k)."""
-        for attempt in range(retries + 1):
+        for _attempt in range(retries + 1):
             self.bus.send(C["Sync"].encode(k, PERIOD_US))
             out: list[tuple[int, bytes]] = []
             end = time.monotonic() + timeout
@@ -109,12 +110,15 @@ class FakeFw:
                     return out
         raise AssertionError(f"no complete answer to Sync({k})")
 
-    def command(self, k: int, tau_r: float, tau_l: float, bad_crc_r: bool = False,
-                mode: int = 1) -> tuple[float, float]:
+    def command(
+        self, k: int, tau_r: float, tau_l: float, bad_crc_r: bool = False, mode: int = 1
+    ) -> tuple[float, float]:
         """Send MotorCmd_R/L for tick k; returns the torques as the wire carries them."""
         got = []
-        for codec, tx, tau, bad in ((C["MotorCmd_R"], self.tx_r, tau_r, bad_crc_r),
-                                    (C["MotorCmd_L"], self.tx_l, tau_l, False)):
+        for codec, tx, tau, bad in (
+            (C["MotorCmd_R"], self.tx_r, tau_r, bad_crc_r),
+            (C["MotorCmd_L"], self.tx_l, tau_l, False),
+        ):
             msg = codec.encode(0, 0, mode, tau, k & 0xFFFF)
             tx.protect(msg.data)
             if bad:
@@ -174,8 +178,9 @@ class ServerThread:
         return self.stats
 
 
-def lockstep_run(scenario: Scenario = SCENARIO, n: int = N_TICKS, bad_crc_tick: int | None = BAD_CRC_TICK,
-                 repeats=(), **kw):
+def lockstep_run(
+    scenario: Scenario = SCENARIO, n: int = N_TICKS, bad_crc_tick: int | None = BAD_CRC_TICK, repeats=(), **kw
+):
     """One lockstep run: returns (answers per tick, repeated answers, wire torques, fw, stats, server)."""
     cfg = virtual_cfg()
     srv = ServerThread(scenario, cfg, **kw)
@@ -213,8 +218,7 @@ def run_a():
 
 def direct_stepping(sc: Scenario, applied_torques, n: int):
     """Per tick: payload events due, sample, then the torques act over [t_k, t_k+1]."""
-    plant = Plant(PlantParams(friction_enabled=sc.friction, physics_rate_hz=2000),
-                  Terrain.from_segments(sc.terrain))
+    plant = Plant(PlantParams(friction_enabled=sc.friction, physics_rate_hz=2000), Terrain.from_segments(sc.terrain))
     plant.reset()
     sensors = Sensors(SensorParams(), seed=sc.seed)
     events = sorted(sc.payload_events, key=lambda e: e.t_s)
@@ -236,12 +240,13 @@ def expected_frames(plant: Plant, m, k: int) -> dict:
     psi = (plant.psi_rad + math.pi) % (2 * math.pi) - math.pi
     e = {
         "TruthPose": bytes(C["TruthPose"].encode(plant.x_m, plant.theta_rad, psi).data),
-        "TruthVel": bytes(C["TruthVel"].encode(plant.v_mps, plant.theta_rate_rps, plant.yaw_rate_rps,
-                                              k & 0xFFFF).data),
-        "TruthTerrain": bytes(C["TruthTerrain"].encode(plant.alpha_rad, plant.s_m,
-                                                      plant.terrain.height_m(plant.s_m)).data),
-        "TruthTorque": bytes(C["TruthTorque"].encode(plant.tau_r_applied_nm, plant.tau_l_applied_nm,
-                                                    k * PERIOD_US).data),
+        "TruthVel": bytes(C["TruthVel"].encode(plant.v_mps, plant.theta_rate_rps, plant.yaw_rate_rps, k & 0xFFFF).data),
+        "TruthTerrain": bytes(
+            C["TruthTerrain"].encode(plant.alpha_rad, plant.s_m, plant.terrain.height_m(plant.s_m)).data
+        ),
+        "TruthTorque": bytes(
+            C["TruthTorque"].encode(plant.tau_r_applied_nm, plant.tau_l_applied_nm, k * PERIOD_US).data
+        ),
         "MotorFb_R": (wrap_int24(m.enc_r_counts), m.wheel_vel_r_rps),
         "MotorFb_L": (wrap_int24(m.enc_l_counts), m.wheel_vel_l_rps),
         "ImuMotion": (m.imu_pitch_rad, m.imu_pitch_rate_rps, m.imu_yaw_rate_rps),
@@ -259,8 +264,9 @@ def true_disturbance(plant: Plant):
     mm, cc, gg = dynamics_terms(p, plant.theta_rad, plant.psi_rad, 0.0, *q)
     b = input_matrix(p)
     tau = (plant.tau_r_applied_nm, plant.tau_l_applied_nm)
-    return tuple(sum(mm[i][j] * qdd[j] for j in range(3)) + cc[i] + gg[i]
-                 - b[i][0] * tau[0] - b[i][1] * tau[1] for i in range(3))
+    return tuple(
+        sum(mm[i][j] * qdd[j] for j in range(3)) + cc[i] + gg[i] - b[i][0] * tau[0] - b[i][1] * tau[1] for i in range(3)
+    )
 
 
 def applied(torques, bad_crc_tick=BAD_CRC_TICK):
@@ -294,8 +300,13 @@ def test_answers_carry_the_right_ticks_in_protocol_order(run_a):
         names = [C[aid].name for aid, _ in ans]
         every5 = k % 5 == 0
         drive = ["DriveCmd"] if k % DRIVE_TICKS == 0 else []  # its 20 ms cycle (the change at 0.2 s is on it)
-        expect = drive + ["MotorFb_R", "MotorFb_L", "ImuMotion"] + (["ImuAccel"] if every5 else []) + (
-            ["MotorStatus_R", "MotorStatus_L"] if every5 else []) + ["TruthPose", "TruthVel", "TruthTerrain", "TruthTorque", "TruthDist"]
+        expect = (
+            drive
+            + ["MotorFb_R", "MotorFb_L", "ImuMotion"]
+            + (["ImuAccel"] if every5 else [])
+            + (["MotorStatus_R", "MotorStatus_L"] if every5 else [])
+            + ["TruthPose", "TruthVel", "TruthTerrain", "TruthTorque", "TruthDist"]
+        )
         assert names == expect, k
         assert C["MotorFb_R"].decode(one(ans, "MotorFb_R"))[5] == k & 0xFF
         assert C["MotorFb_L"].decode(one(ans, "MotorFb_L"))[5] == k & 0xFF
@@ -331,14 +342,21 @@ def test_drive_commands_follow_the_scenario(run_a):
 def test_drive_command_goes_out_on_change_between_cycles():
     """Cycle-and-on-change: a command change off the 20 ms grid is sent on the tick it takes effect
     (as tools/inprocess applies it), and the cycle restarts from there; drive_period_s=0: every Sync."""
-    sc = Scenario(name="t", figure="", description="", duration_s=1.0, terrain=((-1.0, 0.0),),
-                  commands=(Command(0.0, 0.0), Command(0.013, 0.4)), seed=1)
+    sc = Scenario(
+        name="t",
+        figure="",
+        description="",
+        duration_s=1.0,
+        terrain=((-1.0, 0.0),),
+        commands=(Command(0.0, 0.0), Command(0.013, 0.4)),
+        seed=1,
+    )
     sent = []
     node = ScenarioNode(sc)
     plant = Plant(PlantParams())
     for k in range(40):
         node.update(plant, k * DT)
-        node.send_drive(lambda m: sent.append((k, C["DriveCmd"].decode(m.data)[5])), k * DT)
+        node.send_drive(lambda m, k=k: sent.append((k, C["DriveCmd"].decode(m.data)[5])), k * DT)
     # 0.013 s falls in tick 7 (t_7 = 0.014 s is the first tick at or after it)
     assert [k for k, _ in sent] == [0, 7, 17, 27, 37]
     assert [v for _, v in sent] == [0.0, pytest.approx(0.4), pytest.approx(0.4), pytest.approx(0.4), pytest.approx(0.4)]
@@ -346,7 +364,7 @@ def test_drive_command_goes_out_on_change_between_cycles():
     node = ScenarioNode(sc, drive_period_s=0.0)
     for k in range(5):
         node.update(plant, k * DT)
-        node.send_drive(lambda m: every.append(k), k * DT)
+        node.send_drive(lambda m, k=k: every.append(k), k * DT)
     assert every == [0, 1, 2, 3, 4]
     with pytest.raises(ValueError, match="drive_period_s"):
         ScenarioNode(sc, drive_period_s=-1.0)
@@ -362,9 +380,13 @@ def test_truth_and_feedback_equal_direct_stepping(run_a):
         state = 0 if k == 0 else 1  # torque mode once the first MotorCmd arrived
         for side in "RL":
             name = f"MotorFb_{side}"
-            assert payload_bits(one(ans, name)) == payload_bits(encoded(name, 0, 0, state, *e[name], k & 0xFF)), (k, name)
+            assert payload_bits(one(ans, name)) == payload_bits(encoded(name, 0, 0, state, *e[name], k & 0xFF)), (
+                k,
+                name,
+            )
         assert payload_bits(one(ans, "ImuMotion")) == payload_bits(
-            encoded("ImuMotion", 0, 0, 0, *e["ImuMotion"], k & 0xFF)), k
+            encoded("ImuMotion", 0, 0, 0, *e["ImuMotion"], k & 0xFF)
+        ), k
         if k % 5 == 0:
             ax, az = e["ImuAccel"]
             assert payload_bits(one(ans, "ImuAccel")) == payload_bits(encoded("ImuAccel", 0, 0, ax, 0.0, az, 0.0)), k
@@ -469,8 +491,7 @@ def test_watchdog_drops_torque_and_reports_it():
             while time.monotonic() - t_last < LOCKSTEP_STALL_S + 0.35:
                 m = fw.recv(0.05)
                 if m is not None and m.arbitration_id in (ID["MotorStatus_R"], ID["MotorStatus_L"]):
-                    status.append((time.monotonic() - t_last, m.arbitration_id,
-                                   C[m.arbitration_id].decode(m.data)[1]))
+                    status.append((time.monotonic() - t_last, m.arbitration_id, C[m.arbitration_id].decode(m.data)[1]))
             tripped = [s for s in status if s[2] & FAULT_WATCHDOG]
             assert {s[1] for s in tripped} == {ID["MotorStatus_R"], ID["MotorStatus_L"]}
             # not before 1.1 s of silence: the stall clock starts at the last Sync, which comes
@@ -485,7 +506,10 @@ def test_watchdog_drops_torque_and_reports_it():
                     assert C[f"MotorFb_{side}"].decode(one(ans, f"MotorFb_{side}"))[2] == 2
                     # (the 20 Hz status may interleave with the tick's answer: take the tick's own, last)
                     if k % 5 == 0:
-                        assert C[f"MotorStatus_{side}"].decode(frames_of(ans, f"MotorStatus_{side}")[-1])[1] & FAULT_WATCHDOG
+                        assert (
+                            C[f"MotorStatus_{side}"].decode(frames_of(ans, f"MotorStatus_{side}")[-1])[1]
+                            & FAULT_WATCHDOG
+                        )
             tr, tl, _ = C["TruthTorque"].decode(one(ans, "TruthTorque"))
             assert tr == 0.0 and tl == 0.0  # 10 ticks of zero command: e^-10 of the 2 ms lag is left
             # a new command re-arms it
@@ -596,7 +620,8 @@ def test_truth_dist_formula_matches_dynamics_terms():
     plant.command_torque(2.0, -1.0)
     plant.advance(0.01)
     assert TruthNode(plant.params, make_codecs()).disturbance(plant) == pytest.approx(
-        true_disturbance(plant), rel=1e-9, abs=1e-9)
+        true_disturbance(plant), rel=1e-9, abs=1e-9
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -647,9 +672,25 @@ def test_subprocess_twip_sim_over_udp_multicast(tmp_path):
     n = 50
     cfg = unique_udp_channel()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sim_bus.main", "ramp-climb", "--seed", "3", *_udp_args(cfg),
-         "--idle-timeout", "5", "--max-wall", "30"],
-        cwd=REPO, env=_child_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-m",
+            "sim_bus.main",
+            "ramp-climb",
+            "--seed",
+            "3",
+            *_udp_args(cfg),
+            "--idle-timeout",
+            "5",
+            "--max-wall",
+            "30",
+        ],
+        cwd=REPO,
+        env=_child_env(tmp_path),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         with open_node_bus(cfg, tx_ids=FW_TX) as bus:
             fw = FakeFw(bus)
@@ -680,7 +721,12 @@ def test_subprocess_sigterm_is_a_clean_exit(tmp_path):
     cfg = unique_udp_channel()
     proc = subprocess.Popen(
         [sys.executable, "-m", "sim_bus.main", "payload-lateral", *_udp_args(cfg), "--max-wall", "30"],
-        cwd=REPO, env=_child_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        cwd=REPO,
+        env=_child_env(tmp_path),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         with open_node_bus(cfg, tx_ids=FW_TX) as bus:
             fw = FakeFw(bus)

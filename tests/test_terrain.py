@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -24,8 +25,20 @@ def test_flat_is_level_everywhere():
 
 def test_constant_segments_and_blend_midpoints():
     t = Terrain.from_segments(PROFILE, transition_m=0.3)
-    for s, deg in ((-100.0, 0.0), (0.849, 0.0), (1.0, 5.0), (1.151, 10.0), (2.0, 10.0),
-                   (3.0, 2.0), (3.25, -6.0), (3.5, 9.5), (4.0, 25.0), (7.0, 25.0), (8.0, 12.5), (100.0, 0.0)):
+    for s, deg in (
+        (-100.0, 0.0),
+        (0.849, 0.0),
+        (1.0, 5.0),
+        (1.151, 10.0),
+        (2.0, 10.0),
+        (3.0, 2.0),
+        (3.25, -6.0),
+        (3.5, 9.5),
+        (4.0, 25.0),
+        (7.0, 25.0),
+        (8.0, 12.5),
+        (100.0, 0.0),
+    ):
         assert math.degrees(t.slope_rad(s)) == pytest.approx(deg, abs=1e-9), s
 
 
@@ -46,7 +59,8 @@ def test_blend_is_c1():
         assert da == pytest.approx(num, abs=1e-5)
     # bounded: max |d alpha/ds| = (pi/2) |delta alpha| / w
     assert max(abs(t.slope_and_gradient(float(s))[1]) for s in np.linspace(3.3, 3.7, 401)) <= (
-        math.pi / 2 * math.radians(31.0) / w + 1e-12)
+        math.pi / 2 * math.radians(31.0) / w + 1e-12
+    )
 
 
 def test_step_transition_when_width_zero():
@@ -81,17 +95,20 @@ def test_height_is_continuous_at_edges():
         assert abs(t.height_m(e + 1e-12) - t.height_m(e - 1e-12)) < 1e-11
 
 
-@pytest.mark.parametrize("segments, transition, field", [
-    ([], 0.3, "segments"),
-    ([(0.0, 60.0)], 0.3, "segments"),
-    ([(0.0, 0.0), (1.0, -61.0)], 0.3, "segments"),
-    ([(0.0, 0.0), (-1.0, 5.0)], 0.3, "segments"),  # not sorted
-    ([(0.0, 0.0), (0.2, 5.0)], 0.3, "segments"),  # blends would overlap
-    ([(0.0, 0.0), (float("nan"), 5.0)], 0.3, "segments"),
-    ([(0.0, "steep")], 0.3, "segments"),
-    ([(0.0, 0.0)], -0.1, "transition_m"),
-    ([(0.0, 0.0)], float("inf"), "transition_m"),
-])
+@pytest.mark.parametrize(
+    "segments, transition, field",
+    [
+        ([], 0.3, "segments"),
+        ([(0.0, 60.0)], 0.3, "segments"),
+        ([(0.0, 0.0), (1.0, -61.0)], 0.3, "segments"),
+        ([(0.0, 0.0), (-1.0, 5.0)], 0.3, "segments"),  # not sorted
+        ([(0.0, 0.0), (0.2, 5.0)], 0.3, "segments"),  # blends would overlap
+        ([(0.0, 0.0), (float("nan"), 5.0)], 0.3, "segments"),
+        ([(0.0, "steep")], 0.3, "segments"),
+        ([(0.0, 0.0)], -0.1, "transition_m"),
+        ([(0.0, 0.0)], float("inf"), "transition_m"),
+    ],
+)
 def test_validation_names_the_field(segments, transition, field):
     with pytest.raises(ValueError, match=rf"Terrain\.{field}:"):
         Terrain.from_segments(segments, transition_m=transition)
@@ -99,17 +116,17 @@ def test_validation_names_the_field(segments, transition, field):
 
 def test_frozen_and_hashable():
     t = Terrain.from_segments(PROFILE)
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         t.transition_m = 1.0
     assert t == Terrain.from_segments(PROFILE) and hash(t) == hash(Terrain.from_segments(PROFILE))
 
 
 _SPAN_TERRAIN = Terrain.from_segments([(0.0, 0.0), (10.0, 10.0), (30.0, -5.0)])
-_LOOKUPS = [("plain", kernel.plain().slope_lookup,
-             (_SPAN_TERRAIN.edges_m, _SPAN_TERRAIN.slopes_rad))]
+_LOOKUPS = [("plain", kernel.plain().slope_lookup, (_SPAN_TERRAIN.edges_m, _SPAN_TERRAIN.slopes_rad))]
 if kernel.JIT:
-    _LOOKUPS.append(("compiled", kernel.slope_lookup,
-                     (np.asarray(_SPAN_TERRAIN.edges_m), np.asarray(_SPAN_TERRAIN.slopes_rad))))
+    _LOOKUPS.append(
+        ("compiled", kernel.slope_lookup, (np.asarray(_SPAN_TERRAIN.edges_m), np.asarray(_SPAN_TERRAIN.slopes_rad)))
+    )
 
 
 @pytest.mark.parametrize("form, lookup, arrays", _LOOKUPS, ids=[c[0] for c in _LOOKUPS])

@@ -1,5 +1,6 @@
 """The real firmware loop and the real simulator server in one process, on python-can's virtual
 interface (two threads): the same code paths as twip-fw / twip-sim, no sockets."""
+
 import threading
 import uuid
 from dataclasses import replace
@@ -40,6 +41,7 @@ def test_virtual_bus_run_matches_direct_calls():
     assert status["state"] == "BALANCING" and status["missed_feedback"] == 0
     # the truth the simulator sent, against the one-process run
     from hal.codec import CodecSet
+
     c = CodecSet.from_dbc()
     pose_id = c["TruthPose"].frame_id
     xs, pitches = [], []

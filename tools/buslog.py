@@ -11,6 +11,7 @@ and ``cantools decode`` do not expect as a channel).
 
 The log is read back into a Record by :func:`tools.logparse.record_from_log`.
 """
+
 from __future__ import annotations
 
 import json
@@ -84,8 +85,14 @@ class BusLogger:
     slow first import on a loaded or emulated machine is waited for, never assumed fast).
     """
 
-    def __init__(self, config: BusConfig, out_dir: os.PathLike | str, rcvbuf: int | None = None,
-                 ready_timeout_s: float = 120.0, stop_timeout_s: float = 600.0) -> None:
+    def __init__(
+        self,
+        config: BusConfig,
+        out_dir: os.PathLike | str,
+        rcvbuf: int | None = None,
+        ready_timeout_s: float = 120.0,
+        stop_timeout_s: float = 600.0,
+    ) -> None:
         self.config = config
         self.out_dir = Path(out_dir)
         if rcvbuf is None:
@@ -132,8 +139,10 @@ class BusLogger:
     # -- in a thread (virtual and other one-process interfaces) --------------------------------
     def _start_thread(self) -> None:
         self.bus = open_bus(self.config)
-        self._writers = [can.CanutilsLogWriter(self.paths["candump"], channel=self.channel),
-                         can.BLFWriter(self.paths["blf"], channel=1)]
+        self._writers = [
+            can.CanutilsLogWriter(self.paths["candump"], channel=self.channel),
+            can.BLFWriter(self.paths["blf"], channel=1),
+        ]
         self.notifier = can.Notifier(self.bus, [self._tag, *self._writers], timeout=0.05)
 
     def _stop_thread(self) -> None:
@@ -153,9 +162,14 @@ class BusLogger:
         bus, self.bus = self.bus, None
         if bus is not None:
             bus.shutdown()
-        self.summary = {"frames": self._tag.count, "captured": self._tag.count, "kernel_drops": None,
-                        "per_id": {f"0x{i:X}": n for i, n in sorted(self._tag.per_id.items())},
-                        "errors": self._tag.errors + errors, "recorder": "thread"}
+        self.summary = {
+            "frames": self._tag.count,
+            "captured": self._tag.count,
+            "kernel_drops": None,
+            "per_id": {f"0x{i:X}": n for i, n in sorted(self._tag.per_id.items())},
+            "errors": self._tag.errors + errors,
+            "recorder": "thread",
+        }
 
     # -- in its own process (udp_multicast, socketcan) -----------------------------------------
     def _read_stdout(self, stream) -> None:
@@ -170,15 +184,33 @@ class BusLogger:
 
     def _start_process(self) -> None:
         cfg = self.config
-        argv = [sys.executable, "-m", "tools.capture", "--out", str(self.out_dir), "--interface",
-                str(cfg.interface), "--channel", str(cfg.channel), "--log-channel", self.channel,
-                "--rcvbuf", str(self.rcvbuf)]
+        argv = [
+            sys.executable,
+            "-m",
+            "tools.capture",
+            "--out",
+            str(self.out_dir),
+            "--interface",
+            str(cfg.interface),
+            "--channel",
+            str(cfg.channel),
+            "--log-channel",
+            self.channel,
+            "--rcvbuf",
+            str(self.rcvbuf),
+        ]
         port = cfg.kwargs.get("port")
         if port is not None:
             argv += ["--port", str(port)]
-        self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, text=True, start_new_session=True,
-                                     preexec_fn=set_pdeathsig if sys.platform.startswith("linux") else None)
+        self.proc = subprocess.Popen(
+            argv,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+            preexec_fn=set_pdeathsig if sys.platform.startswith("linux") else None,
+        )
         for target, stream in ((self._read_stdout, self.proc.stdout), (self._read_stderr, self.proc.stderr)):
             th = threading.Thread(target=target, args=(stream,), daemon=True, name="twip-recorder-io")
             th.start()
@@ -215,9 +247,15 @@ class BusLogger:
                 break
         if summary is None:
             tail = "".join(self._stderr[-5:]).strip()
-            summary = {"frames": 0, "per_id": {}, "kernel_drops": None,
-                       "errors": [f"the bus recorder ended (exit code {proc.returncode}) without a summary"
-                                  + (f": {tail}" if tail else "")]}
+            summary = {
+                "frames": 0,
+                "per_id": {},
+                "kernel_drops": None,
+                "errors": [
+                    f"the bus recorder ended (exit code {proc.returncode}) without a summary"
+                    + (f": {tail}" if tail else "")
+                ],
+            }
         summary["errors"] = list(summary.get("errors", [])) + errors
         summary["recorder"] = "process"
         self.summary = summary

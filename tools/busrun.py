@@ -8,6 +8,7 @@ from the recorded log alone (:func:`tools.logparse.record_from_log`), so they me
 over the bus. :func:`run_over_bus` is the same run as a ``tools.compare`` runner; the ``twip run``
 command line is ``tools/cmd_run.py``.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -174,10 +175,19 @@ def _tail(text: str, n: int = 8) -> str:
     return "\n".join(text.rstrip().splitlines()[-n:])
 
 
-def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
-                 out_dir: str | Path | None = None, timeout: float | None = None,
-                 rate_hz: float | None = None, echo_stderr=None, fw_args=(), sim_args=(),
-                 record: bool = True) -> tuple:
+def run_over_bus(
+    scenario,
+    mode: str,
+    bus: Any = None,
+    realtime: bool = False,
+    out_dir: str | Path | None = None,
+    timeout: float | None = None,
+    rate_hz: float | None = None,
+    echo_stderr=None,
+    fw_args=(),
+    sim_args=(),
+    record: bool = True,
+) -> tuple:
     """Run ``scenario`` (a Scenario or a name) with controller ``mode`` over the bus.
 
     Returns ``(Record, info)``; the Record is rebuilt from the candump log alone. ``info``:
@@ -201,13 +211,43 @@ def run_over_bus(scenario, mode: str, bus: Any = None, realtime: bool = False,
     py = sys.executable
     bargs = bus_args(cfg)
     rt = ["--realtime"] if realtime else []
-    sim_argv = [py, "-m", "sim_bus.main", *scenario_args(sc), *rt, *bargs, *sim_args,
-                "--idle-timeout", f"{SIM_IDLE_TIMEOUT_S:g}", "--max-wall", f"{timeout + 15:g}"]
-    fw_argv = [py, "-m", "firmware_py.main", "--controller", mode, "--ticks", str(ticks),
-               "--rate", f"{rate:g}", *rt, *bargs, *fw_args]
-    info: dict[str, Any] = {"scenario": sc.name, "controller": mode, "bus": bus_info(cfg),
-                            "realtime": realtime, "ticks": ticks, "out_dir": str(out),
-                            "argv": {"sim": sim_argv, "fw": fw_argv}, "errors": []}
+    sim_argv = [
+        py,
+        "-m",
+        "sim_bus.main",
+        *scenario_args(sc),
+        *rt,
+        *bargs,
+        *sim_args,
+        "--idle-timeout",
+        f"{SIM_IDLE_TIMEOUT_S:g}",
+        "--max-wall",
+        f"{timeout + 15:g}",
+    ]
+    fw_argv = [
+        py,
+        "-m",
+        "firmware_py.main",
+        "--controller",
+        mode,
+        "--ticks",
+        str(ticks),
+        "--rate",
+        f"{rate:g}",
+        *rt,
+        *bargs,
+        *fw_args,
+    ]
+    info: dict[str, Any] = {
+        "scenario": sc.name,
+        "controller": mode,
+        "bus": bus_info(cfg),
+        "realtime": realtime,
+        "ticks": ticks,
+        "out_dir": str(out),
+        "argv": {"sim": sim_argv, "fw": fw_argv},
+        "errors": [],
+    }
     errors: list[str] = info["errors"]
     t0 = time.monotonic()
     logger = BusLogger(cfg, out) if record else None

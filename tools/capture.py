@@ -31,6 +31,7 @@ received, a SocketCAN frame as python-can's ``recv`` built it, packed. Decoding 
 Test hooks (environment): ``TWIP_CAPTURE_STALL=FRAMES:SECONDS`` stops reading for SECONDS after
 FRAMES frames, once (a recorder that cannot keep up, to see a run fail with the loss named).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -124,6 +125,7 @@ class Capture:
         elif name == "SocketcanBus":
             self._take = self._take_socketcan
             from can.interfaces.udp_multicast.utils import pack_message
+
             self._pack = pack_message
         else:
             raise ValueError(f"the recorder process reads udp_multicast or socketcan, not {name}")
@@ -202,7 +204,7 @@ def read_raw(path: Path):
                 off += hdr
                 if off + n > size:
                     return
-                yield ts, kind, buf[off:off + n]
+                yield ts, kind, buf[off : off + n]
                 off += n
 
 
@@ -237,23 +239,28 @@ def convert(raw_path: Path, log_path: Path, blf_path: Path, channel: str) -> dic
     finally:
         for w in writers:
             w.stop()
-    return {"frames": frames, "undecodable": bad,
-            "per_id": {f"0x{i:X}": n for i, n in sorted(per_id.items())}}
+    return {"frames": frames, "undecodable": bad, "per_id": {f"0x{i:X}": n for i, n in sorted(per_id.items())}}
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m tools.capture",
         description="Record a bus (udp_multicast or socketcan) without losing frames: raw first, "
-                    "candump and BLF logs on SIGTERM/SIGINT. Prints one JSON line when ready and "
-                    "one with the summary (also in capture.json) at the end.")
+        "candump and BLF logs on SIGTERM/SIGINT. Prints one JSON line when ready and "
+        "one with the summary (also in capture.json) at the end.",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="directory for bus.log, bus.blf, capture.json")
     p.add_argument("--interface", required=True, choices=("udp_multicast", "socketcan"))
     p.add_argument("--channel", required=True, help="udp_multicast group or SocketCAN device")
     p.add_argument("--port", type=int, help="udp_multicast UDP port")
     p.add_argument("--log-channel", default="can0", help="channel name written into the logs (default can0)")
-    p.add_argument("--rcvbuf", type=int, default=DEFAULT_RCVBUF, metavar="BYTES",
-                   help=f"receive buffer to ask for (default {DEFAULT_RCVBUF >> 20} MiB)")
+    p.add_argument(
+        "--rcvbuf",
+        type=int,
+        default=DEFAULT_RCVBUF,
+        metavar="BYTES",
+        help=f"receive buffer to ask for (default {DEFAULT_RCVBUF >> 20} MiB)",
+    )
     p.add_argument("--keep-raw", action="store_true", help="keep bus.raw after the logs are written")
     return p
 
@@ -288,8 +295,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cap = Capture(bus, out / RAW_NAME, rcvbuf=args.rcvbuf)
         cap.stop_requested = bool(stop)
-        print(json.dumps({"ready": {"pid": os.getpid(), "rcvbuf_bytes": cap.rcvbuf_bytes,
-                                    "rcvbuf_how": cap.rcvbuf_how}}), flush=True)
+        print(
+            json.dumps({"ready": {"pid": os.getpid(), "rcvbuf_bytes": cap.rcvbuf_bytes, "rcvbuf_how": cap.rcvbuf_how}}),
+            flush=True,
+        )
         try:
             cap.run()
         except Exception as exc:  # noqa: BLE001 - still write what was taken
@@ -298,9 +307,14 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         bus.shutdown()
     t1 = time.monotonic()
-    summary: dict[str, Any] = {"captured": cap.frames, "kernel_drops": drops, "rcvbuf_bytes": cap.rcvbuf_bytes,
-                               "rcvbuf_how": cap.rcvbuf_how, "peak_queue_bytes": cap.peak_queue_bytes,
-                               "receive_s": round(t1 - t0, 3)}
+    summary: dict[str, Any] = {
+        "captured": cap.frames,
+        "kernel_drops": drops,
+        "rcvbuf_bytes": cap.rcvbuf_bytes,
+        "rcvbuf_how": cap.rcvbuf_how,
+        "peak_queue_bytes": cap.peak_queue_bytes,
+        "receive_s": round(t1 - t0, 3),
+    }
     try:
         summary.update(convert(out / RAW_NAME, out / "bus.log", out / "bus.blf", args.log_channel))
         if not args.keep_raw:

@@ -2,6 +2,7 @@
 
 Exit codes: 0 success, 1 a run failed or a check did not hold, 2 bad usage or bad input.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -17,7 +18,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="twip",
         description="TWIP balancing controller (Kim & Kwon 2022): run the seed's scenarios, compare "
-                    "the PID, conventional NDOB and proposed NDOB + pitch reference controllers.")
+        "the PID, conventional NDOB and proposed NDOB + pitch reference controllers.",
+    )
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for mod in COMMANDS:
         mod.add_subparser(sub)

@@ -1,4 +1,5 @@
 """``twip bench``: performance figures of the controller, the firmware tick, the simulator and the bus runs."""
+
 from __future__ import annotations
 
 import json
@@ -13,23 +14,39 @@ from .errors import UsageError
 
 def add_subparser(sub) -> None:
     p = sub.add_parser(
-        "bench", help="performance figures: controller step, firmware tick, allocation, plant, lockstep and "
-                      "real-time runs",
+        "bench",
+        help="performance figures: controller step, firmware tick, allocation, plant, lockstep and real-time runs",
         description="Measure the controller step per mode, the firmware's full tick compute (bus calls excluded) "
-                    "against the same tick done with cantools and numpy, allocation and gc across the ticks, the "
-                    "plant's RK4 substeps per second, the lockstep real-time factor of ramp-climb per transport "
-                    "and the wall-clock loop at 500 Hz and 1 kHz over udp_multicast with a time.sleep baseline. "
-                    "Figures are printed, never judged. A full run takes a few minutes; --quick about a minute.")
-    p.add_argument("--quick", action="store_true",
-                   help="smaller counts (20,000 steps and ticks), the climb's first 4 s, 3 s real-time runs")
+        "against the same tick done with cantools and numpy, allocation and gc across the ticks, the "
+        "plant's RK4 substeps per second, the lockstep real-time factor of ramp-climb per transport "
+        "and the wall-clock loop at 500 Hz and 1 kHz over udp_multicast with a time.sleep baseline. "
+        "Figures are printed, never judged. A full run takes a few minutes; --quick about a minute.",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="smaller counts (20,000 steps and ticks), the climb's first 4 s, 3 s real-time runs",
+    )
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    p.add_argument("--rt-options", default="", metavar="'OPTS'",
-                   help="extra twip-fw options for the real-time runs, e.g. \"--gc-freeze --spin-us 200\": each "
-                        "real-time case runs without and with them (a single option: --rt-options=--gc-freeze)")
-    p.add_argument("--sections", default=",".join(SECTIONS), metavar="LIST",
-                   help=f"comma-separated subset of {','.join(SECTIONS)} (default: all)")
-    p.add_argument("--realtime-s", type=float, metavar="S",
-                   help="duration of each real-time case and of the sleep baseline (default 20 s, --quick 3 s)")
+    p.add_argument(
+        "--rt-options",
+        default="",
+        metavar="'OPTS'",
+        help='extra twip-fw options for the real-time runs, e.g. "--gc-freeze --spin-us 200": each '
+        "real-time case runs without and with them (a single option: --rt-options=--gc-freeze)",
+    )
+    p.add_argument(
+        "--sections",
+        default=",".join(SECTIONS),
+        metavar="LIST",
+        help=f"comma-separated subset of {','.join(SECTIONS)} (default: all)",
+    )
+    p.add_argument(
+        "--realtime-s",
+        type=float,
+        metavar="S",
+        help="duration of each real-time case and of the sleep baseline (default 20 s, --quick 3 s)",
+    )
     p.set_defaults(func=_do_bench)
 
 
@@ -48,8 +65,7 @@ def _do_bench(args) -> int:
     def progress(msg: str) -> None:
         print(f"twip bench: {msg} ...", file=sys.stderr, flush=True)
 
-    res = run_all(quick=args.quick, rt_options=opts, sections=sections, progress=progress,
-                  realtime_s=args.realtime_s)
+    res = run_all(quick=args.quick, rt_options=opts, sections=sections, progress=progress, realtime_s=args.realtime_s)
     if args.json:
         print(json.dumps(res, indent=2, default=str))
     else:

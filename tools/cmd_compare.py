@@ -1,4 +1,5 @@
 """``twip compare`` and ``twip demo``: the three controllers on the seed's scenarios."""
+
 from __future__ import annotations
 
 import json
@@ -18,35 +19,49 @@ def _scenario_options(p) -> None:
     p.add_argument("--slope", type=float, metavar="DEG", help="override the ramp's slope (negative: downhill)")
     p.add_argument("--speed", type=float, metavar="MPS", help="override the driving speed, in m/s")
     p.add_argument("--payload", type=float, metavar="KG", help="override the payload mass, in kg")
-    p.add_argument("--no-friction", action="store_true",
-                   help="switch the plant's axle friction and rolling resistance off (point contact)")
+    p.add_argument(
+        "--no-friction",
+        action="store_true",
+        help="switch the plant's axle friction and rolling resistance off (point contact)",
+    )
     p.add_argument("--seed", type=int, metavar="N", help="seed of the sensor noise (default: 0)")
 
 
 def add_subparser(sub) -> None:
-    p = sub.add_parser("compare", help="run the three controllers on a scenario and print the table",
-                       description="Run pid, ndob and ndob-pitchref on SCENARIO and print their metrics.")
-    p.add_argument("scenario", choices=list(BUILDERS), metavar="SCENARIO",
-                   help="one of: " + ", ".join(BUILDERS))
+    p = sub.add_parser(
+        "compare",
+        help="run the three controllers on a scenario and print the table",
+        description="Run pid, ndob and ndob-pitchref on SCENARIO and print their metrics.",
+    )
+    p.add_argument("scenario", choices=list(BUILDERS), metavar="SCENARIO", help="one of: " + ", ".join(BUILDERS))
     _scenario_options(p)
-    p.add_argument("--controllers", default=",".join(MODES),
-                   help="comma-separated subset of " + ",".join(MODES))
+    p.add_argument("--controllers", default=",".join(MODES), help="comma-separated subset of " + ",".join(MODES))
     p.add_argument("--plot", metavar="DIR", help="write the scenario's figure (PNG) into DIR")
-    p.add_argument("--bus", choices=("inprocess", "udp", "socketcan", "auto"), default="auto",
-                   help="where each run happens: inprocess (one process, direct calls) or over a CAN bus with "
-                        "twip-sim + twip-fw (as twip run): udp (udp_multicast on loopback), socketcan (vcan0), "
-                        "auto (default: vcan0 where it is up, else udp)")
+    p.add_argument(
+        "--bus",
+        choices=("inprocess", "udp", "socketcan", "auto"),
+        default="auto",
+        help="where each run happens: inprocess (one process, direct calls) or over a CAN bus with "
+        "twip-sim + twip-fw (as twip run): udp (udp_multicast on loopback), socketcan (vcan0), "
+        "auto (default: vcan0 where it is up, else udp)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=_do_compare)
 
-    d = sub.add_parser("demo", help="every scenario, three controllers: tables and figures",
-                       description="Run every scenario with the three controllers, print the tables, "
-                                   "write one PNG per scenario.")
+    d = sub.add_parser(
+        "demo",
+        help="every scenario, three controllers: tables and figures",
+        description="Run every scenario with the three controllers, print the tables, write one PNG per scenario.",
+    )
     d.add_argument("--plot", metavar="DIR", default="out", help="directory for the PNGs (default: out)")
     d.add_argument("--json", metavar="FILE", help="also write all results as JSON to FILE")
-    d.add_argument("--bus", choices=("inprocess", "udp", "socketcan", "auto"), default="auto",
-                   help="inprocess (direct calls, about 30 s in all) or over a CAN bus with twip-sim + twip-fw "
-                        "(default auto: vcan0 where it is up, else udp_multicast; about 10 s per run)")
+    d.add_argument(
+        "--bus",
+        choices=("inprocess", "udp", "socketcan", "auto"),
+        default="auto",
+        help="inprocess (direct calls, about 30 s in all) or over a CAN bus with twip-sim + twip-fw "
+        "(default auto: vcan0 where it is up, else udp_multicast; about 10 s per run)",
+    )
     d.add_argument("--scenarios", help="comma-separated subset of the scenarios (default: all)")
     d.set_defaults(func=_do_demo)
 
@@ -84,8 +99,10 @@ class BusRunner:
         logged = sum(r["logged"] for r in rs)
         drops = sum(r.get("kernel_drops") or 0 for r in rs)
         ok = sum(1 for r in rs if r["complete"])
-        return (f"records: {ok} of {len(rs)} runs complete, {logged:,} frames logged = frames sent "
-                f"(per message, against the nodes' counters), kernel drops {drops}")
+        return (
+            f"records: {ok} of {len(rs)} runs complete, {logged:,} frames logged = frames sent "
+            f"(per message, against the nodes' counters), kernel drops {drops}"
+        )
 
 
 def _runner(bus: str, runs_dir="runs"):
@@ -96,8 +113,14 @@ def _runner(bus: str, runs_dir="runs"):
 
 
 def _do_compare(args) -> int:
-    sc = build(args.scenario, slope_deg=args.slope, speed_mps=args.speed, payload_kg=args.payload,
-               friction=False if args.no_friction else None, seed=args.seed)
+    sc = build(
+        args.scenario,
+        slope_deg=args.slope,
+        speed_mps=args.speed,
+        payload_kg=args.payload,
+        friction=False if args.no_friction else None,
+        seed=args.seed,
+    )
     runs_dir = os.path.join(args.plot, "runs") if args.plot else "runs"
     runner = _runner(args.bus, runs_dir)
     res = compare(sc, runner, _modes(args.controllers), plot_dir=args.plot)

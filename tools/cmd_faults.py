@@ -11,6 +11,7 @@ injected bad frames the firmware did not classify as bad (E2E counters and misse
 the simulator's own injection counts); sensor-level faults (stuck, bias, encoder, driver) count
 the ticks after detection on which torque was still commanded (a FAULT must zero it).
 """
+
 from __future__ import annotations
 
 import json
@@ -29,8 +30,18 @@ from sim_bus.scenarios import build
 from .busrun import RunError, run_over_bus
 from .errors import UsageError
 
-KEYS = ("fault", "severity", "scenario", "detected", "ticks_to_detect", "final_state", "fell",
-        "torque_out_of_limits", "bad_frames_used", "record")
+KEYS = (
+    "fault",
+    "severity",
+    "scenario",
+    "detected",
+    "ticks_to_detect",
+    "final_state",
+    "fell",
+    "torque_out_of_limits",
+    "bad_frames_used",
+    "record",
+)
 
 ONSET = {"climb": 10.0, "standstill": 15.0}  # s: on the ramp / standing still on the ramp
 DURATION = {"climb": 14.0, "standstill": 19.0}
@@ -70,9 +81,25 @@ MATRIX = (
     Case("encoder-stuck", "R", "encoder-stuck:side=R"),
     Case("driver-dead", "L", "driver-dead:side=L"),
 )
-QUICK = tuple(c for c in MATRIX if c.severity in ("-", "5 % feedback", "IMU 1 tick", "10 %", "5 %, 5 ticks old",
-                                                   "5 %, 1 bit", "IMU", "IMU 100 ms", "5 frames/tick", "0.1 rad",
-                                                   "R", "L"))
+QUICK = tuple(
+    c
+    for c in MATRIX
+    if c.severity
+    in (
+        "-",
+        "5 % feedback",
+        "IMU 1 tick",
+        "10 %",
+        "5 %, 5 ticks old",
+        "5 %, 1 bit",
+        "IMU",
+        "IMU 100 ms",
+        "5 frames/tick",
+        "0.1 rad",
+        "R",
+        "L",
+    )
+)
 FRAME_LEVEL = ("drop", "delay", "duplicate", "replay", "corrupt", "flood")
 
 
@@ -90,8 +117,10 @@ def parse_sim_faults(stderr: str) -> dict:
 def analyse(log_path: str, onset_tick: int, torque_limit: float, tip_over: float) -> dict:
     """Read the log: detection tick, final state, fall, torque limits, torque after detection."""
     db = load_database()
-    ids = {db.get_message_by_name(n).frame_id: n for n in
-           ("FwStatus", "FwCounters", "MotorCmd_R", "MotorCmd_L", "TruthPose")}
+    ids = {
+        db.get_message_by_name(n).frame_id: n
+        for n in ("FwStatus", "FwCounters", "MotorCmd_R", "MotorCmd_L", "TruthPose")
+    }
     base = None
     detect_tick = None
     state = None
@@ -99,8 +128,14 @@ def analyse(log_path: str, onset_tick: int, torque_limit: float, tip_over: float
     out_of_limits = False
     torque_after_detect = 0
     last_status_tick = 0
-    counters = ("FwCounters_CrcErrors", "FwCounters_SeqErrors", "FwCounters_Repeated", "FwCounters_Timeouts",
-                "FwCounters_BadFrames", "FwCounters_SomeLost")
+    counters = (
+        "FwCounters_CrcErrors",
+        "FwCounters_SeqErrors",
+        "FwCounters_Repeated",
+        "FwCounters_Timeouts",
+        "FwCounters_BadFrames",
+        "FwCounters_SomeLost",
+    )
     wrap = 0
     prev16 = 0
     with can.LogReader(log_path) as reader:
@@ -128,15 +163,22 @@ def analyse(log_path: str, onset_tick: int, torque_limit: float, tip_over: float
                 tq = d[f"{name}_TorqueCmd"]
                 if abs(tq) > torque_limit + 1e-3:
                     out_of_limits = True
-                if detect_tick is not None and d[f"{name}_Tick"] > (detect_tick & 0xFFFF) and tq != 0.0 \
-                        and state == FwState.FAULT:
+                if (
+                    detect_tick is not None
+                    and d[f"{name}_Tick"] > (detect_tick & 0xFFFF)
+                    and tq != 0.0
+                    and state == FwState.FAULT
+                ):
                     torque_after_detect += 1
             elif name == "TruthPose" and abs(d["TruthPose_Pitch"]) > tip_over:
                 fell = True
-    return {"detect_tick": detect_tick, "state": state, "fell": fell, "out_of_limits": out_of_limits,
-            "torque_after_detect": torque_after_detect}
-
-
+    return {
+        "detect_tick": detect_tick,
+        "state": state,
+        "fell": fell,
+        "out_of_limits": out_of_limits,
+        "torque_after_detect": torque_after_detect,
+    }
 
 
 def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults") -> dict:
@@ -147,14 +189,26 @@ def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults") -
     sim_args = ("--fault", f"{case.spec},at={onset:g}") if case.spec else ()
     tag = re.sub(r"[^a-z0-9]+", "-", f"{case.fault}-{case.severity}".lower()).strip("-")
     try:
-        rec, info = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=f"{out_root}/{scenario}-{tag}",
-                                 sim_args=sim_args)
+        rec, info = run_over_bus(
+            sc, "ndob-pitchref", bus="udp", out_dir=f"{out_root}/{scenario}-{tag}", sim_args=sim_args
+        )
     except RunError as e:  # no row from a record that is missing or incomplete: the run failed
-        return {"fault": case.fault if case.spec else "none", "severity": case.severity, "scenario": scenario,
-                "detected": None, "ticks_to_detect": None, "final_state": None, "fault_code": None,
-                "fell": None, "torque_out_of_limits": None, "bad_frames_used": None,
-                "record": "FAILED", "error": str(e),
-                "spec": f"{case.spec},at={onset:g}" if case.spec else "", "sim_counts": {}}
+        return {
+            "fault": case.fault if case.spec else "none",
+            "severity": case.severity,
+            "scenario": scenario,
+            "detected": None,
+            "ticks_to_detect": None,
+            "final_state": None,
+            "fault_code": None,
+            "fell": None,
+            "torque_out_of_limits": None,
+            "bad_frames_used": None,
+            "record": "FAILED",
+            "error": str(e),
+            "spec": f"{case.spec},at={onset:g}" if case.spec else "",
+            "sim_counts": {},
+        }
     p = ControllerParams()
     a = analyse(info["log"]["candump"], onset_tick, p.torque_limit_nm, p.tip_over_rad)
     st = info.get("status") or {}
@@ -162,10 +216,13 @@ def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults") -
     detected = a["detect_tick"] is not None
     if case.fault in ("corrupt", "duplicate", "replay", "delay"):
         e2e = st.get("e2e", {})
-        classified = sum(d.get("wrong_crc", 0) + d.get("repeated", 0) + d.get("wrong_sequence", 0)
-                         + d.get("stale", 0) for d in e2e.values())
-        injected = sum(v for k, v in sim_counts.items() if k.endswith(("corrupted", "duplicated", "replayed",
-                                                                       "delayed")))
+        classified = sum(
+            d.get("wrong_crc", 0) + d.get("repeated", 0) + d.get("wrong_sequence", 0) + d.get("stale", 0)
+            for d in e2e.values()
+        )
+        injected = sum(
+            v for k, v in sim_counts.items() if k.endswith(("corrupted", "duplicated", "replayed", "delayed"))
+        )
         # delayed frames still held back when the run ended were never sent
         injected -= sum(v for k, v in sim_counts.items() if k.endswith("/pending"))
         bad_used = max(0, injected - classified) if sim_counts else None
@@ -174,18 +231,29 @@ def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults") -
     else:
         bad_used = a["torque_after_detect"]
     state = st.get("state") or (FwState(a["state"]).name if a["state"] is not None else None)
-    return {"fault": case.fault if case.spec else "none", "severity": case.severity, "scenario": scenario,
-            "detected": detected if case.spec else None,
-            "ticks_to_detect": (a["detect_tick"] - onset_tick) if detected else None,
-            "final_state": state, "fault_code": st.get("fault"), "fell": a["fell"],
-            "torque_out_of_limits": a["out_of_limits"], "bad_frames_used": bad_used,
-            "record": "complete" if (info.get("record") or {}).get("complete") else "FAILED",
-            "spec": f"{case.spec},at={onset:g}" if case.spec else "", "sim_counts": sim_counts}
+    return {
+        "fault": case.fault if case.spec else "none",
+        "severity": case.severity,
+        "scenario": scenario,
+        "detected": detected if case.spec else None,
+        "ticks_to_detect": (a["detect_tick"] - onset_tick) if detected else None,
+        "final_state": state,
+        "fault_code": st.get("fault"),
+        "fell": a["fell"],
+        "torque_out_of_limits": a["out_of_limits"],
+        "bad_frames_used": bad_used,
+        "record": "complete" if (info.get("record") or {}).get("complete") else "FAILED",
+        "spec": f"{case.spec},at={onset:g}" if case.spec else "",
+        "sim_counts": sim_counts,
+    }
 
 
 def add_subparser(sub) -> None:
-    p = sub.add_parser("faults", help="run the fault matrix in lockstep and print the reliability table",
-                       description=__doc__.split("\n\n")[0])
+    p = sub.add_parser(
+        "faults",
+        help="run the fault matrix in lockstep and print the reliability table",
+        description=__doc__.split("\n\n")[0],
+    )
     p.add_argument("--quick", action="store_true", help="one severity per fault (about half the runs)")
     p.add_argument("--scenarios", default="climb,standstill", help="climb, standstill or both (default)")
     p.add_argument("--only", help="comma-separated fault kinds to run (default: all)")
@@ -196,16 +264,39 @@ def add_subparser(sub) -> None:
 
 
 def format_rows(rows) -> str:
-    head = ("fault", "severity", "scenario", "detected", "ticks", "final state", "fell", "T>limit", "bad used",
-            "record")
+    head = (
+        "fault",
+        "severity",
+        "scenario",
+        "detected",
+        "ticks",
+        "final state",
+        "fell",
+        "T>limit",
+        "bad used",
+        "record",
+    )
     yes_no = lambda v, yes="yes": "-" if v is None else (yes if v else "no")  # noqa: E731
-    body = [(r["fault"], r["severity"], r["scenario"], "-" if r["detected"] is None else ("yes" if r["detected"] else "NO"),
-             "-" if r["ticks_to_detect"] is None else str(r["ticks_to_detect"]),
-             f"{r['final_state'] or '-'}" + (f" ({r['fault_code']})" if r["final_state"] == "FAULT" else ""),
-             yes_no(r["fell"]), yes_no(r["torque_out_of_limits"], "YES"),
-             "-" if r["bad_frames_used"] is None else str(r["bad_frames_used"]), r["record"]) for r in rows]
+    body = [
+        (
+            r["fault"],
+            r["severity"],
+            r["scenario"],
+            "-" if r["detected"] is None else ("yes" if r["detected"] else "NO"),
+            "-" if r["ticks_to_detect"] is None else str(r["ticks_to_detect"]),
+            f"{r['final_state'] or '-'}" + (f" ({r['fault_code']})" if r["final_state"] == "FAULT" else ""),
+            yes_no(r["fell"]),
+            yes_no(r["torque_out_of_limits"], "YES"),
+            "-" if r["bad_frames_used"] is None else str(r["bad_frames_used"]),
+            r["record"],
+        )
+        for r in rows
+    ]
     w = [max(len(str(x[i])) for x in (head, *body)) for i in range(len(head))]
-    line = lambda x: "  ".join(str(c).ljust(wi) for c, wi in zip(x, w)).rstrip()
+
+    def line(x):
+        return "  ".join(str(c).ljust(wi) for c, wi in zip(x, w)).rstrip()
+
     return "\n".join([line(head), line(["-" * wi for wi in w]), *map(line, body)])
 
 
@@ -229,16 +320,24 @@ def _do_faults(args) -> int:
             if not args.json:
                 print(format_rows(rows[-1:]).splitlines()[-1], flush=True)
     if args.json:
-        print(json.dumps([{k: r[k] for k in KEYS} | {"spec": r["spec"], "fault_code": r["fault_code"]}
-                          for r in rows], indent=2))
+        print(
+            json.dumps(
+                [{k: r[k] for k in KEYS} | {"spec": r["spec"], "fault_code": r["fault_code"]} for r in rows], indent=2
+            )
+        )
     else:
         print()
         print(format_rows(rows))
         print(f"\n{len(rows)} runs in {time.monotonic() - t0:.0f} s; logs in {args.out}/")
     failed = [r for r in rows if r["record"] != "complete"]
     for r in failed:
-        print(f"twip faults: error: {r['fault']} {r['severity']} ({r['scenario']}): "
-              f"{r.get('error') or 'record incomplete'}", file=sys.stderr)
-    ok = not failed and all(r["bad_frames_used"] in (0, None) and not r["torque_out_of_limits"]
-                            and (r["detected"] is not False) for r in rows)
+        print(
+            f"twip faults: error: {r['fault']} {r['severity']} ({r['scenario']}): "
+            f"{r.get('error') or 'record incomplete'}",
+            file=sys.stderr,
+        )
+    ok = not failed and all(
+        r["bad_frames_used"] in (0, None) and not r["torque_out_of_limits"] and (r["detected"] is not False)
+        for r in rows
+    )
     return 0 if ok else 1

@@ -1,6 +1,7 @@
 """``twip run``: one scenario with one controller over a real bus (twip-sim, a bus logger and
 twip-fw; the run itself is :func:`tools.busrun.run_over_bus`), its metrics and the run's report.
 """
+
 from __future__ import annotations
 
 import json
@@ -20,40 +21,70 @@ RT_MAX_MISSED = 25  # --realtime runs of twip run: 50 ms at 500 Hz
 
 
 def add_subparser(sub) -> None:
-    p = sub.add_parser("run", help="run one controller on a scenario over the CAN bus (twip-sim + twip-fw)",
-                       description="Start twip-sim, a bus logger and twip-fw on one bus, run SCENARIO with "
-                                   "the controller, compute the metrics from the recorded log.")
+    p = sub.add_parser(
+        "run",
+        help="run one controller on a scenario over the CAN bus (twip-sim + twip-fw)",
+        description="Start twip-sim, a bus logger and twip-fw on one bus, run SCENARIO with "
+        "the controller, compute the metrics from the recorded log.",
+    )
     p.add_argument("scenario", choices=list(BUILDERS), metavar="SCENARIO", help="one of: " + ", ".join(BUILDERS))
-    p.add_argument("--controller", required=True, choices=MODES, metavar="MODE",
-                   help="one of: " + ", ".join(MODES))
-    p.add_argument("--bus", choices=BUS_CHOICES, default="auto",
-                   help="transport: socketcan (vcan0), udp (udp_multicast on loopback, fresh group and port) "
-                        "or auto (default: socketcan vcan0 where it is up, else udp)")
+    p.add_argument("--controller", required=True, choices=MODES, metavar="MODE", help="one of: " + ", ".join(MODES))
+    p.add_argument(
+        "--bus",
+        choices=BUS_CHOICES,
+        default="auto",
+        help="transport: socketcan (vcan0), udp (udp_multicast on loopback, fresh group and port) "
+        "or auto (default: socketcan vcan0 where it is up, else udp)",
+    )
     p.add_argument("--channel", help="socketcan device (default vcan0) or udp multicast group")
-    p.add_argument("--realtime", action="store_true",
-                   help="wall-clock 500 Hz loop and physics (default: lockstep, as fast as possible)")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="wall-clock 500 Hz loop and physics (default: lockstep, as fast as possible)",
+    )
     _scenario_options(p)
     p.add_argument("--out", metavar="DIR", help="run directory (default: runs/<scenario>-<mode>-<timestamp>)")
-    p.add_argument("--timeout", type=float, metavar="S",
-                   help="wall-clock limit for the firmware process (default: 2 x duration + 30 s in "
-                        "--realtime, else max(120, 20 x duration))")
-    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                   help="inject a fault in the simulator (repeatable), e.g. drop:msg=feedback,rate=0.05 or "
-                        "silence:node=IMU,at=10,duration=0.1 (see twip-sim --help)")
-    p.add_argument("--max-missed", type=int, metavar="N",
-                   help="--realtime: consecutive ticks of missing feedback the firmware tolerates (holding the "
-                        f"last torques) before FAULT (default here {RT_MAX_MISSED}: the simulator shares the CPUs "
-                        "with the firmware and virtual machines stall for tens of ms; twip-fw's own default, "
-                        "for a robot, is 5 = 10 ms at 500 Hz)")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        metavar="S",
+        help="wall-clock limit for the firmware process (default: 2 x duration + 30 s in "
+        "--realtime, else max(120, 20 x duration))",
+    )
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="inject a fault in the simulator (repeatable), e.g. drop:msg=feedback,rate=0.05 or "
+        "silence:node=IMU,at=10,duration=0.1 (see twip-sim --help)",
+    )
+    p.add_argument(
+        "--max-missed",
+        type=int,
+        metavar="N",
+        help="--realtime: consecutive ticks of missing feedback the firmware tolerates (holding the "
+        f"last torques) before FAULT (default here {RT_MAX_MISSED}: the simulator shares the CPUs "
+        "with the firmware and virtual machines stall for tens of ms; twip-fw's own default, "
+        "for a robot, is 5 = 10 ms at 500 Hz)",
+    )
     f = p.add_argument_group("lockstep speed (see the README's Performance section)")
-    f.add_argument("--lockstep-poll-us", type=float, default=0.0, metavar="US",
-                   help="twip-fw and twip-sim busy-poll this long before blocking (default 0); "
-                        "give them a CPU each with --cpus")
-    f.add_argument("--cpus", metavar="SIM,FW",
-                   help="pin twip-sim and twip-fw to these CPUs (--cpu of each), e.g. 0,1")
-    f.add_argument("--cpu-dma-latency-us", type=int, default=None, metavar="US",
-                   help="twip-fw holds this PM QoS CPU wake-up latency limit while it runs (0: idle "
-                        "CPUs poll instead of halting; needs root, a warning otherwise)")
+    f.add_argument(
+        "--lockstep-poll-us",
+        type=float,
+        default=0.0,
+        metavar="US",
+        help="twip-fw and twip-sim busy-poll this long before blocking (default 0); give them a CPU each with --cpus",
+    )
+    f.add_argument("--cpus", metavar="SIM,FW", help="pin twip-sim and twip-fw to these CPUs (--cpu of each), e.g. 0,1")
+    f.add_argument(
+        "--cpu-dma-latency-us",
+        type=int,
+        default=None,
+        metavar="US",
+        help="twip-fw holds this PM QoS CPU wake-up latency limit while it runs (0: idle "
+        "CPUs poll instead of halting; needs root, a warning otherwise)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=_do_run)
 
@@ -86,19 +117,29 @@ def status_lines(st: dict | None, realtime: bool) -> list[str]:
     e2e = st.get("e2e") or {}
     rej = sum(int(d.get("rejected", 0)) for d in e2e.values() if isinstance(d, dict))
     crc = sum(int(d.get("wrong_crc", 0)) for d in e2e.values() if isinstance(d, dict))
-    lines = [f"firmware: {st.get('ticks')} ticks ({st.get('clock')}), state {st.get('state')}, "
-             f"fault {st.get('fault')}, overruns {st.get('overruns')}, missed feedback {st.get('missed_feedback')}, "
-             f"e2e rejected {rej} (crc {crc})"]
+    lines = [
+        f"firmware: {st.get('ticks')} ticks ({st.get('clock')}), state {st.get('state')}, "
+        f"fault {st.get('fault')}, overruns {st.get('overruns')}, missed feedback {st.get('missed_feedback')}, "
+        f"e2e rejected {rej} (crc {crc})"
+    ]
     if realtime or lat.get("n"):
-        lines.append(f"timing: lateness p50/p99/p99.9/max {_fmt(lat.get('p50'))}/{_fmt(lat.get('p99'))}/"
-                     f"{_fmt(lat.get('p999'))}/{_fmt(lat.get('max'))} us, period jitter p99 "
-                     f"{_fmt(jit.get('p99'))} us, compute p99 {_fmt(comp.get('p99'))} us")
+        lines.append(
+            f"timing: lateness p50/p99/p99.9/max {_fmt(lat.get('p50'))}/{_fmt(lat.get('p99'))}/"
+            f"{_fmt(lat.get('p999'))}/{_fmt(lat.get('max'))} us, period jitter p99 "
+            f"{_fmt(jit.get('p99'))} us, compute p99 {_fmt(comp.get('p99'))} us"
+        )
     return lines
 
 
 def _do_run(args) -> int:
-    sc = build(args.scenario, slope_deg=args.slope, speed_mps=args.speed, payload_kg=args.payload,
-               friction=False if args.no_friction else None, seed=args.seed)
+    sc = build(
+        args.scenario,
+        slope_deg=args.slope,
+        speed_mps=args.speed,
+        payload_kg=args.payload,
+        friction=False if args.no_friction else None,
+        seed=args.seed,
+    )
     if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
         raise UsageError(f"--timeout: must be a positive number of seconds, got {args.timeout}")
     try:
@@ -111,6 +152,7 @@ def _do_run(args) -> int:
         missed = args.max_missed if args.max_missed is not None else RT_MAX_MISSED
         fw_args = ("--max-missed", str(missed)) if args.realtime else ()
         from sim_bus.faults import parse_fault
+
         for spec in args.fault:
             try:
                 parse_fault(spec)
@@ -123,16 +165,34 @@ def _do_run(args) -> int:
             raise UsageError(str(e)) from None
         sim_args += sim_speed
         fw_args += fw_speed
-        rec, info = run_over_bus(sc, args.controller, bus=cfg, realtime=args.realtime, out_dir=args.out,
-                                 fw_args=fw_args, sim_args=sim_args,
-                                 timeout=args.timeout)
+        rec, info = run_over_bus(
+            sc,
+            args.controller,
+            bus=cfg,
+            realtime=args.realtime,
+            out_dir=args.out,
+            fw_args=fw_args,
+            sim_args=sim_args,
+            timeout=args.timeout,
+        )
     except RunError as e:
         info = e.info
         if args.json:
-            print(json.dumps({"scenario": sc.name, "controller": args.controller, "error": str(e),
-                              "bus": info.get("bus"), "log": info.get("log"), "status": info.get("status"),
-                              "record": info.get("record"),
-                              "stderr_tail": info.get("stderr_tail")}, indent=2))
+            print(
+                json.dumps(
+                    {
+                        "scenario": sc.name,
+                        "controller": args.controller,
+                        "error": str(e),
+                        "bus": info.get("bus"),
+                        "log": info.get("log"),
+                        "status": info.get("status"),
+                        "record": info.get("record"),
+                        "stderr_tail": info.get("stderr_tail"),
+                    },
+                    indent=2,
+                )
+            )
         print(f"twip run: error: {e}", file=sys.stderr)
         for n, t in (info.get("stderr_tail") or {}).items():
             if t:
@@ -141,26 +201,47 @@ def _do_run(args) -> int:
     m = M.compute(rec, sc)
     ok = not info["errors"]
     if args.json:
-        out = {"scenario": sc.name, "controller": args.controller, **m, "rtf": info["rtf"],
-               "realtime": args.realtime, "bus": info["bus"], "log": info["log"], "status": info["status"],
-               "frames": info["frames"], "missing": info["missing"], "record": info["record"],
-               "ok": ok, "errors": info["errors"]}
+        out = {
+            "scenario": sc.name,
+            "controller": args.controller,
+            **m,
+            "rtf": info["rtf"],
+            "realtime": args.realtime,
+            "bus": info["bus"],
+            "log": info["log"],
+            "status": info["status"],
+            "frames": info["frames"],
+            "missing": info["missing"],
+            "record": info["record"],
+            "ok": ok,
+            "errors": info["errors"],
+        }
         print(json.dumps(out, indent=2))
     else:
-        res = {"scenario": sc.name, "slope_deg": sc.slope_deg, "speed_mps": sc.speed_mps,
-               "friction": sc.friction, "seed": sc.seed, "results": {args.controller: m}}
+        res = {
+            "scenario": sc.name,
+            "slope_deg": sc.slope_deg,
+            "speed_mps": sc.speed_mps,
+            "friction": sc.friction,
+            "seed": sc.seed,
+            "results": {args.controller: m},
+        }
         print(format_table(res))
         b = info["bus"]
-        print(f"bus: {b['interface']} {b['channel']}" + (f" port {b['port']}" if "port" in b else "")
-              + f"; {info['frames']} frames logged to {info['log']['candump']} and {info['log']['blf']}")
+        print(
+            f"bus: {b['interface']} {b['channel']}"
+            + (f" port {b['port']}" if "port" in b else "")
+            + f"; {info['frames']} frames logged to {info['log']['candump']} and {info['log']['blf']}"
+        )
         print("record " + record_line(info))
         if info["missing"]:
             print("missing frames (held): " + ", ".join(f"{k} {v}" for k, v in info["missing"].items()))
         st = info["status"] or {}
-        loop = (f"{_fmt(st.get('rtf'))} over the firmware loop ({_fmt(st.get('wall_s'))} s), "
-                if st.get("rtf") else "")
-        print(f"real-time factor {loop}{_fmt(info['rtf'])} with start-up ({info['sim_s']:g} s simulated in "
-              f"{_fmt(info['fw_wall_s'])} s of twip-fw wall time)")
+        loop = f"{_fmt(st.get('rtf'))} over the firmware loop ({_fmt(st.get('wall_s'))} s), " if st.get("rtf") else ""
+        print(
+            f"real-time factor {loop}{_fmt(info['rtf'])} with start-up ({info['sim_s']:g} s simulated in "
+            f"{_fmt(info['fw_wall_s'])} s of twip-fw wall time)"
+        )
         for line in status_lines(info["status"], args.realtime):
             print(line)
     for e in info["errors"]:

@@ -1,4 +1,5 @@
 """``twip scenarios``: list the seed's scenarios."""
+
 from __future__ import annotations
 
 import json
@@ -16,8 +17,16 @@ def _do_scenarios(args) -> int:
     rows = []
     for name, build in BUILDERS.items():
         sc = build()
-        rows.append({"name": name, "figure": sc.figure, "description": sc.description,
-                     "duration_s": sc.duration_s, "slope_deg": sc.slope_deg, "speed_mps": sc.speed_mps})
+        rows.append(
+            {
+                "name": name,
+                "figure": sc.figure,
+                "description": sc.description,
+                "duration_s": sc.duration_s,
+                "slope_deg": sc.slope_deg,
+                "speed_mps": sc.speed_mps,
+            }
+        )
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0

@@ -1,4 +1,5 @@
 """Run the three controllers on a scenario and tabulate the metrics."""
+
 from __future__ import annotations
 
 from typing import Callable
@@ -39,8 +40,14 @@ def compare(sc: Scenario, runner: Runner, modes=MODES, plot_dir=None) -> dict:
     """``{"scenario": name, "results": {mode: metrics}}``; fig3-slopes adds ``"variants"``
     (one entry per slope) and its ``results`` are those of the scenario's own slope."""
     from . import plots
-    out = {"scenario": sc.name, "slope_deg": sc.slope_deg, "speed_mps": sc.speed_mps,
-           "friction": sc.friction, "seed": sc.seed}
+
+    out = {
+        "scenario": sc.name,
+        "slope_deg": sc.slope_deg,
+        "speed_mps": sc.speed_mps,
+        "friction": sc.friction,
+        "seed": sc.seed,
+    }
     if sc.variants:
         out["variants"] = []
         for slope in sc.variants:
@@ -83,9 +90,14 @@ def format_table(result: dict) -> str:
     widths = [max(len(str(r[i])) for r in [head] + body) for i in range(len(head))]
     if not any(r[0] for r in body):
         widths[0] = 0
-    lines = [f"== {result['scenario']} (slope {result['slope_deg']:g} deg, speed {result['speed_mps']:g} m/s, "
-             f"friction {'on' if result['friction'] else 'off'}, seed {result['seed']})"]
-    fmt_row = lambda r: "  ".join(str(c).rjust(w) for c, w in zip(r, widths) if w).rstrip()
+    lines = [
+        f"== {result['scenario']} (slope {result['slope_deg']:g} deg, speed {result['speed_mps']:g} m/s, "
+        f"friction {'on' if result['friction'] else 'off'}, seed {result['seed']})"
+    ]
+
+    def fmt_row(r):
+        return "  ".join(str(c).rjust(w) for c, w in zip(r, widths) if w).rstrip()
+
     lines.append(fmt_row(head))
     lines.append(fmt_row(["-" * w for w in widths]))
     lines.extend(fmt_row(r) for r in body)

@@ -15,6 +15,7 @@ A record is complete when, for every ID, frames logged = frames sent, the kernel
 and (without injected faults) no tick lacks a frame. Anything else is a failed run: the metrics
 of a record that may be incomplete are not reported.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
@@ -27,6 +28,7 @@ def message_names(db=None) -> dict[int, str]:
     """Arbitration ID -> DBC message name."""
     if db is None:
         from hal.dbc import load_database
+
         db = load_database()
     return {m.frame_id: m.name for m in db.messages}
 
@@ -52,26 +54,33 @@ class Completeness:
 
     def message(self) -> str:
         """One line: 'complete: ...' or what is wrong, naming the messages."""
+
         def top(d: dict, n: int = 6) -> str:
             items = sorted(d.items(), key=lambda kv: -kv[1])
             return ", ".join(f"{k} {v}" for k, v in items[:n]) + (", ..." if len(items) > n else "")
+
         sent = {k: v for k, v in self.sent.items() if v is not None}
         total = sum(sent.values())
         if self.complete:
             by = " + ".join(f"{k} {v}" for k, v in sent.items())
-            return f"complete: {self.logged} frames logged = {total} sent ({by}); kernel drops " + \
-                (f"{self.kernel_drops}" if self.kernel_drops is not None else "n/a")
+            return f"complete: {self.logged} frames logged = {total} sent ({by}); kernel drops " + (
+                f"{self.kernel_drops}" if self.kernel_drops is not None else "n/a"
+            )
         parts = []
         if self.lost:
             pct = 100.0 * self.lost_frames / total if total else 0.0
-            parts.append(f"{self.lost_frames} of {total} frames sent are not in the log ({pct:.1f} %): "
-                         f"{top(self.lost)}")
+            parts.append(
+                f"{self.lost_frames} of {total} frames sent are not in the log ({pct:.1f} %): {top(self.lost)}"
+            )
         if self.kernel_drops:
-            parts.append(f"the kernel dropped {self.kernel_drops} frames from the recorder's socket "
-                         "(receive buffer full)")
+            parts.append(
+                f"the kernel dropped {self.kernel_drops} frames from the recorder's socket (receive buffer full)"
+            )
         if self.extra:
-            parts.append(f"{sum(self.extra.values())} frames in the log that no node of this run sent "
-                         f"({top(self.extra)}): another sender on the bus")
+            parts.append(
+                f"{sum(self.extra.values())} frames in the log that no node of this run sent "
+                f"({top(self.extra)}): another sender on the bus"
+            )
         if self.tick_gaps:
             parts.append(f"ticks without their frames: {top(self.tick_gaps)}")
         if self.unverified:
@@ -85,9 +94,13 @@ class Completeness:
         return d
 
 
-def check(logged_per_id: Mapping[str, int], sent_by: Mapping[str, Mapping[str, int] | None],
-          kernel_drops: int | None = None, tick_gaps: Mapping[str, int] | None = None,
-          names: Mapping[int, str] | None = None) -> Completeness:
+def check(
+    logged_per_id: Mapping[str, int],
+    sent_by: Mapping[str, Mapping[str, int] | None],
+    kernel_drops: int | None = None,
+    tick_gaps: Mapping[str, int] | None = None,
+    names: Mapping[int, str] | None = None,
+) -> Completeness:
     """Compare a record with the nodes' transmit counters.
 
     ``logged_per_id``: the recorder's frames per ID (hex string or int keys); ``sent_by``: node name
@@ -107,11 +120,17 @@ def check(logged_per_id: Mapping[str, int], sent_by: Mapping[str, Mapping[str, i
             sent[i] = sent.get(i, 0) + n
     name = lambda i: names.get(i, f"0x{i:X}")  # noqa: E731
     lost = {name(i): n - logged.get(i, 0) for i, n in sorted(sent.items()) if n > logged.get(i, 0)}
-    extra = {} if unverified else {name(i): n - sent.get(i, 0) for i, n in sorted(logged.items())
-                                   if n > sent.get(i, 0)}
+    extra = {} if unverified else {name(i): n - sent.get(i, 0) for i, n in sorted(logged.items()) if n > sent.get(i, 0)}
     gaps = {k: int(v) for k, v in (tick_gaps or {}).items() if v}
     bad = bool(lost or extra or kernel_drops or gaps)
     complete = False if bad else (None if unverified else True)
-    return Completeness(complete=complete, logged=sum(logged.values()),
-                        sent={node: (None if c is None else sum(_ids(c).values())) for node, c in sent_by.items()},
-                        lost=lost, extra=extra, kernel_drops=kernel_drops, tick_gaps=gaps, unverified=unverified)
+    return Completeness(
+        complete=complete,
+        logged=sum(logged.values()),
+        sent={node: (None if c is None else sum(_ids(c).values())) for node, c in sent_by.items()},
+        lost=lost,
+        extra=extra,
+        kernel_drops=kernel_drops,
+        tick_gaps=gaps,
+        unverified=unverified,
+    )

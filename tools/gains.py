@@ -4,6 +4,7 @@ The firmware never imports this (numpy, design-time only). States [x, x', theta,
 u = T_R + T_L; u = -K x maps to ki_vel = -K[0], kp_vel = -K[1], kp_pitch = -K[2],
 kd_pitch = -K[3] (the velocity integrator is the position state).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -15,7 +16,7 @@ def linearise(p: RobotParams | None = None) -> tuple[np.ndarray, np.ndarray]:
     """A, B of the upright flat-ground model: x'' = a1 theta + b1 u, theta'' = a2 theta + b2 u."""
     p = p or RobotParams()
     mB, mw, l, r, g = p.m_body_kg, p.m_wheel_kg, p.l_com_m, p.r_wheel_m, p.g_mps2
-    m11 = mB + 2 * mw + 2 * p.j_wheel_kgm2 / r ** 2
+    m11 = mB + 2 * mw + 2 * p.j_wheel_kgm2 / r**2
     m12 = mB * l
     m22 = mB * l * l + p.i2_kgm2
     Minv = np.linalg.inv(np.array([[m11, m12], [m12, m22]]))
@@ -50,5 +51,9 @@ def lqr(q_diag=(10.0, 1.0, 100.0, 1.0), r_weight: float = 1.0, p: RobotParams | 
 
 
 def pid_gains(K) -> dict:
-    return {"ki_vel_nm_per_m": -K[0], "kp_vel_nms_per_m": -K[1],
-            "kp_pitch_nm_per_rad": -K[2], "kd_pitch_nms_per_rad": -K[3]}
+    return {
+        "ki_vel_nm_per_m": -K[0],
+        "kp_vel_nms_per_m": -K[1],
+        "kp_pitch_nm_per_rad": -K[2],
+        "kd_pitch_nms_per_rad": -K[3],
+    }

@@ -3,6 +3,7 @@
 The reference run the bus runs are compared with. Per control tick k (t = k dt):
 sensors sample the plant at t, the controller steps, its torques act over [t, t + dt].
 """
+
 from __future__ import annotations
 
 import math
@@ -16,11 +17,18 @@ from sim_bus.world import make_world, payload_of
 from .record import Record
 
 
-def run(sc: Scenario, mode: str, params: ControllerParams | None = None,
-        robot: RobotParams | None = None, physics_rate_hz: float = 2000.0,
-        sensor_params: SensorParams | None = None, stop_on_fall: bool = True) -> Record:
+def run(
+    sc: Scenario,
+    mode: str,
+    params: ControllerParams | None = None,
+    robot: RobotParams | None = None,
+    physics_rate_hz: float = 2000.0,
+    sensor_params: SensorParams | None = None,
+    stop_on_fall: bool = True,
+) -> Record:
     """Run ``sc`` with the controller in ``mode``; returns the Record of every tick."""
     from dataclasses import replace
+
     params = replace(params or ControllerParams(), mode=mode)
     ctrl = Controller(params, robot or RobotParams())
     plant, sensors = make_world(sc, physics_rate_hz, sensor_params)
@@ -41,11 +49,33 @@ def run(sc: Scenario, mode: str, params: ControllerParams | None = None,
             cmd_i += 1
         cmd = cmds[cmd_i]
         m = sensors.sample(plant)
-        ctrl.step(m.imu_pitch_rad, m.imu_pitch_rate_rps, m.imu_yaw_rate_rps, m.enc_r_rad, m.enc_l_rad,
-                  cmd.v_ref_mps, cmd.yaw_rate_ref_rps)
-        rec.append(t, plant.s_m, plant.x_m, plant.v_mps, plant.theta_rad, plant.psi_rad, plant.alpha_rad,
-                   cmd.v_ref_mps, ctrl.theta_ref_rad, ctrl.d1, ctrl.d2, ctrl.d3,
-                   ctrl.torque_r_nm, ctrl.torque_l_nm, ctrl.comp_r_nm, ctrl.comp_l_nm)
+        ctrl.step(
+            m.imu_pitch_rad,
+            m.imu_pitch_rate_rps,
+            m.imu_yaw_rate_rps,
+            m.enc_r_rad,
+            m.enc_l_rad,
+            cmd.v_ref_mps,
+            cmd.yaw_rate_ref_rps,
+        )
+        rec.append(
+            t,
+            plant.s_m,
+            plant.x_m,
+            plant.v_mps,
+            plant.theta_rad,
+            plant.psi_rad,
+            plant.alpha_rad,
+            cmd.v_ref_mps,
+            ctrl.theta_ref_rad,
+            ctrl.d1,
+            ctrl.d2,
+            ctrl.d3,
+            ctrl.torque_r_nm,
+            ctrl.torque_l_nm,
+            ctrl.comp_r_nm,
+            ctrl.comp_l_nm,
+        )
         if abs(plant.theta_rad) > tip:
             rec.fell = True
             if stop_on_fall:

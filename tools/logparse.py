@@ -24,6 +24,7 @@ TruthVel_Vel, alpha from TruthTerrain_Slope, v_cmd from DriveCmd_VelRef, tau fro
 first value seen, before any) and is counted in ``rec.missing[message]``; a missing TruthTorque
 gives t = k * dt. ``rec.fell``: |pitch| beyond ``ControllerParams().tip_over_rad`` at any tick.
 """
+
 from __future__ import annotations
 
 import os
@@ -40,8 +41,11 @@ __all__ = ["record_from_log"]
 TRUTH = ("TruthPose", "TruthVel", "TruthTerrain", "TruthTorque")
 DRIVE_CYCLE_S = 0.02  # DriveCmd's GenMsgCycleTime in the DBC (sent on change as well)
 _SIM_TAG8 = ("MotorFb_R", "MotorFb_L", "ImuMotion")
-_NEEDED = ("Sync", "DriveCmd", "MotorCmd_R", "MotorCmd_L", "TelemRef", "TelemDist", "TelemTorque",
-           "TruthDist") + TRUTH + _SIM_TAG8
+_NEEDED = (
+    ("Sync", "DriveCmd", "MotorCmd_R", "MotorCmd_L", "TelemRef", "TelemDist", "TelemTorque", "TruthDist")
+    + TRUTH
+    + _SIM_TAG8
+)
 
 
 def _widen(low: int, bits: int, ref: int | None) -> int:
@@ -52,8 +56,7 @@ def _widen(low: int, bits: int, ref: int | None) -> int:
     return ref + ((int(low) - ref + m // 2) % m) - m // 2
 
 
-def record_from_log(path: os.PathLike | str, scenario=None, db=None,
-                    tip_over_rad: float | None = None) -> Record:
+def record_from_log(path: os.PathLike | str, scenario=None, db=None, tip_over_rad: float | None = None) -> Record:
     """Rebuild the run's :class:`Record` from a bus log (any format ``can.LogReader`` reads).
 
     ``scenario`` (optional) bounds the rows to its duration. Extra attributes on the result:
@@ -62,6 +65,7 @@ def record_from_log(path: os.PathLike | str, scenario=None, db=None,
     """
     if tip_over_rad is None:
         from firmware_py.params import ControllerParams
+
         tip_over_rad = ControllerParams().tip_over_rad
     db = db or load_database()
     by_id = {}
@@ -197,9 +201,11 @@ def record_from_log(path: os.PathLike | str, scenario=None, db=None,
 
     # decimated telemetry: zero-order hold from each report; zeros before the first one
     every = _decimation(list(t_dist) + list(t_ref) + list(t_comp))
-    for series, name, targets, zero in ((t_ref, "TelemRef", ("theta_ref_rad",), 0.0),
-                                        (t_dist, "TelemDist", ("d1_n", "d2_nm", "d3_nm"), (0.0,) * 3),
-                                        (t_comp, "TelemTorque", ("comp_r_nm", "comp_l_nm"), (0.0,) * 2)):
+    for series, name, targets, zero in (
+        (t_ref, "TelemRef", ("theta_ref_rad",), 0.0),
+        (t_dist, "TelemDist", ("d1_n", "d2_nm", "d3_nm"), (0.0,) * 3),
+        (t_comp, "TelemTorque", ("comp_r_nm", "comp_l_nm"), (0.0,) * 2),
+    ):
         last = zero
         for k in sorted(kk for kk in series if kk < k0):
             last = series[k]

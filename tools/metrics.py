@@ -18,6 +18,7 @@ Definitions (times in s, distances in m):
 - ``peak_torque_nm``: largest |commanded wheel torque|;
 - ``fell``: |pitch| beyond the tip-over limit at any time.
 """
+
 from __future__ import annotations
 
 import math
@@ -30,9 +31,16 @@ from sim_bus.scenarios import Scenario
 from .record import Record
 
 METRIC_KEYS = (
-    "velocity_rmse_mps", "max_velocity_drop_mps", "recovery_time_s", "standstill_drift_m",
-    "steady_pitch_deg", "steady_theta_ref_deg", "theta_eq_deg", "heading_drift_deg",
-    "peak_torque_nm", "fell",
+    "velocity_rmse_mps",
+    "max_velocity_drop_mps",
+    "recovery_time_s",
+    "standstill_drift_m",
+    "steady_pitch_deg",
+    "steady_theta_ref_deg",
+    "theta_eq_deg",
+    "heading_drift_deg",
+    "peak_torque_nm",
+    "fell",
 )
 
 REST_SPEED_MPS = 0.02
@@ -67,8 +75,7 @@ def climbing_window(rec: Record, sc: Scenario) -> tuple[int, int] | None:
     return (i0, i1) if i1 - i0 > 1 else None
 
 
-def compute(rec: Record, sc: Scenario, robot: RobotParams | None = None,
-            tip_over_rad: float | None = None) -> dict:
+def compute(rec: Record, sc: Scenario, robot: RobotParams | None = None, tip_over_rad: float | None = None) -> dict:
     robot = robot or RobotParams()
     tip = ControllerParams().tip_over_rad if tip_over_rad is None else tip_over_rad
     t, v, th, x = rec["t_s"], rec["v_mps"], rec["theta_rad"], rec["x_m"]
@@ -109,7 +116,7 @@ def compute(rec: Record, sc: Scenario, robot: RobotParams | None = None,
         out["steady_theta_ref_deg"] = _f(math.degrees(float(np.mean(rec["theta_ref_rad"][-nsteady:]))))
 
     drifts = []
-    for (t0, t1) in sc.standstill_windows():
+    for t0, t1 in sc.standstill_windows():
         a = int(np.searchsorted(t, t0))
         b = int(np.searchsorted(t, t1))
         if b - a < 2:

@@ -1,4 +1,5 @@
 """Figures in the manner of the seed's: the three controllers overlaid, one figure per scenario."""
+
 from __future__ import annotations
 
 import math
@@ -47,8 +48,10 @@ def scenario_figure(sc, records: dict, out_dir, suffix: str = "") -> Path:
     ax[0, 0].legend(fontsize=7)
     ax[0, 1].legend(fontsize=6)
     ax[2, 1].legend(fontsize=6, ncol=2)
-    fig.suptitle(f"{sc.name} ({sc.figure}): {sc.description}\n"
-                 f"slope {sc.slope_deg:g} deg, friction {'on' if sc.friction else 'off'}")
+    fig.suptitle(
+        f"{sc.name} ({sc.figure}): {sc.description}\n"
+        f"slope {sc.slope_deg:g} deg, friction {'on' if sc.friction else 'off'}"
+    )
     fig.tight_layout()
     path = out_dir / f"{sc.name}{suffix}.png"
     fig.savefig(path, dpi=90)

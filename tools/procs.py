@@ -12,6 +12,7 @@ thread), or :class:`ProcTimeout` from :meth:`ProcessGroup.wait` - stops every ch
 SIGTERM to its whole process group, then SIGKILL after ``grace_s``. A process group whose leader
 already exited is still signalled, so grandchildren do not survive either.
 """
+
 from __future__ import annotations
 
 import os
@@ -38,6 +39,7 @@ class ProcTimeout(Exception):
 def set_pdeathsig() -> None:  # runs in the child between fork and exec
     try:
         import ctypes
+
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
     except Exception:  # noqa: BLE001 - best effort (non-Linux)
@@ -107,8 +109,7 @@ def _reader(stream: IO[str], sink: list, echo: IO[str] | None, prefix: str) -> N
 class ProcessGroup:
     """Start, watch and always stop a set of child processes (see the module docstring)."""
 
-    def __init__(self, grace_s: float = 3.0, echo_stderr: IO[str] | None = None,
-                 handle_sigterm: bool = True) -> None:
+    def __init__(self, grace_s: float = 3.0, echo_stderr: IO[str] | None = None, handle_sigterm: bool = True) -> None:
         self.grace_s = grace_s
         self.echo_stderr = echo_stderr
         self.handle_sigterm = handle_sigterm
@@ -118,8 +119,10 @@ class ProcessGroup:
     # -- context management ---------------------------------------------------------------------
     def __enter__(self) -> "ProcessGroup":
         if self.handle_sigterm and threading.current_thread() is threading.main_thread():
+
             def on_term(signum, frame):  # noqa: ARG001
                 raise KeyboardInterrupt(f"signal {signum}")
+
             try:
                 self._old_term = signal.signal(signal.SIGTERM, on_term)
             except (ValueError, OSError):
@@ -135,8 +138,9 @@ class ProcessGroup:
                 self._old_term = None
 
     # -- starting -------------------------------------------------------------------------------
-    def start(self, name: str, argv: Sequence[str], env: dict | None = None,
-              cwd: str | None = None, echo: bool | None = None) -> Proc:
+    def start(
+        self, name: str, argv: Sequence[str], env: dict | None = None, cwd: str | None = None, echo: bool | None = None
+    ) -> Proc:
         if name in self.procs:
             raise ValueError(f"process name {name!r} already used")
         full_env = None
@@ -144,16 +148,24 @@ class ProcessGroup:
             full_env = dict(os.environ)
             full_env.update(env)
         popen = subprocess.Popen(
-            list(argv), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-            text=True, bufsize=1, env=full_env, cwd=cwd, start_new_session=True,
-            preexec_fn=set_pdeathsig if sys.platform.startswith("linux") else None)
+            list(argv),
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            bufsize=1,
+            env=full_env,
+            cwd=cwd,
+            start_new_session=True,
+            preexec_fn=set_pdeathsig if sys.platform.startswith("linux") else None,
+        )
         p = Proc(name, list(argv), popen, time.monotonic())
         self.procs[name] = p
         echo_to = self.echo_stderr if echo is None or echo else None
-        for stream, sink, out in ((popen.stdout, p.stdout_lines, None),
-                                  (popen.stderr, p.stderr_lines, echo_to)):
-            th = threading.Thread(target=_reader, args=(stream, sink, out, f"[{name}] "),
-                                  name=f"procs-{name}", daemon=True)
+        for stream, sink, out in ((popen.stdout, p.stdout_lines, None), (popen.stderr, p.stderr_lines, echo_to)):
+            th = threading.Thread(
+                target=_reader, args=(stream, sink, out, f"[{name}] "), name=f"procs-{name}", daemon=True
+            )
             th.start()
             p._threads.append(th)
         waiter = threading.Thread(target=self._wait_end, args=(p,), name=f"procs-wait-{name}", daemon=True)
@@ -167,8 +179,9 @@ class ProcessGroup:
         p.t_end = time.monotonic()
 
     # -- waiting --------------------------------------------------------------------------------
-    def wait(self, names: Sequence[str] | str | None = None, timeout: float | None = None,
-             raise_on_timeout: bool = True) -> bool:
+    def wait(
+        self, names: Sequence[str] | str | None = None, timeout: float | None = None, raise_on_timeout: bool = True
+    ) -> bool:
         """Wait until the named children (default: all) have exited. On timeout: stop them all
         and raise :class:`ProcTimeout` (or return False with ``raise_on_timeout=False``)."""
         if isinstance(names, str):

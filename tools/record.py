@@ -2,6 +2,7 @@
 
 Filled by the one-process runner or rebuilt from a recorded bus log; metrics and plots read it.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,9 +17,13 @@ FIELDS = (
     "alpha_rad",  # local slope under the robot (truth), in rad
     "v_cmd_mps",  # host's velocity command, in m/s
     "theta_ref_rad",  # controller's pitch reference, in rad
-    "d1_n", "d2_nm", "d3_nm",  # disturbance estimates
-    "tau_r_nm", "tau_l_nm",  # commanded wheel torques, in N m
-    "comp_r_nm", "comp_l_nm",  # compensation part of the commands, in N m
+    "d1_n",
+    "d2_nm",
+    "d3_nm",  # disturbance estimates
+    "tau_r_nm",
+    "tau_l_nm",  # commanded wheel torques, in N m
+    "comp_r_nm",
+    "comp_l_nm",  # compensation part of the commands, in N m
 )
 
 

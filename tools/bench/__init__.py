@@ -48,6 +48,7 @@ one module per section (:mod:`~tools.bench.step`, :mod:`~tools.bench.tick`,
 :mod:`~tools.bench.report` (:func:`format_report`). This ``__init__`` only re-exports them; none of
 them imports it back.
 """
+
 from __future__ import annotations
 
 # re-exports (listed in ``__all__`` below): ``tools.bench.X`` as before the split into modules
@@ -85,13 +86,45 @@ from .suite import run_all
 from .tick import bench_tick, verify_naive
 
 __all__ = [
-    "SECTIONS", "machine", "timer_overhead_ns", "bench_step", "NullBus", "Recording", "record_feedback", "FastTick",
-    "NaiveTick", "CantoolsCodec", "verify_naive", "bench_tick", "bench_alloc", "bench_plant", "bench_lockstep",
-    "sleep_baseline", "bench_realtime", "run_all", "format_report",
+    "SECTIONS",
+    "machine",
+    "timer_overhead_ns",
+    "bench_step",
+    "NullBus",
+    "Recording",
+    "record_feedback",
+    "FastTick",
+    "NaiveTick",
+    "CantoolsCodec",
+    "verify_naive",
+    "bench_tick",
+    "bench_alloc",
+    "bench_plant",
+    "bench_lockstep",
+    "sleep_baseline",
+    "bench_realtime",
+    "run_all",
+    "format_report",
 ]
 # also re-exported: what tests/test_bench.py and other callers use as ``tools.bench.X``
 __all__ += [
-    "ALLOC_START_TICK", "_blocks_across", "alloc_ticks_needed", "MODE", "SCENARIO", "BUS_CASES", "BUS_REPEATS",
-    "INPROCESS_CASES", "LOCKSTEP_CASES", "LOCKSTEP_REPEATS", "POLL_US", "rtf_bus", "rtf_inprocess", "rtf_virtual",
-    "split_cpus", "RecordingBus", "bench_scenario", "heartbeat_frames", "replay_torque_error",
+    "ALLOC_START_TICK",
+    "_blocks_across",
+    "alloc_ticks_needed",
+    "MODE",
+    "SCENARIO",
+    "BUS_CASES",
+    "BUS_REPEATS",
+    "INPROCESS_CASES",
+    "LOCKSTEP_CASES",
+    "LOCKSTEP_REPEATS",
+    "POLL_US",
+    "rtf_bus",
+    "rtf_inprocess",
+    "rtf_virtual",
+    "split_cpus",
+    "RecordingBus",
+    "bench_scenario",
+    "heartbeat_frames",
+    "replay_torque_error",
 ]

@@ -58,8 +58,14 @@ def alloc_ticks_needed(ticks: int, warmup: int = 5000, start_tick: int = ALLOC_S
     return start_tick + 2 * warmup + ticks
 
 
-def bench_alloc(recording: Recording, ticks: int = 100_000, naive_ticks: int = 20_000, top: int = 5,
-                warmup: int = 5000, start_tick: int = ALLOC_START_TICK) -> dict:
+def bench_alloc(
+    recording: Recording,
+    ticks: int = 100_000,
+    naive_ticks: int = 20_000,
+    top: int = 5,
+    warmup: int = 5000,
+    start_tick: int = ALLOC_START_TICK,
+) -> dict:
     """Heap blocks (``sys.getallocatedblocks``) and traced memory (tracemalloc) across ``ticks``
     full ticks with gc enabled, from tick ``start_tick + 2 * warmup`` on; gc collections
     counted with ``gc.callbacks``. ``first_pass``: the same across ticks ``warmup`` ..
@@ -91,15 +97,23 @@ def bench_alloc(recording: Recording, ticks: int = 100_000, naive_ticks: int = 2
         s1 = tracemalloc.take_snapshot()
     finally:
         tracemalloc.stop()
-    ignore = [tracemalloc.Filter(False, tracemalloc.__file__),
-              tracemalloc.Filter(False, "<frozen importlib._bootstrap>")]
+    ignore = [
+        tracemalloc.Filter(False, tracemalloc.__file__),
+        tracemalloc.Filter(False, "<frozen importlib._bootstrap>"),
+    ]
     diff = s1.filter_traces(ignore).compare_to(s0.filter_traces(ignore), "lineno")
     total = sum(d.size_diff for d in diff)
     proj = [d for d in diff if any(p in d.traceback[0].filename for p in ("firmware_py", "hal"))]
     proj_growth = sum(d.size_diff for d in proj)
-    tops = [{"where": f"{os.path.relpath(d.traceback[0].filename)}:{d.traceback[0].lineno}",
-             "size_diff_b": d.size_diff, "count_diff": d.count_diff}
-            for d in sorted(diff, key=lambda d: -d.size_diff)[:top] if d.size_diff > 0]
+    tops = [
+        {
+            "where": f"{os.path.relpath(d.traceback[0].filename)}:{d.traceback[0].lineno}",
+            "size_diff_b": d.size_diff,
+            "count_diff": d.count_diff,
+        }
+        for d in sorted(diff, key=lambda d: -d.size_diff)[:top]
+        if d.size_diff > 0
+    ]
     # the obvious way, for contrast
     naive = NaiveTick(recording)
     nw = min(warmup, 2000)
@@ -107,13 +121,28 @@ def bench_alloc(recording: Recording, ticks: int = 100_000, naive_ticks: int = 2
     gc.collect()
     naive.run(nw, nw)
     ngrowth, ncounts, _ = _blocks_across(lambda: naive.run(2 * nw, naive_ticks))
-    return {"ticks": ticks, "from_tick": k_meas, "heap_growth_blocks": int(growth),
-            "gc_collections": int(sum(counts)), "gc_collections_by_generation": counts,
-            "gc_unreachable_after": int(garbage),
-            "first_pass": {"from_tick": k_first, "ticks": start_tick, "heap_growth_blocks": int(first_growth),
-                           "gc_collections": int(sum(first_counts))},
-            "tracemalloc_growth_b": int(total), "tracemalloc_growth_project_b": int(proj_growth),
-            "tracemalloc_top": tops,
-            "naive": {"ticks": naive_ticks, "heap_growth_blocks": int(ngrowth),
-                      "gc_collections": int(sum(ncounts)), "gc_collections_by_generation": ncounts},
-            "state": state["state"], "fault": state["fault"]}
+    return {
+        "ticks": ticks,
+        "from_tick": k_meas,
+        "heap_growth_blocks": int(growth),
+        "gc_collections": int(sum(counts)),
+        "gc_collections_by_generation": counts,
+        "gc_unreachable_after": int(garbage),
+        "first_pass": {
+            "from_tick": k_first,
+            "ticks": start_tick,
+            "heap_growth_blocks": int(first_growth),
+            "gc_collections": int(sum(first_counts)),
+        },
+        "tracemalloc_growth_b": int(total),
+        "tracemalloc_growth_project_b": int(proj_growth),
+        "tracemalloc_top": tops,
+        "naive": {
+            "ticks": naive_ticks,
+            "heap_growth_blocks": int(ngrowth),
+            "gc_collections": int(sum(ncounts)),
+            "gc_collections_by_generation": ncounts,
+        },
+        "state": state["state"],
+        "fault": state["fault"],
+    }

@@ -44,11 +44,18 @@ def machine() -> dict:
     except OSError:
         load = None
     return {
-        "nproc": os.cpu_count(), "cpus_allowed": allowed, "cpu_model": _read_cpu_model(),
-        "python": platform.python_version(), "implementation": platform.python_implementation(),
-        "platform": platform.platform(), "kernel": platform.release(),
-        "numpy": np.__version__, "cantools": cantools.__version__, "python_can": can.__version__,
-        "gc_threshold": list(gc.get_threshold()), "loadavg": load,
+        "nproc": os.cpu_count(),
+        "cpus_allowed": allowed,
+        "cpu_model": _read_cpu_model(),
+        "python": platform.python_version(),
+        "implementation": platform.python_implementation(),
+        "platform": platform.platform(),
+        "kernel": platform.release(),
+        "numpy": np.__version__,
+        "cantools": cantools.__version__,
+        "python_can": can.__version__,
+        "gc_threshold": list(gc.get_threshold()),
+        "loadavg": load,
     }
 
 
@@ -59,8 +66,14 @@ def _dist_us(ns: Any, overhead_ns: float = 0.0) -> dict:
         return {"n": 0, "median": None, "p99": None, "p999": None, "max": None, "mean": None}
     a = np.maximum(a - overhead_ns, 0.0) / 1000.0
     p50, p99, p999 = np.percentile(a, [50, 99, 99.9])
-    return {"n": int(a.size), "median": round(float(p50), 3), "p99": round(float(p99), 3),
-            "p999": round(float(p999), 3), "max": round(float(a.max()), 3), "mean": round(float(a.mean()), 3)}
+    return {
+        "n": int(a.size),
+        "median": round(float(p50), 3),
+        "p99": round(float(p99), 3),
+        "p999": round(float(p999), 3),
+        "max": round(float(a.max()), 3),
+        "mean": round(float(a.mean()), 3),
+    }
 
 
 def _samples(n: int) -> array:

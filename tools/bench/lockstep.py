@@ -71,16 +71,29 @@ def _rtf_virtual(sc, mode: str) -> dict:
         th.join(5)
         sim_bus_.shutdown()
         fw_bus.shutdown()
-    return {"rtf": st["rtf"], "sim_s": st["ticks"] * loop.period, "wall_s": st["wall_s"], "state": st["state"],
-            "missed_feedback": st["missed_feedback"]}
+    return {
+        "rtf": st["rtf"],
+        "sim_s": st["ticks"] * loop.period,
+        "wall_s": st["wall_s"],
+        "state": st["state"],
+        "missed_feedback": st["missed_feedback"],
+    }
 
 
 #: busy-poll budget of the ``_poll`` lockstep cases (twip-fw and twip-sim ``--lockstep-poll-us``)
 POLL_US = 1000
 
 
-def rtf_bus(sc, bus: str, mode: str = MODE, out_dir: str | None = None, record: bool = False,
-            poll_us: float = 0.0, cpus: tuple[int, int] | None = None, qos_us: int | None = None) -> dict:
+def rtf_bus(
+    sc,
+    bus: str,
+    mode: str = MODE,
+    out_dir: str | None = None,
+    record: bool = False,
+    poll_us: float = 0.0,
+    cpus: tuple[int, int] | None = None,
+    qos_us: int | None = None,
+) -> dict:
     """twip-sim and twip-fw as processes on ``bus``. ``record``: with the bus logger of ``twip run``
     as a third process; ``poll_us``: both busy-poll that long before blocking; ``cpus``: (the
     simulator's CPU, the firmware's CPU), each pinned with ``--cpu``; ``qos_us``: twip-fw holds
@@ -90,8 +103,9 @@ def rtf_bus(sc, bus: str, mode: str = MODE, out_dir: str | None = None, record: 
     sim_extra, fw_extra = speed_args(poll_us, None if cpus is None else f"{cpus[0]},{cpus[1]}", qos_us)
     with tempfile.TemporaryDirectory(prefix="twip-bench-") as tmp:
         try:
-            _, info = run_over_bus(sc, mode, bus=bus, out_dir=out_dir or tmp, record=record,
-                                   fw_args=fw_extra, sim_args=sim_extra)
+            _, info = run_over_bus(
+                sc, mode, bus=bus, out_dir=out_dir or tmp, record=record, fw_args=fw_extra, sim_args=sim_extra
+            )
         except RunError as e:
             return {"error": str(e)}
     st = info.get("status") or {}
@@ -100,12 +114,21 @@ def rtf_bus(sc, bus: str, mode: str = MODE, out_dir: str | None = None, record: 
     # rtf as for the virtual bus: simulated time over the firmware loop's own wall time (its
     # status), from the first Sync to the last tick; rtf_process adds the programs' start-up
     # (interpreter, imports, DBC, waiting for the heartbeats), a fixed cost of about half a second
-    out = {"rtf": None if errors else st.get("rtf"), "sim_s": info.get("sim_s"), "wall_s": st.get("wall_s"),
-           "rtf_process": None if errors else info.get("rtf"), "process_wall_s": info.get("fw_wall_s"),
-           "state": st.get("state"), "missed_feedback": st.get("missed_feedback"),
-           "recorder": bool(record), "lockstep_poll_us": poll_us, "cpus": list(cpus) if cpus else None,
-           "cpu_dma_latency_us": rt.get("cpu_dma_latency_us") if qos_us is not None else None,
-           "kernel_filter": st.get("kernel_filter"), "errors": errors}
+    out = {
+        "rtf": None if errors else st.get("rtf"),
+        "sim_s": info.get("sim_s"),
+        "wall_s": st.get("wall_s"),
+        "rtf_process": None if errors else info.get("rtf"),
+        "process_wall_s": info.get("fw_wall_s"),
+        "state": st.get("state"),
+        "missed_feedback": st.get("missed_feedback"),
+        "recorder": bool(record),
+        "lockstep_poll_us": poll_us,
+        "cpus": list(cpus) if cpus else None,
+        "cpu_dma_latency_us": rt.get("cpu_dma_latency_us") if qos_us is not None else None,
+        "kernel_filter": st.get("kernel_filter"),
+        "errors": errors,
+    }
     if errors:
         out["error"] = "; ".join(errors)
     if record:
@@ -127,13 +150,14 @@ BUS_CASES = {
     "udp_multicast": ("udp", {}, "twip-sim + twip-fw processes, defaults (blocking waits)"),
     "udp_multicast_one_cpu": ("udp", {"cpus": "same"}, "blocking, both pinned to one CPU (no root needed)"),
     "udp_multicast_qos": ("udp", {"qos_us": 0}, "blocking, twip-fw --cpu-dma-latency-us 0 (idle CPUs poll)"),
-    "udp_multicast_poll": ("udp", {"poll_us": POLL_US, "cpus": "split", "qos_us": 0},
-                           f"both --lockstep-poll-us {POLL_US}, pinned to two CPUs (--cpu), "
-                           "--cpu-dma-latency-us 0"),
+    "udp_multicast_poll": (
+        "udp",
+        {"poll_us": POLL_US, "cpus": "split", "qos_us": 0},
+        f"both --lockstep-poll-us {POLL_US}, pinned to two CPUs (--cpu), --cpu-dma-latency-us 0",
+    ),
     "udp_multicast_recorded": ("udp", {"record": True}, "defaults, with twip run's bus logger (3 processes)"),
     "socketcan": ("socketcan", {}, "vcan0, defaults (blocking waits)"),
-    "socketcan_poll": ("socketcan", {"poll_us": POLL_US, "cpus": "split", "qos_us": 0},
-                       "vcan0, as udp_multicast_poll"),
+    "socketcan_poll": ("socketcan", {"poll_us": POLL_US, "cpus": "split", "qos_us": 0}, "vcan0, as udp_multicast_poll"),
 }
 #: the in-process cases: direct calls; python-can's virtual bus with the simulator in a thread, on
 #: whatever CPUs the scheduler picks and with the process pinned to one CPU
@@ -141,7 +165,7 @@ INPROCESS_CASES = {
     "inprocess": "direct calls, one process",
     "virtual": "python-can virtual bus, sim in a thread",
     "virtual_one_cpu": "the same, pinned to one CPU (the GIL runs one thread at a time: a second CPU "
-                       "only adds a cross-CPU wake-up to every handoff)",
+    "only adds a cross-CPU wake-up to every handoff)",
 }
 LOCKSTEP_CASES = (*INPROCESS_CASES, *BUS_CASES)
 
@@ -161,16 +185,22 @@ def _best_of(n: int, run: Callable[[], dict]) -> dict:
     return best
 
 
-def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = LOCKSTEP_CASES,
-                   mode: str = MODE, progress: Callable[[str], None] | None = None,
-                   repeats: int | None = None, bus_repeats: int = BUS_REPEATS) -> dict:
+def bench_lockstep(
+    duration_s: float | None = None,
+    transports: Sequence[str] = LOCKSTEP_CASES,
+    mode: str = MODE,
+    progress: Callable[[str], None] | None = None,
+    repeats: int | None = None,
+    bus_repeats: int = BUS_REPEATS,
+) -> dict:
     """Lockstep real-time factor of ``ramp-climb`` (``duration_s``: its first seconds; None: all).
 
     ``inprocess``: direct calls, one process. ``virtual``: python-can's virtual bus, simulator in a
-    thread; ``virtual_one_cpu`` the same pinned to one CPU. The bus cases (:data:`BUS_CASES`) run twip-sim and twip-fw as processes: with their
-    defaults, with the PM QoS request, with every lockstep speed option, with the bus logger; the
-    socketcan ones on vcan0 where it exists. Each case runs :data:`LOCKSTEP_REPEATS` times, a bus
-    case ``bus_repeats`` times (``repeats``: that many for every case), and reports its best run."""
+    thread; ``virtual_one_cpu`` the same pinned to one CPU. The bus cases (:data:`BUS_CASES`) run
+    twip-sim and twip-fw as processes: with their defaults, with the PM QoS request, with every
+    lockstep speed option, with the bus logger; the socketcan ones on vcan0 where it exists. Each
+    case runs :data:`LOCKSTEP_REPEATS` times, a bus case ``bus_repeats`` times (``repeats``: that
+    many for every case), and reports its best run."""
     from hal.bus import vcan_available
 
     sc = _scenario(duration_s)
@@ -186,7 +216,7 @@ def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = 
                 out[t] = _best_of(n, lambda: rtf_virtual(sc, mode))
             elif t == "virtual_one_cpu":
                 c = split_cpus()
-                out[t] = _best_of(n, lambda: rtf_virtual(sc, mode, cpu=c[1] if c else None))
+                out[t] = _best_of(n, lambda c=c: rtf_virtual(sc, mode, cpu=c[1] if c else None))
             elif t in BUS_CASES:
                 bus, kw, _ = BUS_CASES[t]
                 if bus == "socketcan":
@@ -200,7 +230,7 @@ def bench_lockstep(duration_s: float | None = None, transports: Sequence[str] = 
                 elif kw.get("cpus") == "same":
                     c = split_cpus()
                     kw["cpus"] = (c[1], c[1]) if c else None
-                out[t] = _best_of(n, lambda: rtf_bus(sc, bus, mode, **kw))
+                out[t] = _best_of(n, lambda bus=bus, kw=kw: rtf_bus(sc, bus, mode, **kw))
             else:
                 raise ValueError(f"unknown transport {t!r}")
         except Exception as e:  # noqa: BLE001 - one failed transport must not lose the others

@@ -30,11 +30,12 @@ class NumpyAuxNdob:
         p = robot
         self.r, self.d = p.r_wheel_m, p.d_track_m
         self.mBl = p.m_body_kg * p.l_com_m
-        self.m11 = p.m_body_kg + 2.0 * p.m_wheel_kg + 2.0 * p.j_wheel_kgm2 / p.r_wheel_m ** 2
-        self.m22 = p.m_body_kg * p.l_com_m ** 2 + p.i2_kgm2
-        self.m33_0 = (p.i3_kgm2 + 2.0 * p.k_wheel_kgm2
-                      + 0.5 * p.d_track_m ** 2 * (p.m_wheel_kg + p.j_wheel_kgm2 / p.r_wheel_m ** 2))
-        self.dd = p.i3_kgm2 - p.i1_kgm2 - p.m_body_kg * p.l_com_m ** 2
+        self.m11 = p.m_body_kg + 2.0 * p.m_wheel_kg + 2.0 * p.j_wheel_kgm2 / p.r_wheel_m**2
+        self.m22 = p.m_body_kg * p.l_com_m**2 + p.i2_kgm2
+        self.m33_0 = (
+            p.i3_kgm2 + 2.0 * p.k_wheel_kgm2 + 0.5 * p.d_track_m**2 * (p.m_wheel_kg + p.j_wheel_kgm2 / p.r_wheel_m**2)
+        )
+        self.dd = p.i3_kgm2 - p.i1_kgm2 - p.m_body_kg * p.l_com_m**2
         self.mBgl = p.m_body_kg * p.g_mps2 * p.l_com_m
         self.y = bandwidth_radps
         self.dt = dt_s
@@ -56,9 +57,13 @@ class NumpyAuxNdob:
             self.z = -p
             self.primed = True
         M = np.array([[self.m11, mBl * c, 0.0], [mBl * c, self.m22, 0.0], [0.0, 0.0, self.m33_0 - dd * s * s]])
-        C = np.array([[0.0, -mBl * s * thd, -mBl * s * psid],
-                      [0.0, 0.0, dd * s * c * psid],
-                      [mBl * s * psid, -2.0 * dd * s * c * psid, 0.0]])
+        C = np.array(
+            [
+                [0.0, -mBl * s * thd, -mBl * s * psid],
+                [0.0, 0.0, dd * s * c * psid],
+                [mBl * s * psid, -2.0 * dd * s * c * psid, 0.0],
+            ]
+        )
         G = np.array([0.0, -self.mBgl * s, 0.0])
         B = np.array([[1.0 / self.r, 1.0 / self.r], [-1.0, -1.0], [self.d / (2 * self.r), -self.d / (2 * self.r)]])
         tau = np.array([tau_r, tau_l])
@@ -183,8 +188,15 @@ class NaiveTick(FastTick):
     compensation swapped for numpy versions building M, C, G, B and B~ as arrays every tick
     (``np.linalg.solve`` / ``inv`` / ``pinv``)."""
 
-    def __init__(self, recording: Recording | None, mode: str = MODE, rate_hz: float = 500.0,
-                 status_every: int = 5, bus: Any = None, db: Any = None) -> None:
+    def __init__(
+        self,
+        recording: Recording | None,
+        mode: str = MODE,
+        rate_hz: float = 500.0,
+        status_every: int = 5,
+        bus: Any = None,
+        db: Any = None,
+    ) -> None:
         super().__init__(recording, mode, rate_hz, status_every, bus)
         from hal.dbc import load_database
 

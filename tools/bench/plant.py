@@ -34,10 +34,14 @@ def _plant_loop(control_ticks: int, physics_rate_hz: float, jit: bool) -> dict:
         if abs(plant.theta_rad) > params.tip_over_rad:
             break
     steps = n * sub
-    return {"substeps": steps, "substep_hz": physics_rate_hz, "wall_s": round(spent / 1e9, 4),
-            "plant_steps_per_s": round(steps / (spent / 1e9)) if spent else None,
-            "advance_us_per_control_period": round(spent / n / 1000.0, 2) if n else None,
-            "fell": abs(plant.theta_rad) > params.tip_over_rad}
+    return {
+        "substeps": steps,
+        "substep_hz": physics_rate_hz,
+        "wall_s": round(spent / 1e9, 4),
+        "plant_steps_per_s": round(steps / (spent / 1e9)) if spent else None,
+        "advance_us_per_control_period": round(spent / n / 1000.0, 2) if n else None,
+        "fell": abs(plant.theta_rad) > params.tip_over_rad,
+    }
 
 
 def bench_plant(control_ticks: int = 11_000, physics_rate_hz: float = 2000.0) -> dict:

@@ -38,8 +38,14 @@ def sleep_baseline(duration_s: float, sleep_s: float = 0.001) -> dict:
         n += 1
     a = np.frombuffer(out, dtype=np.int64)[:n]
     d = _dist_us(a)
-    d.update({"sleep_us": sleep_s * 1e6, "duration_s": duration_s,
-              "over_1ms": int((a > 1_000_000).sum()), "over_10ms": int((a > 10_000_000).sum())})
+    d.update(
+        {
+            "sleep_us": sleep_s * 1e6,
+            "duration_s": duration_s,
+            "over_1ms": int((a > 1_000_000).sum()),
+            "over_10ms": int((a > 10_000_000).sum()),
+        }
+    )
     return d
 
 
@@ -56,8 +62,14 @@ def _sync_periods(log_path: str) -> dict:
         return {"n": 0}
     d = np.diff(np.asarray(ts)) * 1e6
     p50, p99, p999 = np.percentile(d, [50, 99, 99.9])
-    return {"n": int(d.size), "min": round(float(d.min()), 1), "p50": round(float(p50), 1),
-            "p99": round(float(p99), 1), "p999": round(float(p999), 1), "max": round(float(d.max()), 1)}
+    return {
+        "n": int(d.size),
+        "min": round(float(d.min()), 1),
+        "p50": round(float(p50), 1),
+        "p99": round(float(p99), 1),
+        "p999": round(float(p999), 1),
+        "max": round(float(d.max()), 1),
+    }
 
 
 def _fault_onset(log_path: str) -> dict:
@@ -75,15 +87,20 @@ def _fault_onset(log_path: str) -> dict:
             v = st.decode(m.data)
             if v[i_state] == S.FAULT:
                 code = int(v[i_fault])
-                return {"fault_at_tick": int(v[i_tick]), "fault": S.FAULT_NAMES.get(code, code), "missed_feedback_before": int(v[i_missed])}
+                return {
+                    "fault_at_tick": int(v[i_tick]),
+                    "fault": S.FAULT_NAMES.get(code, code),
+                    "missed_feedback_before": int(v[i_missed]),
+                }
             last = v
     except Exception as e:  # noqa: BLE001
         return {"error": str(e)}
     return {"fault_at_tick": None, "missed_feedback_before": None if last is None else int(last[i_missed])}
 
 
-def bench_realtime(rate_hz: float, duration_s: float, fw_args: Sequence[str] = (), mode: str = MODE,
-                   max_missed: int = 25) -> dict:
+def bench_realtime(
+    rate_hz: float, duration_s: float, fw_args: Sequence[str] = (), mode: str = MODE, max_missed: int = 25
+) -> dict:
     """One wall-clock run over udp_multicast across processes at ``rate_hz`` for ``duration_s``."""
     from ..busrun import RunError, run_over_bus
 
@@ -94,8 +111,7 @@ def bench_realtime(rate_hz: float, duration_s: float, fw_args: Sequence[str] = (
     res: dict[str, Any] = {"rate_hz": rate_hz, "duration_s": duration_s, "fw_args": list(args)}
     with tempfile.TemporaryDirectory(prefix="twip-bench-rt-") as tmp:
         try:
-            _, info = run_over_bus(sc, mode, bus="udp", realtime=True, rate_hz=rate_hz, out_dir=tmp,
-                                   fw_args=args)
+            _, info = run_over_bus(sc, mode, bus="udp", realtime=True, rate_hz=rate_hz, out_dir=tmp, fw_args=args)
         except RunError as e:
             info = e.info
             res["error"] = str(e)
@@ -103,14 +119,24 @@ def bench_realtime(rate_hz: float, duration_s: float, fw_args: Sequence[str] = (
         log = (info.get("log") or {}).get("candump")
         res["sync_period_us"] = _sync_periods(log) if log and os.path.exists(log) else {"n": 0}
         res["fault_onset"] = _fault_onset(log) if log and os.path.exists(log) else {}
-    res.update({
-        "ticks": st.get("ticks"), "state": st.get("state"), "fault": st.get("fault"),
-        "lateness_us": st.get("lateness_us"), "period_jitter_us": st.get("period_jitter_us"),
-        "compute_us": st.get("compute_us"), "feedback_us": st.get("feedback_us"),
-        "overruns": st.get("overruns"), "skipped_ticks": st.get("skipped_ticks"),
-        "missed_feedback": st.get("missed_feedback"), "rtf": info.get("rtf") if st else None,
-        "rt_applied": st.get("rt"), "errors": info.get("errors") or [], "missing": info.get("missing"),
-    })
+    res.update(
+        {
+            "ticks": st.get("ticks"),
+            "state": st.get("state"),
+            "fault": st.get("fault"),
+            "lateness_us": st.get("lateness_us"),
+            "period_jitter_us": st.get("period_jitter_us"),
+            "compute_us": st.get("compute_us"),
+            "feedback_us": st.get("feedback_us"),
+            "overruns": st.get("overruns"),
+            "skipped_ticks": st.get("skipped_ticks"),
+            "missed_feedback": st.get("missed_feedback"),
+            "rtf": info.get("rtf") if st else None,
+            "rt_applied": st.get("rt"),
+            "errors": info.get("errors") or [],
+            "missing": info.get("missing"),
+        }
+    )
     if not st:
         tail = (info.get("stderr_tail") or {}).get("fw")
         if tail:

@@ -61,17 +61,31 @@ def bench_scenario(duration_s: float):
     per 40 s cycle)."""
     from sim_bus.scenarios import Command, PayloadEvent, Scenario
 
-    cycle = ((0.0, 1.0, 0.0), (8.0, 1.0, 0.4), (12.0, 0.0, 0.0), (16.0, -1.0, 0.0), (24.0, -1.0, -0.4),
-             (28.0, 0.0, 0.0), (32.0, 0.5, 0.0), (36.0, -0.5, 0.0))
+    cycle = (
+        (0.0, 1.0, 0.0),
+        (8.0, 1.0, 0.4),
+        (12.0, 0.0, 0.0),
+        (16.0, -1.0, 0.0),
+        (24.0, -1.0, -0.4),
+        (28.0, 0.0, 0.0),
+        (32.0, 0.5, 0.0),
+        (36.0, -0.5, 0.0),
+    )
     cmds = []
     t0 = 0.0
     while t0 < duration_s:
         cmds += [Command(t0 + t, v, y) for t, v, y in cycle if t0 + t < duration_s]
         t0 += 40.0
     events = (PayloadEvent(20.0, 3.0, forward_m=0.08, height_m=0.25), PayloadEvent(60.0, 0.0))
-    return Scenario(name="bench-drive", figure="-", description="twip bench: recorded closed-loop feedback",
-                    duration_s=float(duration_s), terrain=((0.0, 0.0),), commands=tuple(cmds),
-                    payload_events=events)
+    return Scenario(
+        name="bench-drive",
+        figure="-",
+        description="twip bench: recorded closed-loop feedback",
+        duration_s=float(duration_s),
+        terrain=((0.0, 0.0),),
+        commands=tuple(cmds),
+        payload_events=events,
+    )
 
 
 class Recording:
@@ -94,7 +108,7 @@ class Recording:
         if n > self.n:
             raise ValueError(f"{n} steps beyond the recording ({self.n} ticks)")
         x = self.inputs
-        return [tuple(x[7 * k:7 * k + 7]) for k in range(n)]
+        return [tuple(x[7 * k : 7 * k + 7]) for k in range(n)]
 
 
 class _ToDrivers:
@@ -138,7 +152,7 @@ def record_feedback(ticks: int, mode: str = MODE, rate_hz: float = 500.0) -> Rec
 
     def capture(msg) -> None:
         o = pos[0]
-        blob[o:o + 8] = msg.data
+        blob[o : o + 8] = msg.data
         pos[0] = o + 8
 
     dt = 1.0 / rate_hz
@@ -159,11 +173,22 @@ def record_feedback(ticks: int, mode: str = MODE, rate_hz: float = 500.0) -> Rec
         torques[2 * k] = lp.torque_r
         torques[2 * k + 1] = lp.torque_l
         m, r, l, h = lp.imu, lp.drv_r, lp.drv_l, lp.host
-        inputs[7 * k:7 * k + 7] = array("d", (m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps, r.position_rad,
-                                              l.position_rad, h.v_ref_mps, h.yaw_rate_ref_rps))
+        inputs[7 * k : 7 * k + 7] = array(
+            "d",
+            (
+                m.pitch_rad,
+                m.pitch_rate_rps,
+                m.yaw_rate_rps,
+                r.position_rad,
+                l.position_rad,
+                h.v_ref_mps,
+                h.yaw_rate_ref_rps,
+            ),
+        )
     ids = tuple(fw.codecs[n].frame_id for n in FEEDBACK)
-    return Recording(ids, bytes(blob), torques, inputs, ticks, mode, rate_hz, sc.name,
-                     round(time.perf_counter() - t_start, 2))
+    return Recording(
+        ids, bytes(blob), torques, inputs, ticks, mode, rate_hz, sc.name, round(time.perf_counter() - t_start, 2)
+    )
 
 
 def heartbeat_frames(codecs: CodecSet | None = None) -> tuple:
@@ -193,19 +218,31 @@ class FastTick:
     region).
     """
 
-    def __init__(self, recording: Recording | None, mode: str = MODE, rate_hz: float = 500.0,
-                 status_every: int = 5, bus: Any = None) -> None:
+    def __init__(
+        self,
+        recording: Recording | None,
+        mode: str = MODE,
+        rate_hz: float = 500.0,
+        status_every: int = 5,
+        bus: Any = None,
+    ) -> None:
         self.rec = recording
         if recording is not None:
             mode, rate_hz = recording.mode, recording.rate_hz
         self.codecs = CodecSet.from_dbc()
-        self.loop = FirmwareLoop(bus if bus is not None else NullBus(),
-                                 Controller(ControllerParams(mode=mode, rate_hz=rate_hz)),
-                                 self.codecs, rate_hz=rate_hz, status_every=status_every)
+        self.loop = FirmwareLoop(
+            bus if bus is not None else NullBus(),
+            Controller(ControllerParams(mode=mode, rate_hz=rate_hz)),
+            self.codecs,
+            rate_hz=rate_hz,
+            status_every=status_every,
+        )
         self.loop.safety.boot_done()
         self.loop.safety.devices_seen()
-        self.msgs = tuple(can.Message(arbitration_id=self.codecs[n].frame_id, is_extended_id=False,
-                                      data=bytearray(8), dlc=8) for n in FEEDBACK)
+        self.msgs = tuple(
+            can.Message(arbitration_id=self.codecs[n].frame_id, is_extended_id=False, data=bytearray(8), dlc=8)
+            for n in FEEDBACK
+        )
         self.datas = tuple(m.data for m in self.msgs)
         self.heartbeats = heartbeat_frames(self.codecs)
         self.msgs_hb = self.msgs + self.heartbeats  # a tick on which the heartbeats come too
@@ -228,10 +265,10 @@ class FastTick:
         """Copy tick k's frames from ``blob`` into the reusable messages."""
         o = 32 * k
         d0, d1, d2, d3 = self.datas
-        d0[:] = blob[o:o + 8]
-        d1[:] = blob[o + 8:o + 16]
-        d2[:] = blob[o + 16:o + 24]
-        d3[:] = blob[o + 24:o + 32]
+        d0[:] = blob[o : o + 8]
+        d1[:] = blob[o + 8 : o + 16]
+        d2[:] = blob[o + 16 : o + 24]
+        d3[:] = blob[o + 24 : o + 32]
 
     def tick(self, k: int) -> None:
         """One tick on the frames loaded (the body of :meth:`run`, for the recorder)."""
@@ -245,10 +282,10 @@ class FastTick:
         d0, d1, d2, d3 = self.datas
         for k in range(k0, k0 + n):
             o = 32 * k
-            d0[:] = blob[o:o + 8]
-            d1[:] = blob[o + 8:o + 16]
-            d2[:] = blob[o + 16:o + 24]
-            d3[:] = blob[o + 24:o + 32]
+            d0[:] = blob[o : o + 8]
+            d1[:] = blob[o + 8 : o + 16]
+            d2[:] = blob[o + 16 : o + 24]
+            d3[:] = blob[o + 24 : o + 32]
             step(k, 0.0, fr_hb if k % hbe == 0 else fr)
 
     def timed(self, k0: int, n: int, out: array) -> None:
@@ -261,10 +298,10 @@ class FastTick:
         i = 0
         for k in range(k0, k0 + n):
             o = 32 * k
-            d0[:] = blob[o:o + 8]
-            d1[:] = blob[o + 8:o + 16]
-            d2[:] = blob[o + 16:o + 24]
-            d3[:] = blob[o + 24:o + 32]
+            d0[:] = blob[o : o + 8]
+            d1[:] = blob[o + 8 : o + 16]
+            d2[:] = blob[o + 16 : o + 24]
+            d3[:] = blob[o + 24 : o + 32]
             frames = fr_hb if k % hbe == 0 else fr
             t0 = pc()
             step(k, 0.0, frames)
@@ -275,11 +312,16 @@ class FastTick:
     def check(self) -> dict:
         lp = self.loop
         devs = (lp.drv_r, lp.drv_l, lp.imu, lp.host)
-        return {"state": lp.safety.name, "fault": S.FAULT_NAMES[lp.safety.fault],
-                "missed_feedback": lp.missed_feedback,
-                "e2e_rejected": sum(d.rejected for d in devs),
-                "out_of_range": sum(getattr(d, "out_of_range", 0) for d in devs),
-                "saturated": lp.ctrl.saturated, "asin_clamps": lp.ctrl.asin_clamp_count, "steps": lp.ctrl.steps}
+        return {
+            "state": lp.safety.name,
+            "fault": S.FAULT_NAMES[lp.safety.fault],
+            "missed_feedback": lp.missed_feedback,
+            "e2e_rejected": sum(d.rejected for d in devs),
+            "out_of_range": sum(getattr(d, "out_of_range", 0) for d in devs),
+            "saturated": lp.ctrl.saturated,
+            "asin_clamps": lp.ctrl.asin_clamp_count,
+            "steps": lp.ctrl.steps,
+        }
 
 
 def replay_torque_error(t: FastTick, n: int) -> float:

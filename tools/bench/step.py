@@ -20,13 +20,27 @@ def _step_inputs(n: int, dt: float = 0.002) -> list:
     out = []
     for k in range(n):
         t = k * dt
-        out.append((0.05 * math.sin(t), 0.05 * math.cos(t), 0.01 * math.sin(0.3 * t),
-                    3.0 * t + 0.2 * math.sin(2.0 * t), 3.0 * t + 0.001, 0.5, 0.1))
+        out.append(
+            (
+                0.05 * math.sin(t),
+                0.05 * math.cos(t),
+                0.01 * math.sin(0.3 * t),
+                3.0 * t + 0.2 * math.sin(2.0 * t),
+                3.0 * t + 0.001,
+                0.5,
+                0.1,
+            )
+        )
     return out
 
 
-def bench_step(steps: int = 100_000, modes: Sequence[str] = MODES, overhead_ns: float | None = None,
-               warmup: int = 2000, recording: "Recording | None" = None) -> dict:
+def bench_step(
+    steps: int = 100_000,
+    modes: Sequence[str] = MODES,
+    overhead_ns: float | None = None,
+    warmup: int = 2000,
+    recording: "Recording | None" = None,
+) -> dict:
     """Per mode: per-call distribution (us, clock cost subtracted) and the batched mean (us).
 
     Inputs: the controller inputs of a :class:`Recording` (a closed loop of its mode: the other
@@ -59,7 +73,7 @@ def bench_step(steps: int = 100_000, modes: Sequence[str] = MODES, overhead_ns: 
         for a in timed:
             step(*a)
         t1 = pc()
-        for a in timed:
+        for _a in timed:
             pass
         t2 = pc()
         d["batched_mean"] = round(max(0.0, (t1 - t0) - (t2 - t1)) / len(timed) / 1000.0, 3)

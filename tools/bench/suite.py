@@ -17,9 +17,14 @@ from .step import bench_step
 from .tick import bench_tick
 
 
-def run_all(quick: bool = False, rt_options: str | Sequence[str] = "", sections: Sequence[str] = SECTIONS,
-            progress: Callable[[str], None] | None = None, realtime_s: float | None = None,
-            rates: Sequence[float] = (500.0, 1000.0)) -> dict:
+def run_all(
+    quick: bool = False,
+    rt_options: str | Sequence[str] = "",
+    sections: Sequence[str] = SECTIONS,
+    progress: Callable[[str], None] | None = None,
+    realtime_s: float | None = None,
+    rates: Sequence[float] = (500.0, 1000.0),
+) -> dict:
     """Every section in ``sections``; ``quick``: smaller counts and shorter runs."""
     bad = [s for s in sections if s not in SECTIONS]
     if bad:
@@ -40,8 +45,13 @@ def run_all(quick: bool = False, rt_options: str | Sequence[str] = "", sections:
             n_rec = max(n_rec, alloc_ticks_needed(n_tick))
         say(f"recording {n_rec} ticks of closed-loop feedback")
         rec = record_feedback(n_rec)
-        res["recording"] = {"ticks": rec.n, "scenario": rec.scenario, "mode": rec.mode, "rate_hz": rec.rate_hz,
-                            "wall_s": rec.wall_s}
+        res["recording"] = {
+            "ticks": rec.n,
+            "scenario": rec.scenario,
+            "mode": rec.mode,
+            "rate_hz": rec.rate_hz,
+            "wall_s": rec.wall_s,
+        }
     if "step" in sections:
         say(f"controller step: {n_step} steps per mode")
         res["step_us"] = bench_step(n_step, overhead_ns=ov["median"], recording=rec)
@@ -61,14 +71,21 @@ def run_all(quick: bool = False, rt_options: str | Sequence[str] = "", sections:
         res["plant"] = p
         res["plant_steps_per_s"] = p["plant_steps_per_s"]
     if "lockstep" in sections:
-        res["lockstep_rtf"] = bench_lockstep(4.0 if quick else None, progress=say, bus_repeats=1 if quick else BUS_REPEATS)
+        res["lockstep_rtf"] = bench_lockstep(
+            4.0 if quick else None, progress=say, bus_repeats=1 if quick else BUS_REPEATS
+        )
     if "realtime" in sections:
         dur = float(realtime_s if realtime_s is not None else (3.0 if quick else 20.0))
         say(f"baseline: time.sleep(0.001) for {dur:g} s")
-        rt: dict[str, Any] = {"duration_s": dur, "transport": "udp_multicast",
-                              "baseline_sleep_1ms_us": sleep_baseline(dur), "rt_options": extra, "cases": []}
+        rt: dict[str, Any] = {
+            "duration_s": dur,
+            "transport": "udp_multicast",
+            "baseline_sleep_1ms_us": sleep_baseline(dur),
+            "rt_options": extra,
+            "cases": [],
+        }
         for rate in rates:
-            for opts in ([(), extra] if extra else [()]):
+            for opts in [(), extra] if extra else [()]:
                 say(f"realtime {rate:g} Hz for {dur:g} s" + (f" with {' '.join(opts)}" if opts else ""))
                 case = bench_realtime(rate, dur, opts)
                 case["options"] = " ".join(opts)

@@ -22,14 +22,28 @@ def verify_naive(recording: Recording, ticks: int = 3000) -> dict:
     fast_err = replay_torque_error(fast, ticks)
     naive_err = replay_torque_error(naive, ticks)
     mism = sum(1 for x, y in zip(fb.sent, nb.sent) if x != y) + abs(len(fb.sent) - len(nb.sent))
-    return {"ticks": ticks, "frames_fast": len(fb.sent), "frames_naive": len(nb.sent), "frames_differing": mism,
-            "fast_vs_recorded_torque_nm": fast_err, "naive_vs_recorded_torque_nm": naive_err,
-            "codecs_swapped": naive.swapped, "fast": fast.check(), "naive": naive.check()}
+    return {
+        "ticks": ticks,
+        "frames_fast": len(fb.sent),
+        "frames_naive": len(nb.sent),
+        "frames_differing": mism,
+        "fast_vs_recorded_torque_nm": fast_err,
+        "naive_vs_recorded_torque_nm": naive_err,
+        "codecs_swapped": naive.swapped,
+        "fast": fast.check(),
+        "naive": naive.check(),
+    }
 
 
-def bench_tick(recording: Recording, ticks: int = 100_000, naive_ticks: int = 20_000,
-               overhead_ns: float | None = None, warmup: int = 2000, verify_ticks: int = 3000,
-               rounds: int = 10) -> dict:
+def bench_tick(
+    recording: Recording,
+    ticks: int = 100_000,
+    naive_ticks: int = 20_000,
+    overhead_ns: float | None = None,
+    warmup: int = 2000,
+    verify_ticks: int = 3000,
+    rounds: int = 10,
+) -> dict:
     """Full tick compute, fast and naive, replaying ``recording``; per-tick distributions in us
     (clock cost subtracted), their ratio, and the replay checks.
 
@@ -49,7 +63,7 @@ def bench_tick(recording: Recording, ticks: int = 100_000, naive_ticks: int = 20
     per_round = []
     for r in range(rounds):
         med = []
-        for t, n, out, cut in runs:
+        for t, _n, out, cut in runs:
             a, b = cut[r], cut[r + 1]
             view = memoryview(out)[a:b]
             t.timed(warmup + a, b - a, view)
@@ -70,9 +84,17 @@ def bench_tick(recording: Recording, ticks: int = 100_000, naive_ticks: int = 20
     speed = (ntick["median"] / tick["median"]) if tick["median"] else None
     speed_mean = (ntick["mean"] / tick["mean"]) if tick["mean"] else None
     pr = np.asarray(per_round)
-    return {"mode": recording.mode, "tick_us": tick, "naive_tick_us": ntick,
-            "tick_speedup": None if speed is None else round(speed, 2),
-            "tick_speedup_mean": None if speed_mean is None else round(speed_mean, 2),
-            "tick_speedup_rounds": {"rounds": rounds, "min": round(float(pr.min()), 2),
-                                    "median": round(float(np.median(pr)), 2), "max": round(float(pr.max()), 2)},
-            "tick_check": check}
+    return {
+        "mode": recording.mode,
+        "tick_us": tick,
+        "naive_tick_us": ntick,
+        "tick_speedup": None if speed is None else round(speed, 2),
+        "tick_speedup_mean": None if speed_mean is None else round(speed_mean, 2),
+        "tick_speedup_rounds": {
+            "rounds": rounds,
+            "min": round(float(pr.min()), 2),
+            "median": round(float(np.median(pr)), 2),
+            "max": round(float(pr.max()), 2),
+        },
+        "tick_check": check,
+    }
