@@ -208,6 +208,9 @@ def main(argv=None) -> int:
                 file=sys.stderr,
             )
             loop.shutdown_commands(0)
+            status = loop.status()  # what it sent while waiting (tx_frames) is still reported
+            status["error"] = f"no heartbeat from {', '.join(missing)} within {args.device_timeout:g} s"
+            print(json.dumps({"status": status}), flush=True)
             return 1
         from .rt import apply as apply_rt
 

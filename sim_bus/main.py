@@ -13,6 +13,7 @@ import logging
 import os
 import signal
 import sys
+import time
 
 from hal.bus import BusConfig, BusOpenError, open_node_bus
 
@@ -242,6 +243,13 @@ def main(argv: list[str] | None = None) -> int:
             server.request_stop(signal.Signals(signum).name)
 
         old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+        # ready: bus open, plant loaded (a first numba compile is over); the devices' heartbeats
+        # start now. Whoever starts the firmware may wait for this line instead of a fixed time.
+        delay = float(os.environ.get("TWIP_SIM_START_DELAY_S") or 0.0)  # test hook: a slow start
+        if delay > 0.0:
+            time.sleep(delay)
+        ready = {"channel": bus.channel_info, "plant_kernel": kernel.JIT_STATUS, "pid": os.getpid()}
+        print(json.dumps({"ready": ready}), flush=True)
         try:
             stats = server.run()
         except Exception as exc:  # noqa: BLE001 - report in one line, State 4 already sent

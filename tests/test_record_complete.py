@@ -75,17 +75,18 @@ def test_a_lockstep_run_logs_every_frame_the_nodes_sent(tmp_path):
     rec, info = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "run")
     r = info["record"]
     assert r["complete"] is True, r["message"]
-    assert r["lost_frames"] == 0 and r["kernel_drops"] == 0 and not r["extra"] and not r["tick_gaps"]
-    assert r["logged"] == r["sent"]["twip-fw"] + r["sent"]["twip-sim"] == info["frames"]
+    assert r["lost_frames"] == 0 and r["kernel_drops"] == 0 and not r["extra"] and not r["tick_gaps"], r
+    assert r["logged"] == r["sent"]["twip-fw"] + r["sent"]["twip-sim"] == info["frames"], (r, info["frames"])
     # the counters are the protocol's: one Sync and one answer of each device per tick, one
     # command per drive per tick and the zero-torque command of the shutdown
     per_id = json.loads((tmp_path / "run" / "capture.json").read_text())["per_id"]
     ticks = info["status"]["ticks"]
-    assert ticks == 2000 and rec.n == ticks
+    assert ticks == 2000 and rec.n == ticks, (ticks, rec.n, info["status"])
+    counts = {name: per_id.get(f"0x{ID[name]:X}") for name in ID}
     for name in ("Sync", "TruthVel", "TruthPose", "ImuMotion", "MotorFb_R"):
-        assert per_id[f"0x{ID[name]:X}"] == ticks, name
+        assert counts[name] == ticks, (name, counts, info["status"])
     for name in ("MotorCmd_R", "MotorCmd_L"):
-        assert per_id[f"0x{ID[name]:X}"] == ticks + 1, name
+        assert counts[name] == ticks + 1, (name, counts, info["status"])
     # and the candump log holds exactly what the recorder counted
     with can.LogReader(str(info["log"]["candump"])) as reader:
         assert sum(1 for _ in reader) == r["logged"]

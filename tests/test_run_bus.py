@@ -231,3 +231,39 @@ def test_run_matches_inprocess(tmp_path, reference, transport):
         with can.LogReader(str(p)) as reader:
             n = sum(1 for _ in reader)
         assert n >= 11000 * 10, (kind, n)
+
+
+# --- start-up that does not assume speed ---------------------------------------------------------
+
+
+@pytest.mark.bus
+def test_the_firmware_starts_when_the_simulator_is_ready(tmp_path, monkeypatch):
+    """twip-sim takes 3 s to be ready (a slow start: a first numba compile on an emulated CPU),
+    the firmware's own device wait is 1 s: the run still goes through, because twip-fw is started
+    on twip-sim's ready line, not on a fixed clock."""
+    from dataclasses import replace
+
+    from sim_bus.scenarios import build
+    from tools.busrun import run_over_bus
+
+    monkeypatch.setenv("TWIP_SIM_START_DELAY_S", "3")
+    sc = replace(build("ramp-climb"), duration_s=1.0)
+    rec, info = run_over_bus(sc, "pid", bus="udp", out_dir=tmp_path / "slow", fw_args=("--device-timeout", "1"))
+    assert not info["errors"], info["errors"]
+    assert info["sim_ready_s"] >= 3.0 and info["status"]["ticks"] == 500 and rec.n == 500
+
+
+@pytest.mark.bus
+def test_a_simulator_that_is_never_ready_fails_the_run_naming_it(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from sim_bus.scenarios import build
+    from tools.busrun import RunError, run_over_bus
+
+    sc = replace(build("ramp-climb"), duration_s=1.0)
+    monkeypatch.setenv("TWIP_SIM_START_DELAY_S", "30")
+    with pytest.raises(RunError, match="twip-sim was not ready within 2 s"):
+        run_over_bus(sc, "pid", bus="udp", out_dir=tmp_path / "never", start_timeout=2.0)
+    monkeypatch.delenv("TWIP_SIM_START_DELAY_S")
+    with pytest.raises(RunError, match="twip-sim exited with code 2 before it was ready"):
+        run_over_bus(sc, "pid", bus="udp", out_dir=tmp_path / "bad", sim_args=("--physics-rate", "-1"))

@@ -32,6 +32,7 @@ from .procs import ProcessGroup, ProcTimeout
 
 BUS_CHOICES = ("auto", "udp", "socketcan")
 SIM_IDLE_TIMEOUT_S = 3.0
+SIM_START_TIMEOUT_S = 300.0  # twip-sim's start-up: imports, and a first numba compile on a slow machine
 
 
 class RunError(RuntimeError):
@@ -187,6 +188,7 @@ def run_over_bus(
     fw_args=(),
     sim_args=(),
     record: bool = True,
+    start_timeout: float = SIM_START_TIMEOUT_S,
 ) -> tuple:
     """Run ``scenario`` (a Scenario or a name) with controller ``mode`` over the bus.
 
@@ -198,6 +200,9 @@ def run_over_bus(
     For ``tools.compare.compare`` use ``lambda sc, m: run_over_bus(sc, m, ...)[0]``.
     ``record=False``: no bus logger (the firmware and the simulator alone on the bus, as
     ``twip bench`` times them); the Record is then None and ``info`` has no ``log``/``frames``.
+    ``start_timeout``: how long twip-sim may take to say it is ready (its ``{"ready": ...}``
+    line: bus open, plant loaded) before twip-fw is started; a slow or emulated machine that
+    compiles the plant first is waited for, not raced (RunError when it never comes).
     """
     sc = scenario if isinstance(scenario, Scenario) else build(str(scenario))
     if mode not in MODES:
@@ -257,6 +262,20 @@ def run_over_bus(
     with logger or contextlib.nullcontext():  # up before any node sends; closed after the processes
         with ProcessGroup(grace_s=3.0, echo_stderr=echo_stderr) as pg:
             procs["sim"] = pg.start("sim", sim_argv)
+            # the firmware's device wait starts when the simulator is up, not on a fixed clock
+            if pg.wait_line("sim", '{"ready"', start_timeout) is None:
+                sim = procs["sim"]
+                if sim.running():
+                    why = f"twip-sim was not ready within {start_timeout:g} s (stopped)"
+                else:
+                    why = f"twip-sim exited with code {sim.returncode} before it was ready: " + (
+                        _tail(sim.stderr, 3) or "(no stderr)"
+                    )
+                errors.append(why)
+                info["stderr_tail"] = {"sim": _tail(sim.stderr)}
+                (out / "info.json").write_text(json.dumps(info, indent=2, default=str))
+                raise RunError(why, info)
+            info["sim_ready_s"] = round(time.monotonic() - t0, 3)
             procs["fw"] = pg.start("fw", fw_argv)
             try:
                 pg.wait("fw", timeout)

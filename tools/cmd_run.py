@@ -12,7 +12,15 @@ from firmware_py.params import MODES
 from sim_bus.scenarios import BUILDERS, build
 
 from . import metrics as M
-from .busrun import BUS_CHOICES, BusUnavailable, RunError, resolve_bus, run_over_bus, speed_args
+from .busrun import (
+    BUS_CHOICES,
+    SIM_START_TIMEOUT_S,
+    BusUnavailable,
+    RunError,
+    resolve_bus,
+    run_over_bus,
+    speed_args,
+)
 from .cmd_compare import _scenario_options
 from .compare import format_table
 from .errors import UsageError
@@ -50,6 +58,14 @@ def add_subparser(sub) -> None:
         metavar="S",
         help="wall-clock limit for the firmware process (default: 2 x duration + 30 s in "
         "--realtime, else max(120, 20 x duration))",
+    )
+    p.add_argument(
+        "--start-timeout",
+        type=float,
+        default=SIM_START_TIMEOUT_S,
+        metavar="S",
+        help="how long twip-sim may take to be ready (bus open, plant loaded) before twip-fw is started "
+        f"(default {SIM_START_TIMEOUT_S:g} s: a first numba compile on a slow or emulated machine takes a while)",
     )
     p.add_argument(
         "--fault",
@@ -147,6 +163,8 @@ def _do_run(args) -> int:
     except BusUnavailable as e:
         raise UsageError(str(e)) from None
     try:
+        if not (math.isfinite(args.start_timeout) and args.start_timeout > 0):
+            raise UsageError(f"--start-timeout: must be a positive number of seconds, got {args.start_timeout}")
         if args.max_missed is not None and args.max_missed < 0:
             raise UsageError(f"--max-missed: must be >= 0, got {args.max_missed}")
         missed = args.max_missed if args.max_missed is not None else RT_MAX_MISSED
@@ -174,6 +192,7 @@ def _do_run(args) -> int:
             fw_args=fw_args,
             sim_args=sim_args,
             timeout=args.timeout,
+            start_timeout=args.start_timeout,
         )
     except RunError as e:
         info = e.info

@@ -208,6 +208,25 @@ class ProcessGroup:
         self._join_readers(procs)
         return True
 
+    def wait_line(self, name: str, prefix: str, timeout: float) -> str | None:
+        """Wait until child ``name`` prints a stdout line starting with ``prefix``; the line, or
+        None if the child exited first or ``timeout`` (s) passed. The child keeps running."""
+        p = self.procs[name]
+        deadline = time.monotonic() + timeout
+        seen = 0
+        while True:
+            lines = p.stdout_lines
+            for line in lines[seen:]:
+                if line.startswith(prefix):
+                    return line
+            seen = len(lines)
+            if not p.running():
+                time.sleep(0.05)  # the reader thread's last lines
+                return next((ln for ln in p.stdout_lines[seen:] if ln.startswith(prefix)), None)
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(0.01)
+
     def _join_readers(self, procs) -> None:
         for p in procs:
             if p.t_end is None:
