@@ -71,12 +71,43 @@ def _plain(*args, **_kwargs):
     return lambda f: f
 
 
+def numba_cache_dir(source_dir: str, access=os.access) -> str | None:
+    """Where numba should keep this module's machine code, when not beside the source.
+
+    numba caches in ``__pycache__`` next to the source file; where that is not writable (a
+    read-only root file system on a robot, a checkout shared read-only into a VM) and the file is
+    not in site-packages, it finds no cache location and ``cache=True`` fails at import. Then the
+    cache goes to ``$XDG_CACHE_HOME/twip/numba`` (``~/.cache``), else to the temporary directory.
+    None: the default place is writable, or ``NUMBA_CACHE_DIR`` is already set.
+    """
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return None
+    pyc = os.path.join(source_dir, "__pycache__")
+    if access(pyc if os.path.isdir(pyc) else source_dir, os.W_OK):
+        return None
+    import tempfile
+
+    home = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    for base in (home, tempfile.gettempdir()):
+        d = os.path.join(base, "twip", "numba")
+        try:
+            os.makedirs(d, exist_ok=True)
+        except OSError:
+            continue
+        if access(d, os.W_OK):
+            return d
+    return None
+
+
 def _load_njit():
     if globals().get("_PLAIN_COPY"):  # set by plain() before it runs this file
         return _plain, False, "off (the plain-Python copy)"
     flag = os.environ.get("TWIP_JIT", "1").strip().lower()
     if flag in ("0", "no", "false", "off"):
         return _plain, False, "off (TWIP_JIT=0)"
+    cache_dir = numba_cache_dir(os.path.dirname(os.path.abspath(__file__)))
+    if cache_dir is not None:
+        os.environ["NUMBA_CACHE_DIR"] = cache_dir  # read by numba when it is first imported
     try:
         from numba import njit
     except Exception as exc:  # noqa: BLE001 - numba missing or broken (e.g. no wheel for this platform)

@@ -125,3 +125,25 @@ def test_without_numba_the_plant_warns_and_runs_plain():
     assert r.stdout.split() == ["False", "True"]
     assert "RuntimeWarning: sim_bus.kernel: numba unavailable" in r.stderr
     assert "plain Python" in r.stderr
+
+
+def test_numba_cache_moves_where_the_source_dir_is_read_only(tmp_path, monkeypatch):
+    """A read-only checkout (a VM's shared file system, a robot's read-only root) gets its numba
+    cache under XDG_CACHE_HOME; a writable one keeps numba's own place; NUMBA_CACHE_DIR wins."""
+    import os
+
+    from sim_bus.kernel import numba_cache_dir
+
+    src = tmp_path / "ro"
+    src.mkdir()
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    read_only = str(src)
+
+    def access(path, mode):  # root may write anywhere: the read-only place is simulated
+        return not str(path).startswith(read_only) and os.access(path, mode)
+
+    assert numba_cache_dir(str(src), access) == str(tmp_path / "cache" / "twip" / "numba")
+    assert numba_cache_dir(str(src)) is None  # writable: numba's __pycache__ beside the source
+    monkeypatch.setenv("NUMBA_CACHE_DIR", "/somewhere")
+    assert numba_cache_dir(str(src), access) is None
