@@ -2,13 +2,14 @@
 #   make demo   - create .venv, install, run the comparison of the three controllers
 #   make test   - create .venv, install, run the test suite
 #   make lint   - ruff: lint and format check (configured in pyproject.toml)
+#   make test-vcan - the socketcan tests on vcan0: natively, or in a VM with Debian's kernel
 PYTHON ?= python3
 VENV   ?= .venv
 PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
 OUT    ?= out
 
-.PHONY: demo test lint format venv clean
+.PHONY: demo test test-vcan lint format venv clean
 
 venv: $(STAMP)
 
@@ -23,6 +24,9 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+test-vcan: $(STAMP)
+	$(PY) -m tools.vcan_tests
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
