@@ -127,12 +127,20 @@ class FirmwareLoop:
             bus.add_tx_ids(own)
         if hasattr(bus, "add_ignored_ids"):
             bus.add_ignored_ids(self.ignored_ids)
+        #: the frames the firmware reads: on socketcan the kernel's accept list (CAN_RAW_FILTER),
+        #: so a flood or another node's traffic never reaches this process
+        self.read_ids = frozenset(used)
+        if hasattr(bus, "set_read_ids"):
+            bus.set_read_ids(self.read_ids)
         # Counters and clocks
         self.tick = 0
         self.overruns = 0
         self.skipped_ticks = 0
         self.unknown_frames = 0
         self.bad_length = 0
+        self.error_frames = 0  # CAN error frames (SocketCAN reports bus errors, error-passive, bus-off)
+        self.cmd_refused = 0  # ticks whose torque command (either wheel) the kernel refused
+        self.refused_run = 0  # ... in a row, now
         self.hb_seen = {n: 0.0 for n in self.hb_ids.values()}
         robot = controller.robot
         self.sup = sup = Supervisor(
@@ -181,8 +189,11 @@ class FirmwareLoop:
         none; ``k8`` -1: no tick is being collected)."""
         aid = msg.arbitration_id
         data = msg.data
-        if msg.dlc != 8 or msg.is_extended_id:
-            self.bad_length += 1
+        if msg.dlc != 8 or msg.is_extended_id or msg.is_error_frame:
+            if msg.is_error_frame:
+                self.error_frames += 1
+            else:
+                self.bad_length += 1
             return 0
         # Feedback is taken only for the tick being collected: a late, delayed or replayed frame
         # of another tick is stale and counted, whatever its E2E status.
@@ -317,8 +328,17 @@ class FirmwareLoop:
             self.torque_r = self.torque_l = 0.0
         self.last_cmd_r = self.torque_r
         self.last_cmd_l = self.torque_l
-        self.bus.send(self.drv_r.command(self.torque_r, k, on))
-        self.bus.send(self.drv_l.command(self.torque_l, k, on))
+        # NodeBus.send returns False for a frame the kernel refused (ENOBUFS): that drive did not
+        # get this tick's torque and holds its last one; a run of such ticks is a fault
+        sent_r = self.bus.send(self.drv_r.command(self.torque_r, k, on))
+        sent_l = self.bus.send(self.drv_l.command(self.torque_l, k, on))
+        if sent_r is False or sent_l is False:
+            self.cmd_refused += 1
+            self.refused_run += 1
+            if self.refused_run > self.sp.max_refused_ticks and on:
+                self.safety.trip(S.F_TX_REFUSED)
+        else:
+            self.refused_run = 0
 
     def step(self, k: int, deadline: float = 0.0, frames=None) -> int:
         """One tick ``k``: Sync, collect, supervise, control, send. Returns the Feedback bits.
@@ -512,6 +532,13 @@ class FirmwareLoop:
             # frames sent per ID (a NodeBus counts them): what the run's record is checked against
             "tx_frames": self.bus.tx_report() if hasattr(self.bus, "tx_report") else None,
             "kernel_filter": getattr(self.bus, "kernel_filter_state", "none"),
+            # frames the kernel refused to send (ENOBUFS), per ID, and the ticks with a refused torque
+            "tx_refused": self.bus.refused_report() if hasattr(self.bus, "refused_report") else None,
+            "cmd_refused_ticks": self.cmd_refused,
+            # receive-queue overflows the kernel counted for this socket (socketcan; on udp also
+            # what the BPF filter dropped), and CAN error frames received
+            "rx_kernel_drops": self.bus.kernel_drops() if hasattr(self.bus, "kernel_drops") else None,
+            "error_frames": self.error_frames,
             "asin_clamps": c.asin_clamp_count,
             "e2e": e2e,
             "rt": self.rt_applied,

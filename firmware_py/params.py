@@ -220,6 +220,10 @@ class SafetyParams:
     encoder_mismatch_rad: float = 0.05  # |yaw from the wheels - yaw from the gyro| over the window, in rad
     driver_torque_min_nm: float = 1.0  # commands above this must show up in MotorStatus torque, in N m
     driver_torque_frames: int = 4  # MotorStatus frames in a row below 20 % of the command: a dead driver
+    # a torque command the kernel refuses (ENOBUFS: the CAN transmit queue is full) never reaches
+    # its drive, which holds the last one it got; this many ticks in a row with a refused
+    # command is a fault (the same budget as missed feedback: 10 ms at 500 Hz)
+    max_refused_ticks: int = 5  # in ticks
 
     def __post_init__(self) -> None:
         _check(
@@ -242,5 +246,6 @@ class SafetyParams:
                 "encoder_mismatch_rad": (1e-4, 10.0, "rad"),
                 "driver_torque_min_nm": (0.0, 100.0, "N m"),
                 "driver_torque_frames": (1, 1000, "frames"),
+                "max_refused_ticks": (0, 100000, "ticks"),
             },
         )

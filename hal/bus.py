@@ -45,6 +45,8 @@ from typing import Any, Iterable, Mapping
 
 import can
 
+from .sockstat import kernel_drops, raw_socket
+
 __all__ = [
     "BusConfig",
     "BusOpenError",
@@ -66,6 +68,9 @@ DEFAULT_UDP_GROUP_V4 = "239.255.116.119"
 DEFAULT_UDP_PORT = 43200
 
 _SYS_NET = Path("/sys/class/net")
+
+#: errnos of a send the kernel refuses for want of queue space (the frame was not sent)
+_REFUSED = frozenset({errno.ENOBUFS, errno.EAGAIN, errno.EWOULDBLOCK})
 
 
 # --------------------------------------------------------------------------------------------------
@@ -313,11 +318,12 @@ def open_node_bus(
     *,
     ignore_ids: Iterable[int] = (),
     kernel_filter: bool = True,
+    read_ids: Iterable[int] | None = None,
     **overrides: Any,
 ) -> "NodeBus":
     """:func:`open_bus` wrapped in a :class:`NodeBus` that drops the node's own TX IDs (and
-    ``ignore_ids``, in the kernel where it can)."""
-    return NodeBus(open_bus(config, **overrides), tx_ids, ignore_ids, kernel_filter)
+    ``ignore_ids``, in the kernel where it can; on socketcan only ``read_ids`` pass the kernel)."""
+    return NodeBus(open_bus(config, **overrides), tx_ids, ignore_ids, kernel_filter, read_ids)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -330,47 +336,75 @@ class NodeBus:
     On udp_multicast a node hears its own frames; CAN gives every ID a single sender, so a frame
     with one of the node's own TX IDs is its own echo. Dropped frames are counted in
     ``own_dropped``; the remaining timeout keeps running while echoes are dropped. The wrapped bus
-    is ``.bus``; ``shutdown`` and context management pass through; ``send`` passes through and
-    counts each frame sent per ID in ``tx_counts`` (:meth:`tx_report`). The recv path adds no
+    is ``.bus``; ``shutdown`` and context management pass through. The recv path adds no
     allocation beyond python-can's own ``Message``.
 
-    ``ignore_ids``: further IDs the node never reads (another node's frames it has no use for).
-    With ``kernel_filter`` (default) on python-can's udp_multicast, ``tx_ids`` and ``ignore_ids``
-    are dropped in the kernel by a BPF program (:mod:`hal.kfilter`) before python-can sees them,
-    and ``kernel_filter_state`` says so; those echoes are then not counted in ``own_dropped``.
-    Ignored IDs that still arrive (no kernel filter) reach the node, which must ignore them
-    itself: the kernel filter only saves work, it never decides what a node accepts.
+    ``send`` passes through and counts each frame sent per ID in ``tx_counts`` (:meth:`tx_report`).
+    A frame the kernel refuses (``ENOBUFS``: the interface's transmit queue is full, as a real
+    ``can0`` gives when the bus is slower than its senders; or python-can's "Transmit buffer
+    full") is not sent: ``send`` returns False and counts it in ``tx_refused`` per ID instead of
+    raising, so the caller knows which frame did not go out and decides what that means (the
+    firmware faults after a run of refused torque commands). Any other send error raises.
+
+    Receive filters, in the kernel where the transport has one, never deciding alone what a node
+    accepts (its software checks stay in place):
+
+    * ``read_ids``: the IDs the node reads. On socketcan they become the socket's
+      ``CAN_RAW_FILTER`` (python-can's ``set_filters``: one exact-match filter per ID), so
+      nothing else (another node's frames, a flood on an unknown ID) reaches the process; the
+      kernel does not count what a filter rejects. A CAN_RAW socket never receives its own frames
+      (``CAN_RAW_RECV_OWN_MSGS`` off, python-can's default), so ``own_dropped`` stays 0 there.
+    * ``tx_ids`` and ``ignore_ids`` on udp_multicast (with ``kernel_filter``, the default): a BPF
+      program (:mod:`hal.kfilter`) drops them before python-can sees them.
+
+    ``kernel_filter_state`` says which filter is in place; :meth:`kernel_drops` reads the kernel's
+    drop counter of the socket (receive queue overflows; on UDP also what the BPF filter dropped).
     """
 
     __slots__ = (
         "bus",
         "tx_ids",
         "ignore_ids",
+        "read_ids",
         "own_dropped",
         "use_kernel_filter",
         "kernel_filter_state",
         "tx_counts",
+        "tx_refused",
+        "_drops0",
         "__weakref__",
     )
 
     def __init__(
-        self, bus: can.BusABC, tx_ids: Iterable[int] = (), ignore_ids: Iterable[int] = (), kernel_filter: bool = True
+        self,
+        bus: can.BusABC,
+        tx_ids: Iterable[int] = (),
+        ignore_ids: Iterable[int] = (),
+        kernel_filter: bool = True,
+        read_ids: Iterable[int] | None = None,
     ) -> None:
         self.bus = bus
         self.tx_ids: frozenset[int] = frozenset(int(i) for i in tx_ids)
         self.ignore_ids: frozenset[int] = frozenset(int(i) for i in ignore_ids)
+        self.read_ids: frozenset[int] | None = None if read_ids is None else frozenset(int(i) for i in read_ids)
         self.own_dropped = 0
         self.tx_counts: dict[int, int] = {}  # frames handed to the bus without error, per arbitration ID
+        self.tx_refused: dict[int, int] = {}  # frames the kernel refused (ENOBUFS), per arbitration ID
         self.use_kernel_filter = bool(kernel_filter)
         self.kernel_filter_state = "off"
+        self._drops0 = kernel_drops(raw_socket(bus))
         self._refilter()
 
     def _refilter(self) -> None:
         if not self.use_kernel_filter:
             self.kernel_filter_state = "off (disabled)"
             return
-        if type(self.bus).__name__ != "UdpMulticastBus":
-            self.kernel_filter_state = "off (not udp_multicast)"
+        kind = type(self.bus).__name__
+        if kind == "SocketcanBus":
+            self._socketcan_filter()
+            return
+        if kind != "UdpMulticastBus":
+            self.kernel_filter_state = f"off (not udp_multicast or socketcan: {kind})"
             return
         from . import kfilter
 
@@ -386,6 +420,22 @@ class NodeBus:
             return
         self.kernel_filter_state = f"bpf: {len(ids)} IDs dropped in the kernel ({n} instructions)"
 
+    def _socketcan_filter(self) -> None:
+        read = self.read_ids
+        if read is None:
+            self.kernel_filter_state = "off (socketcan: no read set given; own frames are not delivered)"
+            return
+        read = read - self.tx_ids
+        filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(read)]
+        if not filters:  # an empty CAN_RAW_FILTER would accept nothing at all: say so instead
+            self.kernel_filter_state = "off (socketcan: empty read set)"
+            return
+        self.bus.set_filters(filters)
+        if getattr(self.bus, "_is_filtered", False):
+            self.kernel_filter_state = f"can_filters: {len(filters)} IDs accepted in the kernel (CAN_RAW_FILTER)"
+        else:  # python-can fell back to software filtering (it logs why)
+            self.kernel_filter_state = f"software: CAN_RAW_FILTER refused, {len(filters)} IDs matched by python-can"
+
     def add_tx_ids(self, ids: Iterable[int]) -> None:
         self.tx_ids = self.tx_ids | frozenset(int(i) for i in ids)
         self._refilter()
@@ -394,6 +444,19 @@ class NodeBus:
         """IDs this node never reads (dropped in the kernel where a kernel filter is attached)."""
         self.ignore_ids = self.ignore_ids | frozenset(int(i) for i in ids)
         self._refilter()
+
+    def set_read_ids(self, ids: Iterable[int]) -> None:
+        """The IDs this node reads (the kernel's accept list on socketcan)."""
+        self.read_ids = frozenset(int(i) for i in ids)
+        self._refilter()
+
+    def kernel_drops(self) -> int | None:
+        """Frames the kernel dropped for this socket since it was opened (``SO_MEMINFO``), None
+        where the transport has no such counter."""
+        now = kernel_drops(raw_socket(self.bus))
+        if now is None or self._drops0 is None:
+            return None
+        return now - self._drops0
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         bus = self.bus
@@ -412,18 +475,32 @@ class NodeBus:
             if msg is None or msg.arbitration_id not in own:
                 return msg
 
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """Send, and count the frame in ``tx_counts`` once python-can has accepted it (a send that
-        raises is not counted): the node's own word on what it put on the bus, which the run's
-        record is checked against (docs/record.md)."""
-        self.bus.send(msg, timeout)
+    def send(self, msg: can.Message, timeout: float | None = None) -> bool:
+        """Send, and count the frame in ``tx_counts`` once python-can has accepted it: the node's
+        own word on what it put on the bus, which the run's record is checked against
+        (docs/record.md). A frame the kernel refuses for want of queue space is counted in
+        ``tx_refused`` and False is returned; any other error raises (and is not counted)."""
+        try:
+            self.bus.send(msg, timeout)
+        except can.CanOperationError as exc:
+            if exc.error_code not in _REFUSED and not (exc.error_code is None and "buffer full" in str(exc)):
+                raise
+            i = msg.arbitration_id
+            c = self.tx_refused
+            c[i] = c.get(i, 0) + 1
+            return False
         i = msg.arbitration_id
         c = self.tx_counts
         c[i] = c.get(i, 0) + 1
+        return True
 
     def tx_report(self) -> dict[str, int]:
         """``tx_counts`` keyed by the ID in hex (``"0x10"``), as the nodes print it in their status."""
         return {f"0x{i:X}": n for i, n in sorted(self.tx_counts.items())}
+
+    def refused_report(self) -> dict[str, int]:
+        """``tx_refused`` keyed by the ID in hex: frames the kernel refused, never on the bus."""
+        return {f"0x{i:X}": n for i, n in sorted(self.tx_refused.items())}
 
     def fileno(self) -> int:
         return self.bus.fileno()

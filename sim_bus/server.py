@@ -247,10 +247,11 @@ class SimServer:
         read = {self._id_sync, self._id_cmd_r, self._id_cmd_l, self._id_hb_fw}
         ignored = [m.frame_id for m in codecs if m.frame_id not in read and m.frame_id not in tx_ids]
         if not isinstance(bus, NodeBus):
-            bus = NodeBus(bus, tx_ids, ignored)
+            bus = NodeBus(bus, tx_ids, ignored, read_ids=read)
         else:
             bus.add_tx_ids(tx_ids)
             bus.add_ignored_ids(ignored)
+            bus.set_read_ids(read)  # socketcan: the kernel's accept list
         self.bus = bus
         self.stats = SimStats()
         self._stop_reason = ""
@@ -295,14 +296,17 @@ class SimServer:
 
     def _bus_send(self, msg) -> None:
         try:
-            self.bus.send(msg)
+            sent = self.bus.send(msg)  # a NodeBus returns False for a frame the kernel refused
         except Exception as exc:  # noqa: BLE001 - a transient TX failure must not kill the run
+            sent = exc
+        if sent is not True and sent is not None:
             self.stats.tx_errors += 1
             self._tx_fail_run += 1
             if self._tx_fail_run == 1:
-                self.log.warning("send of 0x%X failed: %s", msg.arbitration_id, exc)
-            if self._tx_fail_run > 100:
-                raise
+                why = "refused by the kernel (transmit queue full)" if sent is False else sent
+                self.log.warning("send of 0x%X failed: %s", msg.arbitration_id, why)
+            if self._tx_fail_run > 100 and isinstance(sent, Exception):
+                raise sent
             return
         self._tx_fail_run = 0
         self.stats.frames_sent += 1

@@ -22,3 +22,27 @@ def run_twip(argv, capsys):
 
     rc = cli.main(argv)
     return rc, capsys.readouterr().out
+
+
+# --- transports ----------------------------------------------------------------------------------
+# Cross-process tests run on udp_multicast everywhere and, where the kernel has CAN and vcan0 is
+# up, on socketcan too. The socketcan cases carry the ``socketcan`` marker: ``make test-vcan``
+# selects them (``-m socketcan``), natively or in a VM with a stock kernel.
+
+from hal.bus import BusConfig, unique_udp_channel, vcan_available  # noqa: E402
+
+VCAN_OK, VCAN_REASON = vcan_available("vcan0")
+needs_vcan = pytest.mark.skipif(not VCAN_OK, reason=f"vcan0 not available: {VCAN_REASON}")
+SOCKETCAN = pytest.param("socketcan", marks=[pytest.mark.socketcan, needs_vcan], id="socketcan")
+TRANSPORTS = ("udp", SOCKETCAN)
+
+
+@pytest.fixture(params=TRANSPORTS)
+def transport(request):
+    """``"udp"`` or ``"socketcan"`` (vcan0), as ``run_over_bus(bus=...)`` takes it."""
+    return request.param
+
+
+def bus_config(transport: str) -> BusConfig:
+    """A bus for one run: a fresh udp_multicast group and port, or vcan0."""
+    return unique_udp_channel() if transport == "udp" else BusConfig("socketcan", "vcan0")

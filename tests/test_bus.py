@@ -313,6 +313,7 @@ def test_udp_multicast_lockstep_between_two_processes():
 # --- socketcan where the kernel has CAN ----------------------------------------------------------
 
 
+@pytest.mark.socketcan
 @pytest.mark.parametrize("channel", ["vcan0"])
 @pytest.mark.skipif(not VCAN_OK, reason=f"vcan0 not available: {VCAN_REASON}")
 def test_socketcan_round_trip(channel):

@@ -1,6 +1,7 @@
-"""The core issue's claims over the bus: real twip-sim and twip-fw processes on udp_multicast in
-lockstep, metrics computed from the recorded log alone; determinism; the drivers' watchdog when
-twip-fw is killed.
+"""The core issue's claims over the bus: real twip-sim and twip-fw processes in lockstep, on
+udp_multicast and (``socketcan`` marker, where vcan0 is up: ``make test-vcan``) on the kernel's
+SocketCAN, metrics computed from the recorded log alone; determinism; the drivers' watchdog when
+twip-fw is killed. The same tolerances on both transports.
 
 Agreement with the one-process run (tools.inprocess), and why these tolerances: the bus carries
 quantised signals into the controller (pitch 1e-4 rad, rates 2e-3 rad/s, torques 1e-3 N m) and the
@@ -19,9 +20,9 @@ from dataclasses import replace
 
 import can
 import pytest
+from conftest import bus_config
 
 from firmware_py.params import MODES
-from hal.bus import unique_udp_channel
 from hal.dbc import load_database
 from sim_bus.scenarios import build
 from tools import inprocess, metrics
@@ -36,18 +37,37 @@ def close(a, b, rel, abs_):
     return abs(a - b) <= rel * abs(b) + abs_
 
 
-def both(name, modes, tmp_path):
+TABLE_KEYS = (
+    ("velocity_rmse_mps", "RMSE (m/s)"),
+    ("max_velocity_drop_mps", "drop (m/s)"),
+    ("standstill_drift_m", "drift (m)"),
+    ("steady_pitch_deg", "pitch (deg)"),
+)
+
+
+def both(name, modes, tmp_path, transport):
     sc = build(name)
     out = {}
     for m in modes:
-        rec, info = run_over_bus(sc, m, bus="udp", out_dir=tmp_path / f"{name}-{m}")
+        rec, info = run_over_bus(sc, m, bus=transport, out_dir=tmp_path / f"{name}-{m}")
         assert not info["errors"], info["errors"]
+        assert info["bus"]["interface"] == ("udp_multicast" if transport == "udp" else "socketcan")
         out[m] = (metrics.compute(rec, sc), metrics.compute(inprocess.run(sc, m), sc), info)
+    # the table (printed: pytest -rA shows it with the test's result)
+    print(f"\n{name} over {transport} (bus) against in-process, lockstep")
+    print(f"| controller | {' | '.join(h for _, h in TABLE_KEYS)} | rtf |")
+    print(f"|---|{'---|' * len(TABLE_KEYS)}---|")
+    for m, (bus, ref, info) in out.items():
+        cells = [
+            f"{bus[k]:.4f} / {ref[k]:.4f}" if bus.get(k) is not None and ref.get(k) is not None else "-"
+            for k, _ in TABLE_KEYS
+        ]
+        print(f"| {m} | {' | '.join(cells)} | {info['rtf']:.2f} |")
     return out
 
 
-def test_climb_over_bus_agrees_and_keeps_the_ordering(tmp_path):
-    r = both("ramp-climb", MODES, tmp_path)
+def test_climb_over_bus_agrees_and_keeps_the_ordering(tmp_path, transport):
+    r = both("ramp-climb", MODES, tmp_path, transport)
     for m, (bus, ref, info) in r.items():
         assert info["status"]["missed_feedback"] == 0 and info["status"]["state"] == "BALANCING"
         assert bus["fell"] is False
@@ -62,8 +82,8 @@ def test_climb_over_bus_agrees_and_keeps_the_ordering(tmp_path):
     assert ndob["velocity_rmse_mps"] >= pid["velocity_rmse_mps"]
 
 
-def test_standstill_over_bus_agrees_and_holds(tmp_path):
-    r = both("ramp-standstill", ("pid", "ndob-pitchref"), tmp_path)
+def test_standstill_over_bus_agrees_and_holds(tmp_path, transport):
+    r = both("ramp-standstill", MODES, tmp_path, transport)
     for m, (bus, ref, _) in r.items():
         assert close(bus["standstill_drift_m"], ref["standstill_drift_m"], 0.10, 0.005), (m, bus, ref)
     prop, pid = r["ndob-pitchref"][0]["standstill_drift_m"], r["pid"][0]["standstill_drift_m"]
@@ -109,11 +129,11 @@ def decoded_sequences(path):
     return seqs
 
 
-def test_two_lockstep_runs_with_the_same_seed_are_identical(tmp_path):
+def test_two_lockstep_runs_with_the_same_seed_are_identical(tmp_path, transport):
     sc = replace(build("payload-longitudinal", seed=7), duration_s=4.0)
     logs = []
     for i in range(2):
-        _, info = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / f"run{i}")
+        _, info = run_over_bus(sc, "ndob-pitchref", bus=transport, out_dir=tmp_path / f"run{i}")
         assert not info["errors"] and not info.get("missing"), info
         logs.append(decoded_sequences(info["log"]["candump"]))
     a, b = logs
@@ -122,17 +142,17 @@ def test_two_lockstep_runs_with_the_same_seed_are_identical(tmp_path):
         assert a[name] == b[name], name
     assert len(a["Sync"]) == 2000
     # and another seed gives another sensor noise
-    _, info = run_over_bus(replace(sc, seed=8), "ndob-pitchref", bus="udp", out_dir=tmp_path / "run-seed8")
+    _, info = run_over_bus(replace(sc, seed=8), "ndob-pitchref", bus=transport, out_dir=tmp_path / "run-seed8")
     c = decoded_sequences(info["log"]["candump"])
     assert c["ImuMotion"] != a["ImuMotion"]
 
 
-def test_killing_twip_fw_makes_the_drivers_drop_torque(tmp_path):
+def test_killing_twip_fw_makes_the_drivers_drop_torque(tmp_path, transport):
     """SIGKILL twip-fw mid-run (real time): the simulated drivers' watchdog (100 ms) trips and the
     log shows it. Slack: these virtual machines stall a process for up to ~90 ms (measured), so
     the trip is accepted between 50 and 200 ms after the last command (measured: 101 ms)."""
     sc = build("ramp-climb")
-    cfg = unique_udp_channel()
+    cfg = bus_config(transport)
     py = sys.executable
     with BusLogger(cfg, tmp_path) as logger:
         with ProcessGroup(grace_s=2.0) as pg:

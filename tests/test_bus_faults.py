@@ -1,6 +1,7 @@
-"""Faults over the bus (real twip-sim and twip-fw on udp_multicast, lockstep unless said), judged
-from the recorded log: loss tolerated, silence and a dead simulator detected within their
-timeouts, the log complete and readable after a FAULT or a kill."""
+"""Faults over the bus (real twip-sim and twip-fw on udp_multicast, and on socketcan where vcan0 is
+up; lockstep unless said), judged from the recorded log: loss tolerated, silence and a dead
+simulator detected within their timeouts, the log complete and readable after a FAULT or a kill,
+a subset of ``twip faults`` over vcan."""
 
 from __future__ import annotations
 
@@ -12,14 +13,14 @@ import time
 
 import can
 import pytest
+from conftest import SOCKETCAN, bus_config
 
-from hal.bus import unique_udp_channel
 from hal.dbc import load_database
 from sim_bus.scenarios import build
 from tools import metrics
 from tools.buslog import BusLogger
 from tools.busrun import bus_args, check_record, run_over_bus, scenario_args
-from tools.cmd_faults import Case, run_case
+from tools.cmd_faults import MATRIX, Case, run_case
 from tools.procs import ProcessGroup
 
 pytestmark = [pytest.mark.bus, pytest.mark.slow]
@@ -65,9 +66,9 @@ def test_imu_silence_of_100_ms_faults_with_zero_torque_within_the_timeout(tmp_pa
     assert len(imu_ticks) < 7000  # the IMU was silent from the onset on for 100 ms
 
 
-def _run_and_kill(tmp_path, victim: str, realtime: bool):
+def _run_and_kill(tmp_path, victim: str, realtime: bool, transport: str):
     sc = build("ramp-climb")
-    cfg = unique_udp_channel()
+    cfg = bus_config(transport)
     py = sys.executable
     rt = ["--realtime"] if realtime else []
     with BusLogger(cfg, tmp_path) as logger:
@@ -103,11 +104,11 @@ def _run_and_kill(tmp_path, victim: str, realtime: bool):
     return logger.paths
 
 
-def test_killing_twip_sim_makes_the_firmware_fault_within_its_timeout(tmp_path):
+def test_killing_twip_sim_makes_the_firmware_fault_within_its_timeout(tmp_path, transport):
     """Lockstep: after the simulator dies no answer and no heartbeat comes; the firmware's
     heartbeat consumer timeout (0.35 s, checked while it waits) trips: FAULT with zero torque
     within the heartbeat timeout + one 50 ms wait slice + VM stalls (< 1 s accepted)."""
-    paths = _run_and_kill(tmp_path, "sim", realtime=False)
+    paths = _run_and_kill(tmp_path, "sim", realtime=False, transport=transport)
     fr = frames(paths["candump"])
     sim_ids = {ID[n] for n in ("MotorFb_R", "MotorFb_L", "ImuMotion", "TruthDist")}
     t_last_sim = max(m.timestamp for m in fr if m.arbitration_id in sim_ids)
@@ -121,8 +122,8 @@ def test_killing_twip_sim_makes_the_firmware_fault_within_its_timeout(tmp_path):
     assert cmds and all(c["MotorCmd_R_TorqueCmd"] == 0.0 for c in cmds)
 
 
-def test_log_of_a_killed_run_is_complete_and_readable(tmp_path):
-    paths = _run_and_kill(tmp_path, "fw", realtime=True)
+def test_log_of_a_killed_run_is_complete_and_readable(tmp_path, transport):
+    paths = _run_and_kill(tmp_path, "fw", realtime=True, transport=transport)
     fr = frames(paths["candump"])
     blf = frames(paths["blf"])
     assert len(fr) > 10_000 and abs(len(blf) - len(fr)) <= 1
@@ -147,3 +148,36 @@ def test_log_of_a_killed_run_is_complete_and_readable(tmp_path):
         and decode(m)["MotorStatus_R_Faults"] & (1 << 5)
     ]
     assert trips
+
+
+#: the subset of ``twip faults`` run over vcan (one severity each): what the kernel's bus changes
+#: is the frame path, so the frame-level faults and a silence
+SUBSET = (
+    "silence:IMU 100 ms",
+    "flood:40 frames/tick",
+    "corrupt:5 %, 1 bit",
+    "replay:5 %, 5 ticks old",
+    "drop:bursts of 10",
+)
+
+
+@pytest.mark.parametrize("transport", [SOCKETCAN])
+@pytest.mark.parametrize("case", SUBSET)
+def test_a_subset_of_twip_faults_over_socketcan(tmp_path, transport, case):
+    kind, severity = case.split(":", 1)
+    (c,) = [c for c in MATRIX if c.fault == kind and c.severity == severity]
+    row = run_case(c, "climb", out_root=str(tmp_path), bus=transport)
+    print(f"\n{kind} {severity} over {transport}: {row}")
+    # the same verdict as `twip faults` gives a row: record complete, nothing bad used, torque in
+    # limits, detected where the fault is one the firmware must detect
+    assert row["record"] == "complete", row.get("error")
+    assert row["bad_frames_used"] in (0, None) and not row["torque_out_of_limits"], row
+    assert row["detected"] is not False, row
+    if kind == "silence":
+        assert row["final_state"] == "FAULT" and row["fault_code"] == "imu timeout"
+    elif kind == "drop":
+        # bursts of 10 lost frames (20 ms) outlast max_missed (5 ticks): FAULT today (issue 16's
+        # ride-through would change this; the row then says so)
+        assert row["final_state"] in ("FAULT", "BALANCING")
+    else:
+        assert row["final_state"] == "BALANCING" and not row["fell"], row

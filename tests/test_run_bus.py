@@ -24,12 +24,11 @@ from pathlib import Path
 
 import can
 import pytest
+from conftest import SOCKETCAN
 
-from hal.bus import vcan_available
 from tools.procs import ProcessGroup, ProcTimeout
 
 REPO = Path(__file__).resolve().parent.parent
-VCAN_OK, VCAN_REASON = vcan_available("vcan0")
 
 
 def _missing_modules() -> str | None:
@@ -190,15 +189,7 @@ def _close(a, b, rel, abs_):
     "transport",
     [
         "udp",
-        pytest.param(
-            "socketcan",
-            marks=pytest.mark.skipif(
-                not VCAN_OK,
-                reason="vcan0 not available: kernel has no CAN support"
-                if "kernel" in VCAN_REASON
-                else f"vcan0 not available: {VCAN_REASON}",
-            ),
-        ),
+        SOCKETCAN,
     ],
 )
 def test_run_matches_inprocess(tmp_path, reference, transport):

@@ -156,7 +156,7 @@ def parse_sim_report(stdout: str) -> dict | None:
     return last_json(stdout, "sim")
 
 
-def check_record(logger: BusLogger, procs: dict, rec=None, faults: bool = False) -> Completeness:
+def check_record(logger: BusLogger, procs: dict, rec=None, faults: bool = False, foreign_ids=()) -> Completeness:
     """The completeness of a run's record (:func:`tools.completeness.check`): ``procs`` maps
     "fw"/"sim" to finished processes (their stdout holds the transmit counters); ``rec`` (the
     Record rebuilt from the log) adds the per-tick check unless ``faults`` were injected."""
@@ -169,7 +169,7 @@ def check_record(logger: BusLogger, procs: dict, rec=None, faults: bool = False)
     gaps = None
     if rec is not None and not faults:
         gaps = {k: v for k, v in getattr(rec, "missing", {}).items() if v}
-    return check_completeness(logger.per_id, sent, logger.kernel_drops, gaps)
+    return check_completeness(logger.per_id, sent, logger.kernel_drops, gaps, foreign_ids=foreign_ids)
 
 
 def _tail(text: str, n: int = 8) -> str:
@@ -189,6 +189,7 @@ def run_over_bus(
     sim_args=(),
     record: bool = True,
     start_timeout: float = SIM_START_TIMEOUT_S,
+    foreign_ids=(),
 ) -> tuple:
     """Run ``scenario`` (a Scenario or a name) with controller ``mode`` over the bus.
 
@@ -203,6 +204,8 @@ def run_over_bus(
     ``start_timeout``: how long twip-sim may take to say it is ready (its ``{"ready": ...}``
     line: bus open, plant loaded) before twip-fw is started; a slow or emulated machine that
     compiles the plant first is waited for, not raced (RunError when it never comes).
+    ``foreign_ids``: IDs another sender on the bus is expected to send (a ``cangen`` flood):
+    counted in the record's ``foreign``, not taken for an incomplete record.
     """
     sc = scenario if isinstance(scenario, Scenario) else build(str(scenario))
     if mode not in MODES:
@@ -325,7 +328,7 @@ def run_over_bus(
             info["missing"]["ticks"] = done - rec.n
     # the record against the nodes' own transmit counters (and the ticks, without faults)
     faults = "--fault" in sim_args
-    comp = check_record(logger, procs, rec, faults=faults)
+    comp = check_record(logger, procs, rec, faults=faults, foreign_ids=foreign_ids)
     if rec is not None and not faults and 0 < rec.n < done:
         comp.tick_gaps["ticks"] = done - rec.n
         comp.complete = False

@@ -18,7 +18,7 @@ Why a process of its own, and why two phases (docs/record.md has the measurement
 * The receive buffer is enlarged (``SO_RCVBUFFORCE`` as root, else ``SO_RCVBUF`` up to
   ``net.core.rmem_max``) so that a stall of the recorder (these machines' vCPUs stop for 50-140
   ms) is absorbed. What the kernel dropped anyway is read from the socket's own drop counter
-  (``SO_MEMINFO``'s ``SK_MEMINFO_DROPS``, the counter ``SO_RXQ_OVFL`` reports per frame and
+  (``SO_MEMINFO``'s ``SKMEMINFO_DROPS``, the counter ``SO_RXQ_OVFL`` reports per frame and
   ``candump -d`` prints) and reported, as are the peak queue fill and the buffer size.
 
 The frames' timestamps are the kernel's receive times (``SO_TIMESTAMPNS``, set by python-can),
@@ -39,7 +39,6 @@ import json
 import mmap
 import os
 import signal
-import socket
 import struct
 import sys
 import time
@@ -48,6 +47,8 @@ from typing import Any
 
 import can
 
+from hal.sockstat import MEMINFO_DROPS, MEMINFO_RMEM_ALLOC, grow_rcvbuf, meminfo, raw_socket
+
 __all__ = ["RAW_NAME", "SUMMARY_NAME", "DEFAULT_RCVBUF", "main", "convert", "raw_socket"]
 
 RAW_NAME = "bus.raw"
@@ -55,46 +56,6 @@ SUMMARY_NAME = "capture.json"
 DEFAULT_RCVBUF = 32 << 20  # bytes asked for; the kernel doubles it for its bookkeeping
 _HDR = struct.Struct("<dBH")
 KIND_MSGPACK = 0  # python-can's msgpack form of a Message (udp_multicast's datagram)
-_SO_MEMINFO = 55  # linux/sock_diag.h: u32 SK_MEMINFO_* array
-_SO_RCVBUFFORCE = 33
-_MEMINFO_RMEM_ALLOC, _MEMINFO_RCVBUF, _MEMINFO_DROPS = 0, 1, 8
-
-
-def raw_socket(bus: Any) -> socket.socket | None:
-    """The OS socket under a python-can bus (udp_multicast, socketcan), else None."""
-    for path in (("_multicast", "_socket"), ("socket",)):
-        obj: Any = bus
-        for attr in path:
-            obj = getattr(obj, attr, None)
-        if isinstance(obj, socket.socket):
-            return obj
-    return None
-
-
-def meminfo(sock: socket.socket) -> tuple[int, ...] | None:
-    """The socket's ``SO_MEMINFO`` counters (queued bytes, buffer size, ..., drops), None where the
-    kernel has none."""
-    try:
-        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 9 * 4)
-    except OSError:
-        return None
-    n = len(raw) // 4
-    return struct.unpack(f"{n}I", raw[: n * 4]) if n > _MEMINFO_DROPS else None
-
-
-def grow_rcvbuf(sock: socket.socket, nbytes: int) -> tuple[int, str]:
-    """Enlarge the receive buffer: ``SO_RCVBUFFORCE`` (root, beyond ``rmem_max``), else
-    ``SO_RCVBUF``. Returns (the size the kernel reports, how it was set)."""
-    how = "SO_RCVBUFFORCE"
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, nbytes)
-    except OSError:
-        how = "SO_RCVBUF (capped by net.core.rmem_max; root lifts the cap)"
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, nbytes)
-        except OSError:
-            how = "unchanged"
-    return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF), how
 
 
 def _stall_hook() -> tuple[int, float] | None:
@@ -134,7 +95,7 @@ class Capture:
         self.rcvbuf_bytes, self.rcvbuf_how = grow_rcvbuf(self.sock, rcvbuf)
         self.sock.setblocking(False)  # python-can selects before reading; we read until empty
         mi = meminfo(self.sock)
-        self.drops_at_start = mi[_MEMINFO_DROPS] if mi else None
+        self.drops_at_start = mi[MEMINFO_DROPS] if mi else None
 
     # one frame off the socket into the file; False when the queue is empty
     def _take_udp(self, write) -> bool:
@@ -171,8 +132,8 @@ class Capture:
             write = f.write
             while not self.stop_requested:
                 mi = meminfo(sock)
-                if mi is not None and mi[_MEMINFO_RMEM_ALLOC] > self.peak_queue_bytes:
-                    self.peak_queue_bytes = mi[_MEMINFO_RMEM_ALLOC]
+                if mi is not None and mi[MEMINFO_RMEM_ALLOC] > self.peak_queue_bytes:
+                    self.peak_queue_bytes = mi[MEMINFO_RMEM_ALLOC]
                 if stall is not None and self.frames >= stall[0]:
                     time.sleep(stall[1])  # test hook: a recorder that cannot keep up
                     stall = None
@@ -187,7 +148,7 @@ class Capture:
         mi = meminfo(self.sock)
         if mi is None or self.drops_at_start is None:
             return None
-        return mi[_MEMINFO_DROPS] - self.drops_at_start
+        return mi[MEMINFO_DROPS] - self.drops_at_start
 
 
 def read_raw(path: Path):

@@ -27,7 +27,7 @@ from hal.dbc import load_database
 from hal.protocol import FwState
 from sim_bus.scenarios import build
 
-from .busrun import RunError, run_over_bus
+from .busrun import BUS_CHOICES, BusUnavailable, RunError, resolve_bus, run_over_bus
 from .errors import UsageError
 
 KEYS = (
@@ -181,7 +181,8 @@ def analyse(log_path: str, onset_tick: int, torque_limit: float, tip_over: float
     }
 
 
-def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults") -> dict:
+def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults", bus="udp") -> dict:
+    """One fault case on one scenario, in lockstep over ``bus`` (as :func:`run_over_bus`); the row."""
     onset = ONSET[scenario]
     sc = replace(build(SCENARIO[scenario], seed=seed), duration_s=DURATION[scenario])
     rate = ControllerParams().rate_hz
@@ -190,7 +191,7 @@ def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults") -
     tag = re.sub(r"[^a-z0-9]+", "-", f"{case.fault}-{case.severity}".lower()).strip("-")
     try:
         rec, info = run_over_bus(
-            sc, "ndob-pitchref", bus="udp", out_dir=f"{out_root}/{scenario}-{tag}", sim_args=sim_args
+            sc, "ndob-pitchref", bus=bus, out_dir=f"{out_root}/{scenario}-{tag}", sim_args=sim_args
         )
     except RunError as e:  # no row from a record that is missing or incomplete: the run failed
         return {
@@ -214,6 +215,10 @@ def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults") -
     st = info.get("status") or {}
     sim_counts = parse_sim_faults(info.get("stderr_tail", {}).get("sim", ""))
     detected = a["detect_tick"] is not None
+    if case.fault == "flood" and not detected and str(st.get("kernel_filter", "")).startswith("can_filters"):
+        # on socketcan the firmware's CAN_RAW_FILTER accepts only the IDs it reads: the flood never
+        # reached it, so there was nothing to detect (its counters stay still); not a miss
+        detected = None
     if case.fault in ("corrupt", "duplicate", "replay", "delay"):
         e2e = st.get("e2e", {})
         classified = sum(
@@ -259,6 +264,13 @@ def add_subparser(sub) -> None:
     p.add_argument("--only", help="comma-separated fault kinds to run (default: all)")
     p.add_argument("--seed", type=int, default=0, help="scenario and fault seed (default 0)")
     p.add_argument("--out", default="runs/faults", help="directory for the runs' logs (default runs/faults)")
+    p.add_argument(
+        "--bus",
+        choices=BUS_CHOICES,
+        default="udp",
+        help="transport of the runs: udp (default: udp_multicast on loopback, a fresh group and port "
+        "per run), socketcan (vcan0) or auto (vcan0 where it is up, else udp)",
+    )
     p.add_argument("--json", action="store_true", help="print the rows as a JSON list")
     p.set_defaults(func=_do_faults)
 
@@ -312,11 +324,15 @@ def _do_faults(args) -> int:
         if unknown:
             raise UsageError(f"--only: unknown fault kind(s) {', '.join(sorted(unknown))}")
         cases = tuple(c for c in cases if c.fault in kinds or c.fault == "none")
+    try:
+        resolve_bus(args.bus)  # a transport that is not there: one clear line before any run
+    except BusUnavailable as e:
+        raise UsageError(str(e)) from None
     rows = []
     t0 = time.monotonic()
     for s in scen:
         for c in cases:
-            rows.append(run_case(c, s, seed=args.seed, out_root=args.out))
+            rows.append(run_case(c, s, seed=args.seed, out_root=args.out, bus=args.bus))
             if not args.json:
                 print(format_rows(rows[-1:]).splitlines()[-1], flush=True)
     if args.json:

@@ -19,7 +19,7 @@ of a record that may be incomplete are not reported.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Mapping
+from typing import Iterable, Mapping
 
 __all__ = ["Completeness", "check", "message_names"]
 
@@ -44,6 +44,8 @@ class Completeness:
     sent: dict[str, int | None]  # per node: frames it says it sent (None: no report)
     lost: dict[str, int] = field(default_factory=dict)  # message: sent by a node, not in the log
     extra: dict[str, int] = field(default_factory=dict)  # message: in the log, sent by no node
+    #: frames of IDs declared foreign (another sender the run expects: cangen, another ECU), per ID
+    foreign: dict[str, int] = field(default_factory=dict)
     kernel_drops: int | None = None
     tick_gaps: dict[str, int] = field(default_factory=dict)  # message: ticks without it
     unverified: list[str] = field(default_factory=list)
@@ -63,7 +65,9 @@ class Completeness:
         total = sum(sent.values())
         if self.complete:
             by = " + ".join(f"{k} {v}" for k, v in sent.items())
-            return f"complete: {self.logged} frames logged = {total} sent ({by}); kernel drops " + (
+            nf = sum(self.foreign.values())
+            also = f" + {nf} foreign ({top(self.foreign)})" if nf else ""
+            return f"complete: {self.logged} frames logged = {total} sent ({by}){also}; kernel drops " + (
                 f"{self.kernel_drops}" if self.kernel_drops is not None else "n/a"
             )
         parts = []
@@ -100,6 +104,7 @@ def check(
     kernel_drops: int | None = None,
     tick_gaps: Mapping[str, int] | None = None,
     names: Mapping[int, str] | None = None,
+    foreign_ids: Iterable[int] = (),
 ) -> Completeness:
     """Compare a record with the nodes' transmit counters.
 
@@ -107,9 +112,12 @@ def check(
     -> its ``tx_frames`` (None: the node printed none, e.g. it was killed); ``tick_gaps``: message ->
     ticks without it (only where no fault withheld frames). With a node unverified, only the IDs of
     the nodes that reported are checked, and frames of other IDs are not called extra.
+    ``foreign_ids``: IDs another sender is expected to put on the bus (a flood from ``cangen``,
+    another device): their frames are counted in ``foreign``, not called extra.
     """
     names = dict(names) if names is not None else message_names()
     logged = _ids(logged_per_id)
+    fids = {int(i) for i in foreign_ids}
     sent: dict[int, int] = {}
     unverified = []
     for node, counts in sent_by.items():
@@ -119,6 +127,10 @@ def check(
         for i, n in _ids(counts).items():
             sent[i] = sent.get(i, 0) + n
     name = lambda i: names.get(i, f"0x{i:X}")  # noqa: E731
+    # a foreign ID's frames beyond what the nodes sent are the other sender's (cansend, cangen)
+    foreign = {f"0x{i:X}": logged[i] - sent.get(i, 0) for i in sorted(fids) if logged.get(i, 0) > sent.get(i, 0)}
+    for k, n in foreign.items():
+        logged[int(k, 16)] -= n
     lost = {name(i): n - logged.get(i, 0) for i, n in sorted(sent.items()) if n > logged.get(i, 0)}
     extra = {} if unverified else {name(i): n - sent.get(i, 0) for i, n in sorted(logged.items()) if n > sent.get(i, 0)}
     gaps = {k: int(v) for k, v in (tick_gaps or {}).items() if v}
@@ -126,10 +138,11 @@ def check(
     complete = False if bad else (None if unverified else True)
     return Completeness(
         complete=complete,
-        logged=sum(logged.values()),
+        logged=sum(logged.values()) + sum(foreign.values()),
         sent={node: (None if c is None else sum(_ids(c).values())) for node, c in sent_by.items()},
         lost=lost,
         extra=extra,
+        foreign=foreign,
         kernel_drops=kernel_drops,
         tick_gaps=gaps,
         unverified=unverified,
