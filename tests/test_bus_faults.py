@@ -166,7 +166,9 @@ SUBSET = (
 def test_a_subset_of_twip_faults_over_socketcan(tmp_path, transport, case):
     kind, severity = case.split(":", 1)
     (c,) = [c for c in MATRIX if c.fault == kind and c.severity == severity]
-    row = run_case(c, "climb", out_root=str(tmp_path), bus=transport)
+    # the fault at 3 s on flat ground, 3 s after it (the matrix's 10 s onset and 14 s run would
+    # triple the time in an emulated machine; the firmware's reaction does not depend on the ramp)
+    row = run_case(c, "climb", out_root=str(tmp_path), bus=transport, onset_s=3.0, duration_s=6.0)
     print(f"\n{kind} {severity} over {transport}: {row}")
     # the same verdict as `twip faults` gives a row: record complete, nothing bad used, torque in
     # limits, detected where the fault is one the firmware must detect

@@ -271,10 +271,13 @@ def test_counting_sent_frames_adds_no_heap_growth():
     assert nb.tx_counts[0x100] == 20500 and nb.tx_report()["0x10B"] == 20500
 
 
-def test_raw_capture_converts_to_candump_and_blf(tmp_path):
-    """The recorder's second phase on a raw file made with python-can's own encoder (what the
-    receive loop stores for udp_multicast and socketcan alike): classic, extended, remote and FD
-    frames come back whole in both logs; a torn last record (a kill mid-write) is left out."""
+@pytest.mark.parametrize("kind", ["msgpack", "canframe"])
+def test_raw_capture_converts_to_candump_and_blf(tmp_path, kind):
+    """The recorder's second phase on a raw file made with python-can's own encoders (what the
+    receive loop stores: udp_multicast's msgpack datagram, or SocketCAN's struct can_frame with its
+    kernel timestamp, as recvmsg gives them): classic, extended, remote and FD frames come back
+    whole in both logs; a torn last record (a kill mid-write) is left out."""
+    from can.interfaces.socketcan.socketcan import RECEIVED_TIMESTAMP_STRUCT, build_can_frame
     from can.interfaces.udp_multicast.utils import pack_message
 
     from tools import capture as C
@@ -296,9 +299,14 @@ def test_raw_capture_converts_to_candump_and_blf(tmp_path):
     raw = tmp_path / C.RAW_NAME
     with open(raw, "wb") as f:
         for m in msgs:
-            p = pack_message(m)
-            f.write(C._HDR.pack(m.timestamp, C.KIND_MSGPACK, len(p)) + p)
-        f.write(C._HDR.pack(T0 + 2.0, C.KIND_MSGPACK, 40) + b"\x00" * 5)  # torn
+            if kind == "msgpack":
+                p, k = pack_message(m), C.KIND_MSGPACK
+            else:
+                sec = int(m.timestamp)
+                ts = RECEIVED_TIMESTAMP_STRUCT.pack(sec, int(round((m.timestamp - sec) * 1e9)))
+                p, k = C._CF_HDR.pack(0) + ts + build_can_frame(m), C.KIND_CANFRAME
+            f.write(C._HDR.pack(m.timestamp, k, len(p)) + p)
+        f.write(C._HDR.pack(T0 + 2.0, k, 40) + b"\x00" * 5)  # torn
     out = C.convert(raw, tmp_path / "bus.log", tmp_path / "bus.blf", "vcan0")
     assert out["frames"] == 4 and out["undecodable"] == 0
     assert out["per_id"] == {"0x10": 1, "0x20": 1, "0x30": 1, "0x1ABCDE": 1}

@@ -24,7 +24,6 @@ from pathlib import Path
 
 import can
 import pytest
-from conftest import SOCKETCAN
 
 from tools.procs import ProcessGroup, ProcTimeout
 
@@ -185,13 +184,9 @@ def _close(a, b, rel, abs_):
 @pytest.mark.bus
 @pytest.mark.slow
 @needs_nodes
-@pytest.mark.parametrize(
-    "transport",
-    [
-        "udp",
-        SOCKETCAN,
-    ],
-)
+# (over socketcan the same claim is tests/test_bus_claims.py's [socketcan] climb, for all three
+# controllers: not repeated here, where a run costs minutes in the emulated machine)
+@pytest.mark.parametrize("transport", ["udp"])
 def test_run_matches_inprocess(tmp_path, reference, transport):
     out = tmp_path / "run"
     r = _twip_run("ramp-climb", "--controller", "ndob-pitchref", "--bus", transport, "--out", str(out), "--json")

@@ -29,6 +29,7 @@ from conftest import needs_vcan
 from hal.bus import BusConfig, open_node_bus
 from hal.dbc import load_database
 from hal.e2e import protect
+from hal.sockstat import grow_rcvbuf, kernel_drops, raw_socket
 from sim_bus.scenarios import build
 from tools import metrics
 from tools.busrun import run_over_bus
@@ -117,15 +118,19 @@ def slow_vcan1():
 
 def test_a_send_refused_by_a_full_queue_is_counted_and_nothing_is_lost_unknown(slow_vcan1):
     sender = open_node_bus(slow_vcan1)
-    listener = can.Bus(interface="socketcan", channel="vcan1", receive_own_messages=False)
+    listener = can.Bus(interface="socketcan", channel="vcan1")
+    sock = raw_socket(listener)
+    grow_rcvbuf(sock, 32 << 20)  # it reads only after the burst: room for all of it (root)
     try:
         results = [sender.send(_msg(0x20, bytes([i & 0xFF] * 8))) for i in range(2000)]
         refused = results.count(False)
         time.sleep(1.0)  # the qdisc drains at 200 kbit/s
         heard = _drain(listener, 1.0)
+        listener_drops = kernel_drops(sock)
     finally:
         sender.shutdown(), listener.shutdown()
     print(f"\nvcan1 at 200 kbit/s: {len(results)} sends, {refused} refused (ENOBUFS), {len(heard)} on the bus")
+    assert listener_drops == 0  # the listener itself lost nothing: what it heard is what was sent
     assert refused > 0, "the queue never filled: no ENOBUFS provoked"
     assert sender.tx_refused == {0x20: refused}
     # every frame the node counted as sent is on the bus, and only those: none lost unknown

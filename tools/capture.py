@@ -39,6 +39,7 @@ import json
 import mmap
 import os
 import signal
+import socket
 import struct
 import sys
 import time
@@ -56,6 +57,10 @@ SUMMARY_NAME = "capture.json"
 DEFAULT_RCVBUF = 32 << 20  # bytes asked for; the kernel doubles it for its bookkeeping
 _HDR = struct.Struct("<dBH")
 KIND_MSGPACK = 0  # python-can's msgpack form of a Message (udp_multicast's datagram)
+#: a SocketCAN record as the kernel gave it: recvmsg flags (u32), the SO_TIMESTAMPNS timespec, then
+#: the struct can_frame / canfd_frame; turned into a Message by python-can's own capture_message
+KIND_CANFRAME = 1
+_CF_HDR = struct.Struct("<I")
 
 
 def _stall_hook() -> tuple[int, float] | None:
@@ -69,10 +74,26 @@ def _stall_hook() -> tuple[int, float] | None:
         raise SystemExit(f"twip capture: TWIP_CAPTURE_STALL must be FRAMES:SECONDS, got {text!r}") from None
 
 
+#: the sleep when the socket is empty: as long as the receive buffer holds a quarter of, at the
+#: lockstep peak, but 1 to 20 ms. Every wake-up costs the nodes time: in the emulated machine of
+#: ``make test-vcan`` a 1 ms poll halved the lockstep speed (real-time factor 0.143 against 0.216
+#: at 10 ms and 0.226 at 50 ms, ``ramp-climb`` over vcan0), while a stock 208 KiB buffer without
+#: root holds about 10 ms of frames.
+POLL_MIN_S, POLL_MAX_S = 0.001, 0.020
+PEAK_FRAMES_PER_S = 40_000  # lockstep, this project's fastest runs (docs/record.md)
+BYTES_PER_QUEUED_FRAME = 1024  # kernel accounting (skb truesize) of one small frame, about
+
+
+def poll_interval(rcvbuf_bytes: int) -> float:
+    """The empty-socket sleep for a receive buffer of ``rcvbuf_bytes`` (see :data:`POLL_MIN_S`)."""
+    hold_s = rcvbuf_bytes / (PEAK_FRAMES_PER_S * BYTES_PER_QUEUED_FRAME)
+    return min(POLL_MAX_S, max(POLL_MIN_S, hold_s / 4))
+
+
 class Capture:
     """The receive loop of one bus into a raw file (see the module docstring)."""
 
-    def __init__(self, bus: Any, raw_path: Path, rcvbuf: int = DEFAULT_RCVBUF, poll_s: float = 0.001) -> None:
+    def __init__(self, bus: Any, raw_path: Path, rcvbuf: int = DEFAULT_RCVBUF, poll_s: float | None = None) -> None:
         self.bus = bus
         self.raw_path = Path(raw_path)
         self.poll_s = poll_s
@@ -85,14 +106,20 @@ class Capture:
             self._take = self._take_udp
         elif name == "SocketcanBus":
             self._take = self._take_socketcan
-            from can.interfaces.udp_multicast.utils import pack_message
+            from can.interfaces.socketcan import constants
+            from can.interfaces.socketcan.socketcan import RECEIVED_ANCILLARY_BUFFER_SIZE, RECEIVED_TIMESTAMP_STRUCT
 
-            self._pack = pack_message
+            self._mtu, self._ancsize = constants.CANFD_MTU, RECEIVED_ANCILLARY_BUFFER_SIZE
+            self._ts_struct = RECEIVED_TIMESTAMP_STRUCT
+            self._ts_zero = bytes(RECEIVED_TIMESTAMP_STRUCT.size)
+            self._recvmsg = self.sock.recvmsg if self.sock is not None else None
         else:
             raise ValueError(f"the recorder process reads udp_multicast or socketcan, not {name}")
         if self.sock is None:
             raise ValueError(f"no socket found under the {name} bus")
         self.rcvbuf_bytes, self.rcvbuf_how = grow_rcvbuf(self.sock, rcvbuf)
+        if self.poll_s is None:
+            self.poll_s = poll_interval(self.rcvbuf_bytes)
         self.sock.setblocking(False)  # python-can selects before reading; we read until empty
         mi = meminfo(self.sock)
         self.drops_at_start = mi[MEMINFO_DROPS] if mi else None
@@ -108,12 +135,19 @@ class Capture:
         return True
 
     def _take_socketcan(self, write) -> bool:
-        msg = self.bus.recv(0.0)  # python-can's capture_message: the frame and its kernel timestamp
-        if msg is None:
+        # the frame as python-can's capture_message reads it (recvmsg with the SO_TIMESTAMPNS
+        # ancillary data), stored raw: no Message, no packing here, so the recorder keeps up on a
+        # slow machine; :func:`_decoder` hands the record to capture_message at conversion
+        try:
+            frame, anc, flags, _addr = self._recvmsg(self._mtu, self._ancsize)
+        except BlockingIOError:
             return False
-        data = self._pack(msg)  # every field of python-can's Message, as udp_multicast carries it
-        write(_HDR.pack(msg.timestamp, KIND_MSGPACK, len(data)))
-        write(data)
+        ts_raw = anc[0][2] if anc else self._ts_zero
+        sec, ns = self._ts_struct.unpack_from(ts_raw)
+        write(_HDR.pack(sec + ns * 1e-9, KIND_CANFRAME, 4 + len(ts_raw) + len(frame)))
+        write(_CF_HDR.pack(flags))
+        write(ts_raw)
+        write(frame)
         return True
 
     def _drain(self, write, limit: int | None = None) -> int:
@@ -169,12 +203,36 @@ def read_raw(path: Path):
                 off += n
 
 
-def _decoder(kind: int):
-    if kind != KIND_MSGPACK:
-        raise ValueError(f"unknown record kind {kind}")
-    from can.interfaces.udp_multicast.utils import unpack_message
+class _Recorded:
+    """A socket whose one ``recvmsg`` returns a recorded SocketCAN record, for python-can's
+    ``capture_message``: the Message is built by python-can exactly as it would have been live."""
 
-    return lambda ts, data: unpack_message(data, replace={"timestamp": ts})
+    __slots__ = ("record",)
+
+    def __init__(self, record) -> None:
+        self.record = record
+
+    def recvmsg(self, _bufsize, _ancbufsize):
+        from can.interfaces.socketcan import constants
+        from can.interfaces.socketcan.socketcan import RECEIVED_TIMESTAMP_STRUCT
+
+        rec = bytes(self.record)
+        (flags,) = _CF_HDR.unpack_from(rec)
+        ts_len = RECEIVED_TIMESTAMP_STRUCT.size  # struct timespec, as the recorder stored it
+        ts_raw, frame = rec[4 : 4 + ts_len], rec[4 + ts_len :]
+        return frame, [(socket.SOL_SOCKET, constants.SO_TIMESTAMPNS, ts_raw)], flags, None
+
+
+def _decoder(kind: int):
+    if kind == KIND_MSGPACK:
+        from can.interfaces.udp_multicast.utils import unpack_message
+
+        return lambda ts, data: unpack_message(data, replace={"timestamp": ts})
+    if kind == KIND_CANFRAME:
+        from can.interfaces.socketcan.socketcan import capture_message
+
+        return lambda _ts, data: capture_message(_Recorded(data))
+    raise ValueError(f"unknown record kind {kind}")
 
 
 def convert(raw_path: Path, log_path: Path, blf_path: Path, channel: str) -> dict:
@@ -222,6 +280,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="BYTES",
         help=f"receive buffer to ask for (default {DEFAULT_RCVBUF >> 20} MiB)",
     )
+    p.add_argument(
+        "--poll-ms",
+        type=float,
+        default=float(os.environ["TWIP_CAPTURE_POLL_MS"]) if os.environ.get("TWIP_CAPTURE_POLL_MS") else None,
+        metavar="MS",
+        help="sleep this long when the socket is empty (default: from the receive buffer granted, 1 to "
+        "20 ms; or TWIP_CAPTURE_POLL_MS); the buffer holds what comes meanwhile",
+    )
     p.add_argument("--keep-raw", action="store_true", help="keep bus.raw after the logs are written")
     return p
 
@@ -254,7 +320,9 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({"error": str(exc)}), flush=True)
         return 2
     try:
-        cap = Capture(bus, out / RAW_NAME, rcvbuf=args.rcvbuf)
+        cap = Capture(
+            bus, out / RAW_NAME, rcvbuf=args.rcvbuf, poll_s=None if args.poll_ms is None else args.poll_ms * 1e-3
+        )
         cap.stop_requested = bool(stop)
         print(
             json.dumps({"ready": {"pid": os.getpid(), "rcvbuf_bytes": cap.rcvbuf_bytes, "rcvbuf_how": cap.rcvbuf_how}}),
@@ -273,6 +341,7 @@ def main(argv: list[str] | None = None) -> int:
         "kernel_drops": drops,
         "rcvbuf_bytes": cap.rcvbuf_bytes,
         "rcvbuf_how": cap.rcvbuf_how,
+        "poll_ms": round(cap.poll_s * 1e3, 3),
         "peak_queue_bytes": cap.peak_queue_bytes,
         "receive_s": round(t1 - t0, 3),
     }

@@ -181,10 +181,21 @@ def analyse(log_path: str, onset_tick: int, torque_limit: float, tip_over: float
     }
 
 
-def run_case(case: Case, scenario: str, seed: int = 0, out_root="runs/faults", bus="udp") -> dict:
-    """One fault case on one scenario, in lockstep over ``bus`` (as :func:`run_over_bus`); the row."""
-    onset = ONSET[scenario]
-    sc = replace(build(SCENARIO[scenario], seed=seed), duration_s=DURATION[scenario])
+def run_case(
+    case: Case,
+    scenario: str,
+    seed: int = 0,
+    out_root="runs/faults",
+    bus="udp",
+    onset_s: float | None = None,
+    duration_s: float | None = None,
+) -> dict:
+    """One fault case on one scenario, in lockstep over ``bus`` (as :func:`run_over_bus`); the row.
+    ``onset_s`` / ``duration_s``: the fault's start and the run's length (default: the matrix's,
+    :data:`ONSET` and :data:`DURATION`)."""
+    onset = ONSET[scenario] if onset_s is None else float(onset_s)
+    dur = DURATION[scenario] if duration_s is None else float(duration_s)
+    sc = replace(build(SCENARIO[scenario], seed=seed), duration_s=dur)
     rate = ControllerParams().rate_hz
     onset_tick = int(round(onset * rate))
     sim_args = ("--fault", f"{case.spec},at={onset:g}") if case.spec else ()

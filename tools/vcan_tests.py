@@ -26,12 +26,15 @@ import re
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 APT = ("qemu-system-x86", "linux-image-amd64", "busybox-static", "can-utils")
-SELECT = ("-k", "socketcan")
+SELECT = ("-m", "socketcan")
+#: the vcan devices the tests use (vcan1: the ENOBUFS test's rate-limited bus)
+VCAN_DEVICES = ("vcan0", "vcan1")
 _RC = "TWIP_VCAN_RC="
 
 
@@ -58,20 +61,23 @@ def _pytest_args(extra) -> list[str]:
 
 
 def _verdict(output: str, rc: int) -> int:
-    """pytest's exit code, made a failure when no test ran or a socketcan test was skipped for
-    want of CAN (a test that skips *because* vcan0 exists, checking the message for kernels without
-    it, is fine)."""
-    m = re.search(r"(\d+) passed", output)
-    if rc == 0 and (not m or int(m.group(1)) == 0):
+    """pytest's exit code, made a failure when no test ran or any socketcan test was skipped
+    (on a machine with vcan0 every one of them must run: a skip proves nothing). Prints the
+    count."""
+    tail = output[output.rfind("short test summary") :] if "short test summary" in output else output
+    passed = sum(int(n) for n in re.findall(r"(\d+) passed", tail[-2000:]))
+    skipped = [ln for ln in output.splitlines() if ln.startswith("SKIPPED")]
+    failed = sum(int(n) for n in re.findall(r"(\d+) (?:failed|error)", tail[-2000:]))
+    print(f"twip test-vcan: {passed} socketcan tests passed, {failed} failed, {len(skipped)} skipped")
+    if rc == 0 and passed == 0:
         print("twip test-vcan: error: no socketcan test ran", file=sys.stderr)
         return 1
-    no_can = [ln for ln in output.splitlines() if ln.startswith("SKIPPED") and re.search(r"not available|no CAN", ln)]
-    if rc == 0 and no_can:
+    if skipped:
         print(
-            "twip test-vcan: error: socketcan tests skipped on a machine with vcan0:\n  " + "\n  ".join(no_can),
+            "twip test-vcan: error: socketcan tests skipped on a machine with vcan0:\n  " + "\n  ".join(skipped),
             file=sys.stderr,
         )
-        return 1
+        return rc or 1
     return rc
 
 
@@ -102,44 +108,205 @@ def _kernel() -> str:
     return images[-1]
 
 
-def run_in_vm(py: str, extra, timeout_s: float) -> int:
-    vng = _ensure_vm_tools(py)
-    image = _kernel()
-    kvm = os.environ.get("TWIP_VCAN_KVM") == "1"
-    inner = (
-        "modprobe vcan && ip link add dev vcan0 type vcan && ip link set up vcan0 && "
-        f"cd {ROOT} && {py} {' '.join(_pytest_args(extra))}; echo {_RC}$?"
+#: never put into the guest's image: the repository's history, earlier runs' output, caches
+_SKIP_NAMES = {".git", ".vm", "runs", "out", ".pytest_cache", ".hypothesis", ".ruff_cache"}
+
+
+def _stage(src: Path, dst: Path, skip_rel: tuple[str, ...] = ()) -> int:
+    """Mirror ``src`` into ``dst`` with hard links (a copy where linking fails); returns bytes."""
+    total = 0
+    for dirpath, dirnames, filenames in os.walk(src):
+        here = Path(dirpath)
+        rel = here.relative_to(src)
+        (dst / rel).mkdir(parents=True, exist_ok=True)
+        keep = []
+        for d in dirnames:
+            if d in _SKIP_NAMES or (rel / d).as_posix() in skip_rel:
+                continue
+            if (here / d).is_symlink():
+                os.symlink(os.readlink(here / d), dst / rel / d)
+                continue
+            keep.append(d)
+        dirnames[:] = keep
+        for f in filenames:
+            s, d = here / f, dst / rel / f
+            if s.is_symlink():
+                os.symlink(os.readlink(s), d)
+                continue
+            try:
+                os.link(s, d)
+            except OSError:
+                shutil.copy2(s, d)
+            total += s.stat().st_size
+    return total
+
+
+def build_image(py: str, out_dir: Path) -> tuple[Path, dict[str, str]]:
+    """An ext4 image of what the tests read: the checkout (with its venv) and the interpreter's
+    standard library. The guest mounts it over the same paths, so every file Python opens comes
+    from a block device through the guest's page cache instead of the read-only 9p share, which
+    under software emulation reads at about a megabyte a second (numba's llvmlite alone is 170 MB:
+    a simulator start took 50 s over 9p). Returns (image, {guest path: path inside the image})."""
+    import sysconfig
+
+    stdlib = Path(sysconfig.get_paths()["stdlib"]).resolve()
+    stage = out_dir / "stage"
+    if stage.exists():
+        shutil.rmtree(stage)
+    stage.mkdir(parents=True)
+    total = _stage(ROOT, stage / "checkout")
+    mounts = {str(ROOT): "checkout"}
+    if not stdlib.is_relative_to(ROOT):
+        # the interpreter's own site-packages (the venv does not use it) and its test suite stay out
+        total += _stage(stdlib, stage / "stdlib", ("site-packages", "dist-packages", "test"))
+        mounts[str(stdlib)] = "stdlib"
+    image = out_dir / "twip-vm.ext4"
+    if image.exists():
+        image.unlink()
+    size_kib = int(total * 1.25 / 1024) + 256 * 1024
+    r = _run(
+        [
+            "mke2fs",
+            "-q",
+            "-t",
+            "ext4",
+            "-O",
+            "^has_journal",
+            "-L",
+            "twip",
+            "-d",
+            str(stage),
+            str(image),
+            f"{size_kib}k",
+        ],
+        capture_output=True,
     )
-    cmd = [vng, "--run", image, "--user", "root", "--cpus", "2", "--memory", "2G", "--exec", inner]
+    shutil.rmtree(stage, ignore_errors=True)
+    if r.returncode:
+        raise SystemExit(f"twip test-vcan: error: mke2fs of the guest image failed: {r.stderr.strip()}")
+    return image, mounts
+
+
+def _mount_script(mounts: dict[str, str]) -> str:
+    """Guest shell: mount the image (the first virtio disk, read-only) and bind its trees over
+    their paths."""
+    lines = [
+        "(modprobe virtio_blk; modprobe ext4) 2>/dev/null",
+        "for i in $(seq 1 50); do [ -b /dev/vda ] && break; sleep 0.2; done",
+        "mkdir -p /run/twip-image && mount -t ext4 -o ro,noload /dev/vda /run/twip-image",
+    ]
+    lines += [f"mount --bind /run/twip-image/{sub} {guest}" for guest, sub in mounts.items()]
+    return " && ".join(lines)
+
+
+def _guest_net() -> str:
+    """Guest shell: the vcan devices, and a network for udp_multicast (the guest has no NIC: a
+    dummy device carries the multicast routes; it transmits nothing, the kernel loops the groups
+    back locally as on the host)."""
+    links = [f"ip link add dev {d} type vcan && ip link set up {d}" for d in VCAN_DEVICES]
+    return " && ".join(
+        [
+            "modprobe vcan",
+            *links,
+            "ip link set lo up",
+            "modprobe dummy && ip link add twip0 type dummy && ip link set twip0 multicast on up",
+            "ip addr add 10.254.0.1/24 dev twip0 && ip route add 224.0.0.0/4 dev twip0",
+        ]
+    )
+
+
+def _vng_cmd(vng: str, kernel: str, inner: str, kvm: bool, image: Path | None) -> list[str]:
+    cmd = [vng, "--run", kernel, "--user", "root", "--cpus", "2", "--memory", "4G"]
     if not kvm:
-        cmd.insert(3, "--disable-kvm")
-    print(
-        f"twip test-vcan: booting {image} in a VM ({'KVM' if kvm else 'software emulation'}, "
-        "about a minute), then the socketcan tests inside",
-        flush=True,
-    )
-    env = {**os.environ, "PATH": f"{Path(py).parent}:{os.environ.get('PATH', '')}"}
-    t0 = time.monotonic()
+        cmd.append("--disable-kvm")
+    if image is not None:
+        cmd.append(f"--qemu-opts=-drive file={image},format=raw,if=virtio,readonly=on")
+    return [*cmd, "--exec", inner]
+
+
+def _kvm_boots(vng: str, kernel: str, env: dict, timeout_s: float = 60.0) -> tuple[bool, str]:
+    """Whether a VM boots with KVM here: /dev/kvm usable and a trivial guest answers in time
+    (nested KVM hangs on some hosts with nothing after "Probing EDD")."""
+    if os.environ.get("TWIP_VCAN_KVM") == "0":
+        return False, "TWIP_VCAN_KVM=0"
+    if not os.access("/dev/kvm", os.R_OK | os.W_OK):
+        return False, "no usable /dev/kvm"
     try:
         r = _run(
-            cmd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=timeout_s
+            _vng_cmd(vng, kernel, "echo TWIP_KVM_OK", True, None),
+            env=env,
+            stdin=subprocess.DEVNULL,
+            capture_output=True,
+            timeout=timeout_s,
         )
     except subprocess.TimeoutExpired:
-        print(f"twip test-vcan: error: the VM did not finish within {timeout_s:g} s", file=sys.stderr)
-        return 1
-    out = r.stdout or ""
-    sys.stdout.write(out)
+        return False, f"a KVM guest did not boot within {timeout_s:g} s (nested KVM hangs on some hosts)"
+    if "TWIP_KVM_OK" in (r.stdout or ""):
+        return True, "KVM boots"
+    return False, f"a KVM guest failed (exit code {r.returncode})"
+
+
+def run_in_vm(py: str, extra, timeout_s: float) -> int:
+    vng = _ensure_vm_tools(py)
+    kernel = _kernel()
+    env = {**os.environ, "PATH": f"{Path(py).parent}:{os.environ.get('PATH', '')}"}
+    if os.environ.get("TWIP_VCAN_KVM") == "1":
+        kvm, why = True, "TWIP_VCAN_KVM=1"
+    else:
+        kvm, why = _kvm_boots(vng, kernel, env)
+    accel = "KVM" if kvm else f"software emulation (TCG: {why})"
+    work = ROOT / ".vm"
+    work.mkdir(exist_ok=True)
+    t0 = time.monotonic()
+    image, mounts = build_image(py, work)
+    print(
+        f"twip test-vcan: guest image {image.name} ({image.stat().st_size >> 20} MiB: the checkout, its venv and "
+        f"the standard library) in {time.monotonic() - t0:.0f} s",
+        flush=True,
+    )
+    inner = " && ".join(
+        [
+            _mount_script(mounts),
+            _guest_net(),
+            f"cd {ROOT}",
+            # numba compiles the plant for the emulated CPU once per boot (its cache is keyed to the
+            # CPU): here, before the tests, rather than inside the first test's start-up wait
+            f"{{ t0=$(date +%s); {py} -c 'import sim_bus.kernel'; echo twip test-vcan: plant compiled in the guest"
+            " in $(( $(date +%s) - t0 )) s; }",
+            f"{py} {' '.join(_pytest_args(extra))}; echo {_RC}$?",
+        ]
+    )
+    print(f"twip test-vcan: booting {kernel} in a VM, {accel}; then the socketcan tests inside", flush=True)
+    log_path = work / "test-vcan.log"
+    out_lines: list[str] = []
+    cmd = _vng_cmd(vng, kernel, inner, kvm, image)
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(
+            cmd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        timer = threading.Timer(timeout_s, proc.kill)
+        timer.start()
+        try:
+            for line in proc.stdout:  # streamed: the guest's pytest output as it comes
+                out_lines.append(line)
+                log.write(line)
+                if not line.startswith("[ "):  # kernel messages go to the log only
+                    sys.stdout.write(line)
+                    sys.stdout.flush()
+            proc.wait()
+        finally:
+            timer.cancel()
+    wall = time.monotonic() - t0
+    out = "".join(out_lines)
     m = re.search(rf"{_RC}(\d+)", out)
     if m is None:
+        why = f"did not finish within {timeout_s:g} s" if wall >= timeout_s else f"ended (exit code {proc.returncode})"
         print(
-            f"twip test-vcan: error: the VM ended (exit code {r.returncode}) without the tests' result", file=sys.stderr
+            f"twip test-vcan: error: the VM {why} without the tests' result; its console: {log_path}", file=sys.stderr
         )
         return 1
     rc = _verdict(out, int(m.group(1)))
-    print(
-        f"twip test-vcan: in the VM ({'KVM' if kvm else 'software emulation'}), "
-        f"{time.monotonic() - t0:.0f} s, exit code {rc}"
-    )
+    print(f"twip test-vcan: in the VM ({accel}), {wall:.0f} s, exit code {rc}; console log {log_path}")
     return rc
 
 
