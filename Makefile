@@ -25,8 +25,10 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+# VCAN_SET=ci: without the long tests (CI); all: every socketcan test (default)
+VCAN_SET ?= all
 test-vcan: $(STAMP)
-	$(PY) -m tools.vcan_tests
+	$(PY) -m tools.vcan_tests --set $(VCAN_SET)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -34,6 +34,9 @@ from hal.bus import BusConfig, unique_udp_channel, vcan_available  # noqa: E402
 VCAN_OK, VCAN_REASON = vcan_available("vcan0")
 needs_vcan = pytest.mark.skipif(not VCAN_OK, reason=f"vcan0 not available: {VCAN_REASON}")
 SOCKETCAN = pytest.param("socketcan", marks=[pytest.mark.socketcan, needs_vcan], id="socketcan")
+#: the same, for the tests that run whole scenarios several times (minutes each in the emulated
+#: machine of make test-vcan; its CI subset, ``-m "socketcan and not long"``, leaves them out)
+SOCKETCAN_LONG = pytest.param("socketcan", marks=[pytest.mark.socketcan, pytest.mark.long, needs_vcan], id="socketcan")
 TRANSPORTS = ("udp", SOCKETCAN)
 
 

@@ -20,7 +20,7 @@ from dataclasses import replace
 
 import can
 import pytest
-from conftest import bus_config
+from conftest import SOCKETCAN_LONG, bus_config
 
 from firmware_py.params import MODES
 from hal.dbc import load_database
@@ -66,6 +66,7 @@ def both(name, modes, tmp_path, transport):
     return out
 
 
+@pytest.mark.parametrize("transport", ["udp", SOCKETCAN_LONG])
 def test_climb_over_bus_agrees_and_keeps_the_ordering(tmp_path, transport):
     r = both("ramp-climb", MODES, tmp_path, transport)
     for m, (bus, ref, info) in r.items():
@@ -82,6 +83,7 @@ def test_climb_over_bus_agrees_and_keeps_the_ordering(tmp_path, transport):
     assert ndob["velocity_rmse_mps"] >= pid["velocity_rmse_mps"]
 
 
+@pytest.mark.parametrize("transport", ["udp", SOCKETCAN_LONG])
 def test_standstill_over_bus_agrees_and_holds(tmp_path, transport):
     r = both("ramp-standstill", MODES, tmp_path, transport)
     for m, (bus, ref, _) in r.items():
@@ -147,6 +149,7 @@ def test_two_lockstep_runs_with_the_same_seed_are_identical(tmp_path, transport)
     assert c["ImuMotion"] != a["ImuMotion"]
 
 
+@pytest.mark.parametrize("transport", ["udp", SOCKETCAN_LONG])  # real time: long in an emulated machine
 def test_killing_twip_fw_makes_the_drivers_drop_torque(tmp_path, transport):
     """SIGKILL twip-fw mid-run (real time): the simulated drivers' watchdog (100 ms) trips and the
     log shows it. Slack: these virtual machines stall a process for up to ~90 ms (measured), so

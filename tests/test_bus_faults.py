@@ -13,7 +13,7 @@ import time
 
 import can
 import pytest
-from conftest import SOCKETCAN, bus_config
+from conftest import SOCKETCAN_LONG, bus_config
 
 from hal.dbc import load_database
 from sim_bus.scenarios import build
@@ -122,6 +122,7 @@ def test_killing_twip_sim_makes_the_firmware_fault_within_its_timeout(tmp_path, 
     assert cmds and all(c["MotorCmd_R_TorqueCmd"] == 0.0 for c in cmds)
 
 
+@pytest.mark.parametrize("transport", ["udp", SOCKETCAN_LONG])  # real time: long in an emulated machine
 def test_log_of_a_killed_run_is_complete_and_readable(tmp_path, transport):
     paths = _run_and_kill(tmp_path, "fw", realtime=True, transport=transport)
     fr = frames(paths["candump"])
@@ -161,7 +162,7 @@ SUBSET = (
 )
 
 
-@pytest.mark.parametrize("transport", [SOCKETCAN])
+@pytest.mark.parametrize("transport", [SOCKETCAN_LONG])
 @pytest.mark.parametrize("case", SUBSET)
 def test_a_subset_of_twip_faults_over_socketcan(tmp_path, transport, case):
     kind, severity = case.split(":", 1)

@@ -57,6 +57,19 @@ def test_kernel_drops_alone_fail_and_extra_frames_fail():
     assert c.complete is False and c.extra == {"0x7FF": 1} and "no node of this run sent" in c.message()
 
 
+def test_frames_of_a_declared_foreign_sender_are_counted_not_extra():
+    """cangen or cansend beside a run: frames of IDs declared foreign beyond what the nodes sent
+    are counted in ``foreign``; a node's own frames of such an ID are still checked for loss."""
+    logged = {"0x50": 12, "0x7FF": 100, "0x10": 5}
+    sent = {"sim": {"0x50": 10}, "fw": {"0x10": 5}}
+    assert check(logged, sent, kernel_drops=0).complete is False  # undeclared: another sender
+    c = check(logged, sent, kernel_drops=0, foreign_ids=[0x50, 0x7FF])
+    assert c.complete is True and not c.extra and c.foreign == {"0x50": 2, "0x7FF": 100}
+    assert c.logged == 117 and "+ 102 foreign" in c.message()
+    c = check({"0x50": 9, "0x7FF": 100}, {"sim": {"0x50": 10}}, kernel_drops=0, foreign_ids=[0x50, 0x7FF])
+    assert c.complete is False and c.lost == {"DriveCmd": 1} and c.foreign == {"0x7FF": 100}
+
+
 def test_tick_gaps_fail_and_a_silent_node_cannot_be_checked():
     assert check({"0x10": 5}, {"a": {"0x10": 5}}, tick_gaps={"TruthVel": 3}).complete is False
     c = check({"0x10": 5, "0x20": 7}, {"a": {"0x10": 5}, "b": None}, kernel_drops=0)

@@ -10,7 +10,6 @@ The can-utils tests need ``candump``, ``cansend``, ``cangen`` and ``canbusload``
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import shutil
@@ -294,6 +293,7 @@ def test_cansend_bad_crc_and_old_counter_are_counted_not_acted_on(tmp_path):
     assert refs and all(abs(v - v_bad) > 1e-3 for v in refs)
 
 
+@pytest.mark.long
 def test_cangen_flood_is_dropped_in_the_kernel_and_the_climb_goes_on(tmp_path):
     _need("cangen")
     sc = build("ramp-climb")
@@ -322,10 +322,15 @@ def test_cangen_flood_is_dropped_in_the_kernel_and_the_climb_goes_on(tmp_path):
     assert st["missed_feedback"] == 0
 
 
+@pytest.mark.long
 def test_canbusload_agrees_with_twip_busload(tmp_path):
-    """canbusload (worst-case bit stuffing, as ``twip busload``) on vcan0 during a 500 Hz real-time
-    run, against ``twip busload --with-sim`` at the tick rate the run achieved in the window (on a
-    slow machine the real-time loop skips ticks; the frames per tick are what is compared)."""
+    """canbusload (worst-case bit stuffing by default, as ``twip busload``) on vcan0 during a 500 Hz
+    real-time run, against ``twip busload --with-sim`` (``hal.busload.summary``) at the tick rate the
+    run achieved in each of canbusload's one-second blocks (the Sync frames of the run's log in that
+    second): a slow machine's real-time loop skips ticks, and it is the frames per tick and the bits
+    per frame that are compared, second by second."""
+    from hal.busload import summary
+
     _need("canbusload", "stdbuf")
     sc = replace(build("ramp-standstill"), duration_s=14.0)
     load = CanUtil(["canbusload", "-t", "vcan0@1000000"], tmp_path / "canbusload.out")
@@ -334,40 +339,40 @@ def test_canbusload_agrees_with_twip_busload(tmp_path):
     finally:
         text = load.stop()
     assert not info["errors"], info["errors"]
-    # canbusload prints one block a second: " vcan0@1000000  FRAMES  BITS  ..  LOAD%"
-    rows = [
-        (int(m.group(1)), int(m.group(2))) for m in re.finditer(r"vcan0@1000000\s+(\d+)\s+(\d+)\s+\d+\s+\d+%", text)
-    ]
-    # the steady middle of the run, busy seconds only (start-up and shut-down excluded)
-    busy = [r for r in rows if r[0] > 0]
-    assert len(busy) >= 8, text[-2000:]
-    mid = busy[2:-2]
-    frames_s = sum(f for f, _ in mid) / len(mid)
-    bits_s = sum(b for _, b in mid) / len(mid)
-    # ticks per second in the same window, from the log: Sync frames per second
+    # one block a second: "canbusload 2026-12-16 17:37:57 (worst case bitstuffing)", then
+    # " vcan0@1000000  FRAMES  BITS  DATABITS  LOAD%"
+    blocks = re.findall(
+        r"canbusload (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) \(worst case bitstuffing\)\s*\n"
+        r"\s*vcan0@1000000\s+(\d+)\s+(\d+)\s+\d+\s+\d+%",
+        text,
+    )
+    assert blocks, text[-2000:]
     with can.LogReader(info["log"]["candump"]) as r:
         syncs = [m.timestamp for m in r if m.arbitration_id == ID["Sync"]]
-    span = syncs[-1] - syncs[0]
-    rate = (len(syncs) - 1) / span
-    out = subprocess.run(
-        [sys.executable, "-m", "tools.cli", "busload", "--rate", f"{rate:.3f}", "--with-sim", "--json"],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        timeout=300,
-    )
-    assert out.returncode == 0, out.stderr
-    ours = json.loads(out.stdout)
-    ours_bits_s = ours["bits_per_s"]
-    ratio = bits_s / ours_bits_s
+    rows = []
+    for stamp, frames, bits in blocks:
+        t_end = time.mktime(time.strptime(stamp, "%Y-%m-%d %H:%M:%S"))
+        n = sum(1 for t in syncs if t_end - 1.0 <= t < t_end)
+        rows.append((stamp, int(frames), int(bits), n))
+    # whole seconds inside the run (a Sync in the second before and after too): start-up excluded
+    busy = [r for i, r in enumerate(rows) if 0 < i < len(rows) - 1 and r[3] and rows[i - 1][3] and rows[i + 1][3]]
+    assert len(busy) >= 5, rows
+    theirs = sum(b for _, _, b, _ in busy)
+    ours = sum(summary(n, 0.6, 5, True)["bits_per_s"] for *_, n in busy)
+    rate = sum(n for *_, n in busy) / len(busy)
+    ratio = theirs / ours
     print(
-        f"\ncanbusload vcan0@1000000: {frames_s:.0f} frames/s, {bits_s:.0f} bit/s (load {bits_s / 1e4:.1f} %); "
-        f"twip busload --rate {rate:.1f} --with-sim: {ours_bits_s:.0f} bit/s (load {ours_bits_s / 1e4:.1f} %); "
-        f"ratio {ratio:.3f}; achieved tick rate {rate:.1f} Hz of 500"
+        f"\ncanbusload -t vcan0@1000000 over {len(busy)} s of a --realtime run: {theirs / len(busy):.0f} bit/s "
+        f"(load {theirs / len(busy) / 1e4:.1f} %); twip busload --with-sim at the achieved {rate:.1f} ticks/s: "
+        f"{ours / len(busy):.0f} bit/s (load {ours / len(busy) / 1e4:.1f} %); ratio {ratio:.3f}; "
+        f"at 500 Hz twip busload says {summary(500.0, 0.6, 5, True)['bits_per_s']:.0f} bit/s"
     )
+    for stamp, frames, bits, n in busy:
+        print(f"  {stamp}: canbusload {frames} frames {bits} bits; {n} Syncs in the log")
     assert abs(ratio - 1.0) <= 0.05, ratio
 
 
+@pytest.mark.long
 def test_lockstep_speed_over_vcan_against_udp_in_the_same_machine():
     """The real-time factor of a lockstep run over socketcan and over udp_multicast, back to back,
     twice (a ratio: an emulated machine's absolute speed means nothing)."""

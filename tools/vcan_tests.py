@@ -24,6 +24,7 @@ import glob
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -32,7 +33,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 APT = ("qemu-system-x86", "linux-image-amd64", "busybox-static", "can-utils")
-SELECT = ("-m", "socketcan")
+#: the marker expression of each set: all socketcan tests, or CI's subset without the ``long`` ones
+#: (whole climbs and standstills, the faults subset, the flood, real-time runs: a 22 s run takes 3
+#: to 8 minutes in the emulated machine; all of them together well over an hour)
+SETS = {"all": "socketcan", "ci": "socketcan and not long"}
 #: the vcan devices the tests use (vcan1: the ENOBUFS test's rate-limited bus)
 VCAN_DEVICES = ("vcan0", "vcan1")
 _RC = "TWIP_VCAN_RC="
@@ -43,21 +47,38 @@ def _run(cmd, **kw) -> subprocess.CompletedProcess:
 
 
 def _vcan_native() -> tuple[bool, str]:
+    """vcan0 up here (and vcan1, which the ENOBUFS test shapes), bringing them up where root can."""
     from hal.bus import vcan_available
 
     ok, why = vcan_available("vcan0")
-    if ok:
+    if ok and all(vcan_available(d)[0] for d in VCAN_DEVICES):
         return True, why
     if os.geteuid() != 0 or not shutil.which("ip"):
-        return False, why
+        return ok, why
     _run(["modprobe", "vcan"], capture_output=True)
-    _run(["ip", "link", "add", "dev", "vcan0", "type", "vcan"], capture_output=True)
-    _run(["ip", "link", "set", "up", "vcan0"], capture_output=True)
+    for d in VCAN_DEVICES:
+        _run(["ip", "link", "add", "dev", d, "type", "vcan"], capture_output=True)
+        _run(["ip", "link", "set", "up", d], capture_output=True)
     return vcan_available("vcan0")
 
 
-def _pytest_args(extra) -> list[str]:
-    return ["-m", "pytest", "-q", "-p", "no:cacheprovider", "-rA", *SELECT, "tests/", *extra]
+_SET = ["all"]
+
+
+def _select() -> tuple[str, str]:
+    return ("-m", SETS[_SET[0]])
+
+
+def _where(extra) -> list[str]:
+    """``tests/`` unless the extra arguments name tests or paths themselves."""
+    return [] if any(not str(a).startswith("-") for a in extra) else ["tests/"]
+
+
+def _pytest_args(extra, select: str | None = None) -> list[str]:
+    """pytest's arguments: the socketcan marker and ``extra``, or ``select`` (an @file of node IDs).
+    -v: one line per test as it ends (a CI log shows where a long VM run is); --durations: the cost."""
+    which = [select, *(a for a in extra if str(a).startswith("-"))] if select else [*_select(), *_where(extra), *extra]
+    return ["-m", "pytest", "-v", "-p", "no:cacheprovider", "-rA", "--durations=0", *which]
 
 
 def _verdict(output: str, rc: int) -> int:
@@ -141,12 +162,13 @@ def _stage(src: Path, dst: Path, skip_rel: tuple[str, ...] = ()) -> int:
     return total
 
 
-def build_image(py: str, out_dir: Path) -> tuple[Path, dict[str, str]]:
+def build_image(py: str, out_dir: Path, extra_files: dict[str, str] | None = None) -> tuple[Path, dict[str, str]]:
     """An ext4 image of what the tests read: the checkout (with its venv) and the interpreter's
     standard library. The guest mounts it over the same paths, so every file Python opens comes
     from a block device through the guest's page cache instead of the read-only 9p share, which
     under software emulation reads at about a megabyte a second (numba's llvmlite alone is 170 MB:
-    a simulator start took 50 s over 9p). Returns (image, {guest path: path inside the image})."""
+    a simulator start took 50 s over 9p). ``extra_files``: {path inside the image: text} (the
+    shards' test lists). Returns (image, {guest path: path inside the image})."""
     import sysconfig
 
     stdlib = Path(sysconfig.get_paths()["stdlib"]).resolve()
@@ -160,6 +182,9 @@ def build_image(py: str, out_dir: Path) -> tuple[Path, dict[str, str]]:
         # the interpreter's own site-packages (the venv does not use it) and its test suite stay out
         total += _stage(stdlib, stage / "stdlib", ("site-packages", "dist-packages", "test"))
         mounts[str(stdlib)] = "stdlib"
+    for rel, text in (extra_files or {}).items():
+        (stage / rel).parent.mkdir(parents=True, exist_ok=True)
+        (stage / rel).write_text(text)
     image = out_dir / "twip-vm.ext4"
     if image.exists():
         image.unlink()
@@ -224,29 +249,122 @@ def _vng_cmd(vng: str, kernel: str, inner: str, kvm: bool, image: Path | None) -
     return [*cmd, "--exec", inner]
 
 
-def _kvm_boots(vng: str, kernel: str, env: dict, timeout_s: float = 60.0) -> tuple[bool, str]:
+def _kvm_boots(vng: str, kernel: str, env: dict, timeout_s: float = 30.0) -> tuple[bool, str]:
     """Whether a VM boots with KVM here: /dev/kvm usable and a trivial guest answers in time
     (nested KVM hangs on some hosts with nothing after "Probing EDD")."""
     if os.environ.get("TWIP_VCAN_KVM") == "0":
         return False, "TWIP_VCAN_KVM=0"
     if not os.access("/dev/kvm", os.R_OK | os.W_OK):
         return False, "no usable /dev/kvm"
+    p = subprocess.Popen(
+        _vng_cmd(vng, kernel, "echo TWIP_KVM_OK", True, None),
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,  # vng starts qemu as its child: the whole group goes on timeout
+    )
     try:
-        r = _run(
-            _vng_cmd(vng, kernel, "echo TWIP_KVM_OK", True, None),
+        out, _ = p.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        _kill_group(p)
+        return False, f"a KVM guest did not boot within {timeout_s:g} s (nested KVM hangs on some hosts)"
+    if "TWIP_KVM_OK" in (out or ""):
+        return True, "KVM boots"
+    return False, f"a KVM guest failed (exit code {p.returncode})"
+
+
+def _kill_group(p: subprocess.Popen) -> None:
+    """SIGKILL a process started with ``start_new_session`` and everything it started."""
+    try:
+        os.killpg(p.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    p.wait()
+
+
+#: relative cost of the socketcan tests in the emulated machine (measured: minutes per unit, about),
+#: for splitting them over VMs; a test not named here counts 1
+COSTS = {
+    "test_climb_over_bus": 10,
+    "test_standstill_over_bus": 10,
+    "test_cangen_flood": 5,
+    "test_two_lockstep_runs": 4,
+    "test_lockstep_speed_over_vcan": 4,
+    "test_candump_records": 3,
+    "test_cansend": 2.5,
+    "test_a_subset_of_twip_faults": 2.5,
+    "test_canbusload": 2,
+    "test_killing": 1.5,
+    "test_log_of_a_killed_run": 1.5,
+}
+
+
+def _collect(py: str, extra) -> list[str]:
+    """The node IDs of the socketcan tests (collected here: collection needs no CAN)."""
+    r = _run(
+        [py, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider", *_select(), *_where(extra), *extra],
+        capture_output=True,
+    )
+    ids = [ln.strip() for ln in r.stdout.splitlines() if "::" in ln and not ln.startswith(" ")]
+    if r.returncode not in (0,) or not ids:
+        raise SystemExit(f"twip test-vcan: error: collecting the socketcan tests failed:\n{r.stdout[-2000:]}{r.stderr}")
+    return ids
+
+
+def _split(ids: list[str], n: int) -> list[list[str]]:
+    """Longest first onto the least loaded shard (each keeps the tests' own order)."""
+    cost = {i: next((c for k, c in COSTS.items() if k in i), 1.0) for i in ids}
+    shards: list[list[str]] = [[] for _ in range(n)]
+    load = [0.0] * n
+    for i in sorted(ids, key=lambda i: -cost[i]):
+        j = load.index(min(load))
+        shards[j].append(i)
+        load[j] += cost[i]
+    order = {i: k for k, i in enumerate(ids)}
+    return [sorted(sh, key=order.get) for sh in shards if sh]
+
+
+class _Guest:
+    """One VM running one shard; its console streamed to stdout (prefixed) and to a log file."""
+
+    def __init__(self, name: str, cmd: list[str], env: dict, log_path: Path, prefix: str) -> None:
+        self.name, self.log_path, self.prefix = name, log_path, prefix
+        self.lines: list[str] = []
+        self.log = open(log_path, "w")
+        self.proc = subprocess.Popen(
+            cmd,
             env=env,
             stdin=subprocess.DEVNULL,
-            capture_output=True,
-            timeout=timeout_s,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,  # vng starts qemu as its child: stopped as a group
         )
-    except subprocess.TimeoutExpired:
-        return False, f"a KVM guest did not boot within {timeout_s:g} s (nested KVM hangs on some hosts)"
-    if "TWIP_KVM_OK" in (r.stdout or ""):
-        return True, "KVM boots"
-    return False, f"a KVM guest failed (exit code {r.returncode})"
+        self.thread = threading.Thread(target=self._pump, daemon=True)
+        self.thread.start()
+
+    def _pump(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line)
+            self.log.write(line)
+            self.log.flush()
+            if not line.startswith("[ "):  # kernel messages go to the log only
+                sys.stdout.write(self.prefix + line)
+                sys.stdout.flush()
+        self.proc.wait()
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            _kill_group(self.proc)
+
+    def close(self) -> None:
+        self.thread.join(5)
+        self.log.close()
 
 
-def run_in_vm(py: str, extra, timeout_s: float) -> int:
+def run_in_vm(py: str, extra, timeout_s: float, shards: int = 2) -> int:
     vng = _ensure_vm_tools(py)
     kernel = _kernel()
     env = {**os.environ, "PATH": f"{Path(py).parent}:{os.environ.get('PATH', '')}"}
@@ -258,64 +376,87 @@ def run_in_vm(py: str, extra, timeout_s: float) -> int:
     work = ROOT / ".vm"
     work.mkdir(exist_ok=True)
     t0 = time.monotonic()
-    image, mounts = build_image(py, work)
+    ids = _collect(py, extra)
+    parts = _split(ids, max(1, shards))
+    files = {f"shards/{k}.args": "".join(f"{i}\n" for i in part) for k, part in enumerate(parts)}
+    image, mounts = build_image(py, work, files)
     print(
-        f"twip test-vcan: guest image {image.name} ({image.stat().st_size >> 20} MiB: the checkout, its venv and "
-        f"the standard library) in {time.monotonic() - t0:.0f} s",
+        f"twip test-vcan: {len(ids)} socketcan tests in {len(parts)} VM(s) ({', '.join(str(len(p)) for p in parts)});"
+        f" guest image {image.name} ({image.stat().st_size >> 20} MiB: the checkout, its venv and the standard "
+        f"library) in {time.monotonic() - t0:.0f} s",
         flush=True,
     )
-    inner = " && ".join(
-        [
-            _mount_script(mounts),
-            _guest_net(),
-            f"cd {ROOT}",
-            # numba compiles the plant for the emulated CPU once per boot (its cache is keyed to the
-            # CPU): here, before the tests, rather than inside the first test's start-up wait
-            f"{{ t0=$(date +%s); {py} -c 'import sim_bus.kernel'; echo twip test-vcan: plant compiled in the guest"
-            " in $(( $(date +%s) - t0 )) s; }",
-            f"{py} {' '.join(_pytest_args(extra))}; echo {_RC}$?",
-        ]
-    )
-    print(f"twip test-vcan: booting {kernel} in a VM, {accel}; then the socketcan tests inside", flush=True)
-    log_path = work / "test-vcan.log"
-    out_lines: list[str] = []
-    cmd = _vng_cmd(vng, kernel, inner, kvm, image)
-    with open(log_path, "w") as log:
-        proc = subprocess.Popen(
-            cmd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    print(f"twip test-vcan: booting {kernel}, {accel}; then the socketcan tests inside", flush=True)
+    guests = []
+    for k in range(len(parts)):
+        inner = " && ".join(
+            [
+                _mount_script(mounts),
+                _guest_net(),
+                f"cd {ROOT}",
+                # numba compiles the plant for the emulated CPU once per boot (its cache is keyed to
+                # the CPU): here, before the tests, rather than inside the first test's start-up wait
+                f"{{ t0=$(date +%s); {py} -c 'import sim_bus.kernel'; echo twip test-vcan: plant compiled in the"
+                " guest in $(( $(date +%s) - t0 )) s; }",
+                f"PYTHONUNBUFFERED=1 {py} {' '.join(_pytest_args(extra, f'@/run/twip-image/shards/{k}.args'))};"
+                f" echo {_RC}$?",
+            ]
         )
-        timer = threading.Timer(timeout_s, proc.kill)
-        timer.start()
-        try:
-            for line in proc.stdout:  # streamed: the guest's pytest output as it comes
-                out_lines.append(line)
-                log.write(line)
-                if not line.startswith("[ "):  # kernel messages go to the log only
-                    sys.stdout.write(line)
-                    sys.stdout.flush()
-            proc.wait()
-        finally:
-            timer.cancel()
+        guests.append(
+            _Guest(f"vm{k}", _vng_cmd(vng, kernel, inner, kvm, image), env, work / f"test-vcan-{k}.log", f"[vm{k}] ")
+        )
+    deadline = time.monotonic() + timeout_s
+    try:
+        for g in guests:
+            g.thread.join(max(0.0, deadline - time.monotonic()))
+    finally:
+        for g in guests:
+            g.kill()
+            g.close()
     wall = time.monotonic() - t0
-    out = "".join(out_lines)
-    m = re.search(rf"{_RC}(\d+)", out)
-    if m is None:
-        why = f"did not finish within {timeout_s:g} s" if wall >= timeout_s else f"ended (exit code {proc.returncode})"
-        print(
-            f"twip test-vcan: error: the VM {why} without the tests' result; its console: {log_path}", file=sys.stderr
-        )
-        return 1
-    rc = _verdict(out, int(m.group(1)))
-    print(f"twip test-vcan: in the VM ({accel}), {wall:.0f} s, exit code {rc}; console log {log_path}")
+    rc = 0
+    for g in guests:
+        out = "".join(g.lines)
+        m = re.search(rf"{_RC}(\d+)", out)
+        if m is None:
+            why = f"did not finish within {timeout_s:g} s" if wall >= timeout_s else "ended"
+            print(
+                f"twip test-vcan: error: {g.name} {why} without the tests' result; console: {g.log_path}",
+                file=sys.stderr,
+            )
+            rc = rc or 1
+            continue
+        print(f"twip test-vcan: {g.name}: ", end="")
+        rc = rc or _verdict(out, int(m.group(1)))
+    print(
+        f"twip test-vcan: {len(ids)} socketcan tests in {len(parts)} VM(s) ({accel}), {wall:.0f} s, exit code {rc}; "
+        f"consoles in {work}/test-vcan-*.log"
+    )
     return rc
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m tools.vcan_tests", description=__doc__.split("\n\n")[0])
     p.add_argument("--vm", action="store_true", help="use the VM even where vcan0 could be used natively")
-    p.add_argument("--timeout", type=float, default=1800.0, metavar="S", help="limit for the VM run (default 1800)")
+    p.add_argument("--timeout", type=float, default=3000.0, metavar="S", help="limit for the VM run (default 3000)")
+    p.add_argument(
+        "--vms",
+        type=int,
+        default=int(os.environ.get("TWIP_VCAN_VMS") or 1),
+        metavar="N",
+        help="VMs to split the tests over (default 1, or TWIP_VCAN_VMS; two on a 2-core host ran each "
+        "about 2.7 times slower than one alone)",
+    )
+    p.add_argument(
+        "--set",
+        choices=sorted(SETS),
+        default=os.environ.get("TWIP_VCAN_SET") or "all",
+        help="all socketcan tests (default), or ci: without the long ones (marker long); "
+        "TWIP_VCAN_SET sets the default",
+    )
     p.add_argument("pytest_args", nargs="*", help="further pytest arguments")
     args = p.parse_args(argv)
+    _SET[0] = args.set
     py = sys.executable
     os.chdir(ROOT)
     if not args.vm:
@@ -326,7 +467,7 @@ def main(argv=None) -> int:
             sys.stdout.write(r.stdout)
             return _verdict(r.stdout, r.returncode)
         print(f"twip test-vcan: no vcan0 here ({why}): using a VM", flush=True)
-    return run_in_vm(py, args.pytest_args, args.timeout)
+    return run_in_vm(py, args.pytest_args, args.timeout, args.vms)
 
 
 if __name__ == "__main__":
