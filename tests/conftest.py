@@ -1,5 +1,7 @@
 """Fixtures shared by the test modules."""
 
+import time
+
 import pytest
 
 from hal.bus import open_buses
@@ -49,3 +51,20 @@ def transport(request):
 def bus_config(transport: str) -> BusConfig:
     """A bus for one run: a fresh udp_multicast group and port, or vcan0."""
     return unique_udp_channel() if transport == "udp" else BusConfig("socketcan", "vcan0")
+
+
+def wait_balancing(cfg, min_ticks: int, timeout_s: float = 600.0) -> None:
+    """Until a FwStatus frame on the bus says BALANCING at tick ``min_ticks`` or later."""
+    from hal.bus import open_bus
+    from hal.dbc import load_database
+
+    st = load_database().get_message_by_name("FwStatus")
+    with open_bus(cfg) as bus:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout_s:
+            m = bus.recv(1.0)
+            if m is not None and m.arbitration_id == st.frame_id:
+                d = st.decode(m.data, decode_choices=False)
+                if d["FwStatus_State"] == 3 and d["FwStatus_Tick"] >= min_ticks:
+                    return
+    pytest.fail(f"the firmware did not balance {min_ticks} ticks within {timeout_s:g} s")

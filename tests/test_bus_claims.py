@@ -20,7 +20,7 @@ from dataclasses import replace
 
 import can
 import pytest
-from conftest import SOCKETCAN_LONG, bus_config
+from conftest import SOCKETCAN_LONG, bus_config, wait_balancing
 
 from firmware_py.params import MODES
 from hal.dbc import load_database
@@ -175,7 +175,7 @@ def test_killing_twip_fw_makes_the_drivers_drop_torque(tmp_path, transport):
                 ],
             )
             fw = pg.start("fw", [py, "-m", "firmware_py.main", "--realtime", "--max-missed", "25", *bus_args(cfg)])
-            time.sleep(4.0)
+            wait_balancing(cfg, min_ticks=1500)  # running, however long the start took
             os.kill(fw.pid, signal.SIGKILL)
             time.sleep(1.0)
         time.sleep(0.1)

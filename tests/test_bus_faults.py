@@ -13,7 +13,7 @@ import time
 
 import can
 import pytest
-from conftest import SOCKETCAN_LONG, bus_config
+from conftest import SOCKETCAN_LONG, bus_config, wait_balancing
 
 from hal.dbc import load_database
 from sim_bus.scenarios import build
@@ -91,7 +91,9 @@ def _run_and_kill(tmp_path, victim: str, realtime: bool, transport: str):
                 ),
                 "fw": pg.start("fw", [py, "-m", "firmware_py.main", *rt, "--max-missed", "25", *bus_args(cfg)]),
             }
-            time.sleep(4.0)
+            # killed once the firmware has balanced 4 s of ticks: never after a fixed wait (in the
+            # emulated machine of make test-vcan the two programs take half a minute to start)
+            wait_balancing(cfg, min_ticks=2000)
             os.kill(procs[victim].pid, signal.SIGKILL)
             time.sleep(1.5)
         time.sleep(0.1)
