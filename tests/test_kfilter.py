@@ -113,6 +113,6 @@ def test_nodebus_without_kernel_filter_or_on_other_interfaces():
     with open_node_bus(cfg, tx_ids=[0x020], kernel_filter=False) as node:
         assert node.kernel_filter_state == "off (disabled)"
     with NodeBus(can.Bus(interface="virtual", channel="twip-kfilter-test"), [0x20], [0x600]) as node:
-        assert node.kernel_filter_state == "off (not udp_multicast)"
+        assert node.kernel_filter_state == "off (not udp_multicast or socketcan: VirtualBus)"
         with pytest.raises(K.KernelFilterError):
             K.attach_drop_filter(node.bus, [0x20])
