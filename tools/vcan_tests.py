@@ -1,20 +1,27 @@
-"""``make test-vcan``: the socketcan tests on a real kernel CAN stack (vcan0), natively or in a VM.
+"""``make test-vcan``: the socketcan tests on a real kernel CAN stack (vcan0, vcan1), natively or
+in a VM.
 
-Natively where ``vcan0`` is up, or can be brought up (root, a kernel with ``CONFIG_CAN_VCAN``:
-``modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0``). Elsewhere (a kernel
-without CAN, such as these build machines') it boots Debian's stock kernel under qemu with
-virtme-ng, the host's file system shared read-only, brings vcan0 up inside and runs the same tests
-there; their output comes back on the console, and the exit code is this command's.
+Natively where vcan0 and vcan1 are up, or can be brought up (root, a kernel with
+``CONFIG_CAN_VCAN``: ``modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0``).
+Elsewhere (a kernel without CAN, such as these build machines') it boots Debian's stock kernel
+under qemu with virtme-ng: the host's file system shared read-only, and an ext4 image of the
+checkout, its venv and the standard library mounted over the same paths (:func:`build_image`:
+reading through 9p under emulation was the slowest part of every test). Inside it brings up the
+vcan devices and a dummy network device (udp_multicast needs a multicast route), compiles the
+plant once and runs the selected tests; their output is streamed back, each VM's whole console is
+kept in ``.vm/test-vcan-N.log``, and the exit code is this command's.
 
-What it needs in the VM case, installed when missing (root): Debian's ``qemu-system-x86``,
+What the VM case needs, installed when missing (root): Debian's ``qemu-system-x86``,
 ``linux-image-amd64``, ``busybox-static`` and ``can-utils``, and ``virtme-ng`` from PyPI into this
-venv. Software emulation (``--disable-kvm``) unless ``TWIP_VCAN_KVM=1``: nested KVM hangs on some
-hosts (nothing after "Probing EDD"). A VM that cannot start is a failure with its reason, never a
-skip. The tests selected are those named ``socketcan`` (``-k socketcan``); a run in which one of
-them is skipped for want of CAN fails too, since a skipped socketcan test proves nothing here.
+venv. KVM where a guest boots with it within 30 s, else software emulation (nested KVM hangs on
+these hosts with nothing after "Probing EDD"); ``TWIP_VCAN_KVM=0|1`` forces one. A VM that cannot
+start is a failure with its reason, never a skip; so is a run with no test or with any skipped
+socketcan test (on a machine with vcan a skip proves nothing).
 
-Status (issue 13): this runs the two socketcan tests; the rest of that issue (the lockstep claims,
-kill and fault tests, can-utils checks over vcan) is still to come, and CI does not call it yet.
+Which tests: pytest's marker ``socketcan`` (``--set all``, the default), or without the ``long``
+ones (``--set ci``: what CI runs; the long ones take minutes each under emulation). ``--vms N``
+splits them over N VMs, longest first (:data:`COSTS`). Further arguments go to pytest (node IDs
+select tests; options such as ``-s`` pass through).
 """
 
 from __future__ import annotations
