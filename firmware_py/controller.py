@@ -13,6 +13,8 @@ The observer runs in every mode, so its estimates are reported even where they a
 
 from __future__ import annotations
 
+import math
+
 from .compensation import ConventionalCompensation, ModulatedCompensation
 from .estimator import StateEstimator
 from .filters import RateLimiter
@@ -22,6 +24,9 @@ from .params import MODES, ControllerParams, ParamError, RobotParams
 from .pid import Pid
 
 MODE_PID, MODE_NDOB, MODE_PITCHREF = 0, 1, 2  # checked against the DBC (firmware_py/loop.py)
+
+#: a host velocity command below this, in m/s, is a standstill (``standstill_bleed_tau_s``)
+STOP_CMD_MPS = 0.005
 
 
 class Controller:
@@ -40,6 +45,7 @@ class Controller:
         "pid_vel",
         "pid_pitch",
         "pid_yaw",
+        "bleed_keep",
         # Outputs of the last step
         "torque_r_nm",
         "torque_l_nm",
@@ -92,6 +98,9 @@ class Controller:
             params.i_yaw_limit_nm,
             fc,
         )
+        tau = params.standstill_bleed_tau_s
+        # per tick, the part of the velocity integral kept while standing: exp(-dt / tau)
+        self.bleed_keep = math.exp(-dt / tau) if tau > 0.0 else 1.0
         self.reset()
 
     @property
@@ -191,6 +200,10 @@ class Controller:
         e_th = theta - theta_ref
         e_psi = yaw_rate_ref_rps - psid
         pv, pp, py = self.pid_vel, self.pid_pitch, self.pid_yaw
+        # Standstill bleed (ControllerParams.standstill_bleed_tau_s): while the host commands
+        # zero, the velocity integral (a position error) decays; the observer holds the slope.
+        if mode == MODE_PITCHREF and -STOP_CMD_MPS < v_ref_mps < STOP_CMD_MPS:
+            pv.integral *= self.bleed_keep
         iv, ip, iy = pv.integral, pp.integral, py.integral
         u_long = pv.update(e_v) + pp.update_with_rate(e_th, thd)
         u_psi = py.update(e_psi)

@@ -111,6 +111,15 @@ class ControllerParams:
     kd_vel_nms2_per_m: float = 0.0  # in N m per m/s^2
     i_vel_limit_nm: float = 12.0  # clamp of the velocity integrator's torque, in N m
     accel_limit_mps2: float = 0.75  # rate limit of the velocity reference, in m/s^2
+    # Standstill bleed (ndob-pitchref only): while the host commands zero velocity, the velocity
+    # integral decays with this time constant. The integral is a position state: after a climb it
+    # holds the distance the robot lagged its reference and over-ran the stop, and walks the robot
+    # back and forth to close it (0.28 m on the climb-stop scenario). Where the modulated
+    # compensation holds the slope its torque is redundant (seed Section 3: "even the integral
+    # function can be excluded"), so it is let go while standing. Not in pid and ndob: there the
+    # integral is what holds the robot on a slope, and bleeding it rolls the robot back (measured,
+    # docs/results.md "Stop in the middle of the climb"). 0: off (the integral is kept).
+    standstill_bleed_tau_s: float = 1.0  # in s
 
     # Pitch loop: torque sum += kp*(theta - theta_ref) + kd*theta_rate + ki*integral(theta - theta_ref)
     kp_pitch_nm_per_rad: float = 43.4475  # in N m/rad
@@ -159,6 +168,7 @@ class ControllerParams:
                 "kd_vel_nms2_per_m": (0.0, 100.0, "N m s^2/m"),
                 "i_vel_limit_nm": (0.0, 1000.0, "N m"),
                 "accel_limit_mps2": (0.01, 50.0, "m/s^2"),
+                "standstill_bleed_tau_s": (0.0, 60.0, "s"),
                 "kp_pitch_nm_per_rad": (0.0, 10000.0, "N m/rad"),
                 "kd_pitch_nms_per_rad": (0.0, 1000.0, "N m s/rad"),
                 "ki_pitch_nm_per_rads": (0.0, 10000.0, "N m/(rad s)"),

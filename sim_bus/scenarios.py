@@ -203,6 +203,28 @@ def climb_stop(slope_deg: float = 10.0, speed_mps: float = 0.5, payload_kg: floa
     )
 
 
+def flat_accel(slope_deg: float = 0.0, speed_mps: float = 1.0, payload_kg: float = 0.0) -> Scenario:
+    """Fig. 4: accelerate and decelerate on flat ground, the gain-tuning trade-off (run it with
+    the two gain sets of examples/fig4-*.toml): velocity steps up and down, each held 5 s."""
+    return Scenario(
+        name="flat-accel",
+        figure="Fig. 4",
+        description="flat ground, velocity steps 0 -> v -> 0 -> v -> 0 (each held 5 s): tracking against pitch swing",
+        duration_s=21.0,
+        terrain=((0.0, slope_deg),),
+        commands=(
+            Command(0.0, 0.0),
+            Command(1.0, speed_mps),
+            Command(6.0, 0.0),
+            Command(11.0, speed_mps),
+            Command(16.0, 0.0),
+        ),
+        payload_events=_static_payload(payload_kg),
+        slope_deg=slope_deg,
+        speed_mps=speed_mps,
+    )
+
+
 def _static_payload(mass_kg: float) -> tuple:
     """--payload on a scenario without its own weight: the dummy weight rides from the start."""
     if mass_kg and mass_kg > 0:
@@ -218,6 +240,7 @@ BUILDERS: dict[str, Callable[..., Scenario]] = {
     "payload-lateral": payload_lateral,
     "uphill-downhill": uphill_downhill,
     "climb-stop": climb_stop,
+    "flat-accel": flat_accel,
 }
 
 

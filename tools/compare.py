@@ -22,9 +22,15 @@ COLUMNS = (
     ("steady_theta_ref_deg", "th_ref deg", "{:.2f}"),
     ("theta_eq_deg", "th_eq deg", "{:.2f}"),
     ("heading_drift_deg", "heading deg", "{:.2f}"),
+    ("line_offset_m", "off line m", "{:.3f}"),
+    ("tracking_rmse_mps", "track RMSE m/s", "{:.3f}"),
+    ("peak_pitch_deg", "peak pitch deg", "{:.2f}"),
     ("peak_torque_nm", "peak T Nm", "{:.2f}"),
     ("fell", "fell", "{}"),
 )
+
+#: columns shown even when every row is empty (the climb's: "-" there says the run never climbed)
+ALWAYS = ("velocity_rmse_mps", "max_velocity_drop_mps", "recovery_time_s", "peak_torque_nm", "fell")
 
 
 def run_modes(sc: Scenario, runner: Runner, modes=MODES, robot=None) -> tuple[dict, dict]:
@@ -79,15 +85,21 @@ def _cell(key, fmt, m):
 
 def format_table(result: dict) -> str:
     rows = []
-    if "variants" in result:
+    if "sets" in result:
+        for st in result["sets"]:
+            for mode, m in st["results"].items():
+                rows.append((st["label"], mode, m))
+    elif "variants" in result:
         for var in result["variants"]:
             for mode, m in var["results"].items():
                 rows.append((f"{var['slope_deg']:g} deg", mode, m))
     else:
         for mode, m in result["results"].items():
             rows.append(("", mode, m))
-    head = ["", "controller"] + [h for _, h, _ in COLUMNS]
-    body = [[a, mode] + [_cell(k, f, m) for k, _, f in COLUMNS] for a, mode, m in rows]
+    # the columns with a value in some row (a flat scenario has no climb, a climb no heading)
+    cols = [c for c in COLUMNS if c[0] in ALWAYS or any(_cell(c[0], c[2], m) != "-" for _, _, m in rows)]
+    head = ["", "controller"] + [h for _, h, _ in cols]
+    body = [[a, mode] + [_cell(k, f, m) for k, _, f in cols] for a, mode, m in rows]
     widths = [max(len(str(r[i])) for r in [head] + body) for i in range(len(head))]
     if not any(r[0] for r in body):
         widths[0] = 0

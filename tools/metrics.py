@@ -15,6 +15,11 @@ Definitions (times in s, distances in m):
   the climbing window (of the run, where there is no ramp);
 - ``theta_eq_deg``: Eq. 3 for the scenario's slope, nominal parameters;
 - ``heading_drift_deg``: |psi(end) - psi(weight put on)| where a lateral weight is put on;
+- ``line_offset_m``: how far the robot ends off the straight line it drove when a lateral weight
+  was put on: |y(end) - y(weight put on)|, y = integral of v sin(psi - psi(weight put on)) dt;
+- ``tracking_rmse_mps`` / ``peak_pitch_deg``: on flat ground with a changing command (no ramp,
+  more than one command: ``flat-accel``), RMS of v - v_cmd over the whole run and the largest
+  |pitch| (the pitch swing the tracking costs, seed Fig. 4);
 - ``peak_torque_nm``: largest |commanded wheel torque|;
 - ``fell``: |pitch| beyond the tip-over limit at any time.
 """
@@ -39,6 +44,9 @@ METRIC_KEYS = (
     "steady_theta_ref_deg",
     "theta_eq_deg",
     "heading_drift_deg",
+    "line_offset_m",
+    "tracking_rmse_mps",
+    "peak_pitch_deg",
     "peak_torque_nm",
     "fell",
 )
@@ -132,5 +140,13 @@ def compute(rec: Record, sc: Scenario, robot: RobotParams | None = None, tip_ove
     if lateral and rec.n:
         a = int(np.searchsorted(t, lateral[0].t_s))
         if a < rec.n:
-            out["heading_drift_deg"] = _f(abs(math.degrees(rec["psi_rad"][-1] - rec["psi_rad"][a])))
+            psi = rec["psi_rad"]
+            out["heading_drift_deg"] = _f(abs(math.degrees(psi[-1] - psi[a])))
+            y = np.sum(v[a:] * np.sin(psi[a:] - psi[a])) * dt
+            out["line_offset_m"] = _f(abs(y))
+
+    if sc.ramp_start_m is None and len(sc.commands) > 1 and rec.n:
+        err = v - rec["v_cmd_mps"]
+        out["tracking_rmse_mps"] = _f(np.sqrt(np.mean(err * err)))
+        out["peak_pitch_deg"] = _f(math.degrees(float(np.max(np.abs(th)))))
     return out

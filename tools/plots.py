@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 COLORS = {"pid": "tab:blue", "ndob": "tab:orange", "ndob-pitchref": "tab:green"}
+SET_STYLES = ("-", "--", "-.")
 LABELS = {"pid": "PID", "ndob": "conventional NDOB", "ndob-pitchref": "proposed (NDOB + pitch ref)"}
 
 
@@ -20,18 +21,24 @@ def scenario_figure(sc, records: dict, out_dir, suffix: str = "") -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(3, 2, figsize=(12, 10), sharex=True)
     deg = 180.0 / math.pi
-    for mode, rec in records.items():
+    sets: list[str] = []
+    for key, rec in records.items():
+        # "SET: mode" (twip compare with several robot files): the mode's colour, a line style per set
+        set_name, _, mode = key.rpartition(": ")
+        if set_name and set_name not in sets:
+            sets.append(set_name)
         c = COLORS.get(mode, None)
-        lab = LABELS.get(mode, mode)
+        lab = f"{set_name}: {LABELS.get(mode, mode)}" if set_name else LABELS.get(mode, mode)
+        ls = SET_STYLES[sets.index(set_name) % len(SET_STYLES)] if set_name else "-"
         t = rec["t_s"]
-        ax[0, 0].plot(t, rec["v_mps"], color=c, label=lab)
-        ax[0, 1].plot(t, rec["theta_rad"] * deg, color=c, label=f"{lab}: pitch")
+        ax[0, 0].plot(t, rec["v_mps"], color=c, ls=ls, label=lab)
+        ax[0, 1].plot(t, rec["theta_rad"] * deg, color=c, ls=ls, label=f"{lab}: pitch")
         if np.any(rec["theta_ref_rad"] != 0.0):
-            ax[0, 1].plot(t, rec["theta_ref_rad"] * deg, color=c, ls="--", label=f"{lab}: theta_ref")
-        ax[1, 0].plot(t, rec["d1_n"], color=c, label=lab)
-        ax[1, 1].plot(t, rec["d2_nm"], color=c, label=lab)
-        ax[2, 0].plot(t, rec["d3_nm"], color=c, label=lab)
-        ax[2, 1].plot(t, rec["tau_r_nm"], color=c, label=f"{lab}: T_R")
+            ax[0, 1].plot(t, rec["theta_ref_rad"] * deg, color=c, ls=":", label=f"{lab}: theta_ref")
+        ax[1, 0].plot(t, rec["d1_n"], color=c, ls=ls, label=lab)
+        ax[1, 1].plot(t, rec["d2_nm"], color=c, ls=ls, label=lab)
+        ax[2, 0].plot(t, rec["d3_nm"], color=c, ls=ls, label=lab)
+        ax[2, 1].plot(t, rec["tau_r_nm"], color=c, ls=ls, label=f"{lab}: T_R")
         ax[2, 1].plot(t, rec["tau_l_nm"], color=c, ls=":", label=f"{lab}: T_L")
     first = next(iter(records.values()))
     ax[0, 0].plot(first["t_s"], first["v_cmd_mps"], color="k", ls="--", lw=0.8, label="v command")
