@@ -50,6 +50,19 @@ def add_subparser(sub) -> None:
     p.set_defaults(func=_do_bench)
 
 
+def _steps(sections, rt_options) -> int:
+    """How many times tools.bench.suite.run_all reports progress (one per step) for ``sections``."""
+    from .bench.lockstep import LOCKSTEP_CASES
+
+    n = 1 if {"step", "tick", "alloc"} & set(sections) else 0  # recording the feedback
+    n += sum(1 for s in ("step", "tick", "alloc", "plant") if s in sections)
+    if "lockstep" in sections:
+        n += len(LOCKSTEP_CASES)
+    if "realtime" in sections:
+        n += 1 + 2 * (2 if rt_options else 1)  # the sleep baseline, then 500 Hz and 1 kHz (without and with)
+    return max(1, n)
+
+
 def _do_bench(args) -> int:
     sections = tuple(s.strip() for s in args.sections.split(",") if s.strip())
     bad = [s for s in sections if s not in SECTIONS]
@@ -62,10 +75,24 @@ def _do_bench(args) -> int:
     if args.realtime_s is not None and not (0.0 < args.realtime_s <= 3600.0):
         raise UsageError(f"--realtime-s: must be in (0, 3600] s, got {args.realtime_s:g}")
 
-    def progress(msg: str) -> None:
-        print(f"twip bench: {msg} ...", file=sys.stderr, flush=True)
+    from .progress import Progress
 
-    res = run_all(quick=args.quick, rt_options=opts, sections=sections, progress=progress, realtime_s=args.realtime_s)
+    with Progress(_steps(sections, opts), desc="bench", unit="step", quiet=args.json) as bar:
+        started = [False]
+
+        def progress(msg: str) -> None:
+            if started[0]:
+                bar.update(1)  # the step before this one is done
+            started[0] = True
+            if bar.shown:
+                bar.note(msg)
+            else:
+                print(f"twip bench: {msg} ...", file=sys.stderr, flush=True)
+
+        res = run_all(
+            quick=args.quick, rt_options=opts, sections=sections, progress=progress, realtime_s=args.realtime_s
+        )
+        bar.update(1)
     if args.json:
         print(json.dumps(res, indent=2, default=str))
     else:

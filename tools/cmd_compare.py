@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 
 from firmware_py.params import MODES
@@ -13,6 +14,7 @@ from . import inprocess
 from .busrun import RT_MAX_MISSED, BusUnavailable, default_out_dir, resolve_bus, run_over_bus
 from .compare import compare, format_table
 from .errors import UsageError
+from .progress import Progress
 
 
 def _scenario_options(p) -> None:
@@ -47,10 +49,19 @@ def add_subparser(sub) -> None:
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument(
+        "--mcap",
+        action="store_true",
+        help="also write each run as MCAP for Foxglove and PlotJuggler: run.mcap in its run directory "
+        "(twip export, docs/visualize.md; over a bus)",
+    )
+    p.add_argument(
         "--config",
         metavar="FILE",
+        action="append",
         help="robot file (docs/robot-file.md): simulate that robot with its drives and IMU, the firmware "
-        "with its gains (instead of --drives/--imu)",
+        "with its gains (instead of --drives/--imu). Given more than once: every file's run side by side, "
+        "one row per file and controller and one figure (e.g. the two gain sets of Fig. 4: "
+        "--config examples/fig4-case1-pitch.toml --config examples/fig4-case2-velocity.toml)",
     )
     t = p.add_argument_group("timing (over a bus)")
     t.add_argument(
@@ -93,6 +104,36 @@ def add_subparser(sub) -> None:
     d.set_defaults(func=_do_demo)
 
 
+def _counted(runner, bar):
+    """``runner`` that names each run on the progress bar and advances it when the run is done."""
+
+    def run(sc, mode):
+        bar.note(f"{sc.name} {mode}")
+        rec = runner(sc, mode)
+        bar.update(1)
+        return rec
+
+    return run
+
+
+def _n_runs(sc, n_modes: int) -> int:
+    """How many runs tools.compare.compare makes of ``sc`` (fig3-slopes: one set per slope)."""
+    if not sc.variants:
+        return n_modes
+    return n_modes * (len(sc.variants) + (0 if sc.slope_deg in sc.variants else 1))
+
+
+def _say(bar, text: str) -> None:
+    """Print ``text`` on stdout, above the progress bar when one is drawn (tools/progress.py)."""
+    if bar.shown:
+        from tqdm import tqdm
+
+        tqdm.write(text, file=sys.stdout)
+        sys.stdout.flush()
+    else:
+        print(text, flush=True)
+
+
 def _modes(text: str) -> tuple:
     modes = tuple(m.strip() for m in text.split(",") if m.strip())
     bad = [m for m in modes if m not in MODES]
@@ -131,6 +172,8 @@ class BusRunner:
         self.fixed_dt = fixed_dt
         self.records: list[dict] = []
         self.statuses: list[dict] = []
+        self.mcap = False  # also write each run's MCAP (twip export) into its run directory
+        self.mcaps: list[str] = []
 
     def __call__(self, sc, mode):
         rec, info = run_over_bus(
@@ -149,6 +192,10 @@ class BusRunner:
         )
         self.records.append(info["record"])
         self.statuses.append(info.get("status") or {})
+        if self.mcap:
+            from .export import export_mcap
+
+            self.mcaps.append(export_mcap(info["out_dir"]).path)
         return rec
 
     def timing_summary(self) -> str:
@@ -214,12 +261,14 @@ def _do_compare(args) -> int:
     except ValueError as e:
         raise UsageError(str(e)) from None
     checked = None
-    if args.config:
+    configs = args.config or []
+    if configs:
         if args.drives or args.drive_nodes or args.drive_dirs or args.drive_gears or args.imu != "twip":
             raise UsageError("--config gives the drives and the IMU: leave out --drives* and --imu")
         from .robotfile import check
 
-        checked = check(args.config)  # a bad file: RobotFileError (a ValueError: exit 2)
+        sets = [check(c) for c in configs]  # a bad file: RobotFileError (a ValueError: exit 2)
+        checked = sets[0]
     if args.realtime and args.lockstep_jitter:
         raise UsageError("--lockstep-jitter: lockstep only (leave out --realtime)")
     if args.lockstep_jitter:
@@ -230,9 +279,21 @@ def _do_compare(args) -> int:
         except ValueError as e:
             raise UsageError(str(e)) from None
     timing = {"realtime": args.realtime, "jitter": args.lockstep_jitter, "fixed_dt": args.fixed_dt}
+    if args.mcap and len(configs) > 1:
+        raise UsageError("--mcap: with one --config at a time")
+    if len(configs) > 1:
+        return _compare_sets(args, sc, sets, runs_dir, timing)
     runner = _runner(args.bus, runs_dir, None if drives[0].profile == "twip" else drives, args.imu, checked, timing)
     robot = None if checked is None else checked.fw.robot
-    res = compare(sc, runner, _modes(args.controllers), plot_dir=args.plot, robot=robot)
+    if args.mcap:
+        if not isinstance(runner, BusRunner):
+            raise UsageError("--mcap: the MCAP is written from a run's bus log: choose --bus udp or socketcan")
+        runner.mcap = True
+    modes = _modes(args.controllers)
+    with Progress(_n_runs(sc, len(modes)), desc=f"compare {sc.name}", unit="run", quiet=args.json) as bar:
+        res = compare(sc, _counted(runner, bar), modes, plot_dir=args.plot, robot=robot)
+    if args.mcap:
+        res["mcap"] = runner.mcaps
     if checked is not None:
         res["config"] = str(checked.path)
     if isinstance(runner, BusRunner):
@@ -246,6 +307,52 @@ def _do_compare(args) -> int:
             print(runner.summary())
             if args.realtime:
                 print(runner.timing_summary())
+        if args.plot:
+            print(f"figures in {args.plot}/")
+        if args.mcap:
+            print("mcap: " + ", ".join(runner.mcaps))
+    return 0
+
+
+def _compare_sets(args, sc, sets, runs_dir, timing) -> int:
+    """Several robot files on one scenario: a row per (file, controller), one overlaid figure."""
+    from pathlib import Path
+
+    from .compare import run_modes
+
+    labels = [Path(c.path).stem for c in sets]
+    if len(set(labels)) != len(labels):
+        raise UsageError("--config: two files with the same name; give each set its own file name")
+    res = {
+        "scenario": sc.name,
+        "slope_deg": sc.slope_deg,
+        "speed_mps": sc.speed_mps,
+        "friction": sc.friction,
+        "seed": sc.seed,
+        "sets": [],
+    }
+    all_records = {}
+    summaries = []
+    for label, checked in zip(labels, sets):
+        runner = _runner(args.bus, os.path.join(runs_dir, label), None, "twip", checked, timing)
+        results, records = run_modes(sc, runner, _modes(args.controllers), robot=checked.fw.robot)
+        entry = {"label": label, "config": str(checked.path), "results": results}
+        if isinstance(runner, BusRunner):
+            entry["records"] = runner.records
+            summaries.append(f"[{label}] {runner.summary()}")
+        res["sets"].append(entry)
+        for mode, rec in records.items():
+            all_records[f"{label}: {mode}"] = rec
+    if args.plot:
+        from . import plots
+
+        res["plot"] = str(plots.scenario_figure(sc, all_records, args.plot, suffix="-sets"))
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(format_table(res))
+        for line in summaries:
+            print(line)
         if args.plot:
             print(f"figures in {args.plot}/")
     return 0
@@ -262,16 +369,19 @@ def _do_demo(args) -> int:
             raise UsageError(f"--scenarios: unknown {', '.join(bad)}; known: {', '.join(BUILDERS)}")
     where = "in one process" if args.bus == "inprocess" else "over the bus (twip-sim + twip-fw, lockstep)"
     print(f"twip demo: {len(names)} scenarios x {len(MODES)} controllers, {where}\n", flush=True)
-    for name in names:
-        t0 = time.perf_counter()
-        n0 = len(getattr(runner, "records", ()))
-        res = compare(build(name), runner, MODES, plot_dir=args.plot)
-        results.append(res)
-        print(format_table(res))
-        if isinstance(runner, BusRunner):
-            res["records"] = runner.records[n0:]
-            print(runner.summary(n0))
-        print(f"({time.perf_counter() - t0:.1f} s)\n", flush=True)
+    scenarios = [build(n) for n in names]
+    with Progress(sum(_n_runs(sc, len(MODES)) for sc in scenarios), desc="demo", unit="run") as bar:
+        for sc in scenarios:
+            t0 = time.perf_counter()
+            n0 = len(getattr(runner, "records", ()))
+            res = compare(sc, _counted(runner, bar), MODES, plot_dir=args.plot)
+            results.append(res)
+            lines = [format_table(res)]
+            if isinstance(runner, BusRunner):
+                res["records"] = runner.records[n0:]
+                lines.append(runner.summary(n0))
+            lines.append(f"({time.perf_counter() - t0:.1f} s)\n")
+            _say(bar, "\n".join(lines))
     print(f"figures in {args.plot}/")
     if args.json:
         with open(args.json, "w") as f:

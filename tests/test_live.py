@@ -1,0 +1,264 @@
+"""``twip live`` (tools/live.py): the bus served over Foxglove's WebSocket protocol, listening only.
+
+In process (python-can's virtual bus): a client receives the advertised channels, and messages
+that are cantools' decode of the frames sent; a frame that waited too long is skipped; the bus
+object the server holds cannot send. Across processes (udp_multicast, lockstep): ``twip live`` on
+a running simulation, a client that gets a message on every advertised channel and is then
+killed, and the run's figures identical to the same run without ``twip live``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from dataclasses import replace
+from pathlib import Path
+
+import can
+import pytest
+
+from hal.dbc import load_database
+from tools.export import RAW_TOPIC, TOPIC_PREFIX, bus_signals
+from tools.live import ListenOnly, LiveServer
+
+websockets = pytest.importorskip("websockets")
+
+REPO = Path(__file__).resolve().parent.parent
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+
+
+async def _collect(url: str, done, timeout_s: float, send=None):
+    """Connect, subscribe to every advertised channel; until ``done(got)``:
+    ({topic: schema name}, got = {topic: [payload dicts]}, subprotocol)."""
+    adv: dict[str, str] = {}
+    got: dict[str, list] = {}
+    async with websockets.connect(url, subprotocols=SUBPROTOCOLS, max_size=None) as ws:
+        topics: dict[int, str] = {}
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end and not done(got):
+            if send is not None:
+                send()
+            try:
+                m = await asyncio.wait_for(ws.recv(), 0.2)
+            except asyncio.TimeoutError:
+                continue
+            if isinstance(m, str):
+                o = json.loads(m)
+                if o["op"] == "advertise":
+                    subs = []
+                    for c in o["channels"]:
+                        adv[c["topic"]] = c["schemaName"]
+                        topics[c["id"]] = c["topic"]
+                        subs.append({"id": c["id"], "channelId": c["id"]})
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                continue
+            op, sid, _ = struct.unpack_from("<BIQ", m)
+            assert op == 1
+            got.setdefault(topics[sid], []).append(json.loads(m[13:]))
+        return adv, got, ws.subprotocol
+
+
+def test_a_client_gets_the_decoded_frames(tmp_path):
+    db = load_database()
+    ch = f"twip-live-{uuid.uuid4().hex}"
+    listen = can.Bus(interface="virtual", channel=ch)
+    talk = can.Bus(interface="virtual", channel=ch)
+    bus = ListenOnly(listen)
+    assert not hasattr(bus, "send")  # the server's bus cannot send
+    server = LiveServer(bus, bus_signals(), port=0, max_lag_s=0.25)
+    port = server.start()
+    stop = threading.Event()
+    th = threading.Thread(target=server.run, args=(stop,), daemon=True)
+    th.start()
+    fw = db.get_message_by_name("FwStatus")
+    dist = db.get_message_by_name("TelemDist")
+    table = {int(k): str(v) for k, v in fw.get_signal_by_name("FwStatus_State").choices.items()}
+    state = max(table)
+    k = [0]
+
+    def send():
+        k[0] += 1
+        vals = {s.name: 0 for s in fw.signals} | {"FwStatus_State": state, "FwStatus_Tick": k[0]}
+        talk.send(can.Message(arbitration_id=fw.frame_id, data=fw.encode(vals), is_extended_id=False))
+        dv = {s.name: 0 for s in dist.signals} | {"TelemDist_D1": -37.48}
+        talk.send(can.Message(arbitration_id=dist.frame_id, data=dist.encode(dv), is_extended_id=False))
+        talk.send(can.Message(arbitration_id=0x001, data=b"\x00", is_extended_id=False))  # no DBC entry: raw only
+        # a frame that waited 5 s: skipped, not shown late
+        old = can.Message(timestamp=time.time() - 5.0, arbitration_id=fw.frame_id, data=bytes(8), is_extended_id=False)
+        server.handle(old)
+
+    try:
+        want = {TOPIC_PREFIX + "FwStatus", TOPIC_PREFIX + "TelemDist", RAW_TOPIC}
+
+        def done(got):
+            return want <= set(got) and any(r["id"] == 0x001 for r in got[RAW_TOPIC])
+
+        adv, got, proto = asyncio.run(_collect(f"ws://127.0.0.1:{port}", done, 20.0, send))
+    finally:
+        stop.set()
+        th.join(5)
+        server.close()
+        listen.shutdown()
+        talk.shutdown()
+    assert proto in SUBPROTOCOLS
+    # advertised: the raw channel and the channels of the messages heard, with their DBC schema names
+    assert adv == {
+        RAW_TOPIC: "twip.CanFrame",
+        TOPIC_PREFIX + "FwStatus": "FwStatus",
+        TOPIC_PREFIX + "TelemDist": "TelemDist",
+    }
+    st = got[TOPIC_PREFIX + "FwStatus"][0]
+    assert st["FwStatus_State"] == state and st["FwStatus_State_name"] == table[state]
+    assert got[TOPIC_PREFIX + "TelemDist"][0]["TelemDist_D1"] == pytest.approx(
+        dist.decode(dist.encode({s.name: 0 for s in dist.signals} | {"TelemDist_D1": -37.48}))["TelemDist_D1"]
+    )
+    raw_ids = {r["id"] for r in got[RAW_TOPIC]}
+    assert 0x001 in raw_ids
+    assert all(not r["decoded"] for r in got[RAW_TOPIC] if r["id"] == 0x001)
+    assert server.stats.late >= 1 and server.stats.unknown >= 1
+    # the skipped 5 s old frame never reached the client (its payload was all zeros: state 0)
+    assert all(d["FwStatus_Tick"] > 0 for d in got[TOPIC_PREFIX + "FwStatus"])
+
+
+def test_bad_input_is_named(capsys):
+    from tools import cli
+
+    assert cli.main(["live", "--bus", "no-such-interface", "--port", "0", "--nice", "0"]) == 2
+    assert "cannot open the bus" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["live", "--port", "70000"])
+
+
+# --------------------------------------------------------------------------------------------------
+# against a running lockstep simulation
+
+
+def _reader(p: subprocess.Popen, lines: list) -> threading.Thread:
+    def run():
+        for line in p.stdout:
+            lines.append(line)
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return th
+
+
+@pytest.mark.slow
+@pytest.mark.bus
+def test_live_on_a_lockstep_run_leaves_it_untouched(tmp_path):
+    from hal.bus import unique_udp_channel
+    from sim_bus.scenarios import build
+    from tools import metrics as M
+    from tools.busrun import run_over_bus
+    from tools.live_speed import start_live
+
+    sc = replace(build("ramp-climb"), duration_s=8.0)
+    cfg = unique_udp_channel()
+    live, ready = start_live(cfg, extra=("--nice", "0"))
+    probe = late = None
+    try:
+        probe = subprocess.Popen(
+            [sys.executable, "-m", "tools.live_speed", "probe", ready["ws"]],
+            stdout=subprocess.PIPE,
+            text=True,
+            cwd=REPO,
+        )
+        lines: list[str] = []
+        readers = [_reader(probe, lines)]
+        t0 = time.monotonic()
+        while not any('"connected"' in x for x in lines):
+            assert time.monotonic() - t0 < 60, f"the client did not connect: {lines}"
+            assert probe.poll() is None, "the client ended"
+            time.sleep(0.05)
+        res: dict = {}
+
+        def run():
+            try:
+                res["run"] = run_over_bus(sc, "ndob-pitchref", bus=cfg, out_dir=tmp_path / "with-live")
+            except Exception as e:  # noqa: BLE001 - reported by the test
+                res["error"] = e
+
+        th = threading.Thread(target=run)
+        th.start()
+        # past tick 1000 (2 s simulated), a second client connects to the running simulation: the
+        # channels are there, and each has a message soon; both clients are killed mid-run
+        late_lines: list[str] = []
+        killed_at = None
+        while th.is_alive():
+            ticks = [json.loads(x)["tick"] for x in list(lines) if x.startswith('{"tick"')]
+            if late is None and ticks and max(ticks) >= 1000:
+                late = subprocess.Popen(
+                    [sys.executable, "-m", "tools.live_speed", "probe", ready["ws"]],
+                    stdout=subprocess.PIPE,
+                    text=True,
+                    cwd=REPO,
+                )
+                readers.append(_reader(late, late_lines))
+            if late is not None:
+                adv2 = {json.loads(x)["advertised"] for x in list(late_lines) if x.startswith('{"advertised"')}
+                got2 = {json.loads(x)["first"] for x in list(late_lines) if x.startswith('{"first"')}
+                if adv2 and adv2 <= got2:
+                    os.kill(late.pid, signal.SIGKILL)
+                    os.kill(probe.pid, signal.SIGKILL)
+                    killed_at = max(ticks)
+                    break
+            time.sleep(0.02)
+        th.join(600)
+        assert "error" not in res, res.get("error")
+        assert killed_at is not None, f"the second client did not get every channel: {late_lines}"
+        probe.wait(10)
+        late.wait(10)
+        for r in readers:  # what the clients printed before they were killed, to its end
+            r.join(10)
+        assert live.poll() is None, "twip live ended with its clients"
+    finally:
+        for p in (probe, late):
+            if p is not None and p.poll() is None:
+                p.kill()
+        live.terminate()
+        live_out, live_err = live.communicate(timeout=20)
+    rec_a, info_a = res["run"]
+    stats = json.loads([x for x in live_out.splitlines() if x.startswith('{"live"')][-1])["live"]
+    # every channel the client was advertised got a message; those are the run's messages + raw
+    adv = {json.loads(x)["advertised"] for x in lines if x.startswith('{"advertised"')}
+    first = {json.loads(x)["first"]: json.loads(x) for x in lines if x.startswith('{"first"')}
+    db = load_database()
+    in_log = set()
+    with can.LogReader(info_a["log"]["candump"]) as reader:
+        ids = {fr.arbitration_id for fr in reader}
+    in_log = {TOPIC_PREFIX + m.name for m in db.messages if m.frame_id in ids}
+    assert adv == in_log | {RAW_TOPIC}
+    assert set(first) == adv, f"advertised, no message before the kill: {sorted(adv - set(first))}"
+    # the client that connected to the running simulation: every channel, each with a message
+    adv2 = {json.loads(x)["advertised"] for x in late_lines if x.startswith('{"advertised"')}
+    first2 = {json.loads(x)["first"]: json.loads(x) for x in late_lines if x.startswith('{"first"')}
+    assert adv2 == adv and set(first2) == adv
+    worst = max(f["after_connect_s"] for f in first2.values())
+    slowest = max(first2.values(), key=lambda f: f["after_connect_s"])["first"]
+    lat = sorted(f["latency_ms"] for f in first2.values())
+    assert worst < 10.0  # generous: a shared 2-core machine; the figure is printed
+    # the run without twip live, same seed: the firmware's figures are identical
+    rec_b, info_b = run_over_bus(sc, "ndob-pitchref", bus=unique_udp_channel(), out_dir=tmp_path / "alone")
+    assert info_a["record"]["complete"] and info_b["record"]["complete"]  # nothing extra on the bus: live sent nothing
+    assert M.compute(rec_a, sc) == M.compute(rec_b, sc)
+    for f in ("theta_rad", "v_mps", "tau_r_nm", "tau_l_nm", "d1_n", "theta_ref_rad"):
+        assert (rec_a[f] == rec_b[f]).all(), f
+    sa, sb = info_a["status"], info_b["status"]
+    for key in ("ticks", "state", "fault", "overruns", "missed_feedback", "e2e"):
+        assert sa[key] == sb[key], key
+    print(
+        f"\ntwip live: {len(adv)} channels advertised, each with a message; a client connecting mid-run had a "
+        f"message on every channel within {worst:.3f} s of connecting (slowest {slowest}); latency of those "
+        f"messages median {lat[len(lat) // 2]:.1f} ms, max {lat[-1]:.1f} ms; clients killed at tick {killed_at}; "
+        f"live heard {stats['frames']} frames, published {stats['published']}, late {stats['late']}, "
+        f"kernel drops {stats['kernel_drops']}; rtf with live "
+        f"{sa.get('rtf')}, without {sb.get('rtf')}; figures identical"
+    )
