@@ -60,6 +60,7 @@ class Controller:
         "tipped",
         "input_fault",
         "steps",
+        "observer_frozen",  # True: step() leaves the observer as it is (a predicted tick, firmware_py/predictor.py)
     )
 
     def __init__(self, params: ControllerParams | None = None, robot: RobotParams | None = None) -> None:
@@ -131,6 +132,7 @@ class Controller:
         self.saturated = False
         self.tipped = False
         self.input_fault = False
+        self.observer_frozen = False
         self.steps = 0
 
     def hold(self, periods: int = 1) -> None:
@@ -177,7 +179,8 @@ class Controller:
 
         # The observer sees the torque that acted over the last period.
         obs = self.observer
-        obs.update(theta, v, thd, psid, self.torque_r_nm, self.torque_l_nm)
+        if not self.observer_frozen:
+            obs.update(theta, v, thd, psid, self.torque_r_nm, self.torque_l_nm)
         d1, d2, d3 = obs.d1, obs.d2, obs.d3
         self.d1, self.d2, self.d3 = d1, d2, d3
 

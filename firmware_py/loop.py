@@ -29,6 +29,7 @@ from hal.protocol import ControlMode, NmtState
 from . import safety as S
 from .controller import Controller
 from .params import MODES, SafetyParams
+from .predictor import Predictor
 from .supervision import FB_ALL, FB_IMU, FB_L, FB_R, Supervisor
 from .timing import Histogram
 
@@ -202,6 +203,10 @@ class FirmwareLoop:
         )
         self.safety = sup.safety
         self._supervise = sup.supervise
+        #: ride-through (SafetyParams.ride_through_s > 0): a tick without complete feedback steps the
+        #: controller on the nominal model's prediction (firmware_py/predictor.py), the observer frozen
+        self.ride_through = sp.ride_through_s > 0.0
+        self.predictor = Predictor(robot, self.period)
         self.status_tick = -1  # a tick whose status frames are due (sent after the next Sync)
         self.t_feedback = 0.0  # perf_counter when the last collected tick's feedback was in
         self.hb_counter = 0
@@ -216,6 +221,10 @@ class FirmwareLoop:
         self.spin_s = 0.0  # sleep-then-spin margin before each deadline, in s
         self.rt_applied: dict = {}
         self.stopped = False
+        #: between ticks, every ``report_every`` ticks (0: never), ``report(k)`` is called: twip-fw
+        #: --mem-report-ticks prints the process's memory there (twip soak), outside the tick
+        self.report_every = 0
+        self.report = None
 
     @property
     def missed_feedback(self) -> int:
@@ -394,35 +403,59 @@ class FirmwareLoop:
     def decide(self, got: int) -> None:
         """Supervise and control one tick whose fresh feedback is ``got`` (Feedback bits).
 
-        Missing feedback is tolerated for ``max_missed_ticks`` per device, the last torques held;
-        beyond that, or on any other fault, FAULT latches and :meth:`send_commands` sends zero.
+        Missing feedback is tolerated for the ride-through budget (``ride_through_s``; at least
+        ``max_missed_ticks``) per device: the controller steps on the prediction of the nominal
+        model from the last measured tick (the observer frozen), or with ``ride_through_s`` 0 the
+        last torques are held. Beyond that, or on any other fault, FAULT latches and
+        :meth:`send_commands` sends zero.
         """
         sm = self.safety
         was = self._supervise(got, self.tick)
         if sm.state != S.BALANCING:
             return
         c = self.ctrl
-        if was != S.BALANCING:
+        pr = self.predictor
+        if was != S.BALANCING:  # (the supervisor has reset its monitors)
             c.reset()
-            self.sup.reset_monitors()
+            pr.reset()
+        h = self.host
         if got != FB_ALL and was == S.BALANCING:
-            # lost feedback, tolerated: hold the last torques rather than step on stale data
-            c.hold()
-            return
-        if self.use_sample_times:
-            if self.t_sample_prev >= 0.0 and was == S.BALANCING:
-                c.estimator.interval_s = self.t_sample - self.t_sample_prev
-            self.t_sample_prev = self.t_sample
-        m, r, l, h = self.imu, self.drv_r, self.drv_l, self.host
-        c.step(
-            m.pitch_rad,
-            m.pitch_rate_rps,
-            m.yaw_rate_rps,
-            r.position_rad,
-            l.position_rad,
-            h.v_ref_mps,
-            h.yaw_rate_ref_rps,
-        )
+            if not (self.ride_through and pr.anchored):
+                # lost feedback, tolerated: hold the last torques rather than step on stale data
+                c.hold()
+                return
+            # ride-through: the sensors' values as the nominal model predicts them, from the last
+            # measured tick with the torques commanded since (docs/safety.md "Ride-through")
+            pr.predict(self.last_cmd_r, self.last_cmd_l, c.d1, c.d2, c.d3)
+            self.t_sample_prev = self.t_sample  # the next measured sample is one period on
+            c.observer_frozen = True
+            c.step(
+                pr.pitch_rad,
+                pr.pitch_rate_rps,
+                pr.yaw_rate_rps,
+                pr.wheel_r_rad,
+                pr.wheel_l_rad,
+                h.v_ref_mps,
+                h.yaw_rate_ref_rps,
+            )
+            c.observer_frozen = False
+        else:
+            if self.use_sample_times:
+                if self.t_sample_prev >= 0.0 and was == S.BALANCING:
+                    c.estimator.interval_s = self.t_sample - self.t_sample_prev
+                self.t_sample_prev = self.t_sample
+            m, r, l = self.imu, self.drv_r, self.drv_l
+            c.step(
+                m.pitch_rad,
+                m.pitch_rate_rps,
+                m.yaw_rate_rps,
+                r.position_rad,
+                l.position_rad,
+                h.v_ref_mps,
+                h.yaw_rate_ref_rps,
+            )
+            if self.ride_through:
+                pr.anchor(m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps, r.position_rad, l.position_rad, c.v_est_mps)
         if c.input_fault:
             sm.trip(S.F_NON_FINITE)
         elif c.tipped:
@@ -508,8 +541,13 @@ class FirmwareLoop:
         prev_start = t0
         k = 0
         step = self.step
+        every = self.report_every if self.report is not None else 0
+        next_report = every if every > 0 else -1
         try:
             while not self.stopped and (ticks <= 0 or k < ticks):
+                if k == next_report:
+                    self.report(k)  # between ticks, never inside one
+                    next_report += every
                 if self.realtime:
                     sched = t0 + k * period
                     now = _perf()
@@ -637,6 +675,16 @@ class FirmwareLoop:
             "overruns": self.overruns,
             "skipped_ticks": self.skipped_ticks,
             "missed_feedback": self.sup.missed_feedback,
+            # ticks stepped on the model's prediction (feedback missing), in how many gaps, the
+            # longest gap bridged; the budget (ride_through_s; 0: the torques held instead)
+            "ride_through": {
+                "budget_s": self.sp.ride_through_s,
+                "budget_ticks": self.sup.max_missed,
+                "gaps": self.predictor.gaps,
+                "predicted_ticks": self.predictor.ticks,
+                "longest_ticks": self.predictor.longest_ticks,
+                "longest_s": round(self.predictor.longest_ticks * self.period, 6),
+            },
             "lateness_us": self.lateness.summary(),
             "period_jitter_us": self.jitter.summary(),
             "compute_us": self.compute.summary(),

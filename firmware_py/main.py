@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 from dataclasses import replace
@@ -67,6 +68,21 @@ def build_parser() -> argparse.ArgumentParser:
         "(real time: the Sync send times); the behaviour before the fix, for comparison",
     )
     t.add_argument("--ticks", type=int, default=0, help="stop after N ticks (default 0: run until SIGTERM)")
+    t.add_argument(
+        "--report-file",
+        metavar="PATH",
+        help='also write the final {"status": ...} line (counters, frames sent per ID) to PATH, before '
+        "stdout: it survives a parent that was killed (twip run passes the run directory's fw.report.json)",
+    )
+    t.add_argument(
+        "--mem-report-ticks",
+        type=int,
+        default=0,
+        metavar="N",
+        help='every N ticks, between two ticks, print one JSON line {"mem": {tick, rss_kb, heap_blocks, '
+        "gc_counts}} on stdout: the process's resident memory and Python heap blocks over a long run "
+        "(twip soak; default 0: never)",
+    )
     t.add_argument("--status-every", type=int, help="status and telemetry every N ticks (default 5)")
     t.add_argument(
         "--bus-limit",
@@ -375,6 +391,13 @@ def main(argv=None) -> int:
     def stop(signum, frame):
         loop.stopped = True
 
+    if args.mem_report_ticks < 0:
+        print(f"twip-fw: error: --mem-report-ticks: must be >= 0, got {args.mem_report_ticks}", file=sys.stderr)
+        return 2
+    if args.mem_report_ticks:
+        loop.report_every = args.mem_report_ticks
+        loop.report = mem_report
+
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     rc = 0
@@ -406,7 +429,10 @@ def main(argv=None) -> int:
         bus.shutdown()
         if serial_imu is not None:
             serial_imu.close()
-    print(json.dumps({"status": status}), flush=True)
+    line = json.dumps({"status": status})
+    if args.report_file:  # first: a parent killed with SIGKILL takes the stdout pipe with it
+        write_report_file(args.report_file, line)
+    print(line, flush=True)
     st = status
     print(
         f"twip-fw: {st['ticks']} ticks, state {st['state']} ({st['fault']}), overruns {st['overruns']}, "
@@ -415,6 +441,29 @@ def main(argv=None) -> int:
         file=sys.stderr,
     )
     return rc
+
+
+def write_report_file(path: str, line: str) -> None:
+    """``line`` + newline into ``path`` atomically (a temporary file renamed)."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        f.write(line + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def mem_report(tick: int) -> None:
+    """One line of the process's memory: resident set (kB, /proc/self/statm) and Python heap blocks."""
+    import gc
+
+    try:
+        with open("/proc/self/statm") as f:
+            rss_kb = int(f.read().split()[1]) * (os.sysconf("SC_PAGE_SIZE") // 1024)
+    except (OSError, ValueError, IndexError):
+        rss_kb = None
+    mem = {"tick": tick, "rss_kb": rss_kb, "heap_blocks": sys.getallocatedblocks(), "gc_counts": list(gc.get_count())}
+    print(json.dumps({"mem": mem}), flush=True)
 
 
 if __name__ == "__main__":

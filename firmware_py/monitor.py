@@ -1,9 +1,10 @@
 """Plausibility monitors: faults that E2E protection cannot see (a frozen sensor, a jump, a dead
 driver). Pure: numbers in, a flag out; fixed-size state, nothing allocated per tick.
 
-- ``ImuMonitor``: a pitch that steps by more than the gyro explains (|d pitch - rate dt| beyond
-  ``imu_jump_rad``: a bias jump, a glitch), or IMU values frozen bit for bit for
-  ``imu_stuck_ticks`` while the gyro or the wheels say the robot moves.
+- ``ImuMonitor``: a pitch that steps by more than the gyro explains (|d pitch - trapezoid of the
+  rates over T| beyond ``imu_jump_rad + imu_pitch_accel_max_radps2 T^2 / 4``, T the time since the
+  last sample: a bias jump, a glitch), or IMU values frozen bit for bit for ``imu_stuck_ticks``
+  while the gyro or the wheels (the steps of their angles since the last sample) say the robot moves.
 - ``EncoderMonitor``: the yaw the two wheels imply, r (d phi_R - d phi_L) / d (the body pitch
   cancels in the difference of relative angles), against the gyro's yaw over a window.
 - ``TorqueMonitor``: a driver whose measured torque stays below 20 % of a command above
@@ -19,6 +20,7 @@ class ImuMonitor:
     __slots__ = (
         "p",
         "dt",
+        "accel_quarter",
         "prev_pitch",
         "prev_rate",
         "prev_yaw",
@@ -36,6 +38,7 @@ class ImuMonitor:
     def __init__(self, params: SafetyParams, dt_s: float) -> None:
         self.p = params
         self.dt = dt_s
+        self.accel_quarter = 0.25 * params.imu_pitch_accel_max_radps2  # in rad/s^2
         self.jump_count = 0
         self.stuck_count = 0
         self.reset()
@@ -54,8 +57,12 @@ class ImuMonitor:
         """One fresh IMU sample ``periods`` control periods after the last one; True if implausible."""
         p = self.p
         if self.primed:
-            d = pitch - self.prev_pitch - 0.5 * (rate + self.prev_rate) * self.dt * periods
-            if d > p.imu_jump_rad or d < -p.imu_jump_rad:
+            t = self.dt * periods
+            d = pitch - self.prev_pitch - 0.5 * (rate + self.prev_rate) * t
+            # the trapezoid of the two rates misses the true step by up to a_max T^2 / 4 (the
+            # acceleration switching sign mid-gap): the bound widens with the gap, not only noise
+            bound = p.imu_jump_rad + self.accel_quarter * t * t
+            if d > bound or d < -bound:
                 self.jumps += 1
                 self.jump_count += 1
                 self.jump_age = 0

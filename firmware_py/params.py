@@ -234,6 +234,14 @@ class SafetyParams:
     # its drive, which holds the last one it got; this many ticks in a row with a refused
     # command is a fault (the same budget as missed feedback: 10 ms at 500 Hz)
     max_refused_ticks: int = 5  # in ticks
+    # ride-through: feedback (IMU or a drive) missing for up to this long is bridged by a prediction
+    # (the nominal model integrated from the last estimate with the torques commanded, the observer
+    # frozen); a device missing for longer than max(max_missed_ticks, ride_through_s * rate) ticks
+    # trips. 0: no prediction, the last torques are held for max_missed_ticks (docs/safety.md)
+    ride_through_s: float = 0.025  # in s
+    # the largest pitch acceleration the IMU check allows between two samples: the trapezoid of the
+    # gyro rates over a gap of T may miss the pitch step by up to this * T^2 / 4 (docs/safety.md)
+    imu_pitch_accel_max_radps2: float = 110.0  # in rad/s^2
     # after start-up the host's Enable must be seen 0 before a 1 arms (robot file [host] enable = "edge")
     enable_edge: bool = False
 
@@ -259,6 +267,8 @@ class SafetyParams:
                 "driver_torque_min_nm": (0.0, 100.0, "N m"),
                 "driver_torque_frames": (1, 1000, "frames"),
                 "max_refused_ticks": (0, 100000, "ticks"),
+                "ride_through_s": (0.0, 0.1, "s"),
+                "imu_pitch_accel_max_radps2": (0.0, 10000.0, "rad/s^2"),
             },
         )
         if not isinstance(self.enable_edge, bool):

@@ -6,7 +6,8 @@ state the tick runs in (``safety.state``) and the state before the host's flags 
 (``was``), which tells the loop whether the controller starts afresh, holds or steps. Order:
 
 1. feedback watchdogs: a device without a fresh frame for more than ``max_missed_ticks`` ticks in a
-   row trips (IMU first); a missing frame widens its E2E counter window;
+   row, or the ride-through budget ``ride_through_s`` where that is longer, trips (IMU first); a
+   missing frame widens its E2E counter window;
 2. every ``WALL_CHECK_TICKS`` ticks the wall-clock checks: the host's silence (references to zero,
    the robot keeps balancing) and the devices' heartbeats (a dead device trips);
 3. the host's enable / e-stop / fault-reset flags go to the state machine;
@@ -45,6 +46,7 @@ class Supervisor:
         "host",
         "hb_seen",
         "max_missed",
+        "ride_through_ticks",
         "imu_monitor",
         "enc_monitor",
         "tq_r",
@@ -56,6 +58,8 @@ class Supervisor:
         "consecutive_missed",
         "imu_gap",
         "enc_gap",
+        "imu_wheels",
+        "imu_wheels_primed",
         "imu_new",
         "host_seen_tick",
         "host_lost",
@@ -82,7 +86,10 @@ class Supervisor:
         self.safety = S.SafetyStateMachine(sp.enable_edge)
         self.drv_r, self.drv_l, self.imu, self.host = drv_r, drv_l, imu, host
         self.hb_seen = hb_seen  # device name -> perf_counter time of its last heartbeat (the loop writes it)
-        self.max_missed = sp.max_missed_ticks
+        #: ticks a device's feedback may be missing in a row: the ride-through budget (ticks bridged
+        #: by a prediction) where it is longer than max_missed_ticks
+        self.ride_through_ticks = int(sp.ride_through_s * rate_hz + 1e-9)
+        self.max_missed = max(sp.max_missed_ticks, self.ride_through_ticks)
         self.imu_monitor = ImuMonitor(sp, period_s)
         self.enc_monitor = EncoderMonitor(sp, r_wheel_m, d_track_m, period_s)
         self.tq_r = TorqueMonitor(sp)
@@ -91,6 +98,8 @@ class Supervisor:
         self.missed_feedback = 0
         self.consecutive_missed = 0
         self.imu_gap = self.enc_gap = 1
+        self.imu_wheels = 0.0  # both wheels' angle sum at the IMU monitor's last sample, in rad
+        self.imu_wheels_primed = False
         #: the IMU's feedback of this tick is a new sample (always, on CAN; a serial IMU's last sample
         #: is held for a few ticks, and the plausibility monitor must see it once)
         self.imu_new = True
@@ -149,18 +158,27 @@ class Supervisor:
             self.wall_check = WALL_CHECK_TICKS
             self._wall_checks(tick)
         was = sm.state
-        # READY -> BALANCING only once both drives are armed (an ODrive in CLOSED_LOOP_CONTROL per
-        # its heartbeat; the twip drive always is): the host's enable waits for them
-        enable = h.enable and (sm.state != S.READY or (self.drv_r.armed and self.drv_l.armed))
+        # READY -> BALANCING only with fresh devices: this tick's feedback complete, both drives
+        # armed (an ODrive in CLOSED_LOOP_CONTROL per its heartbeat; the twip drive always is) and
+        # every heartbeat recent; the host's enable waits for them
+        enable = h.enable and (sm.state != S.READY or self._devices_fresh(got))
         sm.host(enable, h.estop, h.fault_reset)
         if sm.state != S.BALANCING:
             return was
+        if was != S.BALANCING:
+            # BALANCING (re)starts: the monitors start from this tick's samples, never from those
+            # of an earlier BALANCING (a robot re-enabled after READY or a reset has moved since)
+            self.reset_monitors()
         # plausibility, while BALANCING (inline: this runs every tick)
         m, r, l = self.imu, self.drv_r, self.drv_l
         if got & FB_IMU and self.imu_new:
-            if self.imu_monitor.update(
-                m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps, r.position_rad + l.position_rad, self.imu_gap
-            ):
+            # the wheels' step since the last IMU sample (both wheels, rad), not their angle from
+            # the start: the frozen-IMU check must not depend on how far the robot has travelled
+            wheels = r.position_rad + l.position_rad
+            step = wheels - self.imu_wheels if self.imu_wheels_primed else 0.0
+            self.imu_wheels = wheels
+            self.imu_wheels_primed = True
+            if self.imu_monitor.update(m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps, step, self.imu_gap):
                 sm.trip(S.F_IMU_IMPLAUSIBLE)
             self.imu_gap = 1
         else:
@@ -175,6 +193,14 @@ class Supervisor:
             if was == S.BALANCING:  # drive reports watchdog trip or fault while we command it
                 sm.trip(S.F_DRIVER_FAULT)
         return was
+
+    def _devices_fresh(self, got: int) -> bool:
+        """May READY arm: this tick's feedback complete, both drives armed, every heartbeat recent."""
+        if got != FB_ALL or not (self.drv_r.armed and self.drv_l.armed):
+            return False
+        hb_old = _perf() - self.sp.heartbeat_timeout_s
+        seen = self.hb_seen
+        return seen["DRV_R"] >= hb_old and seen["DRV_L"] >= hb_old and seen["IMU"] >= hb_old
 
     def _wall_checks(self, tick: int) -> None:
         sm = self.safety
@@ -195,6 +221,7 @@ class Supervisor:
     def reset_monitors(self) -> None:
         """BALANCING (re)starts: the monitors start from the next samples."""
         self.imu_monitor.reset()
+        self.imu_wheels_primed = False
         self.enc_monitor.reset()
         self.tq_r.reset()
         self.tq_l.reset()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -64,6 +65,16 @@ def _fault(text: str):  # fault injection hook: --fault SPEC
         return parse_fault(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _soak_s(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not 0.0 < v <= 1e7:
+        raise argparse.ArgumentTypeError(f"must be a simulated time in s in (0, 1e7], got {text!r}")
+    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -185,6 +196,25 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SPEC",
         help="inject a fault, KIND[:key=value,...] (repeatable; kinds and keys below)",
     )
+    p.add_argument(
+        "--soak-s",
+        type=_soak_s,
+        default=None,
+        metavar="S",
+        help="soak (twip soak, sim_bus/soak.py): the climb and the standstill back to back, each with "
+        "one random fault injected and cleared and a host reset after each FAULT, until the firmware "
+        "stops; S is the soak's planned simulated length in s (the firmware's --ticks ends it); the "
+        "SCENARIO argument and --fault are not used",
+    )
+    p.add_argument(
+        "--report-file",
+        metavar="PATH",
+        help='also write the final {"sim": ...} report line (counters, frames sent per ID) to PATH, before '
+        "stdout: it survives a parent that was killed (twip run passes the run directory's sim.report.json)",
+    )
+    p.add_argument(
+        "--soak-seed", type=int, default=0, metavar="N", help="the soak's seed: scenarios' noise and faults (default 0)"
+    )
     # --- end fault injection hook ---
     b = p.add_argument_group("bus (python-can)")
     b.add_argument(
@@ -261,9 +291,10 @@ def stand_script(args):
     return StandScript(tilt_at_s=args.tilt_at, turn_at_s=args.turn_at)
 
 
-def print_report(stats, bus) -> None:
+def print_report(stats, bus, report_file: str | None = None) -> None:
     """One JSON line on stdout, ``{"sim": {...}}``: the run's counters and the frames sent per ID
-    (``tx_frames``), which ``twip run`` checks the bus record against (docs/record.md)."""
+    (``tx_frames``), which ``twip run`` checks the bus record against (docs/record.md); also
+    written to ``report_file`` first (a parent killed with SIGKILL takes the stdout pipe with it)."""
     rep = {k: stats.as_dict()[k] for k in ("exit_reason", "ticks", "frames_sent", "tx_errors", "frames_received")}
     d = stats.as_dict()
     if d["rx_stamped"] or d["rx_unstamped"]:  # real time: the frames' event times (receive timestamps)
@@ -276,7 +307,20 @@ def print_report(stats, bus) -> None:
         }
     rep["cpu_s"] = round(time.process_time(), 3)  # this process's CPU time (user + system), in s
     rep["tx_frames"] = bus.tx_report()
-    print(json.dumps({"sim": rep}), flush=True)
+    line = json.dumps({"sim": rep})
+    if report_file:
+        write_report_file(report_file, line)
+    print(line, flush=True)
+
+
+def write_report_file(path: str, line: str) -> None:
+    """``line`` + newline into ``path`` atomically (a temporary file renamed)."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        f.write(line + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
 def file_defaults(rf) -> dict:
@@ -403,9 +447,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         for spec in args.fault or ():  # fault injection hook
             log.info("fault: %s", spec)
-        server = SimServer(
-            sc,
-            bus,
+        server_kw = dict(
             realtime=args.realtime,
             watchdog_s=args.watchdog_ms * 1e-3,
             idle_timeout_s=args.idle_timeout,
@@ -413,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
             log=log,
             max_wall_s=args.max_wall,
             lockstep_poll_s=args.lockstep_poll_us * 1e-6,
-            faults=args.fault,
+            faults=args.fault,  # fault injection hook
             drives=None if drives[0].profile == drives[1].profile == "twip" else drives,
             odrive_options=odrive_options,
             imu_profile=args.imu,
@@ -424,7 +466,14 @@ def main(argv: list[str] | None = None) -> int:
             enable_edge=rf is not None and rf.enable_edge,
             wheels_up=args.wheels_up,
             stand_script=stand_script(args),
-        )  # fault injection hook
+        )
+        if args.soak_s is not None:
+            from .soak import Soak
+
+            server_kw.pop("faults")
+            server = Soak(bus, args.soak_s, args.soak_seed, server_kw, log=log)
+        else:
+            server = SimServer(sc, bus, **server_kw)
 
         def on_signal(signum, _frame):
             got.append(signum)
@@ -445,14 +494,16 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as exc:  # noqa: BLE001 - report in one line, State 4 already sent
             log.debug("run failed", exc_info=True)
             print(f"twip-sim: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+            print_report(server.stats, bus, args.report_file)
             print(server.stats.summary(), file=sys.stderr)
-            print_report(server.stats, bus)
             return EXIT_ERROR
         finally:
             for sig, h in old.items():
                 signal.signal(sig, h)
+    print_report(stats, bus, args.report_file)  # first: the report file before a broken stderr can stop us
     print(stats.summary(), file=sys.stderr)
-    print_report(stats, bus)
+    if args.soak_s is not None:
+        print(json.dumps({"soak": server.summary()}), flush=True)
     if got and got[0] == signal.SIGINT:
         return EXIT_SIGINT
     return EXIT_OK

@@ -15,6 +15,7 @@ import can
 import pytest
 from conftest import SOCKETCAN_LONG, bus_config, wait_balancing
 
+from firmware_py.params import SafetyParams
 from hal.dbc import load_database
 from sim_bus.scenarios import build
 from tools import metrics
@@ -53,15 +54,17 @@ def test_imu_silence_of_100_ms_faults_with_zero_torque_within_the_timeout(tmp_pa
     row = run_case(Case("silence", "IMU 100 ms", "silence:node=IMU,duration=0.1"), "climb", out_root=str(tmp_path))
     assert row["detected"] and row["final_state"] == "FAULT" and row["fault_code"] == "imu timeout"
     assert not row["torque_out_of_limits"] and row["bad_frames_used"] == 0
-    # from the log: the first zero-torque command comes max_missed + 1 = 6 ticks after the
-    # last IMU frame, and every command after it is zero
+    # from the log: the first zero-torque command comes at most the ride-through budget + 1 ticks
+    # (12 + 1 at 500 Hz: 25 ms bridged by the prediction) after the last IMU frame, and every
+    # command after it is zero
     log = tmp_path / "climb-silence-imu-100-ms" / "bus.log"
     fr = frames(log)
     onset = 5000
     imu_ticks = [decode(m)["ImuMotion_Tick"] for m in fr if m.arbitration_id == ID["ImuMotion"]]
     cmds = [decode(m) for m in fr if m.arbitration_id == ID["MotorCmd_R"]]
     first_off = next(c["MotorCmd_R_Tick"] for c in cmds if c["MotorCmd_R_Tick"] >= onset and c["MotorCmd_R_Mode"] == 0)
-    assert first_off - onset <= 6
+    sp = SafetyParams()
+    assert first_off - onset <= 1 + max(sp.max_missed_ticks, int(sp.ride_through_s * 500 + 1e-9))
     assert all(c["MotorCmd_R_TorqueCmd"] == 0.0 for c in cmds if c["MotorCmd_R_Tick"] >= first_off)
     assert len(imu_ticks) < 7000  # the IMU was silent from the onset on for 100 ms
 
@@ -186,8 +189,8 @@ def test_a_subset_of_twip_faults_over_socketcan(tmp_path, transport, case):
     if kind == "silence":
         assert row["final_state"] == "FAULT" and row["fault_code"] == "imu timeout"
     elif kind == "drop":
-        # bursts of 10 lost frames (20 ms) outlast max_missed (5 ticks): FAULT today (issue 16's
-        # ride-through would change this; the row then says so)
-        assert row["final_state"] in ("FAULT", "BALANCING")
+        # bursts of 10 lost frames (20 ms) are within the ride-through budget (25 ms): predicted,
+        # still balancing
+        assert row["final_state"] == "BALANCING" and not row["fell"], row
     else:
         assert row["final_state"] == "BALANCING" and not row["fell"], row

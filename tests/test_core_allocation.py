@@ -85,3 +85,110 @@ def test_rate_limiter_holds_as_many_objects_limiting_or_tracking():
     assert limiting - tracking == same
     lim.reset(0.0)
     assert math.copysign(1.0, lim.update(-0.0)) == -1.0  # u * 1.0 keeps the sign of zero
+
+
+def predict_drive(c, pr, k0, n):
+    """Ticks on the ride-through path: every other tick predicted (observer frozen), as the loop does."""
+    for k in range(k0, k0 + n):
+        if k % 2:
+            pr.predict(c.torque_r_nm, c.torque_l_nm, c.d1, c.d2, c.d3)
+            c.observer_frozen = True
+            c.step(pr.pitch_rad, pr.pitch_rate_rps, pr.yaw_rate_rps, pr.wheel_r_rad, pr.wheel_l_rad, 0.5, 0.1)
+            c.observer_frozen = False
+        else:
+            t = k * 0.002
+            c.step(0.05 * math.sin(t), 0.05 * math.cos(t), 0.01, 3.0 * t, 3.0 * t + 0.001, 0.5, 0.1)
+            pr.anchor(0.05 * math.sin(t), 0.05 * math.cos(t), 0.01, 3.0 * t, 3.0 * t + 0.001, c.v_est_mps)
+
+
+@pytest.mark.parametrize("observer", ["aux", "filtered"])
+def test_prediction_path_allocation_free(observer):
+    """The ride-through prediction (firmware_py/predictor.py) and the frozen-observer step leave
+    nothing behind: the same measurement as above."""
+    from firmware_py.predictor import Predictor
+
+    c = Controller(ControllerParams(observer=observer))
+    pr = Predictor(c.robot, c.params.dt_s)
+    predict_drive(c, pr, 0, 2000)
+    gc.collect()
+    gc.disable()
+    try:
+        predict_drive(c, pr, 2000, 10_000)
+        b0 = sys.getallocatedblocks()
+        b1 = sys.getallocatedblocks()
+        before = sys.getallocatedblocks()
+        predict_drive(c, pr, 12_000, 10_000)
+        after = sys.getallocatedblocks()
+        overhead = b1 - b0
+        tracemalloc.start()
+        predict_drive(c, pr, 22_000, 1000)
+        snap0 = tracemalloc.take_snapshot()
+        predict_drive(c, pr, 23_000, 10_000)
+        snap1 = tracemalloc.take_snapshot()
+        tracemalloc.stop()
+    finally:
+        gc.enable()
+    assert pr.ticks > 10_000 and math.isfinite(c.torque_r_nm)
+    assert after - before - overhead <= 0, f"allocated blocks grew by {after - before - overhead}"
+    filt = [tracemalloc.Filter(True, "*firmware_py*")]
+    diff = snap1.filter_traces(filt).compare_to(snap0.filter_traces(filt), "filename")
+    growth = sum(s.size_diff for s in diff)
+    assert growth <= 10 * 24, f"traced growth in firmware_py: {growth} B"
+
+
+def test_full_tick_with_ride_through_leaves_no_heap_growth():
+    """Whole firmware ticks (FirmwareLoop.step: collect, supervise, control, send) with every third
+    tick's IMU frame missing, so that a third of the ticks run on the prediction: no heap block
+    left behind, no gc collection (gc on). One kept object per tick would read 3000 here."""
+    import can
+
+    from firmware_py import safety as S
+    from firmware_py.loop import FirmwareLoop
+    from hal.codec import CodecSet
+    from hal.e2e import E2EProtector
+    from tools.bench.alloc import _blocks_across
+
+    codecs = CodecSet.from_dbc()
+
+    class NullBus:
+        def send(self, msg, timeout=None):
+            return True
+
+        def recv(self, timeout=None):
+            return None
+
+    prot = {n: E2EProtector(codecs[n]) for n in ("MotorFb_R", "MotorFb_L", "ImuMotion", "DriveCmd")}
+
+    def frame(name, *values):
+        m = codecs[name].encode(*values)
+        prot[name].protect(m.data)
+        return can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False)
+
+    k0, warm, n = 20_000, 3000, 3000
+    ticks = []
+    for k in range(k0, k0 + 2 * warm + n):
+        t = k * 0.002
+        fr = [
+            frame("DriveCmd", 0, 0, 2, 1, 0, 0.3, 0.0, 0),
+            frame("MotorFb_R", 0, 0, 1, int(2000 * t) % 100_000, 1.0, k & 0xFF),
+            frame("MotorFb_L", 0, 0, 1, int(2000 * t) % 100_000, 1.0, k & 0xFF),
+        ]
+        if k % 3:
+            fr.append(
+                frame("ImuMotion", 0, 0, 0, 0.01 * math.sin(t) + 1e-4 * (k % 3), 0.01 * math.cos(t), 0.0, k & 0xFF)
+            )
+        ticks.append(tuple(fr))
+    loop = FirmwareLoop(NullBus(), Controller(ControllerParams()), codecs)
+    loop.safety.boot_done()
+    loop.safety.devices_seen()
+    loop.hb_seen.update({nm: 1e18 for nm in loop.hb_seen})
+
+    def run(a, b):
+        for i in range(a, b):
+            loop.step(k0 + i, frames=ticks[i])
+
+    run(0, 2 * warm)
+    growth, counts, unreachable = _blocks_across(lambda: run(2 * warm, 2 * warm + n))
+    assert loop.safety.state == S.BALANCING, S.FAULT_NAMES[loop.safety.fault]
+    assert loop.predictor.ticks >= (2 * warm + n) // 3 - 1
+    assert growth <= 0 and sum(counts) == 0 and unreachable == 0, (growth, counts, unreachable)

@@ -8,7 +8,7 @@ import can
 
 from firmware_py.controller import Controller
 from firmware_py.loop import FirmwareLoop
-from firmware_py.params import ControllerParams
+from firmware_py.params import ControllerParams, SafetyParams
 from hal.codec import CodecSet
 from hal.e2e import E2EProtector
 
@@ -98,13 +98,15 @@ class FakeDevices(threading.Thread):
         self.bus.shutdown()
 
 
-def run_loop(n, **fake_kw):
+def run_loop(n, safety=None, **fake_kw):
     ch = f"fw-{uuid.uuid4().hex}"
     fake = FakeDevices(ch, **fake_kw)
     fake.start()
     bus = can.Bus(interface="virtual", channel=ch)
     try:
-        loop = FirmwareLoop(bus, Controller(ControllerParams(mode="pid")), CODECS, lockstep_timeout_s=0.3)
+        loop = FirmwareLoop(
+            bus, Controller(ControllerParams(mode="pid")), CODECS, lockstep_timeout_s=0.3, safety=safety
+        )
         assert loop.wait_devices(2.0)
         status = loop.run(n)
         time.sleep(0.2)  # let the fake devices read the last frames
@@ -128,17 +130,50 @@ def test_lockstep_ticks_commands_and_status():
 
 
 def test_lost_feedback_is_tolerated_then_faults_with_zero_torque():
+    """Without ride-through (ride_through_s 0): the last torques held for max_missed_ticks."""
+    hold = SafetyParams(ride_through_s=0.0)
     # one lost IMU frame: held, counted, still balancing
-    loop, status, fake = run_loop(30, drop={10})
+    loop, status, fake = run_loop(30, safety=hold, drop={10})
     assert status["state"] == "BALANCING" and status["missed_feedback"] == 1
+    assert status["ride_through"]["predicted_ticks"] == 0
     # max_missed (5) + 1 in a row: FAULT, zero torque from then on
-    loop, status, fake = run_loop(40, drop=set(range(10, 30)))
+    loop, status, fake = run_loop(40, safety=hold, drop=set(range(10, 30)))
     assert status["state"] == "FAULT" and status["fault"] == "imu timeout"
     r = [c for c in fake.cmds if c[0] == "MotorCmd_R"]
     # ticks 10..14 held (5 missed), the 6th in a row (tick 15) trips
     assert all(c[3] == 0.0 and c[2] == 0 for c in r if c[1] >= 15)
     assert all(c[2] == 1 for c in r if 5 <= c[1] < 15)
     assert len({c[3] for c in r if 9 <= c[1] < 15}) == 1  # the last torque, held
+
+
+def test_ride_through_predicts_a_gap_within_the_budget():
+    """Ten IMU frames lost in a row (20 ms, within the 25 ms budget): the controller steps on the
+    model's prediction (the torques follow it, not one held value), the run keeps balancing and
+    its status says how often and how long it predicted."""
+    loop, status, fake = run_loop(60, drop=set(range(20, 30)))
+    assert status["state"] == "BALANCING" and status["missed_feedback"] == 10
+    rt = status["ride_through"]
+    assert rt == {
+        "budget_s": 0.025,
+        "budget_ticks": 12,
+        "gaps": 1,
+        "predicted_ticks": 10,
+        "longest_ticks": 10,
+        "longest_s": 0.02,
+    }
+    r = [c for c in fake.cmds if c[0] == "MotorCmd_R"]
+    assert all(c[2] == 1 for c in r if c[1] < 60)
+    assert len({c[3] for c in r if 20 <= c[1] < 30}) > 1  # predicted, not held
+
+
+def test_ride_through_faults_past_the_budget():
+    """A gap longer than the budget (12 ticks at 500 Hz): FAULT on its 13th tick, zero torque."""
+    loop, status, fake = run_loop(60, drop=set(range(20, 50)))
+    assert status["state"] == "FAULT" and status["fault"] == "imu timeout"
+    r = [c for c in fake.cmds if c[0] == "MotorCmd_R"]
+    assert all(c[2] == 1 for c in r if c[1] < 32)
+    assert all(c[3] == 0.0 and c[2] == 0 for c in r if c[1] >= 32)
+    assert status["ride_through"]["longest_ticks"] == 12
 
 
 def test_corrupted_frame_is_never_used():

@@ -332,3 +332,69 @@ def test_raw_capture_converts_to_candump_and_blf(tmp_path, kind):
             assert a.is_remote_frame == b.is_remote_frame and bytes(a.data) == bytes(b.data), path
             assert abs(a.timestamp - b.timestamp) < 1e-5, path
         assert got[3].is_fd and got[3].bitrate_switch, path
+
+
+@pytest.mark.bus
+@pytest.mark.slow
+def test_a_sigkill_of_twip_run_loses_no_frame(tmp_path):
+    """``twip run`` itself is killed with SIGKILL mid-run. The recorder is a process of its own and
+    the nodes are told by PR_SET_PDEATHSIG (SIGTERM): the firmware stops, sends its last frames and
+    writes its counters to fw.report.json, the simulator likewise to sim.report.json, the recorder
+    drains and writes its logs. Every frame the two nodes counted as sent is in bus.log, per ID, and
+    readable by python-can (candump and BLF) and cantools."""
+    from hal.dbc import load_database
+
+    run = tmp_path / "run"
+    argv = [sys.executable, "-m", "tools.cli", "run", "ramp-climb", "--controller", "ndob-pitchref", "--out", str(run)]
+    parent = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        raw = run / "bus.raw"
+        # mid-run: a few seconds of frames in the recorder's raw file
+        while time.monotonic() < deadline and not (raw.exists() and raw.stat().st_size > 4_000_000):
+            time.sleep(0.1)
+        assert raw.exists(), "the run did not start"
+        parent.send_signal(signal.SIGKILL)  # the parent only: its children are in its session
+        parent.wait(10)
+        files = [run / "capture.json", run / "fw.report.json", run / "sim.report.json"]
+        while time.monotonic() < deadline + 60 and not all(f.exists() for f in files):
+            time.sleep(0.1)
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        try:
+            os.killpg(parent.pid, signal.SIGTERM)  # whatever of the run's session is left
+        except ProcessLookupError:
+            pass
+    summary = json.loads((run / "capture.json").read_text())
+    fw = json.loads((run / "fw.report.json").read_text())["status"]
+    sim = json.loads((run / "sim.report.json").read_text())["sim"]
+    sent: dict[str, int] = {}
+    for node in (fw["tx_frames"], sim["tx_frames"]):
+        for k, v in node.items():
+            sent[k] = sent.get(k, 0) + v
+    assert summary["kernel_drops"] == 0 and not summary["errors"]
+    db = load_database()
+    with can.LogReader(str(run / "bus.log")) as reader:
+        logged = list(reader)
+    per_id: dict[str, int] = {}
+    decoded = 0
+    for m in logged:
+        key = f"0x{m.arbitration_id:X}"
+        per_id[key] = per_id.get(key, 0) + 1
+        try:
+            db.get_message_by_frame_id(m.arbitration_id)
+        except KeyError:
+            continue
+        db.decode_message(m.arbitration_id, m.data)
+        decoded += 1
+    with can.BLFReader(str(run / "bus.blf")) as reader:
+        blf = sum(1 for _ in reader)
+    print(
+        f"\nkilled twip run at tick {fw['ticks']} (state {fw['state']}): {len(logged)} frames in bus.log "
+        f"({decoded} decoded by cantools), {blf} in bus.blf; sent: twip-fw {sum(fw['tx_frames'].values())} + "
+        f"twip-sim {sum(sim['tx_frames'].values())} = {sum(sent.values())}"
+    )
+    assert 0 < fw["ticks"] < 11_000  # killed mid-run (the climb is 11,000 ticks)
+    assert per_id == sent
+    assert len(logged) == blf == sum(sent.values())

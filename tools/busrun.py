@@ -286,6 +286,9 @@ def run_over_bus(
         f"{SIM_IDLE_TIMEOUT_S:g}",
         "--max-wall",
         f"{timeout + 15:g}",
+        # the counters also go to a file: they survive a twip run killed with SIGKILL (docs/record.md)
+        "--report-file",
+        str(out / "sim.report.json"),
     ]
     fw_argv = [
         *(fw_command or (py, "-m", "firmware_py.main")),
@@ -298,6 +301,8 @@ def run_over_bus(
         *rt,
         *bargs,
         *fw_args,
+        "--report-file",
+        str(out / "fw.report.json"),
     ]
     info: dict[str, Any] = {
         "scenario": sc.name,

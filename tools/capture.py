@@ -111,6 +111,7 @@ class Capture:
         self.raw_path = Path(raw_path)
         self.poll_s = poll_s
         self.stop_requested = False
+        self.parent_pid = os.getppid()
         self.frames = 0
         self.peak_queue_bytes = 0
         name = type(bus).__name__
@@ -191,8 +192,14 @@ class Capture:
                     stall = None
                 if not self._drain(write, None if stall is None else max(1, stall[0] - self.frames)):
                     time.sleep(self.poll_s)
+            # twip run stops the recorder once both nodes have ended: 50 ms without a frame is the end.
+            # When the parent died instead (SIGKILL of twip run: all three told by PR_SET_PDEATHSIG at
+            # once) the nodes are still ending: the firmware's tick in flight waits up to its lockstep
+            # timeout (1 s) for a simulator that has stopped, then sends zero torque, its status and
+            # the STOPPED heartbeat. Those frames are the run's too: wait until 2.5 s without a frame
+            orphan = os.getppid() != self.parent_pid
             quiet = 0
-            while quiet < 5:
+            while quiet < (250 if orphan else 5):
                 quiet = 0 if self._drain(write) else quiet + 1
                 time.sleep(0.01)
 

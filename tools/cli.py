@@ -15,10 +15,13 @@ from . import (
     cmd_check,
     cmd_compare,
     cmd_doctor,
+    cmd_export,
     cmd_faults,
     cmd_gains,
+    cmd_live,
     cmd_run,
     cmd_scenarios,
+    cmd_soak,
 )
 from .errors import UsageError
 
@@ -29,10 +32,13 @@ COMMANDS = (
     cmd_gains,
     cmd_run,
     cmd_faults,
+    cmd_soak,
     cmd_busload,
     cmd_bench,
     cmd_bringup,
     cmd_doctor,
+    cmd_export,
+    cmd_live,
 )
 
 

@@ -70,6 +70,7 @@ MATRIX = (
     Case("corrupt", "20 %, 4 bits", "corrupt:msg=feedback,rate=0.2,bits=4"),
     Case("stuck", "IMU", "stuck:msg=ImuMotion"),
     Case("stuck", "MotorFb_R", "stuck:msg=MotorFb_R"),
+    Case("silence", "IMU 20 ms", "silence:node=IMU,duration=0.02"),  # within the ride-through budget
     Case("silence", "IMU 100 ms", "silence:node=IMU,duration=0.1"),
     Case("silence", "IMU 1 s", "silence:node=IMU,duration=1.0"),
     Case("silence", "DRV_R 100 ms", "silence:node=DRV_R,duration=0.1"),
@@ -358,13 +359,21 @@ def _do_faults(args) -> int:
     except ValueError as e:
         raise UsageError(str(e)) from None
     drives = None if drives[0].profile == "twip" else drives
+    from .cmd_compare import _say
+    from .progress import Progress
+
     rows = []
     t0 = time.monotonic()
-    for s in scen:
-        for c in cases:
-            rows.append(run_case(c, s, seed=args.seed, out_root=args.out, bus=args.bus, drives=drives, imu=args.imu))
-            if not args.json:
-                print(format_rows(rows[-1:]).splitlines()[-1], flush=True)
+    with Progress(len(scen) * len(cases), desc="faults", unit="run", quiet=args.json) as bar:
+        for s in scen:
+            for c in cases:
+                bar.note(f"{s}: {c.fault} {c.severity}")
+                rows.append(
+                    run_case(c, s, seed=args.seed, out_root=args.out, bus=args.bus, drives=drives, imu=args.imu)
+                )
+                bar.update(1)
+                if not args.json:
+                    _say(bar, format_rows(rows[-1:]).splitlines()[-1])
     if args.json:
         print(
             json.dumps(

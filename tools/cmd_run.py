@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
 import sys
 
 from firmware_py.params import MODES
@@ -102,6 +103,21 @@ def add_subparser(sub) -> None:
     )
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument(
+        "--mcap",
+        nargs="?",
+        const="",
+        metavar="FILE",
+        help="also write the run as MCAP for Foxglove and PlotJuggler (twip export, docs/visualize.md; default "
+        "FILE: run.mcap in the run directory)",
+    )
+    p.add_argument(
+        "--live",
+        type=int,
+        metavar="PORT",
+        help="also serve the run live over Foxglove's WebSocket protocol on this TCP port (twip live on the "
+        "run's bus, a process of its own that only listens; docs/visualize.md), e.g. --live 8765 --realtime",
+    )
+    p.add_argument(
         "--config",
         metavar="FILE",
         help="robot file (docs/robot-file.md) for both programs: that robot simulated, the firmware with "
@@ -174,6 +190,22 @@ def status_lines(st: dict | None, realtime: bool) -> list[str]:
     return lines
 
 
+def _start_live(args, cfg):
+    """--live PORT: ``twip live`` on this run's bus (a process of its own, listening only), or None."""
+    if args.live is None:
+        return None
+    if not 0 <= args.live <= 65535:
+        raise UsageError(f"--live: a TCP port 0..65535, got {args.live}")
+    from .live import spawn
+
+    try:
+        p, ready = spawn(cfg, args.live)
+    except RuntimeError as e:
+        raise UsageError(f"--live {args.live}: {e}") from None
+    print(f"twip run: serving the run live at {ready['ws']} (twip live; Foxglove: Open connection)", file=sys.stderr)
+    return p
+
+
 def _do_run(args) -> int:
     sc = build(
         args.scenario,
@@ -241,23 +273,33 @@ def _do_run(args) -> int:
             raise UsageError(str(e)) from None
         sim_args += sim_speed
         fw_args += fw_speed
-        rec, info = run_over_bus(
-            sc,
-            args.controller,
-            bus=cfg,
-            realtime=args.realtime,
-            out_dir=args.out,
-            fw_args=fw_args,
-            sim_args=sim_args,
-            timeout=args.timeout,
-            start_timeout=args.start_timeout,
-            drives=drives,
-            imu=args.imu,
-            config=args.config,
-            fw_command=fw_cmd,
-            jitter=args.lockstep_jitter,
-            fixed_dt=args.fixed_dt,
-        )
+        live = _start_live(args, cfg)
+        try:
+            rec, info = run_over_bus(
+                sc,
+                args.controller,
+                bus=cfg,
+                realtime=args.realtime,
+                out_dir=args.out,
+                fw_args=fw_args,
+                sim_args=sim_args,
+                timeout=args.timeout,
+                start_timeout=args.start_timeout,
+                drives=drives,
+                imu=args.imu,
+                config=args.config,
+                fw_command=fw_cmd,
+                jitter=args.lockstep_jitter,
+                fixed_dt=args.fixed_dt,
+            )
+        finally:
+            if live is not None:
+                live.terminate()
+                try:
+                    live.communicate(timeout=30)
+                except subprocess.TimeoutExpired:
+                    live.kill()
+                    live.communicate()
     except RunError as e:
         info = e.info
         if args.json:
@@ -283,6 +325,11 @@ def _do_run(args) -> int:
         return 1
     m = M.compute(rec, sc, robot)
     ok = not info["errors"]
+    mcap = None
+    if args.mcap is not None:
+        from .export import export_mcap
+
+        mcap = export_mcap(info["out_dir"], args.mcap or None, quiet=args.json)
     if args.json:
         out = {
             "scenario": sc.name,
@@ -299,6 +346,8 @@ def _do_run(args) -> int:
             "ok": ok,
             "errors": info["errors"],
         }
+        if mcap is not None:
+            out["mcap"] = mcap.as_dict()
         print(json.dumps(out, indent=2))
     else:
         res = {
@@ -327,6 +376,8 @@ def _do_run(args) -> int:
         )
         for line in status_lines(info["status"], args.realtime):
             print(line)
+        if mcap is not None:
+            print("mcap: " + mcap.line())
     for e in info["errors"]:
         print(f"twip run: error: {e}", file=sys.stderr)
     return 0 if ok else 1
