@@ -27,6 +27,7 @@ MODE_PID, MODE_NDOB, MODE_PITCHREF = 0, 1, 2  # checked against the DBC (firmwar
 
 #: a host velocity command below this, in m/s, is a standstill (``standstill_bleed_tau_s``)
 STOP_CMD_MPS = 0.005
+STOP_CMD_NEG_MPS = -STOP_CMD_MPS
 
 
 class Controller:
@@ -205,10 +206,9 @@ class Controller:
         pv, pp, py = self.pid_vel, self.pid_pitch, self.pid_yaw
         # Standstill bleed (ControllerParams.standstill_bleed_tau_s): while the host commands
         # zero, the velocity integral (a position error) decays; the observer holds the slope.
-        if mode == MODE_PITCHREF and -STOP_CMD_MPS < v_ref_mps < STOP_CMD_MPS:
-            pv.integral *= self.bleed_keep
+        keep = self.bleed_keep if mode == MODE_PITCHREF and STOP_CMD_NEG_MPS < v_ref_mps < STOP_CMD_MPS else 1.0
         iv, ip, iy = pv.integral, pp.integral, py.integral
-        u_long = pv.update(e_v) + pp.update_with_rate(e_th, thd)
+        u_long = pv.update(e_v, False, keep) + pp.update_with_rate(e_th, thd)
         u_psi = py.update(e_psi)
 
         # Eq. 13 mixing, then the compensation

@@ -37,15 +37,19 @@ class Pid:
         self.p_term = 0.0
         self.d_term = 0.0
 
-    def update(self, error: float, hold_integrator: bool = False) -> float:
+    def update(self, error: float, hold_integrator: bool = False, keep: float = 1.0) -> float:
         """One step with the derivative taken from the error itself."""
         de = self.deriv.update(error) if self.kd != 0.0 else 0.0
-        return self.update_with_rate(error, de, hold_integrator)
+        return self.update_with_rate(error, de, hold_integrator, keep)
 
-    def update_with_rate(self, error: float, error_rate: float, hold_integrator: bool = False) -> float:
-        """One step with a supplied error rate (e.g. a gyro rate for a pitch error)."""
+    def update_with_rate(
+        self, error: float, error_rate: float, hold_integrator: bool = False, keep: float = 1.0
+    ) -> float:
+        """One step with a supplied error rate (e.g. a gyro rate for a pitch error). ``keep``: the
+        part of the integral kept from the last step (1: a plain integrator; below 1 it decays,
+        I <- keep I + ki e dt: the controller's standstill bleed)."""
         if not hold_integrator and self.ki != 0.0:
-            i = self.integral + self.ki * error * self.dt
+            i = self.integral * keep + self.ki * error * self.dt
             lim = self.i_limit
             self.integral = lim if i > lim else (-lim if i < -lim else i)
         self.p_term = self.kp * error

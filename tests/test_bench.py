@@ -111,11 +111,19 @@ def test_full_tick_leaves_no_heap_growth():
     """The measurement behind heap_growth_blocks, asserted: 4000 full ticks (gc on) after the
     counters have left the small-int cache (those updated every 50th tick pass 256 by tick 12,800)
     leave no block behind and trigger no collection. A tick that kept one object per tick would
-    read 4000 here."""
-    r = B.record_feedback(B.alloc_ticks_needed(4000, warmup=1000, start_tick=13_000))
-    a = B.bench_alloc(r, 4000, 100, warmup=1000, start_tick=13_000)
-    assert a["state"] == "BALANCING"
-    assert a["heap_growth_blocks"] == 0 and a["gc_collections"] == 0 and a["gc_unreachable_after"] == 0
+    read 4000 here, and twice as many over twice the ticks. A state value that sits in the
+    small-int cache at one end of the window and outside it at the other (an encoded field's raw
+    count) reads as a block or two without any leak: with the standstill bleed this window read 2
+    over 4000 ticks and 2 over 8000 (0 from tick 15,000). So: no more than 2, and none that grows
+    with the ticks."""
+    growth = {}
+    for n in (4000, 8000):
+        r = B.record_feedback(B.alloc_ticks_needed(n, warmup=1000, start_tick=13_000))
+        a = B.bench_alloc(r, n, 100, warmup=1000, start_tick=13_000)
+        assert a["state"] == "BALANCING"
+        assert a["gc_collections"] == 0 and a["gc_unreachable_after"] == 0
+        growth[n] = a["heap_growth_blocks"]
+    assert max(growth.values()) <= 2 and growth[8000] <= growth[4000], growth
 
 
 def test_block_counter_sees_a_leak():
