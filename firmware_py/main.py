@@ -13,6 +13,8 @@ import signal
 import sys
 from dataclasses import replace
 
+from hal.reportfile import write_report_file
+
 from .controller import Controller
 from .params import MODES, OBSERVERS, ControllerParams, ParamError, RobotParams, SafetyParams
 
@@ -441,16 +443,6 @@ def main(argv=None) -> int:
         file=sys.stderr,
     )
     return rc
-
-
-def write_report_file(path: str, line: str) -> None:
-    """``line`` + newline into ``path`` atomically (a temporary file renamed)."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        f.write(line + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def mem_report(tick: int) -> None:

@@ -17,6 +17,7 @@ import sys
 import time
 
 from hal.bus import BusConfig, BusOpenError, open_node_bus
+from hal.reportfile import write_report_file
 
 from . import kernel
 from .devices import SIM_TX_NAMES, make_codecs
@@ -311,16 +312,6 @@ def print_report(stats, bus, report_file: str | None = None) -> None:
     if report_file:
         write_report_file(report_file, line)
     print(line, flush=True)
-
-
-def write_report_file(path: str, line: str) -> None:
-    """``line`` + newline into ``path`` atomically (a temporary file renamed)."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        f.write(line + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def file_defaults(rf) -> dict:
