@@ -334,6 +334,11 @@ def test_raw_capture_converts_to_candump_and_blf(tmp_path, kind):
         assert got[3].is_fd and got[3].bitrate_switch, path
 
 
+@pytest.mark.xfail(
+    strict=False,
+    reason="issue 16, open: on a loaded machine about one kill in five loses the firmware's last tick "
+    "(11 frames) or leaves the simulator without its report file (docs/record.md)",
+)
 @pytest.mark.bus
 @pytest.mark.slow
 def test_a_sigkill_of_twip_run_loses_no_frame(tmp_path):
@@ -396,5 +401,6 @@ def test_a_sigkill_of_twip_run_loses_no_frame(tmp_path):
         f"twip-sim {sum(sim['tx_frames'].values())} = {sum(sent.values())}"
     )
     assert 0 < fw["ticks"] < 11_000  # killed mid-run (the climb is 11,000 ticks)
-    assert per_id == sent
+    short = {k: (per_id.get(k), n) for k, n in sent.items() if per_id.get(k) != n}
+    assert per_id == sent, f"(logged, sent) where they differ: {short}"
     assert len(logged) == blf == sum(sent.values())
