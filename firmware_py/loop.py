@@ -427,7 +427,10 @@ class FirmwareLoop:
             # ride-through: the sensors' values as the nominal model predicts them, from the last
             # measured tick with the torques commanded since (docs/safety.md "Ride-through")
             pr.predict(self.last_cmd_r, self.last_cmd_l, c.d1, c.d2, c.d3)
-            self.t_sample_prev = self.t_sample  # the next measured sample is one period on
+            # the predicted tick stands for a sample one period after the last: the next measured
+            # sample is differenced over the time since this one (not since the last measured one,
+            # which spanned two periods with one step and halved the velocity: the real-time wobble)
+            self.t_sample_prev += self.period
             c.observer_frozen = True
             c.step(
                 pr.pitch_rad,
