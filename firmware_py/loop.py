@@ -144,6 +144,9 @@ class FirmwareLoop:
         self.sync = c["Sync"]
         self.hb = c["Heartbeat_FW"]
         self.st_status, self.st_timing, self.st_counters = c["FwStatus"], c["FwTiming"], c["FwCounters"]
+        #: FwCounters are rolling counters (the DBC): each is sent modulo 2^bits of its signal and a
+        #: reader takes differences modulo that (a saturating counter stops showing new events)
+        self.counter_masks = [(1 << s.length) - 1 for s in self.st_counters.signals]
         self.tm_ref, self.tm_dist, self.tm_torque = c["TelemRef"], c["TelemDist"], c["TelemTorque"]
         self.id_imu, self.id_drive = c["ImuMotion"].frame_id, c["DriveCmd"].frame_id
         twip_drive_ids = {
@@ -645,7 +648,12 @@ class FirmwareLoop:
         lost = cr[i] + cl[i] + cm[i] + ch[i]
         bad = self.bad_length + self.unknown_frames + r.out_of_range + l.out_of_range + m.out_of_range + h.out_of_range
         timeouts = sup.missed_feedback + sup.host_timeouts + sup.heartbeat_timeouts
-        bus.send(self.st_counters.encode(crc, seq, rep, timeouts, bad, lost, c.asin_clamp_count))
+        cm = self.counter_masks
+        bus.send(
+            self.st_counters.encode(
+                crc & cm[0], seq & cm[1], rep & cm[2], timeouts & cm[3], bad & cm[4], lost & cm[5], c.asin_clamp_count & cm[6]
+            )
+        )
         bus.send(self.tm_ref.encode(c.theta_ref_rad, c.v_ref_mps, c.v_est_mps, c.estimator.theta_rad))
         bus.send(self.tm_dist.encode(c.d1, c.d2, c.d3, k & 0xFFFF))
         bus.send(self.tm_torque.encode(self.torque_r, self.torque_l, c.comp_r_nm, c.comp_l_nm))

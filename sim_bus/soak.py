@@ -15,7 +15,9 @@ BALANCING on the first tick with fresh feedback). A segment ends
 - when the firmware stops (its STOPPED heartbeat): the soak is over.
 
 Detection, per segment: after the fault's onset the firmware's FwCounters changed or it reported
-FAULT (the ``twip faults`` definition). The segments' summary is one ``{"soak": {...}}`` line on
+FAULT (the ``twip faults`` definition). FwCounters are rolling counters (each the count modulo 2^8,
+the DBC), so an event shows as a change however many came before; saturating counters stopped at
+255 and hid every later event of an hours-long soak. The segments' summary is one ``{"soak": {...}}`` line on
 stdout (``twip soak`` reads it); the frames sent per ID are the bus's, over the whole soak.
 """
 

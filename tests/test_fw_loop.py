@@ -199,3 +199,30 @@ def test_replayed_frame_is_never_used():
 def _torques(fake):
     """(tick, side, torque) of every command a fake bus received."""
     return [(c[0], c[1], c[3]) for c in fake.cmds]
+
+
+def test_fw_counters_roll_over_so_every_new_event_shows():
+    """FwCounters are rolling (the DBC): a count past 2^8 is sent modulo 256, so a reader that
+    differences two frames modulo 256 sees each new event; a saturating 255 hid every event after
+    the 255th (the 2-hour soak counted 135 of 375 faults detected)."""
+    loop, status, fake = run_loop(10)
+    sent = []
+
+    class Capture:
+        def send(self, msg):
+            sent.append((msg.arbitration_id, bytes(msg.data)))
+
+    loop.bus = Capture()
+    fc = CODECS["FwCounters"]
+    mods = [1 << s.length for s in fc.signals]
+    seen = []
+    for unknown in (254, 255, 256, 300, 511, 512):
+        loop.unknown_frames = unknown
+        del sent[:]
+        loop._send_status(10)
+        data = next(d for i, d in sent if i == fc.frame_id)
+        seen.append(fc.decode(data)[4])  # BadFrames: bad lengths + unknown IDs + out of range
+    base = seen[0] - 254
+    assert [(v - base) % mods[4] for v in seen] == [254, 255, 0, 44, 255, 0]
+    # differences modulo 256 between consecutive frames count the events between them
+    assert [(b - a) % mods[4] for a, b in zip(seen, seen[1:])] == [1, 1, 44, 211, 1]

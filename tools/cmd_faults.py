@@ -137,6 +137,8 @@ def analyse(log_path: str, onset_tick: int, torque_limit: float, tip_over: float
         "FwCounters_BadFrames",
         "FwCounters_SomeLost",
     )
+    fc = db.get_message_by_name("FwCounters")
+    mods = tuple(1 << fc.get_signal_by_name(c).length for c in counters)  # rolling counters (the DBC)
     wrap = 0
     prev16 = 0
     with can.LogReader(log_path) as reader:
@@ -158,7 +160,7 @@ def analyse(log_path: str, onset_tick: int, torque_limit: float, tip_over: float
                 vals = tuple(d[c] for c in counters)
                 if last_status_tick < onset_tick:
                     base = vals
-                elif detect_tick is None and base is not None and any(v > b for v, b in zip(vals, base)):
+                elif detect_tick is None and base is not None and any((v - b) % n for v, b, n in zip(vals, base, mods)):
                     detect_tick = last_status_tick
             elif name in ("MotorCmd_R", "MotorCmd_L"):
                 tq = d[f"{name}_TorqueCmd"]
