@@ -480,18 +480,22 @@ def main(argv: list[str] | None = None) -> int:
         if server.serial_imu is not None:
             ready["imu_port"] = server.serial_imu.port.slave_path
         print(json.dumps({"ready": ready}), flush=True)
+        # the handlers stay until the report is out: PR_SET_PDEATHSIG can send SIGTERM twice when
+        # twip run is killed (tools/procs.py), and a default handler put back after the first one
+        # killed the simulator between its report's temporary file and the rename (1 kill in 5)
         try:
-            stats = server.run()
-        except Exception as exc:  # noqa: BLE001 - report in one line, State 4 already sent
-            log.debug("run failed", exc_info=True)
-            print(f"twip-sim: error: {type(exc).__name__}: {exc}", file=sys.stderr)
-            print_report(server.stats, bus, args.report_file)
-            print(server.stats.summary(), file=sys.stderr)
-            return EXIT_ERROR
+            try:
+                stats = server.run()
+            except Exception as exc:  # noqa: BLE001 - report in one line, State 4 already sent
+                print_report(server.stats, bus, args.report_file)
+                log.debug("run failed", exc_info=True)
+                print(f"twip-sim: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+                print(server.stats.summary(), file=sys.stderr)
+                return EXIT_ERROR
+            print_report(stats, bus, args.report_file)  # first: the report file before a broken stderr can stop us
         finally:
             for sig, h in old.items():
                 signal.signal(sig, h)
-    print_report(stats, bus, args.report_file)  # first: the report file before a broken stderr can stop us
     print(stats.summary(), file=sys.stderr)
     if args.soak_s is not None:
         print(json.dumps({"soak": server.summary()}), flush=True)

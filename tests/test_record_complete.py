@@ -178,7 +178,7 @@ def test_a_recorder_that_cannot_keep_up_fails_the_run_and_names_the_loss(tmp_pat
 
 @pytest.mark.bus
 def test_the_recorder_writes_its_logs_when_its_parent_dies(tmp_path):
-    """A recorder whose parent is SIGKILLed gets SIGTERM (PR_SET_PDEATHSIG) and still writes
+    """A recorder whose parent is SIGKILLed gets SIGHUP (PR_SET_PDEATHSIG) and still writes
     both logs and its summary, with every frame that was sent before."""
     cfg = unique_udp_channel()
     script = (
@@ -216,6 +216,37 @@ def test_the_recorder_writes_its_logs_when_its_parent_dies(tmp_path):
     while time.monotonic() < deadline and _alive(rec_pid):
         time.sleep(0.1)
     assert not _alive(rec_pid)
+
+
+@pytest.mark.bus
+def test_an_orphaned_recorder_records_until_the_nodes_report_files_exist(tmp_path):
+    """After a SIGHUP (its parent died) the recorder keeps recording until every --await-file exists:
+    frames sent 3 s later (past the 2.5 s quiet it waits without files) are in the log, and the
+    summary says why it stopped. Told apart from a stop by the signal, not by getppid()."""
+    cfg = unique_udp_channel()
+    out, report = tmp_path / "run", tmp_path / "run" / "fw.report.json"
+    argv = [sys.executable, "-m", "tools.capture", "--out", str(out), "--interface", "udp_multicast"]
+    argv += ["--channel", cfg.channel, "--port", str(cfg.kwargs["port"]), "--await-file", str(report)]
+    rec = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert "ready" in json.loads(rec.stdout.readline())
+        rec.send_signal(signal.SIGHUP)
+        time.sleep(3.0)
+        bus = open_bus(cfg)
+        try:
+            for i in range(10):
+                bus.send(can.Message(arbitration_id=0x124, data=i.to_bytes(2, "little"), is_extended_id=False))
+        finally:
+            bus.shutdown()
+        out.mkdir(exist_ok=True)
+        report.write_text("{}\n")
+        rec.wait(60)
+    finally:
+        if rec.poll() is None:
+            rec.kill()
+    summary = json.loads((out / "capture.json").read_text())
+    assert summary["per_id"] == {"0x124": 10}, summary
+    assert summary["stop"] == "parent died; report files written"
 
 
 def _alive(pid: int) -> bool:
@@ -334,11 +365,6 @@ def test_raw_capture_converts_to_candump_and_blf(tmp_path, kind):
         assert got[3].is_fd and got[3].bitrate_switch, path
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="issue 16, open: on a loaded machine about one kill in five loses the firmware's last tick "
-    "(11 frames) or leaves the simulator without its report file (docs/record.md)",
-)
 @pytest.mark.bus
 @pytest.mark.slow
 def test_a_sigkill_of_twip_run_loses_no_frame(tmp_path):

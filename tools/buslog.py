@@ -63,6 +63,10 @@ class _Tag(can.Listener):
         self.errors.append(f"{type(exc).__name__}: {exc}")
 
 
+def _pdeath_hup() -> None:  # in the recorder between fork and exec
+    set_pdeathsig(signal.SIGHUP)
+
+
 #: interfaces recorded by the recorder process (tools/capture.py); others in a thread here
 PROCESS_INTERFACES = ("udp_multicast", "socketcan")
 
@@ -83,6 +87,9 @@ class BusLogger:
     ``rcvbuf``: receive buffer to ask for, bytes (default: ``TWIP_CAPTURE_RCVBUF`` from the
     environment, else 32 MiB). ``ready_timeout_s``: how long the recorder may take to start (a
     slow first import on a loaded or emulated machine is waited for, never assumed fast).
+    ``await_files``: the nodes' report files (``--report-file``, written after a node's last frame):
+    if this process dies, the recorder process (told by SIGHUP, ``PR_SET_PDEATHSIG``) records until
+    they all exist, so the nodes' last frames are in the log (docs/record.md).
     """
 
     def __init__(
@@ -93,8 +100,10 @@ class BusLogger:
         ready_timeout_s: float = 120.0,
         stop_timeout_s: float = 600.0,
         ignore_ids=(),
+        await_files=(),
     ) -> None:
         self.config = config
+        self.await_files = tuple(str(f) for f in await_files)
         self.ignore_ids = tuple(int(i) for i in ignore_ids)
         if self.ignore_ids and config.interface != "socketcan":
             raise ValueError("ignore_ids: the recorder keeps IDs out in the kernel, on socketcan only")
@@ -208,6 +217,8 @@ class BusLogger:
             argv += ["--port", str(port)]
         for i in self.ignore_ids:
             argv += ["--ignore-id", f"0x{i:X}"]
+        for f in self.await_files:
+            argv += ["--await-file", f]
         self.proc = subprocess.Popen(
             argv,
             stdin=subprocess.DEVNULL,
@@ -215,7 +226,9 @@ class BusLogger:
             stderr=subprocess.PIPE,
             text=True,
             start_new_session=True,
-            preexec_fn=set_pdeathsig if sys.platform.startswith("linux") else None,
+            # SIGHUP, not SIGTERM: "the parent died" is told apart from our stop (SIGTERM) by the signal,
+            # never by getppid(), which still names a parent whose threads are exiting (tools/procs.py)
+            preexec_fn=_pdeath_hup if sys.platform.startswith("linux") else None,
         )
         for target, stream in ((self._read_stdout, self.proc.stdout), (self._read_stderr, self.proc.stderr)):
             th = threading.Thread(target=target, args=(stream,), daemon=True, name="twip-recorder-io")

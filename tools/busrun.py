@@ -316,7 +316,10 @@ def run_over_bus(
     }
     errors: list[str] = info["errors"]
     t0 = time.monotonic()
-    logger = BusLogger(cfg, out, ignore_ids=ignore_ids) if record else None
+    reports = (out / "sim.report.json", out / "fw.report.json")
+    for f in reports:  # an earlier run's in a reused directory would end the recorder's wait at once
+        f.unlink(missing_ok=True)
+    logger = BusLogger(cfg, out, ignore_ids=ignore_ids, await_files=reports) if record else None
     if logger is not None:
         info["log"] = {k: str(v) for k, v in logger.paths.items()}
     procs = {}

@@ -2,8 +2,12 @@
 
 ``python -m tools.capture --out DIR --interface udp_multicast --channel G --port P`` (or
 ``--interface socketcan --channel vcan0``) listens on the bus, never sends, and on SIGTERM/SIGINT
-(or when its parent dies) drains the socket, then writes ``bus.log`` (candump ``-L``) and ``bus.blf``
-with python-can's writers and ``capture.json`` (what it holds and what it knows it lost).
+(a stop: the nodes have ended) or SIGHUP (its parent died: ``twip run`` starts it with
+``PR_SET_PDEATHSIG`` = SIGHUP) drains the socket, then writes ``bus.log`` (candump ``-L``) and
+``bus.blf`` with python-can's writers and ``capture.json`` (what it holds and what it knows it lost).
+After a SIGHUP the nodes are still ending (they were told by their own PR_SET_PDEATHSIG): with
+``--await-file`` (the nodes' report files, each written after its node's last frame) it records
+until they all exist (at most ``--await-s``), otherwise until 2.5 s without a frame.
 
 Why a process of its own, and why two phases (docs/record.md has the measurements):
 
@@ -14,7 +18,7 @@ Why a process of its own, and why two phases (docs/record.md has the measurement
   ``recv``, without decoding) and appends it to a raw file: a few microseconds a frame. Decoding
   (python-can's ``unpack_message``) and writing the logs happen once the run is over.
 * A process of its own shares no interpreter lock with ``twip run``'s threads, and it still writes
-  the logs when ``twip run`` is killed (``PR_SET_PDEATHSIG``: its parent's death is a SIGTERM).
+  the logs when ``twip run`` is killed (``PR_SET_PDEATHSIG``: its parent's death is a SIGHUP).
 * The receive buffer is enlarged (``SO_RCVBUFFORCE`` as root, else ``SO_RCVBUF`` up to
   ``net.core.rmem_max``) so that a stall of the recorder (these machines' vCPUs stop for 50-140
   ms) is absorbed. What the kernel dropped anyway is read from the socket's own drop counter
@@ -54,6 +58,7 @@ from typing import Any
 
 import can
 
+from hal.reportfile import write_report_file
 from hal.sockstat import MEMINFO_DROPS, MEMINFO_RMEM_ALLOC, grow_rcvbuf, meminfo, raw_socket
 
 __all__ = ["RAW_NAME", "SUMMARY_NAME", "DEFAULT_RCVBUF", "main", "convert", "raw_socket"]
@@ -111,6 +116,10 @@ class Capture:
         self.raw_path = Path(raw_path)
         self.poll_s = poll_s
         self.stop_requested = False
+        self.parent_died = False  # SIGHUP (PR_SET_PDEATHSIG): the nodes are still ending
+        self.await_files: tuple[Path, ...] = ()  # after a SIGHUP: record until these exist
+        self.await_s = 30.0
+        self.awaited: str | None = None  # what the stop waited for (the summary's "stop")
         self.parent_pid = os.getppid()
         self.frames = 0
         self.peak_queue_bytes = 0
@@ -196,10 +205,29 @@ class Capture:
             # When the parent died instead (SIGKILL of twip run: all three told by PR_SET_PDEATHSIG at
             # once) the nodes are still ending: the firmware's tick in flight waits up to its lockstep
             # timeout (1 s) for a simulator that has stopped, then sends zero torque, its status and
-            # the STOPPED heartbeat. Those frames are the run's too: wait until 2.5 s without a frame
-            orphan = os.getppid() != self.parent_pid
+            # the STOPPED heartbeat. Those frames are the run's too: record until each node's report
+            # file exists (written after its last frame), else until 2.5 s without a frame. The
+            # parent's death is the SIGHUP, never getppid(): that still names a parent whose threads
+            # are exiting when the first PR_SET_PDEATHSIG comes (tools/procs.py), and a 50 ms drain
+            # then lost the firmware's last tick in about one kill in five
+            orphan = self.parent_died or os.getppid() != self.parent_pid
+            quiet_polls = 5
+            if orphan and self.await_files:
+                t_end = time.monotonic() + self.await_s
+                while not all(p.exists() for p in self.await_files) and time.monotonic() < t_end:
+                    self._drain(write)
+                    time.sleep(0.01)
+                missing = [p.name for p in self.await_files if not p.exists()]
+                self.awaited = "parent died; " + (
+                    f"{', '.join(missing)} not written within {self.await_s:g} s" if missing else "report files written"
+                )
+            elif orphan:
+                quiet_polls = 250
+                self.awaited = "parent died; 2.5 s without a frame"
+            else:
+                self.awaited = "stopped by the parent"
             quiet = 0
-            while quiet < (250 if orphan else 5):
+            while quiet < quiet_polls:
                 quiet = 0 if self._drain(write) else quiet + 1
                 time.sleep(0.01)
 
@@ -344,6 +372,20 @@ def build_parser() -> argparse.ArgumentParser:
         "foreign sender such as a cangen flood); repeatable",
     )
     p.add_argument("--keep-raw", action="store_true", help="keep bus.raw after the logs are written")
+    p.add_argument(
+        "--await-file",
+        action="append",
+        default=[],
+        metavar="PATH",
+        help="a node's report file: after a SIGHUP (the parent died) record until every one exists; repeatable",
+    )
+    p.add_argument(
+        "--await-s",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="after a SIGHUP, wait at most this long for the --await-file files (default 30)",
+    )
     return p
 
 
@@ -360,13 +402,14 @@ def main(argv: list[str] | None = None) -> int:
     cap: Capture | None = None
     stop = []  # a stop that came before the Capture existed
 
-    def on_signal(signum, _frame):
+    def on_signal(signum, _frame):  # may come more than once (PR_SET_PDEATHSIG, tools/procs.py)
         stop.append(signum)
         if cap is not None:
             cap.stop_requested = True
+            cap.parent_died = cap.parent_died or signum == signal.SIGHUP
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, on_signal)
     t0 = time.monotonic()
     errors: list[str] = []
     try:
@@ -387,6 +430,9 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps({"error": str(exc)}), flush=True)
             return 2
         cap.stop_requested = bool(stop)
+        cap.parent_died = signal.SIGHUP in stop
+        cap.await_files = tuple(Path(f) for f in args.await_file)
+        cap.await_s = args.await_s
         print(
             json.dumps({"ready": {"pid": os.getpid(), "rcvbuf_bytes": cap.rcvbuf_bytes, "rcvbuf_how": cap.rcvbuf_how}}),
             flush=True,
@@ -408,6 +454,7 @@ def main(argv: list[str] | None = None) -> int:
         "ignored_ids": [f"0x{i:X}" for i in cap.ignored_ids],
         "peak_queue_bytes": cap.peak_queue_bytes,
         "receive_s": round(t1 - t0, 3),
+        "stop": cap.awaited,
     }
     try:
         summary.update(convert(out / RAW_NAME, out / "bus.log", out / "bus.blf", args.log_channel))
@@ -417,7 +464,8 @@ def main(argv: list[str] | None = None) -> int:
         errors.append(f"writing the logs: {type(exc).__name__}: {exc} (the raw capture is kept in {out / RAW_NAME})")
     summary["write_s"] = round(time.monotonic() - t1, 3)
     summary["errors"] = errors
-    (out / SUMMARY_NAME).write_text(json.dumps(summary, indent=2))
+    # atomically (a temporary file renamed): whoever waits for capture.json never reads half of it
+    write_report_file(str(out / SUMMARY_NAME), json.dumps(summary, indent=2))
     try:
         print(json.dumps({"summary": summary}), flush=True)
     except OSError:  # the parent is gone (killed): capture.json holds the summary

@@ -36,12 +36,18 @@ class ProcTimeout(Exception):
         super().__init__(f"timeout after {timeout_s:g} s waiting for {', '.join(names)}")
 
 
-def set_pdeathsig() -> None:  # runs in the child between fork and exec
+def set_pdeathsig(sig: int = signal.SIGTERM) -> None:  # runs in the child between fork and exec
+    """``prctl(PR_SET_PDEATHSIG, sig)``: the child gets ``sig`` when its parent dies. prctl(2): the
+    signal comes when the parent *thread* that forked the child exits. When a parent with threads is
+    killed (SIGKILL of ``twip run``), its threads exit one by one: the first signal can come while
+    other threads of the parent still live (``getppid()`` still names the parent), and another when
+    the child is handed on to init. A child's handler must take a second one (a default handler put
+    back after the first kills it), and must not read the parent's death from ``getppid()``."""
     try:
         import ctypes
 
         libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+        libc.prctl(1, int(sig), 0, 0, 0)  # PR_SET_PDEATHSIG
     except Exception:  # noqa: BLE001 - best effort (non-Linux)
         pass
 
