@@ -651,7 +651,13 @@ class FirmwareLoop:
         cm = self.counter_masks
         bus.send(
             self.st_counters.encode(
-                crc & cm[0], seq & cm[1], rep & cm[2], timeouts & cm[3], bad & cm[4], lost & cm[5], c.asin_clamp_count & cm[6]
+                crc & cm[0],
+                seq & cm[1],
+                rep & cm[2],
+                timeouts & cm[3],
+                bad & cm[4],
+                lost & cm[5],
+                c.asin_clamp_count & cm[6],
             )
         )
         bus.send(self.tm_ref.encode(c.theta_ref_rad, c.v_ref_mps, c.v_est_mps, c.estimator.theta_rad))
