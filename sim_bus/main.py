@@ -22,8 +22,9 @@ from hal.reportfile import write_report_file
 from . import kernel
 from .devices import SIM_TX_NAMES, make_codecs
 from .faults import FAULT_HELP, parse_fault  # fault injection hook
-from .scenarios import BUILDERS, ScenarioError, build
+from .scenarios import BUILDERS, CONTACT_BUILDERS, ScenarioError, build
 from .server import SimServer
+from .world import WORLDS
 
 EXIT_OK = 0
 EXIT_ERROR = 1
@@ -84,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="TWIP plant simulator on a CAN bus: plays the motor drivers DRV_R/DRV_L, the IMU, "
         "the HOST (scenario drive commands) and SIM (truth frames), answering each "
         "Sync of the firmware (docs/bus-protocol.md).",
-        epilog="Scenarios: " + ", ".join(BUILDERS) + ". "
+        epilog="Scenarios: " + ", ".join(BUILDERS) + "; with --world mujoco also " + ", ".join(CONTACT_BUILDERS) + ". "
         "Bus: flags beat python-can's own configuration (CAN_INTERFACE, CAN_CHANNEL, "
         "CAN_BITRATE, CAN_CONFIG env, ~/can.conf, ...); with none of them, socketcan vcan0 if "
         "it is up, else udp_multicast kept on this host. "
@@ -107,6 +108,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-friction", action="store_true", help="disable axle friction and rolling resistance")
     g.add_argument("--seed", type=int, metavar="N", help="sensor noise seed (integer)")
     s = p.add_argument_group("simulation")
+    s.add_argument(
+        "--world",
+        choices=WORLDS,
+        default="analytic",
+        help="the physics: analytic (the plant of docs/model.md, default) or mujoco (a MuJoCo multibody with "
+        "wheel contact, friction patches, kerbs, rough ground: docs/worlds.md; needs the mujoco package, "
+        "the sim extra)",
+    )
     s.add_argument(
         "--realtime",
         action="store_true",
@@ -382,6 +391,19 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as exc:
         print(f"twip-sim: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if args.world == "mujoco" and not args.wheels_up:
+        from .mujoco_world import mujoco_available
+
+        ok, why = mujoco_available()
+        if not ok:
+            print(f"twip-sim: error: --world mujoco: {why}", file=sys.stderr)
+            return EXIT_USAGE
+    elif sc.needs_contact:
+        print(
+            f"twip-sim: error: scenario {sc.name!r} has contact ground (ice, kerbs, rough): give --world mujoco",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
     if args.cpu is not None:
         try:
             os.sched_setaffinity(0, {args.cpu})
@@ -457,6 +479,7 @@ def main(argv: list[str] | None = None) -> int:
             enable_edge=rf is not None and rf.enable_edge,
             wheels_up=args.wheels_up,
             stand_script=stand_script(args),
+            world=args.world,
         )
         if args.soak_s is not None:
             from .soak import Soak

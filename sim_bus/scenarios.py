@@ -38,6 +38,57 @@ class PayloadEvent:
 
 
 @dataclass(frozen=True)
+class FrictionPatch:
+    """Ground friction ``mu`` (sliding coefficient) from ``start_m`` to ``end_m`` along the profile, on
+    ``side`` "both", "left" (world Y > 0: under the left wheel of a robot heading +s) or "right".
+    Outside every patch the ground is dry (``sim_bus.mujoco_world.DRY_FRICTION``). The mujoco world only."""
+
+    start_m: float
+    end_m: float
+    mu: float
+    side: str = "both"
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.start_m) and math.isfinite(self.end_m) and self.end_m > self.start_m):
+            raise ValueError(f"FrictionPatch: need start_m < end_m, got {self.start_m!r}, {self.end_m!r}")
+        if not (math.isfinite(self.mu) and 0.0 < self.mu <= 3.0):
+            raise ValueError(f"FrictionPatch.mu: must be within (0, 3], got {self.mu!r}")
+        if self.side not in ("both", "left", "right"):
+            raise ValueError(f"FrictionPatch.side: must be both, left or right, got {self.side!r}")
+
+
+@dataclass(frozen=True)
+class Kerb:
+    """A step of ``height_m`` (+ up) in the ground at ``at_m`` along the profile, across the whole width;
+    the ground after it is raised by the height (a vertical face). The mujoco world only."""
+
+    at_m: float
+    height_m: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.at_m) and math.isfinite(self.height_m) and abs(self.height_m) <= 0.08):
+            raise ValueError(f"Kerb: height_m must be within +-0.08 m, got {self.height_m!r}")
+
+
+@dataclass(frozen=True)
+class Rough:
+    """Rough ground from ``start_m`` to ``end_m`` (flat ground there): a height field of bumps from 0 up to
+    ``amplitude_m``, random with ``seed``, cells of ``cell_m`` smoothed over about 3 cells. The mujoco world only."""
+
+    start_m: float
+    end_m: float
+    amplitude_m: float = 0.02
+    seed: int = 0
+    cell_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.start_m) and math.isfinite(self.end_m) and self.end_m > self.start_m):
+            raise ValueError(f"Rough: need start_m < end_m, got {self.start_m!r}, {self.end_m!r}")
+        if not (0.0 < self.amplitude_m <= 0.08 and 0.005 <= self.cell_m <= 0.5):
+            raise ValueError(f"Rough: amplitude_m in (0, 0.08], cell_m in [0.005, 0.5], got {self!r}")
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     figure: str  # the seed's figure(s) it reproduces
@@ -54,6 +105,12 @@ class Scenario:
     seed: int = 0
     variants: tuple = ()  # fig3-slopes: the slopes run one after the other (deg)
     params: dict = field(default_factory=dict, compare=False)  # the builder arguments
+    ground: tuple = ()  # contact features (FrictionPatch, Kerb, Rough): only the mujoco world has them
+
+    @property
+    def needs_contact(self) -> bool:
+        """True when the scenario's ground has features only the mujoco world can express."""
+        return bool(self.ground)
 
     def command_at(self, t_s: float) -> Command:
         """The host command in force at time t_s."""
@@ -232,6 +289,113 @@ def _static_payload(mass_kg: float) -> tuple:
     return ()
 
 
+# -- contact scenarios (the mujoco world only: sim_bus/mujoco_world.py, docs/worlds.md) -------------
+ICE_MU = 0.2  # ice-patch's stretch: just above tan(10 deg) = 0.176, the least friction a 10 deg ramp can be held on
+SPLIT_MU = 0.1  # split-friction: the left wheel's ice
+START_MU = 0.2  # ice-start: the whole slope
+
+
+def ice_patch(slope_deg: float = 10.0, speed_mps: float = 1.5, payload_kg: float = 0.0, mu: float = ICE_MU) -> Scenario:
+    """ramp-climb with a 3 m stretch of friction ``mu`` (both wheels) beginning 4 m up the ramp."""
+    up = RUN_UP_S * speed_mps
+    return Scenario(
+        name="ice-patch",
+        figure="issue 17",
+        description=f"1.5 m/s up the 10 deg ramp across a 3 m low-friction patch (mu {mu:g}) 4 m after entry",
+        duration_s=22.0,
+        terrain=_ramp(up, 60.0, slope_deg),
+        commands=(Command(0.0, speed_mps),),
+        payload_events=_static_payload(payload_kg),
+        ramp_start_m=up,
+        ramp_end_m=up + 60.0,
+        slope_deg=slope_deg,
+        speed_mps=speed_mps,
+        ground=(FrictionPatch(up + 4.0, up + 7.0, mu),),
+    )
+
+
+def split_friction(
+    slope_deg: float = 10.0, speed_mps: float = 1.5, payload_kg: float = 0.0, mu: float = SPLIT_MU
+) -> Scenario:
+    """ramp-climb with the left wheel on friction ``mu`` for 5 m from 3 m after ramp entry (the right dry)."""
+    up = RUN_UP_S * speed_mps
+    return Scenario(
+        name="split-friction",
+        figure="issue 17",
+        description=f"1.5 m/s up the 10 deg ramp, the left wheel on ice (mu {mu:g}) for 5 m from 3 m after entry",
+        duration_s=22.0,
+        terrain=_ramp(up, 60.0, slope_deg),
+        commands=(Command(0.0, speed_mps),),
+        payload_events=_static_payload(payload_kg),
+        ramp_start_m=up,
+        ramp_end_m=up + 60.0,
+        slope_deg=slope_deg,
+        speed_mps=speed_mps,
+        ground=(FrictionPatch(up + 3.0, up + 8.0, mu, side="left"),),
+    )
+
+
+def kerb(slope_deg: float = 0.0, speed_mps: float = 1.0, payload_kg: float = 0.0, height_m: float = 0.03) -> Scenario:
+    """Flat ground, a step up of ``height_m`` at 7 s of driving, across both wheels."""
+    at = RUN_UP_S * speed_mps
+    return Scenario(
+        name="kerb",
+        figure="issue 17",
+        description=f"flat ground at 1 m/s, up a {100 * height_m:g} cm kerb at {at:g} m",
+        duration_s=14.0,
+        terrain=((0.0, slope_deg),),
+        commands=(Command(0.0, speed_mps),),
+        payload_events=_static_payload(payload_kg),
+        ramp_start_m=at,  # the metrics' window: from the kerb on
+        slope_deg=slope_deg,
+        speed_mps=speed_mps,
+        ground=(Kerb(at, height_m),),
+    )
+
+
+def rough(
+    slope_deg: float = 0.0, speed_mps: float = 1.0, payload_kg: float = 0.0, amplitude_m: float = 0.02
+) -> Scenario:
+    """Flat ground, 10 m of rough ground (height field, bumps up to ``amplitude_m``) after 7 s of driving;
+    the bumps are drawn from the scenario's seed."""
+    at = RUN_UP_S * speed_mps
+    return Scenario(
+        name="rough",
+        figure="issue 17",
+        description=f"flat ground at 1 m/s over 10 m of random bumps up to {100 * amplitude_m:g} cm (seeded)",
+        duration_s=20.0,
+        terrain=((0.0, slope_deg),),
+        commands=(Command(0.0, speed_mps),),
+        payload_events=_static_payload(payload_kg),
+        ramp_start_m=at,
+        ramp_end_m=at + 10.0,
+        slope_deg=slope_deg,
+        speed_mps=speed_mps,
+        ground=(Rough(at, at + 10.0, amplitude_m, seed=0),),
+    )
+
+
+def ice_start(
+    slope_deg: float = 10.0, speed_mps: float = 0.5, payload_kg: float = 0.0, mu: float = START_MU
+) -> Scenario:
+    """At rest on a 10 deg slope whose ground has friction ``mu`` everywhere; the host asks for 0.5 m/s
+    from the start: hold, accelerate and climb on low friction (the controller's start-up transient included)."""
+    return Scenario(
+        name="ice-start",
+        figure="issue 17",
+        description=f"from rest on a 10 deg slope, 0.5 m/s up it at once, all on low friction (mu {mu:g})",
+        duration_s=16.0,
+        terrain=((0.0, slope_deg),),
+        commands=(Command(0.0, speed_mps),),
+        payload_events=_static_payload(payload_kg),
+        ramp_start_m=0.0,
+        ramp_end_m=30.0,
+        slope_deg=slope_deg,
+        speed_mps=speed_mps,
+        ground=(FrictionPatch(-20.0, 40.0, mu),),
+    )
+
+
 BUILDERS: dict[str, Callable[..., Scenario]] = {
     "fig3-slopes": fig3_slopes,
     "ramp-climb": ramp_climb,
@@ -242,6 +406,18 @@ BUILDERS: dict[str, Callable[..., Scenario]] = {
     "climb-stop": climb_stop,
     "flat-accel": flat_accel,
 }
+
+#: the scenarios with contact features (``Scenario.ground``): the mujoco world only, so kept out of
+#: BUILDERS (what runs on the analytic plant: twip demo, the closed-loop tests); ``build`` knows both
+CONTACT_BUILDERS: dict[str, Callable[..., Scenario]] = {
+    "ice-patch": ice_patch,
+    "split-friction": split_friction,
+    "kerb": kerb,
+    "rough": rough,
+    "ice-start": ice_start,
+}
+CONTACT_SCENARIOS = tuple(CONTACT_BUILDERS)
+ALL_BUILDERS: dict[str, Callable[..., Scenario]] = {**BUILDERS, **CONTACT_BUILDERS}
 
 
 class ScenarioError(ValueError):
@@ -257,8 +433,8 @@ def build(
     seed: int | None = None,
 ) -> Scenario:
     """The scenario ``name`` with the given overrides (None keeps the scenario's own value)."""
-    if name not in BUILDERS:
-        raise ScenarioError(f"unknown scenario {name!r}; known: {', '.join(BUILDERS)}")
+    if name not in ALL_BUILDERS:
+        raise ScenarioError(f"unknown scenario {name!r}; known: {', '.join(ALL_BUILDERS)}")
     kwargs = {}
     if slope_deg is not None:
         if not math.isfinite(slope_deg) or abs(slope_deg) > 30.0:
@@ -272,12 +448,14 @@ def build(
         if not math.isfinite(payload_kg) or not 0.0 <= payload_kg <= 20.0:
             raise ScenarioError(f"--payload: must be within [0, 20] kg, got {payload_kg}")
         kwargs["payload_kg"] = payload_kg
-    sc = BUILDERS[name](**kwargs)
+    sc = ALL_BUILDERS[name](**kwargs)
     changes = {"params": kwargs}
     if friction is not None:
         changes["friction"] = friction
     if seed is not None:
         changes["seed"] = int(seed)
+        # rough ground is drawn from the scenario's seed
+        changes["ground"] = tuple(replace(g, seed=int(seed)) if isinstance(g, Rough) else g for g in sc.ground)
     if slope_deg is not None and sc.variants:
         changes["variants"] = ()
     return replace(sc, **changes)

@@ -264,6 +264,7 @@ class SimServer:
         rx_timestamps: bool = True,
         wheels_up: bool = False,
         stand_script=None,
+        world: str = "analytic",
     ) -> None:
         if not (idle_timeout_s > 0.0):
             raise ValueError(f"SimServer.idle_timeout_s: must be > 0 s, got {idle_timeout_s!r}")
@@ -303,6 +304,7 @@ class SimServer:
             plant_params=plant_params,
             wheels_up=wheels_up,
             stand_script=stand_script,
+            world=world,  # "analytic" or "mujoco" (sim_bus.mujoco_world, docs/worlds.md)
         )
         params = self.plant.params
         self.reading = self.sensors.reading

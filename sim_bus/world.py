@@ -17,7 +17,9 @@ from .scenarios import Scenario
 from .sensors import SensorParams, Sensors
 from .terrain import Terrain
 
-__all__ = ["make_world", "payload_of"]
+__all__ = ["WORLDS", "make_world", "payload_of"]
+
+WORLDS = ("analytic", "mujoco")  # the analytic plant (default) or sim_bus.mujoco_world.MujocoWorld
 
 
 def make_world(
@@ -28,11 +30,17 @@ def make_world(
     plant_params: PlantParams | None = None,
     wheels_up: bool = False,
     stand_script=None,
+    world: str = "analytic",
 ) -> tuple[Plant, Sensors]:
     """The plant (at rest on the scenario's terrain) and its sensors; ``jit`` as in :class:`Plant`;
     ``plant_params``: the true robot (default: seed Table 2; a robot file's, ``sim_bus.config``).
     ``wheels_up``: the robot on a stand instead (:class:`sim_bus.stand.StandWorld`, the plant's
-    interface; ``stand_script`` a :class:`sim_bus.stand.StandScript`, None: its defaults)."""
+    interface; ``stand_script`` a :class:`sim_bus.stand.StandScript`, None: its defaults).
+    ``world``: "analytic" (:class:`Plant`) or "mujoco" (:class:`sim_bus.mujoco_world.MujocoWorld`, the
+    same interface, with contact; needs the ``mujoco`` package). A scenario with contact features
+    (``sc.ground``: ice, kerbs, rough ground) needs the mujoco world: ValueError on the analytic one."""
+    if world not in WORLDS:
+        raise ValueError(f"make_world: world must be one of {', '.join(WORLDS)}, got {world!r}")
     terrain = Terrain.from_segments(sc.terrain)
     pp = plant_params or PlantParams()
     pp = replace(pp, friction_enabled=sc.friction and pp.friction_enabled, physics_rate_hz=physics_rate_hz)
@@ -40,6 +48,17 @@ def make_world(
         from .stand import StandWorld
 
         return StandWorld(pp, stand_script), Sensors(sensor_params or SensorParams(), seed=sc.seed)
+    if world == "mujoco":
+        from .mujoco_world import MujocoWorld
+
+        reach_m = abs(sc.speed_mps) * sc.duration_s + 20.0  # ground well beyond where the run can go
+        plant = MujocoWorld(pp, terrain, sc.ground, s_range_m=(-reach_m, reach_m))
+        return plant, Sensors(sensor_params or SensorParams(), seed=sc.seed)
+    if sc.needs_contact:
+        raise ValueError(
+            f"scenario {sc.name!r} has ground only a contact world can express (friction patches, kerbs, rough "
+            "ground): run it with --world mujoco"
+        )
     plant = Plant(pp, terrain, jit=jit)
     plant.reset()
     return plant, Sensors(sensor_params or SensorParams(), seed=sc.seed)

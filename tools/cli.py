@@ -22,6 +22,7 @@ from . import (
     cmd_run,
     cmd_scenarios,
     cmd_soak,
+    cmd_worlds,
 )
 from .errors import UsageError
 
@@ -39,6 +40,7 @@ COMMANDS = (
     cmd_doctor,
     cmd_export,
     cmd_live,
+    cmd_worlds,
 )
 
 

@@ -8,7 +8,8 @@ import sys
 import time
 
 from firmware_py.params import MODES
-from sim_bus.scenarios import BUILDERS, build
+from sim_bus.scenarios import ALL_BUILDERS, BUILDERS, CONTACT_BUILDERS, build
+from sim_bus.world import WORLDS
 
 from . import inprocess
 from .busrun import RT_MAX_MISSED, BusUnavailable, default_out_dir, resolve_bus, run_over_bus
@@ -29,14 +30,42 @@ def _scenario_options(p) -> None:
     p.add_argument("--seed", type=int, metavar="N", help="seed of the sensor noise (default: 0)")
 
 
+def add_world_arg(p) -> None:
+    p.add_argument(
+        "--world",
+        choices=WORLDS,
+        default="analytic",
+        help="the simulator's physics: analytic (the plant of docs/model.md, default) or mujoco (MuJoCo with "
+        "wheel contact, slip, friction patches, kerbs, rough ground: docs/worlds.md; the sim extra)",
+    )
+
+
+def check_world(world: str, sc) -> None:
+    """UsageError where ``world`` cannot run ``sc``: mujoco not importable, contact ground on the plant."""
+    if world == "mujoco":
+        from sim_bus.mujoco_world import mujoco_available
+
+        ok, why = mujoco_available()
+        if not ok:
+            raise UsageError(f"--world mujoco: {why}")
+    elif sc.needs_contact:
+        raise UsageError(f"scenario {sc.name!r} has contact ground (ice, kerbs, rough): give --world mujoco")
+
+
 def add_subparser(sub) -> None:
     p = sub.add_parser(
         "compare",
         help="run the three controllers on a scenario and print the table",
         description="Run pid, ndob and ndob-pitchref on SCENARIO and print their metrics.",
     )
-    p.add_argument("scenario", choices=list(BUILDERS), metavar="SCENARIO", help="one of: " + ", ".join(BUILDERS))
+    p.add_argument(
+        "scenario",
+        choices=list(ALL_BUILDERS),
+        metavar="SCENARIO",
+        help="one of: " + ", ".join(BUILDERS) + "; with --world mujoco also " + ", ".join(CONTACT_BUILDERS),
+    )
     _scenario_options(p)
+    add_world_arg(p)
     p.add_argument("--controllers", default=",".join(MODES), help="comma-separated subset of " + ",".join(MODES))
     p.add_argument("--plot", metavar="DIR", help="write the scenario's figure (PNG) into DIR")
     p.add_argument(
@@ -157,6 +186,7 @@ class BusRunner:
         realtime: bool = False,
         jitter: str | None = None,
         fixed_dt: bool = False,
+        world: str = "analytic",
     ) -> None:
         try:
             resolve_bus(bus)  # an unavailable transport is bad input (exit 2) before any run
@@ -170,6 +200,7 @@ class BusRunner:
         self.realtime = realtime
         self.jitter = jitter
         self.fixed_dt = fixed_dt
+        self.world = world
         self.records: list[dict] = []
         self.statuses: list[dict] = []
         self.mcap = False  # also write each run's MCAP (twip export) into its run directory
@@ -187,6 +218,7 @@ class BusRunner:
             realtime=self.realtime,
             jitter=self.jitter,
             fixed_dt=self.fixed_dt,
+            sim_args=("--world", self.world) if self.world != "analytic" else (),
             # real time: the firmware holds through a VM stall of up to 50 ms (as twip run --realtime)
             fw_args=("--max-missed", str(RT_MAX_MISSED)) if self.realtime else (),
         )
@@ -222,8 +254,11 @@ class BusRunner:
         )
 
 
-def _runner(bus: str, runs_dir="runs", drives=None, imu: str = "twip", checked=None, timing=None):
-    """inprocess.run, or a :class:`BusRunner`; ``checked``: a robot file (tools.robotfile.check)."""
+def _runner(
+    bus: str, runs_dir="runs", drives=None, imu: str = "twip", checked=None, timing=None, world: str = "analytic"
+):
+    """inprocess.run, or a :class:`BusRunner`; ``checked``: a robot file (tools.robotfile.check);
+    ``world``: the simulator's physics (sim_bus.world.WORLDS)."""
     if checked is not None:
         drives = None if checked.rf.drives[0].profile == "twip" else checked.rf.drives
         imu = checked.rf.imu.profile
@@ -238,10 +273,14 @@ def _runner(bus: str, runs_dir="runs", drives=None, imu: str = "twip", checked=N
         if checked is not None:
             fw = checked.fw
             return lambda sc, mode: inprocess.run(
-                sc, mode, params=fw.controller, robot=fw.robot, plant_params=checked.plant
+                sc, mode, params=fw.controller, robot=fw.robot, plant_params=checked.plant, world=world
             )
+        if world != "analytic":
+            return lambda sc, mode: inprocess.run(sc, mode, world=world)
         return inprocess.run
-    return BusRunner(bus, runs_dir, drives, imu, config=None if checked is None else checked.path, **timing)
+    return BusRunner(
+        bus, runs_dir, drives, imu, config=None if checked is None else checked.path, world=world, **timing
+    )
 
 
 def _do_compare(args) -> int:
@@ -253,6 +292,7 @@ def _do_compare(args) -> int:
         friction=False if args.no_friction else None,
         seed=args.seed,
     )
+    check_world(args.world, sc)
     runs_dir = os.path.join(args.plot, "runs") if args.plot else "runs"
     from hal.drives import configs_from_args
 
@@ -283,7 +323,9 @@ def _do_compare(args) -> int:
         raise UsageError("--mcap: with one --config at a time")
     if len(configs) > 1:
         return _compare_sets(args, sc, sets, runs_dir, timing)
-    runner = _runner(args.bus, runs_dir, None if drives[0].profile == "twip" else drives, args.imu, checked, timing)
+    runner = _runner(
+        args.bus, runs_dir, None if drives[0].profile == "twip" else drives, args.imu, checked, timing, args.world
+    )
     robot = None if checked is None else checked.fw.robot
     if args.mcap:
         if not isinstance(runner, BusRunner):
@@ -292,6 +334,7 @@ def _do_compare(args) -> int:
     modes = _modes(args.controllers)
     with Progress(_n_runs(sc, len(modes)), desc=f"compare {sc.name}", unit="run", quiet=args.json) as bar:
         res = compare(sc, _counted(runner, bar), modes, plot_dir=args.plot, robot=robot)
+    res["world"] = args.world
     if args.mcap:
         res["mcap"] = runner.mcaps
     if checked is not None:
@@ -334,7 +377,7 @@ def _compare_sets(args, sc, sets, runs_dir, timing) -> int:
     all_records = {}
     summaries = []
     for label, checked in zip(labels, sets):
-        runner = _runner(args.bus, os.path.join(runs_dir, label), None, "twip", checked, timing)
+        runner = _runner(args.bus, os.path.join(runs_dir, label), None, "twip", checked, timing, args.world)
         results, records = run_modes(sc, runner, _modes(args.controllers), robot=checked.fw.robot)
         entry = {"label": label, "config": str(checked.path), "results": results}
         if isinstance(runner, BusRunner):

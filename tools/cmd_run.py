@@ -10,7 +10,7 @@ import subprocess
 import sys
 
 from firmware_py.params import MODES
-from sim_bus.scenarios import BUILDERS, build
+from sim_bus.scenarios import ALL_BUILDERS, BUILDERS, CONTACT_BUILDERS, build
 
 from . import metrics as M
 from .busrun import (
@@ -23,7 +23,7 @@ from .busrun import (
     run_over_bus,
     speed_args,
 )
-from .cmd_compare import _scenario_options
+from .cmd_compare import _scenario_options, add_world_arg, check_world
 from .compare import format_table
 from .errors import UsageError
 
@@ -35,7 +35,13 @@ def add_subparser(sub) -> None:
         description="Start twip-sim, a bus logger and twip-fw on one bus, run SCENARIO with "
         "the controller, compute the metrics from the recorded log.",
     )
-    p.add_argument("scenario", choices=list(BUILDERS), metavar="SCENARIO", help="one of: " + ", ".join(BUILDERS))
+    p.add_argument(
+        "scenario",
+        choices=list(ALL_BUILDERS),
+        metavar="SCENARIO",
+        help="one of: " + ", ".join(BUILDERS) + "; with --world mujoco also " + ", ".join(CONTACT_BUILDERS),
+    )
+    add_world_arg(p)
     p.add_argument("--controller", required=True, choices=MODES, metavar="MODE", help="one of: " + ", ".join(MODES))
     p.add_argument(
         "--bus",
@@ -215,6 +221,7 @@ def _do_run(args) -> int:
         friction=False if args.no_friction else None,
         seed=args.seed,
     )
+    check_world(args.world, sc)
     if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
         raise UsageError(f"--timeout: must be a positive number of seconds, got {args.timeout}")
     try:
@@ -272,6 +279,8 @@ def _do_run(args) -> int:
         except ValueError as e:
             raise UsageError(str(e)) from None
         sim_args += sim_speed
+        if args.world != "analytic":
+            sim_args += ("--world", args.world)  # the simulator's physics; the firmware is the same
         fw_args += fw_speed
         live = _start_live(args, cfg)
         try:
@@ -334,6 +343,7 @@ def _do_run(args) -> int:
         out = {
             "scenario": sc.name,
             "controller": args.controller,
+            "world": args.world,
             **m,
             "rtf": info["rtf"],
             "realtime": args.realtime,
@@ -356,6 +366,7 @@ def _do_run(args) -> int:
             "speed_mps": sc.speed_mps,
             "friction": sc.friction,
             "seed": sc.seed,
+            "world": args.world,
             "results": {args.controller: m},
         }
         print(format_table(res))

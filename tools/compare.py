@@ -26,6 +26,8 @@ COLUMNS = (
     ("tracking_rmse_mps", "track RMSE m/s", "{:.3f}"),
     ("peak_pitch_deg", "peak pitch deg", "{:.2f}"),
     ("peak_torque_nm", "peak T Nm", "{:.2f}"),
+    ("peak_slip_mps", "slip m/s", "{:.3f}"),
+    ("slip_time_s", "slipping s", "{:.2f}"),
     ("fell", "fell", "{}"),
 )
 
@@ -105,7 +107,8 @@ def format_table(result: dict) -> str:
         widths[0] = 0
     lines = [
         f"== {result['scenario']} (slope {result['slope_deg']:g} deg, speed {result['speed_mps']:g} m/s, "
-        f"friction {'on' if result['friction'] else 'off'}, seed {result['seed']})"
+        f"friction {'on' if result['friction'] else 'off'}, seed {result['seed']}"
+        + (f", world {result['world']})" if result.get("world", "analytic") != "analytic" else ")")
     ]
 
     def fmt_row(r):

@@ -26,14 +26,18 @@ def run(
     sensor_params: SensorParams | None = None,
     stop_on_fall: bool = True,
     plant_params=None,
+    world: str = "analytic",
 ) -> Record:
     """Run ``sc`` with the controller in ``mode``; returns the Record of every tick. ``robot``: the
-    controller's model, ``plant_params``: the true robot (a robot file's, ``tools.robotfile``)."""
+    controller's model, ``plant_params``: the true robot (a robot file's, ``tools.robotfile``);
+    ``world``: "analytic" (the plant) or "mujoco" (the contact world, ``sim_bus.world.make_world``).
+    In the mujoco world the record also carries each wheel's slip (``rec.slip_r_mps``, ``rec.slip_l_mps``,
+    in m/s, ``sim_bus.mujoco_world``), which the slip metrics read."""
     from dataclasses import replace
 
     params = replace(params or ControllerParams(), mode=mode)
     ctrl = Controller(params, robot or RobotParams())
-    plant, sensors = make_world(sc, physics_rate_hz, sensor_params, plant_params=plant_params)
+    plant, sensors = make_world(sc, physics_rate_hz, sensor_params, plant_params=plant_params, world=world)
     dt = params.dt_s
     n = int(round(sc.duration_s / dt))
     rec = Record(n)
@@ -42,6 +46,11 @@ def run(
     cmds = sc.commands
     cmd_i = 0
     tip = params.tip_over_rad
+    slip = hasattr(plant, "slip_r_mps")
+    if slip:
+        import numpy as np
+
+        slip_r, slip_l = np.zeros(n), np.zeros(n)
     for k in range(n):
         t = k * dt
         while ev_i < len(events) and events[ev_i].t_s <= t + 1e-9:
@@ -78,6 +87,9 @@ def run(
             ctrl.comp_r_nm,
             ctrl.comp_l_nm,
         )
+        if slip:
+            slip_r[k] = plant.slip_r_mps
+            slip_l[k] = plant.slip_l_mps
         if abs(plant.theta_rad) > tip:
             rec.fell = True
             if stop_on_fall:
@@ -87,4 +99,7 @@ def run(
         if not math.isfinite(plant.theta_rad):
             rec.fell = True
             break
+    if slip:
+        rec.slip_r_mps = slip_r[: rec.n]
+        rec.slip_l_mps = slip_l[: rec.n]
     return rec

@@ -21,7 +21,11 @@ Definitions (times in s, distances in m):
   more than one command: ``flat-accel``), RMS of v - v_cmd over the whole run and the largest
   |pitch| (the pitch swing the tracking costs, seed Fig. 4);
 - ``peak_torque_nm``: largest |commanded wheel torque|;
-- ``fell``: |pitch| beyond the tip-over limit at any time.
+- ``fell``: |pitch| beyond the tip-over limit at any time;
+- ``peak_slip_mps`` / ``slip_time_s``: the contact world only (``sim_bus.mujoco_world``; None on the
+  analytic plant, whose wheels never slip, and over a bus, whose log has no slip): the largest |slip| of
+  either wheel (hub ground speed minus rolling speed) over the run, and the time either wheel's |slip|
+  exceeds ``SLIP_MPS`` (0.05 m/s).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import math
 import numpy as np
 
 from firmware_py.params import ControllerParams, RobotParams
+from sim_bus.mujoco_world import SLIP_MPS
 from sim_bus.scenarios import Scenario
 
 from .record import Record
@@ -49,6 +54,8 @@ METRIC_KEYS = (
     "peak_pitch_deg",
     "peak_torque_nm",
     "fell",
+    "peak_slip_mps",
+    "slip_time_s",
 )
 
 REST_SPEED_MPS = 0.02
@@ -144,6 +151,12 @@ def compute(rec: Record, sc: Scenario, robot: RobotParams | None = None, tip_ove
             out["heading_drift_deg"] = _f(abs(math.degrees(psi[-1] - psi[a])))
             y = np.sum(v[a:] * np.sin(psi[a:] - psi[a])) * dt
             out["line_offset_m"] = _f(abs(y))
+
+    slip_r, slip_l = getattr(rec, "slip_r_mps", None), getattr(rec, "slip_l_mps", None)
+    if slip_r is not None and slip_l is not None and len(slip_r):
+        slip = np.maximum(np.abs(slip_r), np.abs(slip_l))
+        out["peak_slip_mps"] = _f(slip.max())
+        out["slip_time_s"] = _f(np.count_nonzero(slip > SLIP_MPS) * dt)
 
     if sc.ramp_start_m is None and len(sc.commands) > 1 and rec.n:
         err = v - rec["v_cmd_mps"]
