@@ -12,6 +12,7 @@ from . import (
     cmd_bench,
     cmd_bringup,
     cmd_busload,
+    cmd_campaign,
     cmd_check,
     cmd_compare,
     cmd_doctor,
@@ -29,6 +30,7 @@ from .errors import UsageError
 COMMANDS = (
     cmd_scenarios,
     cmd_compare,
+    cmd_campaign,
     cmd_check,
     cmd_gains,
     cmd_run,

@@ -1,0 +1,1021 @@
+"""Robustness campaigns: many seeded runs of one scenario over distributions of terrain, payload,
+model error, sensor error, motor lag and control delay, each run with every chosen controller.
+
+A spec (TOML, docs/campaign.md) names a base scenario and, in ``[vary]``, a distribution per
+quantity. Case ``i`` is drawn from ``numpy.random.default_rng(SeedSequence([seed, i]))`` in the
+fixed order of :data:`VARY_KEYS`, so a case depends on the campaign seed and its index alone (not on
+the number of runs, the workers or the backend). One *task* is one (case index, controller):
+:func:`run_task` is the function both backends (a local process pool, Ray) run, and its row is a
+pure function of (spec, index, controller).
+
+Results go to an output directory, one row per finished task, appended and flushed as it finishes
+(``runs.jsonl``, ``runs.csv``); ``--resume`` reads ``runs.jsonl`` back, drops a line cut short by a
+kill, and runs only the tasks not there. The report (tables, worst runs, frontier, figures) is made
+from the rows alone (:func:`report`).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import math
+import os
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from firmware_py.params import MODES, ControllerParams, RobotParams
+from sim_bus.plant import PlantParams
+from sim_bus.scenarios import BUILDERS, FrictionPatch, PayloadEvent, Scenario, build
+from sim_bus.sensors import SensorParams
+
+from . import metrics as M
+from .record import Record
+
+try:  # Python 3.11+
+    import tomllib
+except ImportError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+WORLDS = ("analytic", "mujoco")
+
+#: [vary] keys, in the order a case draws them: key -> (lowest, highest, kind, what)
+VARY_KEYS: dict[str, tuple] = {
+    "slope_deg": (-30.0, 30.0, "float", "the ramp's slope, deg (negative: downhill)"),
+    "speed_mps": (-3.0, 3.0, "float", "the commanded driving speed, m/s"),
+    "ramp_start_m": (0.0, 200.0, "float", "where the ramp begins, m along the profile"),
+    "ramp_length_m": (0.5, 200.0, "float", "the ramp's length, m"),
+    "payload_kg": (0.0, 20.0, "float", "the payload's mass, kg (0: none)"),
+    "payload_forward_m": (-0.5, 0.5, "float", "the payload ahead of the body axis, m"),
+    "payload_lateral_m": (-0.5, 0.5, "float", "the payload to the robot's left, m"),
+    "payload_height_m": (0.0, 1.0, "float", "the payload above the axle, m"),
+    "payload_t_s": (0.0, 600.0, "float", "when the payload is put on, s"),
+    "friction": (0.05, 2.0, "float", "ground friction coefficient (MuJoCo world only)"),
+    "model_error_m_body_pct": (-80.0, 200.0, "float", "true body mass against the model's, %"),
+    "model_error_l_com_pct": (-80.0, 200.0, "float", "true COM height against the model's, %"),
+    "model_error_i2_pct": (-80.0, 200.0, "float", "true pitch inertia against the model's, %"),
+    "model_error_r_wheel_pct": (-50.0, 100.0, "float", "true wheel radius against the model's, %"),
+    "sensor_bias_scale": (0.0, 100.0, "float", "the sensor biases times this (1: sim_bus.sensors defaults)"),
+    "sensor_noise_scale": (0.0, 100.0, "float", "the sensor noise std times this (1: defaults)"),
+    "motor_lag_s": (0.0, 0.5, "float", "the drives' first-order torque lag, s"),
+    "control_delay_s": (0.0, 0.1, "float", "the torque reaches the drives this late, s (whole ticks)"),
+}
+MODEL_ERROR_KEYS = ("model_error_m_body_pct", "model_error_l_com_pct", "model_error_i2_pct", "model_error_r_wheel_pct")
+#: a case's value of each key when the spec leaves it out (None: the base scenario's own)
+DEFAULTS = {
+    "slope_deg": None,
+    "speed_mps": None,
+    "ramp_start_m": None,
+    "ramp_length_m": None,
+    "payload_kg": 0.0,
+    "payload_forward_m": 0.12,
+    "payload_lateral_m": 0.0,
+    "payload_height_m": 0.25,
+    "payload_t_s": 0.0,
+    "friction": None,
+    "model_error_m_body_pct": 0.0,
+    "model_error_l_com_pct": 0.0,
+    "model_error_i2_pct": 0.0,
+    "model_error_r_wheel_pct": 0.0,
+    "sensor_bias_scale": 1.0,
+    "sensor_noise_scale": 1.0,
+    "motor_lag_s": PlantParams().motor_lag_s,
+    "control_delay_s": 0.0,
+}
+CAMPAIGN_KEYS = ("scenario", "runs", "seed", "controllers", "world", "duration_s", "axle_friction")
+FRONTIER_KEYS = ("bin_deg", "success_pct", "min_runs")
+#: metrics kept in a row (tools.metrics), and those the tables summarise (median, p95)
+ROW_METRICS = (
+    "fell",
+    "recovered",
+    "velocity_rmse_mps",
+    "max_velocity_drop_mps",
+    "recovery_time_s",
+    "standstill_drift_m",
+    "steady_pitch_deg",
+    "peak_torque_nm",
+    "ramp_entry_s",
+)
+TABLE_METRICS = (
+    ("velocity_rmse_mps", "RMSE m/s"),
+    ("max_velocity_drop_mps", "drop m/s"),
+    ("recovery_time_s", "recover s"),
+    ("standstill_drift_m", "drift m"),
+)
+ROW_KEYS = (
+    "index",
+    "controller",
+    "sensor_seed",
+    *VARY_KEYS,
+    "max_model_error_pct",
+    "success",
+    *ROW_METRICS,
+    "rerun",
+)
+
+
+class SpecError(ValueError):
+    """A bad campaign spec: the message names the file and the key."""
+
+
+# --------------------------------------------------------------------------------------- spec
+
+
+@dataclass(frozen=True)
+class Dist:
+    """``const`` (value), ``uniform`` (lo, hi) or ``choice`` (values)."""
+
+    kind: str
+    args: tuple
+
+    def draw(self, rng: np.random.Generator) -> float:
+        if self.kind == "const":
+            return self.args[0]
+        if self.kind == "uniform":
+            lo, hi = self.args
+            return float(rng.uniform(lo, hi))
+        return self.args[int(rng.integers(len(self.args)))]
+
+    def values(self) -> tuple:
+        """The extreme values the distribution may give (for the range check)."""
+        return self.args
+
+
+@dataclass(frozen=True)
+class Frontier:
+    bin_deg: float = 1.0  # the slope bins' width, deg
+    success_pct: float = 90.0  # a bin passes with at least this share of successful runs, %
+    min_runs: int = 5  # a bin with fewer runs ends the frontier (too few to say)
+
+
+@dataclass(frozen=True)
+class Spec:
+    path: str
+    scenario: str
+    runs: int
+    seed: int
+    controllers: tuple
+    world: str
+    duration_s: float | None
+    axle_friction: bool | None
+    vary: tuple  # ((key, Dist), ...) in VARY_KEYS order
+    frontier: Frontier = field(default_factory=Frontier)
+    digest: str = ""  # sha256 of the spec file's text
+
+    def dist(self, key: str) -> Dist | None:
+        for k, d in self.vary:
+            if k == key:
+                return d
+        return None
+
+
+def _err(path, where: str, msg: str) -> SpecError:
+    return SpecError(f"{path}: {where}: {msg}")
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _parse_dist(path, key: str, raw) -> Dist:
+    lo, hi, _kind, _what = VARY_KEYS[key]
+    where = f"[vary] {key}"
+    if _number(raw):
+        d = Dist("const", (float(raw),))
+    elif isinstance(raw, dict):
+        if len(raw) != 1 or next(iter(raw)) not in ("uniform", "choice"):
+            raise _err(path, where, f"a number, {{uniform = [lo, hi]}} or {{choice = [a, b, ...]}}; got {raw!r}")
+        kind, args = next(iter(raw.items()))
+        if not isinstance(args, list) or not all(_number(a) for a in args):
+            raise _err(path, where, f"{kind}: a list of numbers, got {args!r}")
+        if kind == "uniform":
+            if len(args) != 2:
+                raise _err(path, where, f"uniform: two numbers [lo, hi], got {args!r}")
+            if args[0] > args[1]:
+                raise _err(path, where, f"uniform: lo {args[0]} > hi {args[1]}")
+        elif len(args) < 1:
+            raise _err(path, where, "choice: at least one value")
+        d = Dist(kind, tuple(float(a) for a in args))
+    else:
+        raise _err(path, where, f"a number, {{uniform = [lo, hi]}} or {{choice = [a, b, ...]}}; got {raw!r}")
+    bad = [v for v in d.values() if not lo <= v <= hi]
+    if bad:
+        raise _err(path, where, f"{bad[0]:g} out of range: must be within [{lo:g}, {hi:g}] ({VARY_KEYS[key][3]})")
+    return d
+
+
+def parse_spec(text: str, path="<spec>") -> Spec:
+    """The campaign spec in ``text`` (TOML); SpecError naming ``path`` and the key when bad."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SpecError(f"{path}: not TOML: {e}") from None
+    unknown = sorted(set(raw) - {"campaign", "vary", "frontier"})
+    if unknown:
+        raise _err(path, f"[{unknown[0]}]", "unknown table; the tables are [campaign], [vary], [frontier]")
+    camp = raw.get("campaign", {})
+    if not isinstance(camp, dict):
+        raise _err(path, "campaign", "must be a table")
+    for k in camp:
+        if k not in CAMPAIGN_KEYS:
+            raise _err(path, f"[campaign] {k}", f"unknown key; known: {', '.join(CAMPAIGN_KEYS)}")
+    scenario = camp.get("scenario", "ramp-climb")
+    if scenario not in BUILDERS:
+        raise _err(path, "[campaign] scenario", f"unknown scenario {scenario!r}; known: {', '.join(BUILDERS)}")
+    runs = camp.get("runs", 100)
+    if isinstance(runs, bool) or not isinstance(runs, int) or not 1 <= runs <= 10_000_000:
+        raise _err(path, "[campaign] runs", f"an integer >= 1, got {runs!r}")
+    seed = camp.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise _err(path, "[campaign] seed", f"an integer >= 0, got {seed!r}")
+    controllers = camp.get("controllers", list(MODES))
+    if not isinstance(controllers, list) or not controllers or any(c not in MODES for c in controllers):
+        raise _err(path, "[campaign] controllers", f"a list of {', '.join(MODES)}; got {controllers!r}")
+    if len(set(controllers)) != len(controllers):
+        raise _err(path, "[campaign] controllers", f"a controller twice: {controllers!r}")
+    world = camp.get("world", "analytic")
+    if world not in WORLDS:
+        raise _err(path, "[campaign] world", f"one of {', '.join(WORLDS)}, got {world!r}")
+    duration = camp.get("duration_s")
+    if duration is not None and (not _number(duration) or not 0.1 <= duration <= 3600.0):
+        raise _err(path, "[campaign] duration_s", f"a number of seconds in [0.1, 3600], got {duration!r}")
+    axle = camp.get("axle_friction")
+    if axle is not None and not isinstance(axle, bool):
+        raise _err(path, "[campaign] axle_friction", f"true or false, got {axle!r}")
+    vary_raw = raw.get("vary", {})
+    if not isinstance(vary_raw, dict):
+        raise _err(path, "vary", "must be a table")
+    for k in vary_raw:
+        if k not in VARY_KEYS:
+            raise _err(path, f"[vary] {k}", f"unknown key; known: {', '.join(VARY_KEYS)}")
+    vary = tuple((k, _parse_dist(path, k, vary_raw[k])) for k in VARY_KEYS if k in vary_raw)
+    fr_raw = raw.get("frontier", {})
+    if not isinstance(fr_raw, dict):
+        raise _err(path, "frontier", "must be a table")
+    for k in fr_raw:
+        if k not in FRONTIER_KEYS:
+            raise _err(path, f"[frontier] {k}", f"unknown key; known: {', '.join(FRONTIER_KEYS)}")
+    fr = Frontier(**fr_raw)
+    if not _number(fr.bin_deg) or not 0.1 <= fr.bin_deg <= 30:
+        raise _err(path, "[frontier] bin_deg", f"a number in [0.1, 30], got {fr.bin_deg!r}")
+    if not _number(fr.success_pct) or not 0 < fr.success_pct <= 100:
+        raise _err(path, "[frontier] success_pct", f"a number in (0, 100], got {fr.success_pct!r}")
+    if isinstance(fr.min_runs, bool) or not isinstance(fr.min_runs, int) or fr.min_runs < 1:
+        raise _err(path, "[frontier] min_runs", f"an integer >= 1, got {fr.min_runs!r}")
+    spec = Spec(
+        path=str(path),
+        scenario=scenario,
+        runs=runs,
+        seed=seed,
+        controllers=tuple(controllers),
+        world=world,
+        duration_s=None if duration is None else float(duration),
+        axle_friction=axle,
+        vary=vary,
+        frontier=fr,
+        digest=hashlib.sha256(text.encode()).hexdigest(),
+    )
+    check_world(spec)
+    base = build(scenario)
+    if (spec.dist("ramp_start_m") or spec.dist("ramp_length_m")) and not _one_ramp(base):
+        raise _err(path, "[vary] ramp_start_m", f"scenario {scenario!r} has no single ramp to move")
+    return spec
+
+
+def check_world(spec: Spec) -> None:
+    """``friction`` is the MuJoCo world's ground friction; the analytic plant has none to vary."""
+    if spec.world != "mujoco" and spec.dist("friction") is not None:
+        raise _err(
+            spec.path,
+            "[vary] friction",
+            "the ground friction of the MuJoCo world (world = mujoco); the analytic plant rolls without "
+            "slip (its axle friction: [campaign] axle_friction = true/false)",
+        )
+
+
+def load_spec(path) -> Spec:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise SpecError(f"{path}: cannot read: {e.strerror}") from None
+    return parse_spec(text, path)
+
+
+def with_overrides(spec: Spec, runs=None, seed=None, controllers=None, world=None) -> Spec:
+    """The spec with the command line's --runs/--seed/--controllers/--world."""
+    ch = {}
+    if runs is not None:
+        if runs < 1:
+            raise SpecError(f"--runs: at least 1, got {runs}")
+        ch["runs"] = int(runs)
+    if seed is not None:
+        if seed < 0:
+            raise SpecError(f"--seed: >= 0, got {seed}")
+        ch["seed"] = int(seed)
+    if controllers is not None:
+        ch["controllers"] = tuple(controllers)
+    if world is not None:
+        ch["world"] = world
+    out = replace(spec, **ch)
+    check_world(out)
+    return out
+
+
+# ------------------------------------------------------------------------------------- cases
+
+
+def _one_ramp(sc: Scenario) -> bool:
+    return sc.ramp_start_m is not None and len(sc.terrain) == 3 and sc.terrain[2][1] == 0.0
+
+
+def draw_case(spec: Spec, index: int) -> dict:
+    """Case ``index``: every VARY_KEYS value (DEFAULTS where the spec leaves it) and the sensor
+    seed. Drawn from SeedSequence([seed, index]): the sensor seed first, then the keys in order."""
+    rng = np.random.default_rng(np.random.SeedSequence([spec.seed, index]))
+    case = {"index": index, "sensor_seed": int(rng.integers(2**31))}
+    case.update(DEFAULTS)
+    for key, dist in spec.vary:
+        case[key] = dist.draw(rng)
+    return case
+
+
+def case_scenario(spec: Spec, case: dict) -> Scenario:
+    """The Scenario of a case: the base scenario built at the case's slope and speed, its ramp
+    moved, the case's payload put on, the campaign's duration."""
+    sc = build(spec.scenario, slope_deg=case["slope_deg"], speed_mps=case["speed_mps"], seed=case["sensor_seed"])
+    ch = {}
+    if spec.duration_s is not None:
+        ch["duration_s"] = spec.duration_s
+    if spec.axle_friction is not None:
+        ch["friction"] = spec.axle_friction
+    if _one_ramp(sc) and (case["ramp_start_m"] is not None or case["ramp_length_m"] is not None):
+        start = sc.ramp_start_m if case["ramp_start_m"] is None else case["ramp_start_m"]
+        length = sc.ramp_end_m - sc.ramp_start_m if case["ramp_length_m"] is None else case["ramp_length_m"]
+        ch.update(
+            terrain=((0.0, 0.0), (start, sc.slope_deg), (start + length, 0.0)),
+            ramp_start_m=start,
+            ramp_end_m=start + length,
+        )
+    if case["payload_kg"] > 0:
+        ev = PayloadEvent(
+            case["payload_t_s"],
+            case["payload_kg"],
+            forward_m=case["payload_forward_m"],
+            lateral_m=case["payload_lateral_m"],
+            height_m=case["payload_height_m"],
+        )
+        ch["payload_events"] = (ev,)
+    if case["friction"] is not None:
+        # the MuJoCo world's ground friction: one patch over the whole profile (parse_spec allows
+        # friction only with world = mujoco)
+        reach_m = abs(sc.speed_mps) * sc.duration_s + 1000.0
+        ch["ground"] = (FrictionPatch(-reach_m, reach_m, case["friction"]), *sc.ground)
+    return replace(sc, **ch) if ch else sc
+
+
+def case_plant(case: dict) -> PlantParams:
+    """The true robot: Table 2 with the case's model error and motor lag (the controller keeps
+    the nominal RobotParams)."""
+    pp = PlantParams()
+    f = {k: 1.0 + case[k] / 100.0 for k in MODEL_ERROR_KEYS}
+    return replace(
+        pp,
+        m_body_kg=pp.m_body_kg * f["model_error_m_body_pct"],
+        l_com_m=pp.l_com_m * f["model_error_l_com_pct"],
+        i2_kgm2=pp.i2_kgm2 * f["model_error_i2_pct"],
+        r_wheel_m=pp.r_wheel_m * f["model_error_r_wheel_pct"],
+        motor_lag_s=case["motor_lag_s"],
+    )
+
+
+def case_sensors(case: dict) -> SensorParams:
+    sp = SensorParams()
+    b, n = case["sensor_bias_scale"], case["sensor_noise_scale"]
+    return replace(
+        sp,
+        imu_pitch_bias_rad=sp.imu_pitch_bias_rad * b,
+        gyro_bias_rps=sp.gyro_bias_rps * b,
+        imu_pitch_noise_rad=sp.imu_pitch_noise_rad * n,
+        gyro_noise_rps=sp.gyro_noise_rps * n,
+        acc_noise_mps2=sp.acc_noise_mps2 * n,
+        wheel_vel_noise_rps=sp.wheel_vel_noise_rps * n,
+    )
+
+
+def _make_world(sc, sensor_params, plant_params, world: str):
+    """sim_bus.world.make_world; ``world`` passed on only where make_world takes it (the MuJoCo
+    world, issue 17)."""
+    from sim_bus.world import make_world
+
+    if world == "analytic":
+        return make_world(sc, 2000.0, sensor_params, plant_params=plant_params)
+    if not mujoco_available():
+        raise RuntimeError("world = mujoco: sim_bus.world.make_world has no world= parameter in this build")
+    return make_world(sc, 2000.0, sensor_params, plant_params=plant_params, world=world)
+
+
+def mujoco_available() -> bool:
+    import inspect
+
+    from sim_bus.world import make_world
+
+    return "world" in inspect.signature(make_world).parameters
+
+
+def simulate(sc: Scenario, mode: str, plant_params, sensor_params, delay_ticks: int = 0, world="analytic"):
+    """tools.inprocess.run (the same tick, the same order) with the torques reaching the plant
+    ``delay_ticks`` ticks late (zero torque until the first one arrives). With no delay the Record
+    is inprocess.run's, bit for bit (tests/test_campaign.py)."""
+    from firmware_py.controller import Controller
+    from sim_bus.world import payload_of
+
+    params = replace(ControllerParams(), mode=mode)
+    ctrl = Controller(params, RobotParams())
+    plant, sensors = _make_world(sc, sensor_params, plant_params, world)
+    dt = params.dt_s
+    n = int(round(sc.duration_s / dt))
+    rec = Record(n)
+    events = sorted(sc.payload_events, key=lambda e: e.t_s)
+    ev_i = 0
+    cmds = sc.commands
+    cmd_i = 0
+    tip = params.tip_over_rad
+    queue = deque([(0.0, 0.0)] * delay_ticks)
+    for k in range(n):
+        t = k * dt
+        while ev_i < len(events) and events[ev_i].t_s <= t + 1e-9:
+            plant.set_payload(payload_of(events[ev_i]))
+            ev_i += 1
+        while cmd_i + 1 < len(cmds) and cmds[cmd_i + 1].t_s <= t + 1e-9:
+            cmd_i += 1
+        cmd = cmds[cmd_i]
+        m = sensors.sample(plant)
+        ctrl.step(
+            m.imu_pitch_rad,
+            m.imu_pitch_rate_rps,
+            m.imu_yaw_rate_rps,
+            m.enc_r_rad,
+            m.enc_l_rad,
+            cmd.v_ref_mps,
+            cmd.yaw_rate_ref_rps,
+        )
+        rec.append(
+            t,
+            plant.s_m,
+            plant.x_m,
+            plant.v_mps,
+            plant.theta_rad,
+            plant.psi_rad,
+            plant.alpha_rad,
+            cmd.v_ref_mps,
+            ctrl.theta_ref_rad,
+            ctrl.d1,
+            ctrl.d2,
+            ctrl.d3,
+            ctrl.torque_r_nm,
+            ctrl.torque_l_nm,
+            ctrl.comp_r_nm,
+            ctrl.comp_l_nm,
+        )
+        if abs(plant.theta_rad) > tip:
+            rec.fell = True
+            break
+        if delay_ticks:
+            queue.append((ctrl.torque_r_nm, ctrl.torque_l_nm))
+            plant.command_torque(*queue.popleft())
+        else:
+            plant.command_torque(ctrl.torque_r_nm, ctrl.torque_l_nm)
+        plant.advance(dt)
+        if not math.isfinite(plant.theta_rad):
+            rec.fell = True
+            break
+    return rec
+
+
+def judged(rec: Record, case: dict) -> Record:
+    """The record the metrics judge: with a wheel-radius error the encoders mis-measure the speed by
+    r_true / r_model, so the speed the controller drives at, as it measures it, is v_cmd * r_true /
+    r_model; the command column is scaled by that (no controller can see the error without another
+    speed sensor; judged against v_cmd itself, |error| > 5 % could never recover)."""
+    f = 1.0 + case["model_error_r_wheel_pct"] / 100.0
+    if f != 1.0:
+        rec.cols["v_cmd_mps"][: rec.n] *= f
+    return rec
+
+
+def _clean(v):
+    if isinstance(v, float):
+        return float(round(v, 9))
+    return v
+
+
+def run_task(spec: Spec, index: int, controller: str) -> dict:
+    """One row: case ``index`` run with ``controller``. What both backends run; a pure function of
+    its arguments."""
+    case = draw_case(spec, index)
+    sc = case_scenario(spec, case)
+    delay = int(round(case["control_delay_s"] / ControllerParams().dt_s))
+    rec = simulate(sc, controller, case_plant(case), case_sensors(case), delay, spec.world)
+    m = M.compute(judged(rec, case), sc)
+    row = {k: _clean(case[k]) for k in ("index", "sensor_seed", *VARY_KEYS)}
+    row["controller"] = controller
+    # the case as run: the base scenario's own slope and speed where the spec leaves them
+    row["slope_deg"] = sc.slope_deg
+    row["speed_mps"] = sc.speed_mps
+    row["ramp_start_m"] = sc.ramp_start_m
+    row["ramp_length_m"] = None if sc.ramp_start_m is None else _clean(sc.ramp_end_m - sc.ramp_start_m)
+    row["max_model_error_pct"] = _clean(max(abs(case[k]) for k in MODEL_ERROR_KEYS))
+    for k in ROW_METRICS:
+        row[k] = m.get(k)
+    # success: no fall and, where there is a ramp, v back within 5 % of the command on it
+    row["success"] = bool(not row["fell"] and (sc.ramp_start_m is None or row["recovered"] is True))
+    row["rerun"] = rerun_command(spec, index, controller)
+    return {k: row.get(k) for k in ROW_KEYS}
+
+
+def run_batch(spec: Spec, tasks: list) -> list:
+    """Several tasks in one call (a Ray task carries a few runs: less scheduling per run)."""
+    return [run_task(spec, i, c) for i, c in tasks]
+
+
+def rerun_command(spec: Spec, index: int, controller: str | None = None) -> str:
+    cmd = f"twip campaign {spec.path} --seed {spec.seed} --only {index}"
+    if controller:
+        cmd += f" --controllers {controller}"
+    if spec.world != "analytic":
+        cmd += f" --world {spec.world}"
+    return cmd
+
+
+# ------------------------------------------------------------------------------------ storage
+
+
+class Store:
+    """The output directory: ``campaign.json`` (what is run), ``runs.jsonl`` and ``runs.csv`` (a row
+    per finished task, appended and flushed), at the end ``runs.json`` and the report."""
+
+    def __init__(self, out_dir, spec: Spec, resume: bool) -> None:
+        self.dir = Path(out_dir)
+        self.spec = spec
+        self.jsonl = self.dir / "runs.jsonl"
+        self.csv = self.dir / "runs.csv"
+        meta = self.meta(spec)
+        self.rows: list[dict] = []
+        if self.jsonl.exists() and not resume:
+            raise SpecError(f"--out {out_dir}: holds a campaign already (runs.jsonl); --resume continues it")
+        if resume and self.jsonl.exists():
+            old = json.loads((self.dir / "campaign.json").read_text())
+            diff = [k for k in ("spec_sha256", "seed", "world", "scenario") if old.get(k) != meta.get(k)]
+            if diff:
+                raise SpecError(
+                    f"--resume: {out_dir} was run with another {', '.join(diff)} "
+                    f"({', '.join(f'{k}={old.get(k)!r}' for k in diff)}); choose another --out"
+                )
+            self.rows = read_rows(self.jsonl)
+            # rewrite both files from the whole lines: a line cut short by a kill is dropped
+            self._rewrite()
+        else:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            self._rewrite()
+        meta["controllers"] = sorted(set(meta["controllers"]) | set(self.done_controllers()))
+        (self.dir / "campaign.json").write_text(json.dumps(meta, indent=2) + "\n")
+        self._fj = open(self.jsonl, "a")
+        self._fc = open(self.csv, "a", newline="")
+        self._cw = csv.DictWriter(self._fc, fieldnames=ROW_KEYS)
+
+    @staticmethod
+    def meta(spec: Spec) -> dict:
+        return {
+            "spec": spec.path,
+            "spec_sha256": spec.digest,
+            "scenario": spec.scenario,
+            "seed": spec.seed,
+            "runs": spec.runs,
+            "controllers": list(spec.controllers),
+            "world": spec.world,
+        }
+
+    def done_controllers(self):
+        return {r["controller"] for r in self.rows}
+
+    def done(self) -> set:
+        return {(r["index"], r["controller"]) for r in self.rows}
+
+    def _rewrite(self) -> None:
+        tmp = self.jsonl.with_suffix(".jsonl.tmp")
+        with open(tmp, "w") as f:
+            for r in self.rows:
+                f.write(json.dumps(r) + "\n")
+        os.replace(tmp, self.jsonl)
+        tmp = self.csv.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=ROW_KEYS)
+            w.writeheader()
+            w.writerows(self.rows)
+        os.replace(tmp, self.csv)
+
+    def add(self, row: dict) -> None:
+        self.rows.append(row)
+        self._fj.write(json.dumps(row) + "\n")
+        self._fj.flush()
+        self._cw.writerow(row)
+        self._fc.flush()
+
+    def close(self) -> None:
+        self._fj.close()
+        self._fc.close()
+
+    def finish(self) -> None:
+        rows = sorted(self.rows, key=_row_order)
+        (self.dir / "runs.json").write_text(json.dumps(rows, indent=1) + "\n")
+
+
+def _row_order(r: dict):
+    c = r["controller"]
+    return (r["index"], MODES.index(c) if c in MODES else 99, c)
+
+
+def read_rows(path) -> list[dict]:
+    """The rows of a runs.jsonl; a last line cut short (a kill mid-write) is left out."""
+    rows = []
+    with open(path) as f:
+        for line in f:
+            if not line.endswith("\n"):
+                break
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                break
+    return rows
+
+
+# ----------------------------------------------------------------------------------- backends
+
+
+def tasks_of(spec: Spec, done: set = frozenset()) -> list:
+    return [(i, c) for i in range(spec.runs) for c in spec.controllers if (i, c) not in done]
+
+
+def _quiet_worker() -> None:
+    """Pool workers leave Ctrl-C to the parent (which cancels the pool)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def run_local(spec: Spec, tasks: list, workers: int, on_row, pool: bool = False) -> None:
+    """``tasks`` on a process pool of ``workers`` (1 and not ``pool``: in this process);
+    ``on_row(row)`` per finished task, in completion order."""
+    if workers <= 1 and not pool:
+        for i, c in tasks:
+            on_row(run_task(spec, i, c))
+        return
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    ctx = mp.get_context("forkserver" if sys.platform != "win32" else "spawn")
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_quiet_worker)
+    try:
+        pending = set()
+        it = iter(tasks)
+        limit = 4 * workers  # in flight: enough to keep the workers busy, few lost to a kill
+        for _ in range(limit):
+            t = next(it, None)
+            if t is None:
+                break
+            pending.add(ex.submit(run_task, spec, *t))
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                on_row(fut.result())
+                t = next(it, None)
+                if t is not None:
+                    pending.add(ex.submit(run_task, spec, *t))
+    finally:
+        ex.shutdown(wait=True, cancel_futures=True)
+
+
+def run_ray(spec: Spec, tasks: list, workers: int, on_row, address: str | None = None, batch: int = 4) -> None:
+    """The same :func:`run_task` on Ray: an existing cluster at ``address``, else a local one of
+    ``workers`` CPUs. Tasks go in batches of ``batch`` runs."""
+    try:
+        import ray
+    except ImportError:
+        raise SpecError("--backend ray: Ray is not installed (pip install 'twip[ray]')") from None
+    started = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False)
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1)(run_batch)
+        spec_ref = ray.put(spec)
+        chunks = [tasks[i : i + batch] for i in range(0, len(tasks), batch)]
+        pending = [remote.remote(spec_ref, ch) for ch in chunks]
+        while pending:
+            finished, pending = ray.wait(pending, num_returns=1)
+            for ref in finished:
+                for row in ray.get(ref):
+                    on_row(row)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+# ------------------------------------------------------------------------------------- report
+
+
+def _pct(values, q):
+    return float(np.percentile(values, q)) if values else None
+
+
+def controller_table(rows: list[dict], controllers) -> list[dict]:
+    """Per controller: runs, fell, recovered, success, and median / p95 of the TABLE_METRICS over
+    the runs that did not fall."""
+    out = []
+    for c in controllers:
+        rs = [r for r in rows if r["controller"] == c]
+        up = [r for r in rs if not r["fell"]]
+        entry = {
+            "controller": c,
+            "runs": len(rs),
+            "fell": sum(1 for r in rs if r["fell"]),
+            "recovered": sum(1 for r in rs if r["recovered"] is True),
+            "success": sum(1 for r in rs if r["success"]),
+        }
+        for k, _ in TABLE_METRICS:
+            vals = [r[k] for r in up if r[k] is not None]
+            entry[f"{k}_median"] = None if not vals else round(float(np.median(vals)), 6)
+            entry[f"{k}_p95"] = None if not vals else round(_pct(vals, 95), 6)
+        out.append(entry)
+    return out
+
+
+def badness(r: dict) -> tuple:
+    """Worst first: fell, then never recovered, then the largest velocity RMSE."""
+    return (bool(r["fell"]), r["recovered"] is False, r["velocity_rmse_mps"] or 0.0)
+
+
+def worst_runs(rows: list[dict], spec: Spec, n: int = 10) -> list[dict]:
+    ranked = sorted(rows, key=lambda r: (badness(r), -r["index"]), reverse=True)[:n]
+    return [{**r, "rerun": rerun_command(spec, r["index"], r["controller"])} for r in ranked]
+
+
+def slope_bins(rows: list[dict], controllers, bin_deg: float) -> dict:
+    """controller -> [(lo, hi, runs, successes)] over the slopes' bins of width bin_deg."""
+    slopes = [r["slope_deg"] for r in rows if r["slope_deg"] is not None]
+    if not slopes:
+        return {}
+    lo = math.floor(min(slopes) / bin_deg) * bin_deg
+    hi = max(slopes)
+    edges = []
+    b = lo
+    while b <= hi + 1e-12:
+        edges.append(b)
+        b = round(b + bin_deg, 9)
+    out = {}
+    for c in controllers:
+        rs = [r for r in rows if r["controller"] == c and r["slope_deg"] is not None]
+        bins = []
+        for e in edges:
+            inside = [r for r in rs if e <= r["slope_deg"] < e + bin_deg]
+            bins.append((e, round(e + bin_deg, 9), len(inside), sum(1 for r in inside if r["success"])))
+        out[c] = bins
+    return out
+
+
+def frontier(rows: list[dict], controllers, fr: Frontier) -> list[dict]:
+    """Per controller, the steepest slope it climbs: the top edge of the last bin of the unbroken
+    run of bins, from the shallowest up, each with >= min_runs runs and >= success_pct % success
+    (no fall and v back within 5 % of the command on the ramp). None: the first bin fails.
+    ``at_least``: no bin failed, the frontier is beyond the spec's steepest slope (a lower bound)."""
+    out = []
+    for c, bins in slope_bins(rows, controllers, fr.bin_deg).items():
+        top, first_fail = None, None
+        for lo, hi, n, ok in bins:
+            if n >= fr.min_runs and 100.0 * ok / n >= fr.success_pct:
+                top = hi
+            else:
+                first_fail = (lo, hi, n, ok)
+                break
+        out.append(
+            {
+                "controller": c,
+                "frontier_slope_deg": top,
+                "at_least": first_fail is None,
+                "first_failing_bin": None
+                if first_fail is None
+                else {"slope_deg": [first_fail[0], first_fail[1]], "runs": first_fail[2], "success": first_fail[3]},
+                "bins": [{"slope_deg": [lo, hi], "runs": n, "success": ok} for lo, hi, n, ok in bins],
+            }
+        )
+    return out
+
+
+def _fmt(v, f="{:.3f}"):
+    return "-" if v is None else f.format(v)
+
+
+def _table(head, body) -> str:
+    widths = [max(len(str(r[i])) for r in [head] + body) for i in range(len(head))]
+    lines = ["  ".join(str(c).rjust(w) for c, w in zip(r, widths)) for r in [head] + body]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def format_report(rep: dict) -> str:
+    head = ["controller", "runs", "fell", "recovered", "success"]
+    for _, h in TABLE_METRICS:
+        head += [f"{h} med", f"{h} p95"]
+    body = []
+    for e in rep["table"]:
+        line = [e["controller"], e["runs"], e["fell"], e["recovered"], e["success"]]
+        for k, _ in TABLE_METRICS:
+            line += [_fmt(e[f"{k}_median"]), _fmt(e[f"{k}_p95"])]
+        body.append(line)
+    out = [f"== campaign {rep['spec']} ({rep['scenario']}, seed {rep['seed']}, {rep['world']} world)"]
+    out.append(_table(head, body))
+    out.append("(fell: |pitch| beyond the tip-over limit; recovered: v back within 5 % of the command on the ramp; ")
+    out[-1] += "success: no fall and, on a ramp, recovered; medians and p95 over the runs that did not fall)"
+    fr = rep["frontier"]
+    if fr:
+        p = rep["frontier_rule"]
+        out.append(
+            f"\nfrontier (steepest slope bin of width {p['bin_deg']:g} deg, from the shallowest up, each with "
+            f">= {p['min_runs']} runs and >= {p['success_pct']:g} % success):"
+        )
+        body = []
+        for e in fr:
+            ff = e["first_failing_bin"]
+            body.append(
+                [
+                    e["controller"],
+                    (">= " if e.get("at_least") else "") + _fmt(e["frontier_slope_deg"], "{:g} deg"),
+                    "none: the spec's slopes end there"
+                    if ff is None
+                    else f"{ff['slope_deg'][0]:g}-{ff['slope_deg'][1]:g} deg: {ff['success']}/{ff['runs']}",
+                ]
+            )
+        out.append(_table(["controller", "frontier", "first failing bin"], body))
+    out.append("\nten worst runs (fell, never recovered, largest v RMSE):")
+    body = [
+        [
+            w["index"],
+            w["controller"],
+            _fmt(w["slope_deg"], "{:.1f}"),
+            _fmt(w["payload_kg"], "{:.1f}"),
+            _fmt(w["max_model_error_pct"], "{:.0f}"),
+            "yes" if w["fell"] else "no",
+            {True: "yes", False: "never", None: "-"}[w["recovered"]],
+            _fmt(w["velocity_rmse_mps"]),
+            w["rerun"],
+        ]
+        for w in rep["worst"]
+    ]
+    out.append(_table(["#", "controller", "slope", "kg", "err %", "fell", "recov", "RMSE", "re-run"], body))
+    return "\n".join(out)
+
+
+def report(rows: list[dict], spec: Spec, out_dir=None, plots: bool = True) -> dict:
+    """The campaign's report from its rows; with ``out_dir``: summary.json, summary.txt, PNGs."""
+    ctrls = [c for c in MODES if any(r["controller"] == c for r in rows)]
+    rep = {
+        "spec": spec.path,
+        "scenario": spec.scenario,
+        "seed": spec.seed,
+        "world": spec.world,
+        "rows": len(rows),
+        "table": controller_table(rows, ctrls),
+        "frontier_rule": {
+            "bin_deg": spec.frontier.bin_deg,
+            "success_pct": spec.frontier.success_pct,
+            "min_runs": spec.frontier.min_runs,
+        },
+        "frontier": frontier(rows, ctrls, spec.frontier) if spec.dist("slope_deg") else [],
+        "worst": worst_runs(rows, spec),
+    }
+    if out_dir is not None:
+        d = Path(out_dir)
+        if plots and rows:
+            rep["plots"] = [str(p) for p in make_plots(rows, ctrls, spec, d, rep["frontier"])]
+        (d / "summary.json").write_text(json.dumps(rep, indent=2) + "\n")
+        (d / "summary.txt").write_text(format_report(rep) + "\n")
+    return rep
+
+
+def make_plots(rows, ctrls, spec: Spec, out_dir: Path, fr: list) -> list:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+
+    def success_against(key, xlabel, fname, bin_w, marks=None):
+        xs = [r[key] for r in rows if r[key] is not None]
+        if not xs or max(xs) - min(xs) < 1e-9:
+            return
+        fig, ax = plt.subplots(figsize=(7, 4))
+        lo = math.floor(min(xs) / bin_w) * bin_w
+        edges = np.arange(lo, max(xs) + bin_w, bin_w)
+        for c in ctrls:
+            rs = [r for r in rows if r["controller"] == c and r[key] is not None]
+            cx, cy = [], []
+            for e in edges:
+                inside = [r for r in rs if e <= r[key] < e + bin_w]
+                if inside:
+                    cx.append(e + bin_w / 2)
+                    cy.append(100.0 * sum(r["success"] for r in inside) / len(inside))
+            (line,) = ax.plot(cx, cy, marker="o", ms=3, label=c)
+            if marks and marks.get(c) is not None:
+                ax.axvline(marks[c], color=line.get_color(), ls="--", lw=1)
+        if marks:
+            ax.axhline(spec.frontier.success_pct, color="grey", ls=":", lw=1)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("success, % of runs")
+        ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+        ax.legend()
+        ax.set_title(f"{Path(spec.path).stem}: {len(rows) // max(1, len(ctrls))} cases, seed {spec.seed}")
+        fig.tight_layout()
+        p = out_dir / fname
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+
+    marks = {e["controller"]: e["frontier_slope_deg"] for e in fr}
+    success_against("slope_deg", "slope, deg (dashed: frontier)", "success_vs_slope.png", spec.frontier.bin_deg, marks)
+    success_against("max_model_error_pct", "largest |model error|, %", "success_vs_model_error.png", 2.5)
+    if any(r["friction"] is not None for r in rows):  # the MuJoCo world's ground friction
+        success_against("friction", "ground sliding friction", "success_vs_friction.png", 0.1)
+    keys = [k for k, _ in TABLE_METRICS] + ["peak_torque_nm"]
+    keys = [k for k in keys if any(r[k] is not None for r in rows)]
+    if keys:
+        fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.5), squeeze=False)
+        for ax, k in zip(axes[0], keys):
+            every = [r[k] for r in rows if r[k] is not None and not r["fell"]]
+            edges = np.histogram_bin_edges(every, 30) if every else 30  # the same bins for each controller
+            for c in ctrls:
+                vals = [r[k] for r in rows if r["controller"] == c and r[k] is not None and not r["fell"]]
+                if vals:
+                    ax.hist(vals, bins=edges, alpha=0.5, label=c)
+            ax.set_xlabel(k)
+            ax.grid(alpha=0.3)
+        axes[0][0].set_ylabel("runs (not fallen)")
+        axes[0][0].legend()
+        fig.tight_layout()
+        p = out_dir / "metric_histograms.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def rows_csv(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=ROW_KEYS)
+    w.writeheader()
+    w.writerows(rows)
+    return buf.getvalue()
+
+
+# ------------------------------------------------------------------------------------ driver
+
+
+def run_campaign(
+    spec: Spec, out_dir, backend="local", workers=1, address=None, resume=False, progress=None, pool=False
+) -> dict:
+    """Run the tasks not yet in ``out_dir``; returns {"done", "ran", "wall_s", "rows"}. A kill or
+    Ctrl-C leaves every finished row on disk (KeyboardInterrupt goes up after the store is closed)."""
+    store = Store(out_dir, spec, resume)
+    todo = tasks_of(spec, store.done())
+    t0 = time.perf_counter()
+    ran = 0
+
+    def on_row(row):
+        nonlocal ran
+        store.add(row)
+        ran += 1
+        if progress is not None:
+            progress(row)
+
+    try:
+        if backend == "ray":
+            run_ray(spec, todo, workers, on_row, address)
+        else:
+            run_local(spec, todo, workers, on_row, pool)
+    finally:
+        store.close()
+    store.finish()
+    want = {(i, c) for i in range(spec.runs) for c in spec.controllers}
+    rows = [r for r in store.rows if (r["index"], r["controller"]) in want]
+    return {"todo": len(todo), "ran": ran, "wall_s": time.perf_counter() - t0, "rows": rows}
