@@ -333,7 +333,12 @@ class MujocoWorld:
         m.body_ipos[b] = (self.com_l_m * math.sin(beta), self.com_y_m, self.com_l_m * math.cos(beta))
         m.body_iquat[b] = _quat_axis(1, beta)
         m.body_inertia[b] = (self.i1_kgm2, self.i2_kgm2, self.i3_kgm2)
-        self._mj.mj_setConst(m, self.data)
+        # mj_setConst computes the model's constants at qpos0 and leaves the data there: the state is
+        # put back (before this, a payload put on mid-run teleported the robot to its initial pose)
+        d = self.data
+        qpos, qvel, act = d.qpos.copy(), d.qvel.copy(), d.act.copy()
+        self._mj.mj_setConst(m, d)
+        d.qpos[:], d.qvel[:], d.act[:] = qpos, qvel, act
         # rolling resistance: static normal loads per unit cos(alpha), as the plant
         p = self.params
         mtg = (self.m_body_kg + 2.0 * p.m_wheel_kg) * p.g_mps2

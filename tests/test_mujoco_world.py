@@ -159,6 +159,41 @@ def test_payload_changes_the_body():
     assert float(w.model.body_mass[w._bid]) == pytest.approx(m0)
 
 
+def test_a_payload_put_on_mid_run_keeps_the_state():
+    """mj_setConst (after the body's mass, COM and inertia change) leaves MuJoCo's data at qpos0:
+    without putting the state back, a payload put on mid-run teleported the robot to its start pose
+    (pid and ndob-pitchref fell on payload-longitudinal)."""
+    from sim_bus.mujoco_world import MujocoWorld
+    from sim_bus.plant import Payload
+
+    w = MujocoWorld()
+    w.reset(theta_rad=0.1)
+    for _ in range(20):
+        w.command_torque(0.5, 0.4)
+        w.advance(0.002)
+    q, v = w.data.qpos.copy(), w.data.qvel.copy()
+    theta, x = w.theta_rad, w.x_m
+    w.set_payload(Payload(mass_kg=3.0, forward_m=0.12, height_m=0.25))
+    assert np.array_equal(w.data.qpos, q) and np.array_equal(w.data.qvel, v)
+    assert w.theta_rad == pytest.approx(theta, abs=1e-12) and w.x_m == x
+
+
+@pytest.mark.parametrize("controller", ["pid", "ndob-pitchref"])
+def test_payload_longitudinal_agrees_between_the_worlds(controller):
+    """The payload scenario closed loop (a 3 kg box put on at 2 s, standing still): neither world falls,
+    the standstill drift and the steady pitch agree (10 %, 0.2 deg: the cross-check's tolerances for
+    the metrics, wider on the pitch since the box lands mid-run)."""
+    sc = build("payload-longitudinal")
+    got = {}
+    for world in ("analytic", "mujoco"):
+        rec = inprocess.run(sc, controller, world=world)
+        got[world] = M.compute(rec, sc)
+    a, m = got["analytic"], got["mujoco"]
+    assert not a["fell"] and not m["fell"]
+    assert m["standstill_drift_m"] == pytest.approx(a["standstill_drift_m"], rel=0.1, abs=0.005)
+    assert m["steady_pitch_deg"] == pytest.approx(a["steady_pitch_deg"], abs=0.2)
+
+
 def test_slip_metrics_only_where_the_record_has_slip():
     sc = build("ramp-climb")
     rec = inprocess.run(replace(sc, duration_s=0.2), "pid")
