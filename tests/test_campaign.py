@@ -430,8 +430,6 @@ def test_ray_backend_without_ray_says_how_to_install_it(tmp_path, monkeypatch):
 
 def test_a_mujoco_campaign_runs_its_friction(tmp_path):
     pytest.importorskip("mujoco", reason="the mujoco package is not installed (the sim extra)")
-    if not C.mujoco_available():
-        pytest.skip("sim_bus.world.make_world has no world= parameter in this build")
     text = (
         "[campaign]\nworld = 'mujoco'\nruns = 1\nduration_s = 0.5\ncontrollers = ['ndob']\n"
         "[vary]\nfriction = { choice = [0.6, 0.3] }\nspeed_mps = 0.5\n"

@@ -24,13 +24,12 @@ import math
 import os
 import sys
 import time
-from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from firmware_py.params import MODES, ControllerParams, RobotParams
+from firmware_py.params import MODES, ControllerParams
 from sim_bus.plant import PlantParams
 from sim_bus.scenarios import BUILDERS, FrictionPatch, PayloadEvent, Scenario, build
 from sim_bus.sensors import SensorParams
@@ -409,94 +408,19 @@ def case_sensors(case: dict) -> SensorParams:
     )
 
 
-def _make_world(sc, sensor_params, plant_params, world: str):
-    """sim_bus.world.make_world; ``world`` passed on only where make_world takes it (the MuJoCo
-    world, issue 17)."""
-    from sim_bus.world import make_world
-
-    if world == "analytic":
-        return make_world(sc, 2000.0, sensor_params, plant_params=plant_params)
-    if not mujoco_available():
-        raise RuntimeError("world = mujoco: sim_bus.world.make_world has no world= parameter in this build")
-    return make_world(sc, 2000.0, sensor_params, plant_params=plant_params, world=world)
-
-
 def mujoco_available() -> bool:
-    import inspect
+    """True where the MuJoCo world can run (the ``mujoco`` package imports)."""
+    from sim_bus.mujoco_world import mujoco_available as available
 
-    from sim_bus.world import make_world
-
-    return "world" in inspect.signature(make_world).parameters
+    return available()[0]
 
 
 def simulate(sc: Scenario, mode: str, plant_params, sensor_params, delay_ticks: int = 0, world="analytic"):
-    """tools.inprocess.run (the same tick, the same order) with the torques reaching the plant
-    ``delay_ticks`` ticks late (zero torque until the first one arrives). With no delay the Record
-    is inprocess.run's, bit for bit (tests/test_campaign.py)."""
-    from firmware_py.controller import Controller
-    from sim_bus.world import payload_of
+    """One run: :func:`tools.inprocess.run` (the same tick, the same order) with the case's true robot,
+    sensors and world, the torques reaching the plant ``delay_ticks`` ticks late."""
+    from .inprocess import run
 
-    params = replace(ControllerParams(), mode=mode)
-    ctrl = Controller(params, RobotParams())
-    plant, sensors = _make_world(sc, sensor_params, plant_params, world)
-    dt = params.dt_s
-    n = int(round(sc.duration_s / dt))
-    rec = Record(n)
-    events = sorted(sc.payload_events, key=lambda e: e.t_s)
-    ev_i = 0
-    cmds = sc.commands
-    cmd_i = 0
-    tip = params.tip_over_rad
-    queue = deque([(0.0, 0.0)] * delay_ticks)
-    for k in range(n):
-        t = k * dt
-        while ev_i < len(events) and events[ev_i].t_s <= t + 1e-9:
-            plant.set_payload(payload_of(events[ev_i]))
-            ev_i += 1
-        while cmd_i + 1 < len(cmds) and cmds[cmd_i + 1].t_s <= t + 1e-9:
-            cmd_i += 1
-        cmd = cmds[cmd_i]
-        m = sensors.sample(plant)
-        ctrl.step(
-            m.imu_pitch_rad,
-            m.imu_pitch_rate_rps,
-            m.imu_yaw_rate_rps,
-            m.enc_r_rad,
-            m.enc_l_rad,
-            cmd.v_ref_mps,
-            cmd.yaw_rate_ref_rps,
-        )
-        rec.append(
-            t,
-            plant.s_m,
-            plant.x_m,
-            plant.v_mps,
-            plant.theta_rad,
-            plant.psi_rad,
-            plant.alpha_rad,
-            cmd.v_ref_mps,
-            ctrl.theta_ref_rad,
-            ctrl.d1,
-            ctrl.d2,
-            ctrl.d3,
-            ctrl.torque_r_nm,
-            ctrl.torque_l_nm,
-            ctrl.comp_r_nm,
-            ctrl.comp_l_nm,
-        )
-        if abs(plant.theta_rad) > tip:
-            rec.fell = True
-            break
-        if delay_ticks:
-            queue.append((ctrl.torque_r_nm, ctrl.torque_l_nm))
-            plant.command_torque(*queue.popleft())
-        else:
-            plant.command_torque(ctrl.torque_r_nm, ctrl.torque_l_nm)
-        plant.advance(dt)
-        if not math.isfinite(plant.theta_rad):
-            rec.fell = True
-            break
-    return rec
+    return run(sc, mode, sensor_params=sensor_params, plant_params=plant_params, world=world, delay_ticks=delay_ticks)
 
 
 def judged(rec: Record, case: dict) -> Record:

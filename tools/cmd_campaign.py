@@ -61,7 +61,7 @@ def _spec(args):
     except C.SpecError as e:
         raise UsageError(str(e)) from None
     if spec.world == "mujoco" and not C.mujoco_available():
-        raise UsageError("--world mujoco: this build's sim_bus.world.make_world has no MuJoCo world; use analytic")
+        raise UsageError("--world mujoco: the mujoco package does not import (pip install 'twip[sim]'); use analytic")
     if args.address and args.backend != "ray":
         raise UsageError("--address: the address of a Ray cluster; it needs --backend ray")
     if args.workers < 1:

@@ -7,6 +7,7 @@ sensors sample the plant at t, the controller steps, its torques act over [t, t 
 from __future__ import annotations
 
 import math
+from collections import deque
 
 from firmware_py.controller import Controller
 from firmware_py.params import ControllerParams, RobotParams
@@ -27,12 +28,15 @@ def run(
     stop_on_fall: bool = True,
     plant_params=None,
     world: str = "analytic",
+    delay_ticks: int = 0,
 ) -> Record:
     """Run ``sc`` with the controller in ``mode``; returns the Record of every tick. ``robot``: the
     controller's model, ``plant_params``: the true robot (a robot file's, ``tools.robotfile``);
     ``world``: "analytic" (the plant) or "mujoco" (the contact world, ``sim_bus.world.make_world``).
     In the mujoco world the record also carries each wheel's slip (``rec.slip_r_mps``, ``rec.slip_l_mps``,
-    in m/s, ``sim_bus.mujoco_world``), which the slip metrics read."""
+    in m/s, ``sim_bus.mujoco_world``), which the slip metrics read. ``delay_ticks``: the torques reach
+    the plant that many ticks late (zero torque until the first arrives), a control delay
+    (``tools.campaign``)."""
     from dataclasses import replace
 
     params = replace(params or ControllerParams(), mode=mode)
@@ -46,6 +50,7 @@ def run(
     cmds = sc.commands
     cmd_i = 0
     tip = params.tip_over_rad
+    queue = deque([(0.0, 0.0)] * delay_ticks) if delay_ticks > 0 else None
     slip = hasattr(plant, "slip_r_mps")
     if slip:
         import numpy as np
@@ -94,7 +99,11 @@ def run(
             rec.fell = True
             if stop_on_fall:
                 break
-        plant.command_torque(ctrl.torque_r_nm, ctrl.torque_l_nm)
+        if queue is not None:
+            queue.append((ctrl.torque_r_nm, ctrl.torque_l_nm))
+            plant.command_torque(*queue.popleft())
+        else:
+            plant.command_torque(ctrl.torque_r_nm, ctrl.torque_l_nm)
         plant.advance(dt)
         if not math.isfinite(plant.theta_rad):
             rec.fell = True
