@@ -285,6 +285,7 @@ class Plant:
         "wheel_rate_rel_r_rps",
         "wheel_rate_rel_l_rps",
         "xdd_mps2",
+        "axle_xdd_mps2",
         "thetadd_rps2",
         "psidd_rps2",
         # Composite body
@@ -551,7 +552,21 @@ class Plant:
         )
         self.alpha_rad = a
         ths = self.theta_rad + a
-        ths_d = self.theta_rate_rps + da * self.v_mps * math.cos(self.psi_rad)
+        cp = math.cos(self.psi_rad)
+        ths_d = self.theta_rate_rps + da * self.v_mps * cp
+        # the axle's acceleration along the heading (the IMU's): on a slope blend the axle runs on the
+        # profile's offset curve, at v (1 - r kappa) with kappa = alpha'(s) cos(psi) the curvature along
+        # the heading (the encoders' x' = r (phi_rel' + theta') is that speed); its rate adds
+        # -r v kappa' to v' (kappa' = alpha'' s' cos(psi) - alpha' sin(psi) psi', alpha'' by a central
+        # difference). Off a blend it is xdd_mps2.
+        xdd = self.xdd_mps2
+        if da != 0.0:
+            r, v, sm = self.params.r_wheel_m, self.v_mps, self.s_m
+            t = self.terrain
+            dda = (t.slope_and_gradient(sm + 1e-4)[1] - t.slope_and_gradient(sm - 1e-4)[1]) * 5e3
+            kd = dda * v * cp * cp - da * math.sin(self.psi_rad) * self.yaw_rate_rps
+            xdd = xdd * (1.0 - r * da * cp) - r * v * kd
+        self.axle_xdd_mps2 = xdd
         self.phi_rel_r_rad = self._roll_r - ths
         self.phi_rel_l_rad = self._roll_l - ths
         hdq = 0.5 * self.params.d_track_m * self.yaw_rate_rps

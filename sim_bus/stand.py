@@ -144,6 +144,7 @@ class StandWorld:
         "tau_r_applied_nm",
         "tau_l_applied_nm",
         "xdd_mps2",
+        "axle_xdd_mps2",
         "thetadd_rps2",
         "psidd_rps2",
         "hand_turns",
@@ -188,7 +189,7 @@ class StandWorld:
         """Time zero, body level, wheels at rest with the encoders at zero, torques zero."""
         self.t_s = 0.0
         self.x_m = self.psi_rad = self.v_mps = self.yaw_rate_rps = self.s_m = self.y_m = self.alpha_rad = 0.0
-        self.xdd_mps2 = self.psidd_rps2 = 0.0
+        self.xdd_mps2 = self.axle_xdd_mps2 = self.psidd_rps2 = 0.0
         self.phi_rel_r_rad = self.phi_rel_l_rad = 0.0
         self.wheel_rate_rel_r_rps = self.wheel_rate_rel_l_rps = 0.0
         self.tau_r_applied_nm = self.tau_l_applied_nm = 0.0
