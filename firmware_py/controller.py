@@ -22,6 +22,7 @@ from .model import NominalModel
 from .observer import AuxNdob, FilteredNdob
 from .params import MODES, ControllerParams, ParamError, RobotParams
 from .pid import Pid
+from .slip import SlipDetector
 
 MODE_PID, MODE_NDOB, MODE_PITCHREF = 0, 1, 2  # checked against the DBC (firmware_py/loop.py)
 
@@ -47,6 +48,9 @@ class Controller:
         "pid_pitch",
         "pid_yaw",
         "bleed_keep",
+        "slip",
+        "slip_hist",
+        "slip_hist_i",
         # Outputs of the last step
         "torque_r_nm",
         "torque_l_nm",
@@ -61,6 +65,7 @@ class Controller:
         "tipped",
         "input_fault",
         "steps",
+        "slipping",  # slip declared this step (firmware_py/slip.py): the observer's estimate was held
         "observer_frozen",  # True: step() leaves the observer as it is (a predicted tick, firmware_py/predictor.py)
     )
 
@@ -103,6 +108,23 @@ class Controller:
         tau = params.standstill_bleed_tau_s
         # per tick, the part of the velocity integral kept while standing: exp(-dt / tau)
         self.bleed_keep = math.exp(-dt / tau) if tau > 0.0 else 1.0
+        #: the slip detector (ControllerParams.slip_threshold_mps > 0), else None
+        self.slip = (
+            SlipDetector(
+                params.slip_threshold_mps,
+                params.slip_hold_s,
+                params.slip_leak_s,
+                params.slip_imu_height_m,
+                robot.g_mps2,
+                dt,
+            )
+            if params.slip_threshold_mps > 0.0
+            else None
+        )
+        #: the estimates of the last slip_rollback_s (3 floats a tick, a ring): slip rolls the estimate
+        #: back to the oldest, from before the observer began to read the slip as a disturbance
+        self.slip_hist = [0.0] * (3 * max(1, int(round(params.slip_rollback_s / dt))))
+        self.slip_hist_i = 0
         self.reset()
 
     @property
@@ -134,7 +156,21 @@ class Controller:
         self.tipped = False
         self.input_fault = False
         self.observer_frozen = False
+        self.slipping = False
+        if self.slip is not None:
+            self.slip.reset()
+        h = self.slip_hist
+        for i in range(len(h)):
+            h[i] = 0.0
+        self.slip_hist_i = 0
         self.steps = 0
+
+    def accel_sample(self, acc_x_mps2: float) -> None:
+        """The IMU's newest specific force along the body's x axis, in m/s^2 (``ImuAccel_AccX``), for
+        the slip detector; ignored where it is off."""
+        sd = self.slip
+        if sd is not None:
+            sd.accel(acc_x_mps2)
 
     def hold(self, periods: int = 1) -> None:
         """Control periods without a step (feedback lost, or ticks skipped after a stall): the
@@ -178,10 +214,31 @@ class Controller:
         psid = est.yaw_rate_rps
         v = est.v_mps
 
-        # The observer sees the torque that acted over the last period.
+        # The observer sees the torque that acted over the last period; a slipping wheel's
+        # velocity is no evidence of a disturbance, so through slip the estimate is held.
         obs = self.observer
-        if not self.observer_frozen:
-            obs.update(theta, v, thd, psid, self.torque_r_nm, self.torque_l_nm)
+        sd = self.slip
+        if sd is None:
+            slipping = False
+            if not self.observer_frozen:
+                obs.update(theta, v, thd, psid, self.torque_r_nm, self.torque_l_nm)
+        else:
+            slipping = sd.update(v, theta, thd)
+            hist = self.slip_hist
+            i = self.slip_hist_i  # the oldest entry, overwritten below
+            if slipping:
+                if not self.slipping:  # onset: back to the estimate of slip_rollback_s ago
+                    obs.restore(hist[i], hist[i + 1], hist[i + 2])
+                obs.hold(theta, v, thd, psid)
+            else:
+                if not self.observer_frozen:
+                    obs.update(theta, v, thd, psid, self.torque_r_nm, self.torque_l_nm)
+                hist[i] = obs.d1
+                hist[i + 1] = obs.d2
+                hist[i + 2] = obs.d3
+                i += 3
+                self.slip_hist_i = 0 if i >= len(hist) else i
+        self.slipping = slipping
         d1, d2, d3 = obs.d1, obs.d2, obs.d3
         self.d1, self.d2, self.d3 = d1, d2, d3
 
@@ -200,7 +257,9 @@ class Controller:
 
         v_ref = self.v_ref_limiter.update(v_ref_mps)
         self.v_ref_mps = v_ref
-        e_v = v - v_ref
+        # through slip the velocity loop takes the body's velocity (the encoders' less what the wheels
+        # gained on the accelerometer): on the wheels' it would answer their spin-up with more torque
+        e_v = 0.0 if slipping else v - v_ref
         e_th = theta - theta_ref
         e_psi = yaw_rate_ref_rps - psid
         pv, pp, py = self.pid_vel, self.pid_pitch, self.pid_yaw
@@ -208,7 +267,7 @@ class Controller:
         # zero, the velocity integral (a position error) decays; the observer holds the slope.
         keep = self.bleed_keep if mode == MODE_PITCHREF and STOP_CMD_NEG_MPS < v_ref_mps < STOP_CMD_MPS else 1.0
         iv, ip, iy = pv.integral, pp.integral, py.integral
-        u_long = pv.update(e_v, False, keep) + pp.update_with_rate(e_th, thd)
+        u_long = pv.update(e_v, slipping, keep) + pp.update_with_rate(e_th, thd)
         u_psi = py.update(e_psi)
 
         # Eq. 13 mixing, then the compensation

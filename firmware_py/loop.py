@@ -149,6 +149,9 @@ class FirmwareLoop:
         self.counter_masks = [(1 << s.length) - 1 for s in self.st_counters.signals]
         self.tm_ref, self.tm_dist, self.tm_torque = c["TelemRef"], c["TelemDist"], c["TelemTorque"]
         self.id_imu, self.id_drive = c["ImuMotion"].frame_id, c["DriveCmd"].frame_id
+        #: ImuAccel is read only for the slip detector (ControllerParams.slip_threshold_mps > 0) and
+        #: only from the CAN IMU (a serial IMU's accelerations are not wired to it); -1: not read
+        self.id_accel = c["ImuAccel"].frame_id if controller.slip is not None and serial_imu is None else -1
         twip_drive_ids = {
             c[n].frame_id for side in "RL" for n in (f"MotorCmd_{side}", f"MotorFb_{side}", f"MotorStatus_{side}")
         }
@@ -165,6 +168,7 @@ class FirmwareLoop:
         used = {
             *self.drive_of,
             self.id_imu if serial_imu is None else self.id_serial,
+            *((self.id_accel,) if self.id_accel >= 0 else ()),
             self.id_drive,
             self.id_marker,
             *self.hb_ids,
@@ -280,6 +284,11 @@ class FirmwareLoop:
             return 0
         if aid == self.id_imu:
             return FB_IMU if self.imu.on_motion(data, k8) else 0
+        if aid == self.id_accel:
+            m = self.imu
+            if m.on_accel(data):
+                self.ctrl.accel_sample(m.acc_x_mps2)
+            return 0
         if aid == self.id_drive:
             if self.host.on_drive(data):
                 sup = self.sup  # the host is alive (Supervisor.host_seen, inline: every tick)
@@ -460,6 +469,7 @@ class FirmwareLoop:
                 h.v_ref_mps,
                 h.yaw_rate_ref_rps,
             )
+            self.sup.slipping = c.slipping  # the encoder check's, next tick (firmware_py/supervision.py)
             if self.ride_through:
                 pr.anchor(m.pitch_rad, m.pitch_rate_rps, m.yaw_rate_rps, r.position_rad, l.position_rad, c.v_est_mps)
         if c.input_fault:

@@ -361,6 +361,12 @@ def main(argv=None) -> int:
             bus.shutdown()
             print(f"twip-fw: error: --imu-port {args.imu_port}: {e}", file=sys.stderr)
             return 2
+        if params.slip_threshold_mps > 0.0:
+            print(
+                f"twip-fw: warning: slip_threshold_mps {params.slip_threshold_mps:g}: the slip hold reads the CAN "
+                f"IMU's ImuAccel; --imu {args.imu}'s accelerations are not wired to it, so it never declares slip",
+                file=sys.stderr,
+            )
 
     try:
         drives = make_drives(

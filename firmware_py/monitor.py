@@ -122,6 +122,15 @@ class EncoderMonitor:
         self.gyro_yaw = 0.0
         self.implausible = False
 
+    def restart(self, wheel_r: float, wheel_l: float) -> None:
+        """Drop the window in progress; the next starts from these wheel angles (the wheels slip:
+        their odometry is no evidence against the encoders)."""
+        self.n = 0
+        self.wheel_yaw = self.gyro_yaw = 0.0
+        self.prev_r = wheel_r
+        self.prev_l = wheel_l
+        self.primed = True
+
     def update(self, wheel_r: float, wheel_l: float, yaw_rate: float, periods: int) -> bool:
         if self.primed:
             self.wheel_yaw += self.k * ((wheel_r - self.prev_r) - (wheel_l - self.prev_l))

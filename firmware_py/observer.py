@@ -1,6 +1,7 @@
 """Nonlinear disturbance observers for M q'' + N(q, q') = B tau + D (N = C q' + G).
 
-Two forms, one interface (``reset()``, ``update(theta, xd, thd, psid, tau_r, tau_l)``, estimates
+Two forms, one interface (``reset()``, ``update(theta, xd, thd, psid, tau_r, tau_l)``, ``hold(theta,
+xd, thd, psid)`` for a period whose evidence is not to be believed (wheel slip), estimates
 ``d1`` (N), ``d2`` (N m), ``d3`` (N m)):
 
 - ``AuxNdob``: Chen's auxiliary-variable observer (the seed's ref. [29]), no acceleration:
@@ -46,8 +47,9 @@ class AuxNdob:
         p2 = y * (m12_0 * xd + m22 * thd)
         p3 = y * m.m33_0 * psid
         if not self.primed:
-            # Start from D^ = 0: no estimate before any evidence.
-            self.z1, self.z2, self.z3 = -p1, -p2, -p3
+            # Start from the estimate as it stands: D^ = 0 after reset() (no estimate before any
+            # evidence), the held D^ after hold() (z re-based on the velocities of now).
+            self.z1, self.z2, self.z3 = self.d1 - p1, self.d2 - p2, self.d3 - p3
             self.primed = True
         m.update(theta, xd, thd, psid)
         ts = tau_r + tau_l
@@ -67,6 +69,17 @@ class AuxNdob:
         self.d1 = self.z1 + p1
         self.d2 = self.z2 + p2
         self.d3 = self.z3 + p3
+
+    def hold(self, theta: float, xd: float, thd: float, psid: float) -> None:
+        """A period in which the estimate is held (wheel slip, ``firmware_py/slip.py``): D^ stays as it
+        is, and the next update goes on from it (z is re-based on that update's velocities, since
+        D^ = z + Y q' would otherwise jump by Y times the velocity change over the hold)."""
+        self.primed = False
+
+    def restore(self, d1: float, d2: float, d3: float) -> None:
+        """Set the estimate back to an earlier one (the slip hold's roll-back); held from here."""
+        self.d1, self.d2, self.d3 = d1, d2, d3
+        self.primed = False
 
 
 class FilteredNdob:
@@ -103,3 +116,16 @@ class FilteredNdob:
         self.d1 = self.q1.update(r1)
         self.d2 = self.q2.update(r2)
         self.d3 = self.q3.update(r3)
+
+    def hold(self, theta: float, xd: float, thd: float, psid: float) -> None:
+        """A period in which the estimate is held (wheel slip): D^ stays; the accelerations' filtered
+        differences start again at the next update (from zero: the slip's accelerations are not carried
+        into the first residual after it)."""
+        self.acc_x.reset()
+        self.acc_th.reset()
+        self.acc_psi.reset()
+
+    def restore(self, d1: float, d2: float, d3: float) -> None:
+        """Set the estimate back to an earlier one (the slip hold's roll-back)."""
+        self.q1.y, self.q2.y, self.q3.y = d1, d2, d3
+        self.d1, self.d2, self.d3 = d1, d2, d3

@@ -151,6 +151,18 @@ class ControllerParams:
     theta_ref_rate_limit_rps: float = 3.0  # in rad/s
     theta_ref_limit_rad: float = 0.6  # |theta_ref| bound; the asin argument is clamped to sin of it, in rad
 
+    # Slip hold (firmware_py/slip.py, docs/worlds.md "Slip hold"): while the encoders' forward velocity
+    # has gained on the accelerometer's by more than slip_threshold_mps, the wheels slip and the
+    # observer's estimate is held (a slipping wheel reads as a huge disturbance). 0: off, the default
+    # (its effect is measured in docs/worlds.md). Needs the IMU's accelerations (ImuAccel).
+    slip_threshold_mps: float = 0.0  # in m/s
+    slip_hold_s: float = 0.1  # slip stays declared this long after it was last seen, in s
+    slip_leak_s: float = 0.3  # leak time constant of the slip integral (forgets bias and scale errors), in s
+    slip_imu_height_m: float = 0.10  # the accelerometer above the axle along the body axis, in m
+    # the estimate goes back to its value this long before slip was declared (the observer has begun
+    # to read the slip as a disturbance by the time the test fires), in s
+    slip_rollback_s: float = 0.05
+
     tip_over_rad: float = 0.8  # |pitch| beyond this is a fall: torque off, in rad
     encoder_counts_per_rev: int = 16384  # encoder resolution (for reference; inputs are in rad)
 
@@ -184,6 +196,11 @@ class ControllerParams:
                 "accel_cutoff_hz": (0.1, None, "Hz"),
                 "theta_ref_rate_limit_rps": (0.001, 100.0, "rad/s"),
                 "theta_ref_limit_rad": (0.0, 1.3, "rad"),
+                "slip_threshold_mps": (0.0, 10.0, "m/s"),
+                "slip_hold_s": (0.0, 10.0, "s"),
+                "slip_leak_s": (0.01, 60.0, "s"),
+                "slip_imu_height_m": (-2.0, 2.0, "m"),
+                "slip_rollback_s": (0.0, 1.0, "s"),
                 "tip_over_rad": (0.05, 1.5, "rad"),
                 "encoder_counts_per_rev": (1, 1 << 24, "counts"),
             },
@@ -228,6 +245,11 @@ class SafetyParams:
     imu_jump_window: int = 50  # in ticks
     encoder_window_ticks: int = 50  # window of the wheel-odometry vs gyro yaw check, in ticks
     encoder_mismatch_rad: float = 0.05  # |yaw from the wheels - yaw from the gyro| over the window, in rad
+    # while the controller's slip hold (ControllerParams.slip_threshold_mps) declares wheel slip, the
+    # wheels' odometry cannot match the gyro, and the encoder check skips its windows, for at most this
+    # long in a row; a stuck encoder reads as slip for about 0.6 s (the slip integral leaks), then is
+    # caught as before (docs/safety.md "Slip hold"). Without the slip hold nothing is skipped
+    encoder_slip_pause_s: float = 2.0  # in s
     driver_torque_min_nm: float = 1.0  # commands above this must show up in MotorStatus torque, in N m
     driver_torque_frames: int = 4  # MotorStatus frames in a row below 20 % of the command: a dead driver
     # a torque command the kernel refuses (ENOBUFS: the CAN transmit queue is full) never reaches
@@ -264,6 +286,7 @@ class SafetyParams:
                 "imu_jump_window": (1, 100000, "ticks"),
                 "encoder_window_ticks": (2, 100000, "ticks"),
                 "encoder_mismatch_rad": (1e-4, 10.0, "rad"),
+                "encoder_slip_pause_s": (0.0, 60.0, "s"),
                 "driver_torque_min_nm": (0.0, 100.0, "N m"),
                 "driver_torque_frames": (1, 1000, "frames"),
                 "max_refused_ticks": (0, 100000, "ticks"),

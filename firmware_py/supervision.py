@@ -67,6 +67,10 @@ class Supervisor:
         "host_timeouts",
         "heartbeat_timeouts",
         "wall_check",
+        "slipping",
+        "slip_pause_ticks",
+        "slip_pause_left",
+        "slip_skipped_ticks",
     )
 
     def __init__(
@@ -92,6 +96,12 @@ class Supervisor:
         self.max_missed = max(sp.max_missed_ticks, self.ride_through_ticks)
         self.imu_monitor = ImuMonitor(sp, period_s)
         self.enc_monitor = EncoderMonitor(sp, r_wheel_m, d_track_m, period_s)
+        #: the controller declared wheel slip at its last step (the loop sets it; firmware_py/slip.py):
+        #: the encoder check skips its windows, at most slip_pause_ticks in a row
+        self.slipping = False
+        self.slip_pause_ticks = int(sp.encoder_slip_pause_s * rate_hz + 1e-9)
+        self.slip_pause_left = self.slip_pause_ticks
+        self.slip_skipped_ticks = 0  # ticks the encoder check skipped for slip (not reset)
         self.tq_r = TorqueMonitor(sp)
         self.tq_l = TorqueMonitor(sp)
         self.miss_r = self.miss_l = self.miss_imu = 0
@@ -184,8 +194,15 @@ class Supervisor:
         else:
             self.imu_gap += 1
         if got == FB_ALL:
-            if self.enc_monitor.update(r.position_rad, l.position_rad, m.yaw_rate_rps, self.enc_gap):
-                sm.trip(S.F_ENCODER_IMPLAUSIBLE)
+            if self.slipping and self.slip_pause_left > 0:
+                self.slip_pause_left -= 1
+                self.slip_skipped_ticks += 1
+                self.enc_monitor.restart(r.position_rad, l.position_rad)
+            else:
+                if not self.slipping:
+                    self.slip_pause_left = self.slip_pause_ticks
+                if self.enc_monitor.update(r.position_rad, l.position_rad, m.yaw_rate_rps, self.enc_gap):
+                    sm.trip(S.F_ENCODER_IMPLAUSIBLE)
             self.enc_gap = 1
         else:
             self.enc_gap += 1
@@ -223,5 +240,7 @@ class Supervisor:
         self.imu_monitor.reset()
         self.imu_wheels_primed = False
         self.enc_monitor.reset()
+        self.slipping = False
+        self.slip_pause_left = self.slip_pause_ticks
         self.tq_r.reset()
         self.tq_l.reset()

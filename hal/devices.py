@@ -22,6 +22,7 @@ MOTOR_CMD_FIELDS = ("Crc", "Alive", "Mode", "TorqueCmd", "Tick")
 MOTOR_FB_FIELDS = ("Crc", "Alive", "State", "Position", "Velocity", "Tick")
 MOTOR_STATUS_FIELDS = ("TorqueMeas", "Faults", "BusVoltage", "Temperature", "Tick")
 IMU_MOTION_FIELDS = ("Crc", "Alive", "Status", "Pitch", "PitchRate", "YawRate", "Tick")
+IMU_ACCEL_FIELDS = ("Crc", "Alive", "AccX", "AccY", "AccZ", "Roll")
 DRIVE_CMD_FIELDS = ("Crc", "Alive", "Mode", "Enable", "EStop", "VelRef", "YawRateRef", "FaultReset")
 _TWO_PI = 2.0 * math.pi
 _INT24 = 1 << 24
@@ -175,11 +176,14 @@ class MotorDriver:
 
 
 class Imu:
-    """The IMU: pitch from the gravity vertical (rad), pitch and yaw rates (rad/s)."""
+    """The IMU: pitch from the gravity vertical (rad), pitch and yaw rates (rad/s); and, where the
+    loop reads ImuAccel, the specific force along the body's x and z axes (m/s^2)."""
 
     __slots__ = (
         "motion",
         "checker",
+        "accel",
+        "accel_checker",
         "max_pitch",
         "max_rate",
         "pitch_rad",
@@ -191,12 +195,21 @@ class Imu:
         "rejected",
         "out_of_range",
         "stale",
+        "acc_x_mps2",
+        "acc_z_mps2",
+        "accel_updates",
+        "accel_rejected",
     )
 
     def __init__(self, codecs: CodecSet, max_pitch_rad: float = 1.5, max_rate_rps: float = 8.0) -> None:
         self.motion = codecs["ImuMotion"]
         self.motion.require_fields(*IMU_MOTION_FIELDS)
         self.checker = E2EChecker(self.motion)
+        self.accel = codecs["ImuAccel"]
+        self.accel.require_fields(*IMU_ACCEL_FIELDS)
+        self.accel_checker = E2EChecker(self.accel)
+        self.accel_updates = 0
+        self.accel_rejected = 0
         self.max_pitch = max_pitch_rad
         self.max_rate = max_rate_rps
         self.updates = 0
@@ -207,8 +220,21 @@ class Imu:
 
     def reset(self) -> None:
         self.pitch_rad = self.pitch_rate_rps = self.yaw_rate_rps = 0.0
+        self.acc_x_mps2 = self.acc_z_mps2 = 0.0
         self.status = _IMU_OK
         self.tick8 = -1
+
+    def on_accel(self, data) -> bool:
+        """Take an ImuAccel frame (specific force along the body's x and z axes, m/s^2; the slip
+        detector's, ``firmware_py/slip.py``); False (and counted) if E2E rejects it."""
+        if self.accel_checker.check(data) not in _GOOD:
+            self.accel_rejected += 1
+            return False
+        _crc, _alive, ax, _ay, az, _roll = self.accel.decode(data)  # IMU_ACCEL_FIELDS
+        self.acc_x_mps2 = ax
+        self.acc_z_mps2 = az
+        self.accel_updates += 1
+        return True
 
     def on_motion(self, data, tick8: int = -1) -> bool:
         """Take an ImuMotion frame; False (and counted) if E2E rejects it, if it is stale (another

@@ -192,3 +192,105 @@ def test_full_tick_with_ride_through_leaves_no_heap_growth():
     assert loop.safety.state == S.BALANCING, S.FAULT_NAMES[loop.safety.fault]
     assert loop.predictor.ticks >= (2 * warm + n) // 3 - 1
     assert growth <= 0 and sum(counts) == 0 and unreachable == 0, (growth, counts, unreachable)
+
+
+def slip_drive(c, k0, n):
+    """Ticks with the slip hold on: the accelerometer every 5th tick (as ImuAccel), and every 400 ticks
+    the wheels spin up for 40 ticks against it, so slip is declared (onset, roll-back, hold, end)."""
+    for k in range(k0, k0 + n):
+        t = k * 0.002
+        if k % 5 == 0:
+            c.accel_sample(0.05 * math.sin(t))
+        spin = 0.5 * min(k % 400, 40) * 0.002 * 40  # rad of extra wheel turn, growing over 40 ticks
+        c.step(0.05 * math.sin(t), 0.05 * math.cos(t), 0.01, 3.0 * t + spin, 3.0 * t + 0.001 + spin, 0.5, 0.1)
+
+
+@pytest.mark.parametrize("observer", ["aux", "filtered"])
+def test_slip_hold_path_allocation_free(observer):
+    """The slip detector, the roll-back ring and the held observer (firmware_py/slip.py) leave nothing
+    behind: the measurement of test_step_allocation_free."""
+    c = Controller(ControllerParams(mode="ndob-pitchref", observer=observer, slip_threshold_mps=0.1))
+    slip_drive(c, 0, 2000)
+    gc.collect()
+    gc.disable()
+    try:
+        slip_drive(c, 2000, 10_000)
+        b0 = sys.getallocatedblocks()
+        b1 = sys.getallocatedblocks()
+        before = sys.getallocatedblocks()
+        slip_drive(c, 12_000, 10_000)
+        after = sys.getallocatedblocks()
+        overhead = b1 - b0
+        tracemalloc.start()
+        slip_drive(c, 22_000, 1000)
+        snap0 = tracemalloc.take_snapshot()
+        slip_drive(c, 23_000, 10_000)
+        snap1 = tracemalloc.take_snapshot()
+        tracemalloc.stop()
+    finally:
+        gc.enable()
+    assert c.slip.events >= 50 and c.slip.ticks > 2000  # the slip path did run
+    assert after - before - overhead <= 0, f"allocated blocks grew by {after - before - overhead}"
+    filt = [tracemalloc.Filter(True, "*firmware_py*")]
+    diff = snap1.filter_traces(filt).compare_to(snap0.filter_traces(filt), "filename")
+    growth = sum(s.size_diff for s in diff)
+    assert growth <= 10 * 24, f"traced growth in firmware_py: {growth} B"
+
+
+def test_full_tick_with_imu_accel_and_the_slip_hold_leaves_no_heap_growth():
+    """Whole firmware ticks with ImuAccel read (the slip hold on): the E2E check and decode of ImuAccel,
+    the detector, the supervisor's encoder check skipping slip. Now and then the accelerometer says the
+    body brakes hard while the wheels keep their speed: slip."""
+    import can
+
+    from firmware_py import safety as S
+    from firmware_py.loop import FirmwareLoop
+    from hal.codec import CodecSet
+    from hal.e2e import E2EProtector
+    from tools.bench.alloc import _blocks_across
+
+    codecs = CodecSet.from_dbc()
+
+    class NullBus:
+        def send(self, msg, timeout=None):
+            return True
+
+        def recv(self, timeout=None):
+            return None
+
+    prot = {n: E2EProtector(codecs[n]) for n in ("MotorFb_R", "MotorFb_L", "ImuMotion", "ImuAccel", "DriveCmd")}
+
+    def frame(name, *values):
+        m = codecs[name].encode(*values)
+        prot[name].protect(m.data)
+        return can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False)
+
+    k0, warm, n = 20_000, 3000, 3000
+    ticks = []
+    for k in range(k0, k0 + 2 * warm + n):
+        t = k * 0.002
+        fr = [
+            frame("DriveCmd", 0, 0, 2, 1, 0, 0.3, 0.0, 0),
+            frame("MotorFb_R", 0, 0, 1, int(2000 * t) % 100_000, 1.0, k & 0xFF),
+            frame("MotorFb_L", 0, 0, 1, int(2000 * t) % 100_000, 1.0, k & 0xFF),
+            frame("ImuMotion", 0, 0, 0, 0.01 * math.sin(t) + 1e-4 * (k % 3), 0.01 * math.cos(t), 0.0, k & 0xFF),
+        ]
+        if k % 5 == 0:
+            fr.append(frame("ImuAccel", 0, 0, -8.0 if k % 1000 < 50 else 0.0, 0.0, 9.81, 0.0))
+        ticks.append(tuple(fr))
+    c = Controller(ControllerParams(slip_threshold_mps=0.1))
+    loop = FirmwareLoop(NullBus(), c, codecs)
+    loop.safety.boot_done()
+    loop.safety.devices_seen()
+    loop.hb_seen.update({nm: 1e18 for nm in loop.hb_seen})
+
+    def run(a, b):
+        for i in range(a, b):
+            loop.step(k0 + i, frames=ticks[i])
+
+    run(0, 2 * warm)
+    growth, counts, unreachable = _blocks_across(lambda: run(2 * warm, 2 * warm + n))
+    assert loop.safety.state == S.BALANCING, S.FAULT_NAMES[loop.safety.fault]
+    assert loop.imu.accel_updates >= (2 * warm + n) // 5 - 1 and c.slip.events >= 5
+    assert loop.sup.slip_skipped_ticks > 0
+    assert growth <= 0 and sum(counts) == 0 and unreachable == 0, (growth, counts, unreachable)

@@ -11,6 +11,7 @@ from collections import deque
 
 from firmware_py.controller import Controller
 from firmware_py.params import ControllerParams, RobotParams
+from sim_bus.devices import IMU_ACCEL_DECIMATION
 from sim_bus.scenarios import Scenario
 from sim_bus.sensors import SensorParams
 from sim_bus.world import make_world, payload_of
@@ -34,9 +35,11 @@ def run(
     controller's model, ``plant_params``: the true robot (a robot file's, ``tools.robotfile``);
     ``world``: "analytic" (the plant) or "mujoco" (the contact world, ``sim_bus.world.make_world``).
     In the mujoco world the record also carries each wheel's slip (``rec.slip_r_mps``, ``rec.slip_l_mps``,
-    in m/s, ``sim_bus.mujoco_world``), which the slip metrics read. ``delay_ticks``: the torques reach
-    the plant that many ticks late (zero torque until the first arrives), a control delay
-    (``tools.campaign``)."""
+    in m/s, ``sim_bus.mujoco_world``), which the slip metrics read. With the slip hold on
+    (``params.slip_threshold_mps``) it carries ``rec.slip_events`` and ``rec.slip_declared_s`` (the
+    controller's slip detector, ``firmware_py/slip.py``); the accelerometer reaches the controller every
+    ``IMU_ACCEL_DECIMATION``-th tick, as ImuAccel on the bus. ``delay_ticks``: the torques reach the
+    plant that many ticks late (zero torque until the first arrives), a control delay (``tools.campaign``)."""
     from dataclasses import replace
 
     params = replace(params or ControllerParams(), mode=mode)
@@ -65,6 +68,8 @@ def run(
             cmd_i += 1
         cmd = cmds[cmd_i]
         m = sensors.sample(plant)
+        if k % IMU_ACCEL_DECIMATION == 0:  # the accelerometer's rate on the bus (ImuAccel)
+            ctrl.accel_sample(m.imu_acc_x_mps2)
         ctrl.step(
             m.imu_pitch_rad,
             m.imu_pitch_rate_rps,
@@ -108,6 +113,10 @@ def run(
         if not math.isfinite(plant.theta_rad):
             rec.fell = True
             break
+    sd = ctrl.slip
+    if sd is not None:  # the slip hold (ControllerParams.slip_threshold_mps): episodes and time declared
+        rec.slip_events = sd.events
+        rec.slip_declared_s = sd.ticks * dt
     if slip:
         rec.slip_r_mps = slip_r[: rec.n]
         rec.slip_l_mps = slip_l[: rec.n]
