@@ -25,17 +25,26 @@ The model (MJCF generated from :class:`sim_bus.plant.PlantParams`, frames of ``d
   tread touches the ground along a line: its two contact points scrub when the robot turns (a yaw
   torque of about mu N w / 2 per wheel), which held the open-loop yaw at 0.012 rad where the point
   contact gives 1.07 rad (1 N m of differential torque for 1 s); the plant has no such term.
-- motors: a ``general`` actuator per wheel (no actuator dynamics), its command clamped at
-  ``motor_torque_limit_nm`` (the saturation) and followed by the plant's first-order lag
-  (``motor_lag_s``), computed here per MuJoCo step: each step applies the exact mean of the lagged
-  torque over it, as the plant's substeps do. (MuJoCo's own ``filterexact`` applies the filter state at
-  the start of each step, a 0.5 ms delay that the unstable pitch amplified into 0.31 rad of open-loop
-  difference over 1 s on 10 deg; with this, 0.006 rad: docs/worlds.md.)
+- motors: per wheel, two ``general`` actuators on its hinge with the same command, clamped at
+  ``motor_torque_limit_nm`` (the saturation): one without dynamics, one ``filterexact`` with
+  ``actearly`` (time constant ``motor_lag_s``), whose gains (:func:`lag_gains`) make their sum, in every
+  MuJoCo step, the exact mean of the plant's first-order lagged torque over that step, as the plant's
+  substeps apply it (tests/test_mujoco_world.py: to 1e-9 N m per step; the same runs as the earlier
+  Python loop per step to 1e-13 rad). ``filterexact`` alone applies the filter state at the start of
+  each step, a 0.5 ms delay that the unstable pitch amplified into 0.31 rad of open-loop difference over
+  1 s on 10 deg; with the exact mean, 0.006 rad: docs/worlds.md.
 - friction as the plant has it: axle viscous friction as joint damping (implicit), axle Coulomb
   ``Tc tanh(w/eps)`` and rolling resistance ``Crr N_i tanh(v_i/eps_v)`` (static loads N_i, as the
-  plant) as explicit forces evaluated at the start of each MuJoCo step.
+  plant; at the hubs along the heading) as explicit forces evaluated at the start of each MuJoCo step;
+  where every tanh is saturated over an advance (argument beyond ``HOLD_TANH_ARG``, tanh = +-1 to the
+  last bit; 95 % of ramp-climb's ticks) they are evaluated once and MuJoCo takes the advance's steps in
+  one call, the same forces to the last bit. Measured and not taken (open-loop pitch difference on
+  10 deg, tolerance 0.01 rad, per step: 0.006): held per 2 ms tick (``friction_per_step = False``)
+  0.036, linearized per tick about its start and integrated implicitly (affine actuator bias) 0.050,
+  linearized per step 0.030.
 - contact: elliptic friction cones (condim 3, no rolling/torsional friction), Newton solver, timestep
-  ``1 / physics_rate_hz``, ``solref = (SOLREF_TIMECONST_S, 1)`` (critically damped, stiff: static
+  ``1 / physics_rate_hz`` (``timestep_s``; an advance of dt takes ``ceil(dt / timestep_s)`` steps of
+  equal length), ``solref = (SOLREF_TIMECONST_S, 1)`` (critically damped, stiff: static
   penetration under the robot's weight below 1 um) and ``solimp = SOLIMP``. The ground geoms have
   ``priority="1"``, so a contact takes the ground's friction (MuJoCo would otherwise take the larger of
   the two geoms', the tyre's default 1, and no patch would be slippery). The tyres start
@@ -58,6 +67,7 @@ it). Never imports ``firmware_py``.
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -68,6 +78,7 @@ from .terrain import Terrain
 __all__ = ["MujocoWorld", "mujoco_available", "DRY_FRICTION", "SOLREF_TIMECONST_S", "SOLIMP"]
 
 DRY_FRICTION = 1.0  # sliding friction coefficient of ground outside any patch (dry asphalt-like)
+HOLD_TANH_ARG = 20.0  # |x| >= this: tanh(x) is +-1 to the last bit (from |x| = 19.07 on)
 SOLREF_TIMECONST_S = 0.002  # contact time constant (4 steps at 2 kHz; MuJoCo wants >= 2 steps)
 SOLIMP = (0.95, 0.99, 0.0005, 0.5, 2.0)  # contact impedance: d0, dwidth, width [m], midpoint, power
 BLEND_CHORD_M = 0.02  # longest chord of a slope blend [m]
@@ -77,6 +88,7 @@ WHEEL_HALF_WIDTH_M = 0.02  # half width of the wheel cylinders [m]
 SOLVER_ITERATIONS = 30
 PROFILE_STEP_M = 0.005  # resolution of the s <-> X table [m]
 START_PENETRATION_M = 1e-6  # the tyres start this far into the ground (about the static penetration)
+_TWO_PI = 2.0 * math.pi
 SLIP_MPS = 0.05  # a wheel counts as slipping above this |slip| [m/s] (tools.metrics)
 
 
@@ -99,6 +111,23 @@ def _import_mujoco():
     import mujoco
 
     return mujoco
+
+
+def lag_gains(lag_s: float, h_s: float) -> tuple[float, float, float]:
+    """Gains ``(k_ctrl, k_act, tau_s)`` of the two actuators per wheel that apply, in each MuJoCo step of
+    ``h_s``, the exact mean of the plant's first-order lag (time constant ``lag_s``) over that step.
+
+    The plant (per substep j, command c held): ``a_{j+1} = c + (a_j - c) e`` with ``e = exp(-h/lag)``, and
+    the substep's torque is the mean ``c + (a_j - c) mf``, ``mf = (lag/h)(1 - e)``. MuJoCo's ``filterexact``
+    actuator with ``actearly`` applies ``a_{j+1}`` (its activation after the step); with
+    ``a_j = c + (a_{j+1} - c)/e`` the mean is ``c (1 - mf/e) + (mf/e) a_{j+1}``: a ``dyntype="none"``
+    actuator of gain ``k_ctrl = 1 - mf/e`` plus a ``filterexact`` one of gain ``k_act = mf/e``, same ctrl.
+    ``lag_s = 0``: (1, 0, 0), no lag (the second actuator has no dynamics and no gain)."""
+    if lag_s <= 0.0:
+        return 1.0, 0.0, 0.0
+    e = math.exp(-h_s / lag_s)
+    mf = (lag_s / h_s) * (1.0 - e)
+    return 1.0 - mf / e, mf / e, float(lag_s)
 
 
 def _quat_mul(a, b):
@@ -138,6 +167,7 @@ class _Profile:
         x0 = float(np.interp(0.0, s, xs)) if 0 < i0 < n else 0.0
         self.s = s
         self.x = xs - x0  # X(0) = 0
+        self._xl, self._sl = self.x.tolist(), self.s.tolist()
         self.s_lo, self.s_hi = s_lo, s_hi
 
     def z(self, s: float) -> float:
@@ -151,7 +181,14 @@ class _Profile:
         return float(np.interp(s, self.s, self.x))
 
     def s_of(self, x: float) -> float:
-        return float(np.interp(x, self.x, self.s))
+        """``np.interp(x, self.x, self.s)`` (the same arithmetic) by bisection on lists: 0.4 us, not 1.4."""
+        xl, sl = self._xl, self._sl
+        j = bisect.bisect_right(xl, x) - 1
+        if j < 0:
+            return sl[0]
+        if j >= len(xl) - 1:
+            return sl[-1]
+        return (sl[j + 1] - sl[j]) / (xl[j + 1] - xl[j]) * (x - xl[j]) + sl[j]
 
     def cuts(self) -> list[float]:
         """Break points of the ground boxes along s."""
@@ -238,6 +275,7 @@ class MujocoWorld:
         terrain: Terrain | None = None,
         features: tuple = (),
         s_range_m: tuple[float, float] = (-30.0, 120.0),
+        timestep_s: float | None = None,
     ) -> None:
         params = PlantParams() if params is None else params
         if not isinstance(params, PlantParams):
@@ -247,6 +285,15 @@ class MujocoWorld:
         self.jit = False
         #: explicit friction re-evaluated every MuJoCo step (True) or once per advance and held (False)
         self.friction_per_step = True
+        #: with friction_per_step: one evaluation per advance where every tanh is saturated (``_saturated``:
+        #: the same forces as per step, to the last bit); False: every step
+        self.hold_saturated_friction = True
+        self.held_advances = 0  # advances that held it
+        #: MuJoCo's longest step [s]: ``timestep_s``, by default the plant's substep 1 / physics_rate_hz
+        #: (0.5 ms; 1 ms changed the contact scenarios' results: docs/worlds.md, Speed and determinism)
+        self.timestep_s = 1.0 / params.physics_rate_hz if timestep_s is None else float(timestep_s)
+        if not (self.timestep_s > 0.0 and math.isfinite(self.timestep_s)):
+            raise ValueError(f"MujocoWorld.timestep_s: must be a finite number > 0, got {timestep_s!r}")
         self.features = tuple(features)
         self.s_range_m = (float(s_range_m[0]), float(s_range_m[1]))
         self._ref = Plant(params, terrain, jit=False)  # equilibrium, composite body (no integration)
@@ -262,11 +309,13 @@ class MujocoWorld:
         """The MJCF of the current terrain and body (no payload: ``set_payload`` adjusts the body)."""
         p = self.params
         r, d = p.r_wheel_m, p.d_track_m
-        h = 1.0 / p.physics_rate_hz
+        h = self.timestep_s
         assets: list[str] = []
         ground = self._profile.mjcf_ground(assets)
-        dyn = 'dyntype="none"'  # the lag is applied in advance(), as the plant's (exact mean per step)
+        k_ctrl, k_act, tau_lag = lag_gains(p.motor_lag_s, h)
+        lag = f'dyntype="filterexact" dynprm="{tau_lag!r}" actearly="true"' if tau_lag > 0.0 else 'dyntype="none"'
         lim = p.motor_torque_limit_nm
+        rng = f"{-lim!r} {lim!r}"
         damp = p.axle_viscous_nms_per_rad if p.friction_enabled else 0.0
         tc, dw, ws = SOLREF_TIMECONST_S, WHEEL_HALF_WIDTH_M, " ".join(f"{v:.9g}" for v in SOLIMP)
         wheel = (
@@ -295,8 +344,11 @@ class MujocoWorld:
                 "</body>",
                 "</worldbody>",
                 "<actuator>",
-                f'<general name="motor_r" joint="axle_r" {dyn} gainprm="1" ctrlrange="{-lim:.9g} {lim:.9g}"/>',
-                f'<general name="motor_l" joint="axle_l" {dyn} gainprm="1" ctrlrange="{-lim:.9g} {lim:.9g}"/>',
+                *(
+                    f'<general name="{name}_{n}" joint="axle_{n}" {kind} gainprm="{gain!r}" ctrlrange="{rng}"/>'
+                    for name, kind, gain in (("motor", 'dyntype="none"', k_ctrl), ("lag", lag, k_act))
+                    for n in ("r", "l")
+                ),
                 "</actuator>",
                 "</mujoco>",
             ]
@@ -317,7 +369,34 @@ class MujocoWorld:
         self._ql = int(m.jnt_qposadr[mj.mj_name2id(m, mj.mjtObj.mjOBJ_JOINT, "axle_l")])
         self._gid_r = mj.mj_name2id(m, mj.mjtObj.mjOBJ_GEOM, "tyre_r")
         self._gid_l = mj.mj_name2id(m, mj.mjtObj.mjOBJ_GEOM, "tyre_l")
+        self._lagged = m.na == 2  # the lag actuators' activations are the applied (lagged) torques
+        self._ctrl = self.data.ctrl[0:4]  # motor_r, motor_l, lag_r, lag_l
+        # views of the applied forces: the axles' generalized forces, the wheels' forces at their centres
+        assert self._dof_l == self._dof_r + 1 and self._wid_l == self._wid_r + 1
+        self._qfrc_axles = self.data.qfrc_applied[self._dof_r : self._dof_r + 2]
+        self._xfrc_wheels = self.data.xfrc_applied[self._wid_r : self._wid_r + 2, 0:3]
+        self._h = float(m.opt.timestep)
+        self._qpos, self._qvel, self._qacc = self.data.qpos, self.data.qvel, self.data.qacc  # views, fixed
+        self._act = self.data.act
+        p = self.params
+        self._r, self._hd, self._lim = p.r_wheel_m, 0.5 * p.d_track_m, p.motor_torque_limit_nm
+        #: (Tc, 1/eps, 1/eps_v) of the explicit friction; None: friction off
+        self._fric = (
+            (p.axle_coulomb_nm, 1.0 / p.coulomb_smoothing_radps, 1.0 / p.rolling_smoothing_mps)
+            if p.friction_enabled
+            else None
+        )
+        self._y0 = 0.0
+        self._contact = self.data.contact
         self._apply_body(self.payload)
+
+    def _set_timestep(self, h_s: float) -> None:
+        """MuJoCo's timestep ``h_s`` (an advance of dt in n steps: dt / n, as the plant's substeps) and the
+        lag actuators' gains for it (``filterexact`` takes the timestep itself)."""
+        k_ctrl, k_act, _ = lag_gains(self.params.motor_lag_s, h_s)
+        self.model.opt.timestep = h_s
+        self.model.actuator_gainprm[0:4, 0] = (k_ctrl, k_ctrl, k_act, k_act)
+        self._h = h_s
 
     def _apply_body(self, payload: Payload | None) -> None:
         cb = composite_body(self.params, payload)
@@ -418,6 +497,7 @@ class MujocoWorld:
         self.s_m = float(s_m)
         self.psi_rad = float(psi_rad)
         self.theta_rad = th
+        self.alpha_rad = a
         self._update_outputs(0.0)
         self.x_m = 0.0
         self.y_m = 0.0
@@ -433,186 +513,186 @@ class MujocoWorld:
         self._cmd_l = tau_l_nm
 
     def advance(self, dt_s: float) -> None:
-        """Step MuJoCo ``n = max(1, round(dt_s * physics_rate_hz))`` times (its timestep is 1 / rate)."""
+        """Step MuJoCo ``n = max(1, ceil(dt_s / timestep_s))`` times, each step ``dt_s / n`` long (as the
+        plant's substeps are ``dt_s / n``): 4 steps of 0.5 ms per 2 ms tick at the defaults."""
         if not (dt_s > 0.0 and dt_s < math.inf):
             raise ValueError(f"MujocoWorld.advance: dt_s must be a finite number > 0, got {dt_s!r}")
-        p = self.params
-        n = int(round(dt_s * p.physics_rate_hz))
+        n = math.ceil(dt_s / self.timestep_s - 1e-9)  # steps of dt / n <= timestep_s (the contact needs it)
         if n < 1:
             n = 1
+        h = dt_s / n
         dd = self.data
         mj, m = self._mj, self.model
-        lim = p.motor_torque_limit_nm
+        lim = self._lim
         cr = max(-lim, min(lim, self._cmd_r))  # the saturation, then the lag (as the plant)
         cl = max(-lim, min(lim, self._cmd_l))
-        if p.motor_lag_s > 0.0:
-            h = 1.0 / p.physics_rate_hz
-            e = math.exp(-h / p.motor_lag_s)
-            mf = (p.motor_lag_s / h) * (1.0 - e)
-        else:
-            e = mf = 0.0
-        fric = p.friction_enabled
-        if fric:
-            tc, inv_ec = p.axle_coulomb_nm, 1.0 / p.coulomb_smoothing_radps
-            inv_ev = 1.0 / p.rolling_smoothing_mps
-            nr, nl = self._n_r0 * math.cos(self.alpha_rad), self._n_l0 * math.cos(self.alpha_rad)
-            hx = self._hx
-            hd = 0.5 * p.d_track_m
-        qv, qa, xf, ctrl = dd.qvel, dd.qfrc_applied, dd.xfrc_applied, dd.ctrl  # views, fetched once
-        dr, dl, br, bl = self._dof_r, self._dof_l, self._wid_r, self._wid_l
-        tr, tl = self._tau_r, self._tau_l
         v0 = self.v_mps
-        step = mj.mj_step
-        if fric:
-            hx0, hx1, hx2 = hx
-            dq = hd * self.yaw_rate_rps
-        per_step = fric and self.friction_per_step
-        if fric and not per_step:
-            self._friction_forces(qv, qa, xf, dr, dl, br, bl, tc, inv_ec, inv_ev, nr, nl, hx0, hx1, hx2, dq)
-        for _ in range(n):
-            # each step: the exact mean of the lagged torque over it; explicit friction from the step's start
-            ctrl[0] = cr + (tr - cr) * mf
-            ctrl[1] = cl + (tl - cl) * mf
-            if per_step:
-                wr, wl, vx, vy, vz = qv[dr], qv[dl], qv[0], qv[1], qv[2]
-                qa[dr] = -tc * math.tanh(wr * inv_ec)
-                qa[dl] = -tc * math.tanh(wl * inv_ec)
-                v = vx * hx0 + vy * hx1 + vz * hx2
-                fr = -nr * math.tanh((v + dq) * inv_ev)
-                fl = -nl * math.tanh((v - dq) * inv_ev)
-                xf[br, 0] = fr * hx0
-                xf[br, 1] = fr * hx1
-                xf[br, 2] = fr * hx2
-                xf[bl, 0] = fl * hx0
-                xf[bl, 1] = fl * hx1
-                xf[bl, 2] = fl * hx2
-            step(m, dd)
-            tr = cr + (tr - cr) * e
-            tl = cl + (tl - cl) * e
-        self._tau_r, self._tau_l = tr, tl
+        c = self._ctrl  # motor_r, motor_l, lag_r, lag_l: the lag's exact mean, in MuJoCo
+        c[0] = c[2] = cr
+        c[1] = c[3] = cl
+        if self._h != h:
+            self._set_timestep(h)
+        if self._fric is None:
+            mj.mj_step(m, dd, n)
+        else:
+            # axle Coulomb -Tc tanh(w/eps) and rolling resistance -Crr N tanh(v/eps_v) along the heading at the
+            # hubs, explicit, from each step's start velocities (the wheels' yaw part d/2 psi' held per advance)
+            tc, ie, iv = self._fric
+            ca = math.cos(self.alpha_rad)
+            nr, nl = self._n_r0 * ca, self._n_l0 * ca
+            dq = self._hd * self.yaw_rate_rps
+            hx0, hx1, hx2 = self._hx
+            qv, qa, xf = self._qvel, self._qfrc_axles, self._xfrc_wheels
+            dr, dl = self._dof_r, self._dof_l
+            tanh, step = math.tanh, mj.mj_step
+            # saturated (every tanh at +-1 over the whole advance): one evaluation, n steps in one call
+            # friction_per_step False: held over every advance (docs/worlds.md: 0.036 rad instead of 0.006)
+            hold = n > 1 and (
+                not self.friction_per_step or (self.hold_saturated_friction and self._saturated(ie, iv, dq, dt_s))
+            )
+            for _ in range(1 if hold else n):  # element writes: 0.07 us each, a slice write 0.5 to 0.9 us
+                q = qv.tolist()
+                v = q[0] * hx0 + q[1] * hx1 + q[2] * hx2
+                fr = -nr * tanh((v + dq) * iv)
+                fl = -nl * tanh((v - dq) * iv)
+                qa[0] = -tc * tanh(q[dr] * ie)
+                qa[1] = -tc * tanh(q[dl] * ie)
+                xf[0, 0] = fr * hx0
+                xf[0, 1] = fr * hx1
+                xf[0, 2] = fr * hx2
+                xf[1, 0] = fl * hx0
+                xf[1, 1] = fl * hx1
+                xf[1, 2] = fl * hx2
+                step(m, dd, n if hold else 1)
+            self.held_advances += hold
+        if self._lagged:
+            self._tau_r, self._tau_l = self._act.tolist()
+        else:
+            self._tau_r, self._tau_l = cr, cl
         self.t_s += dt_s
         self._update_outputs(0.0)
         self.x_m += 0.5 * (v0 + self.v_mps) * dt_s
 
-    @staticmethod
-    def _friction_forces(qv, qa, xf, dr, dl, br, bl, tc, inv_ec, inv_ev, nr, nl, hx0, hx1, hx2, dq) -> None:
-        """Axle Coulomb and rolling resistance from the current velocities (held until set again)."""
-        wr, wl, vx, vy, vz = qv[dr], qv[dl], qv[0], qv[1], qv[2]
-        qa[dr] = -tc * math.tanh(wr * inv_ec)
-        qa[dl] = -tc * math.tanh(wl * inv_ec)
-        v = vx * hx0 + vy * hx1 + vz * hx2
-        fr = -nr * math.tanh((v + dq) * inv_ev)
-        fl = -nl * math.tanh((v - dq) * inv_ev)
-        xf[br, 0] = fr * hx0
-        xf[br, 1] = fr * hx1
-        xf[br, 2] = fr * hx2
-        xf[bl, 0] = fl * hx0
-        xf[bl, 1] = fl * hx1
-        xf[bl, 2] = fl * hx2
+    def _saturated(self, ie: float, iv: float, dq: float, dt_s: float) -> bool:
+        """Whether every friction term's tanh argument is beyond ``HOLD_TANH_ARG`` at this advance's start and,
+        extrapolated with the last step's accelerations, at its end, on the same side: then tanh is +-1 at
+        every step's start and the per-step evaluation gives the same forces to the last bit."""
+        x = HOLD_TANH_ARG
+        qa = self._qacc.tolist()
+        ur, ul = self.wheel_rate_rel_r_rps * ie, self.wheel_rate_rel_l_rps * ie
+        er, el = ur + qa[self._dof_r] * ie * dt_s, ul + qa[self._dof_l] * ie * dt_s
+        if not ((ur >= x and er >= x) or (ur <= -x and er <= -x)):
+            return False
+        if not ((ul >= x and el >= x) or (ul <= -x and el <= -x)):
+            return False
+        v, dv = self.v_mps, self.xdd_mps2 * dt_s
+        for u, e in (((v + dq) * iv, (v + dv + dq) * iv), ((v - dq) * iv, (v + dv - dq) * iv)):
+            if not ((u >= x and e >= x) or (u <= -x and e <= -x)):
+                return False
+        return True
 
-    def _slip(self, w, by, hx, wr, wl, vx, vy, vz) -> tuple[float, float]:
+    def _slip(self, w0, w1, w2, by0, by1, by2, hx0, hx1, hx2, wr, wl, vx, vy, vz) -> tuple[float, float]:
         """Each tyre's slip [m/s]: the velocity of the tyre's material point at its contact (hub velocity +
         wheel angular velocity x (contact - hub)), its component along the heading in the contact's tangent
-        plane; 0 for a tyre without contact (in the air). 0 for a rolling wheel, whatever the ground's shape."""
-        dd = self.data
-        out = [0.0, 0.0]
-        hd = 0.5 * self.params.d_track_m
-        nc = dd.ncon
+        plane; 0 for a tyre without contact (in the air). 0 for a rolling wheel, whatever the ground's shape.
+        ``w``: the body's angular velocity, ``by`` its axle, ``hx`` the heading (world); ``wr``, ``wl`` the
+        hinge rates; ``v`` the body origin's velocity. A tyre with two contacts (a chord joint, a kerb's
+        edge) takes the last one MuJoCo lists."""
+        con = self._contact
+        geoms = con.geom.tolist()
+        nc = len(geoms)
+        if nc != self.data.ncon:  # the list held is a live view in mujoco 4.2; where not, a fresh one
+            con = self._contact = self.data.contact
+            geoms = con.geom.tolist()
+            nc = len(geoms)
         if nc == 0:
             return 0.0, 0.0
-        con = dd.contact
-        geoms = con.geom.tolist()
         frames = con.frame.tolist()
+        gr, gl = self._gid_r, self._gid_l
+        hd, r = self._hd, self.params.r_wheel_m
+        out = [0.0, 0.0]
         for i in range(nc):
             g1, g2 = geoms[i]
-            if self._gid_r in (g1, g2):
-                k, side, rate = 0, -1.0, wr
-            elif self._gid_l in (g1, g2):
-                k, side, rate = 1, 1.0, wl
+            if g1 == gr or g2 == gr:
+                k, sd, rate = 0, -hd, wr
+            elif g1 == gl or g2 == gl:
+                k, sd, rate = 1, hd, wl
             else:
                 continue
             fr = frames[i]
-            n = (fr[0], fr[1], fr[2])  # from geom1 to geom2
-            if g1 in (self._gid_r, self._gid_l):
-                n = (-n[0], -n[1], -n[2])  # from the ground to the tyre
+            if g1 == gr or g1 == gl:  # the frame's normal points from geom1 to geom2: from the ground to the tyre
+                n0, n1, n2 = -fr[0], -fr[1], -fr[2]
+            else:
+                n0, n1, n2 = fr[0], fr[1], fr[2]
             # hub: the body origin + side d/2 along the axle; its velocity v + w x (hub - origin)
-            ox, oy, oz = side * hd * by[0], side * hd * by[1], side * hd * by[2]
-            vh = (vx + w[1] * oz - w[2] * oy, vy + w[2] * ox - w[0] * oz, vz + w[0] * oy - w[1] * ox)
-            ww = (w[0] + rate * by[0], w[1] + rate * by[1], w[2] + rate * by[2])  # the wheel's, in the world
-            r = self.params.r_wheel_m
-            q = (-r * n[0], -r * n[1], -r * n[2])  # contact - hub
-            vc = (
-                vh[0] + ww[1] * q[2] - ww[2] * q[1],
-                vh[1] + ww[2] * q[0] - ww[0] * q[2],
-                vh[2] + ww[0] * q[1] - ww[1] * q[0],
-            )
-            vn = vc[0] * n[0] + vc[1] * n[1] + vc[2] * n[2]
-            vt = (vc[0] - vn * n[0], vc[1] - vn * n[1], vc[2] - vn * n[2])
-            out[k] = vt[0] * hx[0] + vt[1] * hx[1] + vt[2] * hx[2]
+            o0, o1, o2 = sd * by0, sd * by1, sd * by2
+            ww0, ww1, ww2 = w0 + rate * by0, w1 + rate * by1, w2 + rate * by2  # the wheel's, in the world
+            # contact point velocity: hub velocity + ww x q with q = -r n (contact - hub)
+            q0, q1, q2 = -r * n0, -r * n1, -r * n2
+            c0 = vx + w1 * o2 - w2 * o1 + ww1 * q2 - ww2 * q1
+            c1 = vy + w2 * o0 - w0 * o2 + ww2 * q0 - ww0 * q2
+            c2 = vz + w0 * o1 - w1 * o0 + ww0 * q1 - ww1 * q0
+            cn = c0 * n0 + c1 * n1 + c2 * n2
+            out[k] = (c0 - cn * n0) * hx0 + (c1 - cn * n1) * hx1 + (c2 - cn * n2) * hx2
         return out[0], out[1]
 
-    def _update_outputs(self, _unused: float) -> None:
-        """Truth in the plant's terms from MuJoCo's state (see the module docstring)."""
-        dd = self.data
-        p = self.params
-        qp = dd.qpos.tolist()
-        qv = dd.qvel.tolist()
+    def _update_outputs(self, _unused: float = 0.0) -> None:
+        """Truth in the plant's terms from MuJoCo's state (see the module docstring). Scalar Python on
+        lists read once (a numpy scalar access costs about as much as ten float operations)."""
+        qp = self._qpos.tolist()
+        qv = self._qvel.tolist()
         px, py = qp[0], qp[1]
         qw, qx, qy, qz = qp[3], qp[4], qp[5], qp[6]
         # body axes in the world (columns of the rotation matrix)
-        by = (2.0 * (qx * qy - qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz + qw * qx))
-        bz = (2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy))
-        bx = (1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy + qw * qz), 2.0 * (qx * qz - qw * qy))
+        bx0, bx1, bx2 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy + qw * qz), 2.0 * (qx * qz - qw * qy)
+        by0, by1, by2 = 2.0 * (qx * qy - qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz + qw * qx)
+        bz0, bz1, bz2 = 2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
         # profile position under the axle: the contact lies r along -N.z from the axle
-        r = p.r_wheel_m
-        a = self.terrain.slope_rad(self.s_m)
-        s = self._profile.s_of(px + r * math.sin(a))
+        s = self._profile.s_of(px + self._r * math.sin(self.alpha_rad))  # alpha_rad: the slope at s_m
         a = self.terrain.slope_rad(s)
         sa, ca = math.sin(a), math.cos(a)
-        nx, nz = (ca, 0.0, sa), (-sa, 0.0, ca)
-        # heading frame: axle projected on the slope plane
-        k = by[0] * nz[0] + by[2] * nz[2]
-        hy = (by[0] - k * nz[0], by[1], by[2] - k * nz[2])
-        nh = math.sqrt(hy[0] * hy[0] + hy[1] * hy[1] + hy[2] * hy[2]) or 1.0
-        hy = (hy[0] / nh, hy[1] / nh, hy[2] / nh)
-        hx = (hy[1] * nz[2] - hy[2] * nz[1], hy[2] * nz[0] - hy[0] * nz[2], hy[0] * nz[1] - hy[1] * nz[0])
-        self._hx = hx
-        psi = math.atan2(hx[1], hx[0] * nx[0] + hx[2] * nx[2])
-        psi += 2.0 * math.pi * round((self.psi_rad - psi) / (2.0 * math.pi))  # continuous
-        ths = math.atan2(bz[0] * hx[0] + bz[1] * hx[1] + bz[2] * hx[2], bz[0] * nz[0] + bz[1] * nz[1] + bz[2] * nz[2])
-        ths += 2.0 * math.pi * round((self.theta_rad + a - ths) / (2.0 * math.pi))  # continuous, as the plant's
-        # angular velocity: free joint qvel[3:6] is in the body frame; express along H.y and N.z
-        wlx, wly, wlz = float(qv[3]), float(qv[4]), float(qv[5])
-        w = (
-            bx[0] * wlx + by[0] * wly + bz[0] * wlz,
-            bx[1] * wlx + by[1] * wly + bz[1] * wlz,
-            bx[2] * wlx + by[2] * wly + bz[2] * wlz,
-        )
-        v = float(qv[0]) * hx[0] + float(qv[1]) * hx[1] + float(qv[2]) * hx[2]
-        thd = w[0] * hy[0] + w[1] * hy[1] + w[2] * hy[2]
-        psid = w[0] * nz[0] + w[2] * nz[2]
+        # slope frame: N.x = (ca, 0, sa), N.z = (-sa, 0, ca); heading frame: axle projected on the slope plane
+        k = -by0 * sa + by2 * ca
+        hy0, hy1, hy2 = by0 + k * sa, by1, by2 - k * ca
+        nh = math.sqrt(hy0 * hy0 + hy1 * hy1 + hy2 * hy2) or 1.0
+        hy0, hy1, hy2 = hy0 / nh, hy1 / nh, hy2 / nh
+        hx0, hx1, hx2 = hy1 * ca, -hy2 * sa - hy0 * ca, hy1 * sa  # hy x N.z
+        self._hx = (hx0, hx1, hx2)
+        psi = math.atan2(hx1, hx0 * ca + hx2 * sa)
+        d = self.psi_rad - psi
+        if d > math.pi or d < -math.pi:  # continuous
+            psi += _TWO_PI * round(d / _TWO_PI)
+        ths = math.atan2(bz0 * hx0 + bz1 * hx1 + bz2 * hx2, -bz0 * sa + bz2 * ca)
+        d = self.theta_rad + a - ths
+        if d > math.pi or d < -math.pi:  # continuous, as the plant's
+            ths += _TWO_PI * round(d / _TWO_PI)
+        # angular velocity: free joint qvel[3:6] is in the body frame; in the world, along H.y and N.z
+        wlx, wly, wlz = qv[3], qv[4], qv[5]
+        w0 = bx0 * wlx + by0 * wly + bz0 * wlz
+        w1 = bx1 * wlx + by1 * wly + bz1 * wlz
+        w2 = bx2 * wlx + by2 * wly + bz2 * wlz
+        vx, vy, vz = qv[0], qv[1], qv[2]
         self.s_m = s
         self.alpha_rad = a
         self.psi_rad = psi
         self.theta_rad = ths - a
-        self.v_mps = v
-        self.theta_rate_rps = thd
-        self.yaw_rate_rps = psid
-        self.y_m = py - getattr(self, "_y0", 0.0)
-        self.phi_rel_r_rad = float(qp[self._qr])
-        self.phi_rel_l_rad = float(qp[self._ql])
-        wr, wl = float(qv[self._dof_r]), float(qv[self._dof_l])
+        self.v_mps = vx * hx0 + vy * hx1 + vz * hx2
+        self.theta_rate_rps = w0 * hy0 + w1 * hy1 + w2 * hy2
+        self.yaw_rate_rps = -w0 * sa + w2 * ca
+        self.y_m = py - self._y0
+        self.phi_rel_r_rad = qp[self._qr]
+        self.phi_rel_l_rad = qp[self._ql]
+        wr, wl = qv[self._dof_r], qv[self._dof_l]
         self.wheel_rate_rel_r_rps = wr
         self.wheel_rate_rel_l_rps = wl
-        self.slip_r_mps, self.slip_l_mps = self._slip(w, by, hx, wr, wl, float(qv[0]), float(qv[1]), float(qv[2]))
+        self.slip_r_mps, self.slip_l_mps = self._slip(w0, w1, w2, by0, by1, by2, hx0, hx1, hx2, wr, wl, vx, vy, vz)
         self.tau_r_applied_nm = self._tau_r
         self.tau_l_applied_nm = self._tau_l
-        qa = dd.qacc.tolist()
-        al = (
-            bx[0] * qa[3] + by[0] * qa[4] + bz[0] * qa[5],
-            bx[1] * qa[3] + by[1] * qa[4] + bz[1] * qa[5],
-            bx[2] * qa[3] + by[2] * qa[4] + bz[2] * qa[5],
-        )
-        self.xdd_mps2 = float(qa[0] * hx[0] + qa[1] * hx[1] + qa[2] * hx[2])
-        self.thetadd_rps2 = float(al[0] * hy[0] + al[1] * hy[1] + al[2] * hy[2])
-        self.psidd_rps2 = float(al[0] * nz[0] + al[2] * nz[2])
+        qa = self._qacc.tolist()
+        a3, a4, a5 = qa[3], qa[4], qa[5]
+        al0 = bx0 * a3 + by0 * a4 + bz0 * a5
+        al1 = bx1 * a3 + by1 * a4 + bz1 * a5
+        al2 = bx2 * a3 + by2 * a4 + bz2 * a5
+        self.xdd_mps2 = qa[0] * hx0 + qa[1] * hx1 + qa[2] * hx2
+        self.thetadd_rps2 = al0 * hy0 + al1 * hy1 + al2 * hy2
+        self.psidd_rps2 = -al0 * sa + al2 * ca

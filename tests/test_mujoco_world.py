@@ -257,3 +257,167 @@ def test_twip_sim_refuses_contact_ground_on_the_analytic_world(capsys):
 
     assert main(["kerb"]) == 2  # before any bus is opened
     assert "--world mujoco" in capsys.readouterr().err
+
+
+def _lag_errors(w, commands, dt_s):
+    """Per advance of one MuJoCo step: |MuJoCo's actuator torque on each axle - the plant's exact mean of
+    the lagged torque over that step| and |the applied (lagged) torque - the plant's lag state|, in N m."""
+    p = w.params
+    lim = p.motor_torque_limit_nm
+    e = math.exp(-dt_s / p.motor_lag_s)
+    mf = (p.motor_lag_s / dt_s) * (1.0 - e)
+    a = [0.0, 0.0]
+    mean_err = state_err = 0.0
+    for cr, cl in commands:
+        w.command_torque(cr, cl)
+        w.advance(dt_s)
+        got = (w.data.qfrc_actuator[w._dof_r], w.data.qfrc_actuator[w._dof_l])
+        for i, c in enumerate((cr, cl)):
+            c = max(-lim, min(lim, c))
+            mean_err = max(mean_err, abs(got[i] - (c + (a[i] - c) * mf)))
+            a[i] = c + (a[i] - c) * e
+        state_err = max(state_err, abs(w.tau_r_applied_nm - a[0]), abs(w.tau_l_applied_nm - a[1]))
+    return mean_err, state_err
+
+
+def test_the_lag_in_mujoco_is_the_plants_exact_mean_per_step():
+    """The two actuators per wheel (sim_bus.mujoco_world.lag_gains) apply, in each MuJoCo step, the exact
+    mean of the first-order lagged torque over it, as the plant's substeps do; also at another step length
+    (an advance of 0.3 ms: one step of 0.3 ms, the gains recomputed) and through the saturation."""
+    from sim_bus.mujoco_world import MujocoWorld
+
+    rng = np.random.default_rng(4)
+    commands = [tuple(v) for v in rng.uniform(-15.0, 15.0, (40, 2))]  # beyond the 12 N m limit too
+    for dt in (0.0005, 0.0003):
+        w = MujocoWorld()
+        mean_err, state_err = _lag_errors(w, commands, dt)
+        assert mean_err < 1e-9 and state_err < 1e-9, (dt, mean_err, state_err)
+    # the same check sees MuJoCo's plain filterexact (force from the activation at the step's start, no
+    # actearly): the 0.5 ms delay that gave 0.31 rad of open-loop difference
+    w = MujocoWorld()
+    w.model.actuator_actearly[:] = 0
+    mean_err, _ = _lag_errors(w, commands, 0.0005)
+    assert mean_err > 0.1, mean_err
+
+
+def test_an_advance_is_n_steps_of_dt_over_n():
+    """MuJoCo's time follows the advances whatever their length (the real-time bus server's are of any
+    length): n = ceil(dt / timestep_s) steps of dt / n, never longer than timestep_s (before, n = round(dt
+    / timestep) steps of the timestep: an advance of 0.3 ms ran 0.5 ms of physics)."""
+    from sim_bus.mujoco_world import MujocoWorld
+
+    w = MujocoWorld()
+    assert w.timestep_s == pytest.approx(0.0005)  # the plant's substep
+    t = 0.0
+    for dt in (0.002, 0.0003, 0.0007, 0.0025, 0.002, 0.00001):
+        w.command_torque(1.0, 1.0)
+        w.advance(dt)
+        t += dt
+        n = math.ceil(dt / w.timestep_s - 1e-9)
+        assert w.model.opt.timestep == pytest.approx(dt / n, rel=1e-12) and w.model.opt.timestep <= w.timestep_s
+        assert w.data.time == pytest.approx(t, abs=1e-12) and w.t_s == pytest.approx(t, abs=1e-12)
+    assert MujocoWorld(replace(PlantParams(), physics_rate_hz=4000.0)).timestep_s == pytest.approx(0.00025)
+
+
+def test_the_truth_round_trips_a_reset_state():
+    """reset() writes MuJoCo's state from the plant's quantities; the truth read back (_update_outputs, the
+    frames of the module docstring) gives them again, on a slope, heading across it, moving and turning."""
+    from sim_bus.mujoco_world import MujocoWorld
+    from sim_bus.terrain import Terrain
+
+    w = MujocoWorld(None, Terrain.from_segments(((0.0, 10.0),)), s_range_m=(-10.0, 10.0))
+    state = dict(s_m=0.5, v_mps=0.3, theta_rad=0.1, psi_rad=0.7, theta_rate_rps=0.2, yaw_rate_rps=0.4)
+    w.reset(**state)
+    assert w.alpha_rad == pytest.approx(math.radians(10.0), abs=1e-12)
+    for k, v in state.items():
+        assert getattr(w, k) == pytest.approx(v, abs=2e-6), k  # s_m: the tyres start 1 um into the ground
+    r, hd = w.params.r_wheel_m, 0.5 * w.params.d_track_m
+    assert w.wheel_rate_rel_r_rps == pytest.approx((0.3 + hd * 0.4) / r - 0.2, abs=1e-12)
+    assert w.wheel_rate_rel_l_rps == pytest.approx((0.3 - hd * 0.4) / r - 0.2, abs=1e-12)
+
+
+def test_slip_is_the_contact_points_velocity():
+    """_slip against MuJoCo's own velocity of each wheel at its contact (mj_objectVelocity of the wheel
+    body, shifted to the contact point), along the heading in the contact's tangent plane: spinning
+    wheels on ice, turning."""
+    import mujoco
+
+    from sim_bus.mujoco_world import MujocoWorld
+
+    w = MujocoWorld(None, None, (FrictionPatch(-5.0, 5.0, 0.05),), s_range_m=(-6.0, 6.0))
+    w.reset(v_mps=0.2, yaw_rate_rps=0.5)
+    m, d = w.model, w.data
+    checked = 0
+    for _ in range(60):
+        w.command_torque(4.0, 2.0)
+        w.advance(0.002)
+        mujoco.mj_forward(m, d)  # contacts and body velocities at this state
+        w._update_outputs()
+        hx = np.asarray(w._hx)
+        want = {}
+        for i in range(d.ncon):
+            g1, g2 = int(d.contact.geom1[i]), int(d.contact.geom2[i])
+            for gid, side in ((w._gid_r, "r"), (w._gid_l, "l")):
+                if gid in (g1, g2):
+                    v6 = np.zeros(6)
+                    mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[gid], v6, 0)  # ang, lin
+                    n = d.contact.frame[i, :3] * (-1.0 if g1 == gid else 1.0)  # from the ground to the tyre
+                    vc = v6[3:] + np.cross(v6[:3], -w.params.r_wheel_m * n)  # the hub is the wheel's centre
+                    want[side] = float((vc - (vc @ n) * n) @ hx)
+        if set(want) != {"r", "l"}:  # a spinning tyre on ice leaves the ground now and then (docs/worlds.md)
+            assert w.slip_r_mps == want.get("r", 0.0) or w.slip_l_mps == want.get("l", 0.0) == 0.0
+            continue
+        if abs(want["r"]) > 0.1 and abs(want["l"]) > 0.05:  # both slip
+            checked += 1
+        assert w.slip_r_mps == pytest.approx(want["r"], abs=1e-9)
+        assert w.slip_l_mps == pytest.approx(want["l"], abs=1e-9)
+    assert checked >= 5
+
+
+def test_profile_s_of_is_np_interp():
+    from sim_bus.mujoco_world import MujocoWorld
+    from sim_bus.terrain import Terrain
+
+    w = MujocoWorld(None, Terrain.from_segments(build("ramp-climb").terrain), s_range_m=(-2.0, 30.0))
+    p = w._profile
+    xs = np.concatenate([np.random.default_rng(0).uniform(p.x[0] - 1.0, p.x[-1] + 1.0, 2000), p.x[:20], p.x[-2:]])
+    assert [p.s_of(float(x)) for x in xs] == np.interp(xs, p.x, p.s).tolist()
+
+
+def test_friction_held_over_saturated_advances_changes_nothing():
+    """Where every tanh of the friction is saturated over an advance (MujocoWorld._saturated), one
+    evaluation and one MuJoCo call of n steps replace the per-step evaluation: the same run to the last bit
+    (ramp-climb, 2 s: the start from rest and the slope blend are not saturated). With the saturation
+    threshold at 2 instead of 20 (tanh 0.96), the held forces differ and the check sees it."""
+    import sim_bus.mujoco_world as MW
+
+    sc = replace(build("ramp-climb"), duration_s=2.0)
+
+    def run(hold):
+        orig = MW.MujocoWorld.__init__
+
+        def init(self, *a, **k):
+            orig(self, *a, **k)
+            self.hold_saturated_friction = hold
+            worlds.append(self)
+
+        worlds = []
+        MW.MujocoWorld.__init__ = init
+        try:
+            rec = inprocess.run(sc, "pid", world="mujoco")
+        finally:
+            MW.MujocoWorld.__init__ = orig
+        return rec, worlds[0].held_advances
+
+    (a, held_a), (b, held_b) = run(False), run(True)
+    assert held_a == 0 and 0.3 * b.n < held_b < b.n
+    for k in ("theta_rad", "v_mps", "x_m", "s_m", "psi_rad"):
+        assert np.array_equal(a[k], b[k]), k
+    old = MW.HOLD_TANH_ARG
+    MW.HOLD_TANH_ARG = 2.0
+    try:
+        c, _ = run(True)
+    finally:
+        MW.HOLD_TANH_ARG = old
+    assert not np.array_equal(a["theta_rad"], c["theta_rad"])
+
