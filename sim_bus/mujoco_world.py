@@ -289,6 +289,9 @@ class MujocoWorld:
         #: the same forces as per step, to the last bit); False: every step
         self.hold_saturated_friction = True
         self.held_advances = 0  # advances that held it
+        #: MuJoCo's integration blew up (its BADQPOS / BADQVEL / BADQACC warning; it resets its data then):
+        #: theta, v and theta' read NaN from there on (a run treats that as a fall), until reset()
+        self.unstable = False
         #: MuJoCo's longest step [s]: ``timestep_s``, by default the plant's substep 1 / physics_rate_hz
         #: (0.5 ms; 1 ms changed the contact scenarios' results: docs/worlds.md, Speed and determinism)
         self.timestep_s = 1.0 / params.physics_rate_hz if timestep_s is None else float(timestep_s)
@@ -466,6 +469,10 @@ class MujocoWorld:
         th = self._ref.theta_rad
         mj, m, dd = self._mj, self.model, self.data
         mj.mj_resetData(m, dd)
+        w = mj.mjtWarning  # live views of MuJoCo's instability warnings' counts
+        self._bad = tuple(dd.warning[int(k)] for k in (w.mjWARN_BADQPOS, w.mjWARN_BADQVEL, w.mjWARN_BADQACC))
+        self._bad_seen = sum(b.number for b in self._bad)
+        self.unstable = False
         p = self.params
         r = p.r_wheel_m
         a = self.terrain.slope_rad(s_m)
@@ -639,6 +646,14 @@ class MujocoWorld:
     def _update_outputs(self, _unused: float = 0.0) -> None:
         """Truth in the plant's terms from MuJoCo's state (see the module docstring). Scalar Python on
         lists read once (a numpy scalar access costs about as much as ten float operations)."""
+        b = self._bad
+        if self.unstable or b[0].number + b[1].number + b[2].number != self._bad_seen:
+            # MuJoCo found a non-finite or huge position, velocity or acceleration and reset its data to the
+            # initial pose (its warning, logged to MUJOCO_LOG.TXT): the run is over, and the truth says so
+            # rather than teleport the robot
+            self.unstable = True
+            self.theta_rad = self.v_mps = self.theta_rate_rps = math.nan
+            return
         qp = self._qpos.tolist()
         qv = self._qvel.tolist()
         px, py = qp[0], qp[1]
@@ -694,5 +709,6 @@ class MujocoWorld:
         al1 = bx1 * a3 + by1 * a4 + bz1 * a5
         al2 = bx2 * a3 + by2 * a4 + bz2 * a5
         self.xdd_mps2 = qa[0] * hx0 + qa[1] * hx1 + qa[2] * hx2
+        self.axle_xdd_mps2 = self.xdd_mps2  # the body frame sits at the axle: the IMU's (sim_bus.sensors)
         self.thetadd_rps2 = al0 * hy0 + al1 * hy1 + al2 * hy2
         self.psidd_rps2 = -al0 * sa + al2 * ca

@@ -249,9 +249,11 @@ class Plant:
     ``t_s, x_m, theta_rad, psi_rad, v_mps, theta_rate_rps, yaw_rate_rps, s_m, y_m, alpha_rad,
     phi_rel_r_rad, phi_rel_l_rad, wheel_rate_rel_r_rps, wheel_rate_rel_l_rps, tau_r_applied_nm,
     tau_l_applied_nm, xdd_mps2, thetadd_rps2, psidd_rps2`` (accelerations evaluated at the current
-    state with the current applied torques). Wheel relative angles are positive when the wheel
-    rolls forward relative to the body, both sides, and are zero at ``reset``. Change the terrain
-    with ``set_terrain`` (the step binds it), the payload with ``set_payload``.
+    state with the current applied torques) and ``axle_xdd_mps2`` (the axle's acceleration along the
+    heading, what the IMU feels: xdd_mps2 but on a slope blend, see ``_update_outputs``). Wheel
+    relative angles are positive when the wheel rolls forward relative to the body, both sides, and
+    are zero at ``reset``. Change the terrain with ``set_terrain`` (the step binds it), the payload
+    with ``set_payload``.
 
     The step is :mod:`sim_bus.kernel`'s: ``jit=None`` takes it compiled where numba is available,
     ``False`` as plain Python (the same floats), ``True`` insists on the compiled form.

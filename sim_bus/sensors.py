@@ -172,7 +172,7 @@ class Sensors:
         # specific force at the IMU (see module doc); accelerations of the quasi-static model, the
         # axle's along the heading (sim_bus.plant.Plant.axle_xdd_mps2: on a slope blend it is not xdd)
         h = p.imu_height_m
-        xdd, thdd = getattr(plant, "axle_xdd_mps2", plant.xdd_mps2), plant.thetadd_rps2
+        xdd, thdd = plant.axle_xdd_mps2, plant.thetadd_rps2
         s, c = math.sin(ths), math.cos(ths)
         sa, ca, cp = math.sin(a), math.cos(a), math.cos(ps)
         g = plant.params.g_mps2

@@ -421,3 +421,21 @@ def test_friction_held_over_saturated_advances_changes_nothing():
         MW.HOLD_TANH_ARG = old
     assert not np.array_equal(a["theta_rad"], c["theta_rad"])
 
+
+def test_a_mujoco_blow_up_reads_as_a_fall_not_a_teleport():
+    """MuJoCo resets its data to the initial pose when its integration blows up (its BADQVEL /
+    BADQACC warning): the world's truth then reads NaN, which a run takes for a fall, until reset()."""
+    from sim_bus.world import make_world
+
+    w, _sensors = make_world(build("ramp-climb"), world="mujoco")
+    w.command_torque(0.0, 0.0)
+    w.advance(0.002)
+    assert not w.unstable and math.isfinite(w.theta_rad)
+    w.data.qvel[0] = 1e12  # a blow-up
+    w.advance(0.002)
+    assert w.unstable and math.isnan(w.theta_rad) and math.isnan(w.v_mps)
+    w.advance(0.002)
+    assert math.isnan(w.theta_rad)
+    w.reset()
+    w.advance(0.002)
+    assert not w.unstable and math.isfinite(w.theta_rad)
