@@ -11,7 +11,9 @@ Prints, from runs made there and then (in one process, ``tools.inprocess``):
   ``sim_bus.scenarios.CONTACT_SCENARIOS`` in the MuJoCo world, with wheel slip; ``--plot DIR`` writes one
   figure per scenario (velocity, pitch and theta_ref, the observer's estimates, wheel slip);
 - the real-time factor (``--rtf``): ramp-climb in one process in each world, one after the other;
-- determinism (``--determinism``): one seed twice in the MuJoCo world, identical metrics.
+- determinism (``--determinism``): one seed twice in the MuJoCo world, identical metrics;
+- the slip hold (``--slip-hold``, issue 17 point 4, ``firmware_py/slip.py``): the sweep's cases, rough ground
+  and ramp-climb / ramp-standstill, each controller with the hold off and on (``SLIP_HOLD_THRESHOLD_MPS``).
 
 Needs the ``mujoco`` package (the sim extra). ``tests/test_mujoco_world.py`` runs the same functions.
 """
@@ -352,6 +354,71 @@ def sweep(modes=MODES) -> list[dict]:
     return rows
 
 
+#: the slip hold's threshold (ControllerParams.slip_threshold_mps) that did best in the MuJoCo world: of 0.1,
+#: 0.2 and 0.3 m/s, 0.1 kept the most robots up (docs/worlds.md "Slip hold"); the largest |s| of a run
+#: without slip there is 0.02 m/s
+SLIP_HOLD_THRESHOLD_MPS = 0.1
+#: the slip hold's cases: the sweep's, rough ground, and two of the paper's scenarios (no slip: unchanged)
+SLIP_HOLD_EXTRA = (("rough", None, (None,)), ("ramp-climb", None, (None,)), ("ramp-standstill", None, (None,)))
+
+
+def slip_hold(modes=MODES, threshold_mps: float = SLIP_HOLD_THRESHOLD_MPS, cases=None) -> list[dict]:
+    """Each case with the slip hold off and on (``firmware_py/slip.py``), each controller, MuJoCo world."""
+    from firmware_py.params import ControllerParams
+    from sim_bus.scenarios import CONTACT_BUILDERS, build
+
+    from . import inprocess
+    from . import metrics as M
+
+    rows = []
+    for name, arg, values in cases or (SWEEPS + SLIP_HOLD_EXTRA):
+        for val in values:
+            sc = CONTACT_BUILDERS[name](**{arg: val}) if arg else build(name)
+            for mode in modes:
+                row = {"scenario": name, "arg": arg, "value": val, "controller": mode}
+                for key, th in (("off", 0.0), ("on", threshold_mps)):
+                    rec = inprocess.run(sc, mode, params=ControllerParams(slip_threshold_mps=th), world="mujoco")
+                    m = M.compute(rec, sc)
+                    row[key] = {
+                        "fell": m["fell"],
+                        "t_fall_s": float(rec["t_s"][-1]) if rec.fell and rec.n else None,
+                        "max_velocity_drop_mps": m["max_velocity_drop_mps"],
+                        "velocity_rmse_mps": m["velocity_rmse_mps"],
+                        "peak_slip_mps": m["peak_slip_mps"],
+                        "slip_time_s": m["slip_time_s"],
+                        "slip_events": getattr(rec, "slip_events", 0),
+                        "slip_declared_s": getattr(rec, "slip_declared_s", 0.0),
+                    }
+                rows.append(row)
+    return rows
+
+
+def format_slip_hold(rows, threshold_mps: float = SLIP_HOLD_THRESHOLD_MPS) -> str:
+    def cell(c):
+        fell = f"FELL {c['t_fall_s']:.1f}" if c["fell"] else "ok"
+        drop = c["max_velocity_drop_mps"]
+        return f"{fell:>9} {'-' if drop is None else f'{drop:.2f}':>5} {c['peak_slip_mps'] or 0.0:6.2f}"
+
+    lines = [
+        f"slip hold (slip_threshold_mps {threshold_mps:g}), mujoco world: fell (at t s), v drop m/s, slip peak m/s;"
+        " 'on' adds the slip episodes declared and their time in s",
+        f"{'scenario':<16}{'value':<14}{'controller':<15}{'off':>22}   {'on':>22} {'episodes':>9} {'declared s':>10}",
+    ]
+    for r in rows:
+        v = "" if r["arg"] is None else f"{r['arg']} {r['value']:g}"
+        on = r["on"]
+        lines.append(
+            f"{r['scenario']:<16}{v:<14}{r['controller']:<15}{cell(r['off']):>22}   {cell(on):>22} "
+            f"{on['slip_events']:>9} {on['slip_declared_s']:>10.2f}"
+        )
+    n_off = sum(r["off"]["fell"] for r in rows)
+    n_on = sum(r["on"]["fell"] for r in rows)
+    saved = sum(r["off"]["fell"] and not r["on"]["fell"] for r in rows)
+    lost = sum(r["on"]["fell"] and not r["off"]["fell"] for r in rows)
+    lines.append(f"falls: {n_off} of {len(rows)} off, {n_on} on ({saved} saved, {lost} caused)")
+    return "\n".join(lines)
+
+
 def format_sweep(rows) -> str:
     lines = ["severity sweep, mujoco world: fell (at t s) / slip peak m/s, slipping s"]
     lines.append(f"{'scenario':<16}{'value':<14}" + "".join(f"{m:>30}" for m in MODES))
@@ -442,6 +509,11 @@ def add_subparser(sub) -> None:
     p.add_argument(
         "--sweep", action="store_true", help="the contact scenarios' friction and kerb height stepped: where each falls"
     )
+    p.add_argument(
+        "--slip-hold",
+        action="store_true",
+        help="the slip hold (firmware_py/slip.py) off and on, on the sweep's cases and rough ground: what it saves",
+    )
     p.add_argument("--only", metavar="NAMES", help="--scenarios: comma-separated subset")
     p.add_argument("--seed", type=int, metavar="N", help="--scenarios: seed (sensor noise, rough ground)")
     p.add_argument("--plot", metavar="DIR", help="--scenarios: one PNG per scenario into DIR (e.g. docs/img)")
@@ -456,7 +528,7 @@ def _do_worlds(args) -> int:
     ok, why = mujoco_available()
     if not ok:
         raise UsageError(f"the MuJoCo world: {why}")
-    parts = [k for k in ("crosscheck", "scenarios", "rtf", "determinism", "sweep") if getattr(args, k)]
+    parts = [k for k in ("crosscheck", "scenarios", "rtf", "determinism", "sweep", "slip_hold") if getattr(args, k)]
     parts = parts or ["crosscheck", "scenarios", "rtf", "determinism"]
     names = None
     if args.only:
@@ -487,6 +559,9 @@ def _do_worlds(args) -> int:
         elif part == "sweep":
             res["sweep"] = sw = sweep()
             text = format_sweep(sw)
+        elif part == "slip_hold":
+            res["slip_hold"] = sh = slip_hold()
+            text = format_slip_hold(sh)
         else:
             res["determinism"] = d = determinism()
             all_ok &= d["identical"]
