@@ -217,14 +217,13 @@ def test_in_the_mujoco_world_the_slip_hold_keeps_ndob_up_on_the_ice_patch():
     """The case of docs/worlds.md: ndob reaches the 10 deg ramp's mu 0.2 patch slow and accelerating,
     its wheels spin and it falls; with the slip hold (0.1 m/s) it crosses. In-process, seed 0."""
     _mujoco()
-    from sim_bus.scenarios import build
-    from tools import inprocess
+    from tools.cmd_worlds import SLIP_HOLD_THRESHOLD_MPS, format_slip_hold, slip_hold
 
-    sc = build("ice-patch")
-    off = inprocess.run(sc, "ndob", world="mujoco")
-    on = inprocess.run(sc, "ndob", params=ControllerParams(slip_threshold_mps=0.1), world="mujoco")
-    assert off.fell and not on.fell
-    assert on.slip_events >= 1 and on.slip_declared_s > 0.5
+    (row,) = slip_hold(modes=("ndob",), cases=(("ice-patch", None, (None,)),))
+    assert row["off"]["fell"] and not row["on"]["fell"]
+    assert row["off"]["slip_events"] == 0 and row["on"]["slip_events"] >= 1 and row["on"]["slip_declared_s"] > 0.5
+    assert SLIP_HOLD_THRESHOLD_MPS == 0.1
+    assert "falls: 1 of 1 off, 0 on (1 saved, 0 caused)" in format_slip_hold([row])
 
 
 @pytest.mark.slow
