@@ -739,6 +739,17 @@ class FirmwareLoop:
             "rx_kernel_drops": self.bus.kernel_drops() if hasattr(self.bus, "kernel_drops") else None,
             "error_frames": self.error_frames,
             "asin_clamps": c.asin_clamp_count,
+            # the slip hold (ControllerParams.slip_threshold_mps; None: off): ImuAccel frames read and
+            # rejected, slip episodes and time declared, ticks the encoder check skipped for slip
+            "slip_hold": None
+            if c.slip is None
+            else {
+                "imu_accel_frames": self.imu.accel_updates if self.id_accel >= 0 else 0,
+                "imu_accel_rejected": self.imu.accel_rejected if self.id_accel >= 0 else 0,
+                "episodes": c.slip.events,
+                "declared_s": round(c.slip.ticks * c.params.dt_s, 3),
+                "encoder_check_skipped_ticks": self.sup.slip_skipped_ticks,
+            },
             "e2e": e2e,
             "rt": self.rt_applied,
             "wall_s": round(self.wall_s, 3),

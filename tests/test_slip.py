@@ -276,3 +276,8 @@ def test_over_a_bus_the_firmware_reads_imu_accel_and_crosses_the_ice_patch():
     assert loop.imu.accel_updates >= int(sc.duration_s * 100) - 2 and loop.imu.accel_rejected == 0
     assert ctrl.slip.events >= 1 and loop.sup.slip_skipped_ticks > 0
     assert abs(server.plant.theta_rad) < 0.5
+    sh = status["slip_hold"]  # what twip run prints of it
+    assert sh["episodes"] == ctrl.slip.events and sh["imu_accel_frames"] == loop.imu.accel_updates
+    from tools.cmd_run import status_lines
+
+    assert any(line.startswith(f"slip hold: {sh['episodes']} slip episodes") for line in status_lines(status, False))

@@ -193,6 +193,13 @@ def status_lines(st: dict | None, realtime: bool) -> list[str]:
             f"{_fmt(lat.get('p999'))}/{_fmt(lat.get('max'))} us, period jitter p99 "
             f"{_fmt(jit.get('p99'))} us, compute p99 {_fmt(comp.get('p99'))} us"
         )
+    sh = st.get("slip_hold")
+    if sh:
+        lines.append(
+            f"slip hold: {sh['episodes']} slip episodes, {sh['declared_s']} s declared, encoder check skipped "
+            f"{sh['encoder_check_skipped_ticks']} ticks; ImuAccel {sh['imu_accel_frames']} frames read, "
+            f"{sh['imu_accel_rejected']} rejected"
+        )
     return lines
 
 
