@@ -285,7 +285,7 @@ def slip_figure(sc, records: dict, out_dir):
 
 def rtf(name: str = "ramp-climb", mode: str = "ndob") -> dict:
     """Simulated s per wall s of ``name`` with ``mode`` in one process, each world (same run, one after
-    the other; the controller's cost included), and of the MuJoCo world's physics alone."""
+    the other; the controller's, sensors' and record's cost included)."""
     from sim_bus.scenarios import build
 
     from . import inprocess
