@@ -17,38 +17,42 @@ def drive(c, k0, n):
         c.step(0.05 * math.sin(t), 0.05 * math.cos(t), 0.01, 3.0 * t, 3.0 * t + 0.001, 0.5, 0.1)
 
 
-@pytest.mark.parametrize("mode", ["pid", "ndob", "ndob-pitchref"])
-@pytest.mark.parametrize("observer", ["aux", "filtered"])
-def test_step_allocation_free(mode, observer):
-    c = Controller(ControllerParams(mode=mode, observer=observer))
-    drive(c, 0, 2000)  # warm-up
+def heap_growth(drive):
+    """Blocks and firmware_py's traced bytes that ``drive(k0, n)`` (n ticks from tick k0) leaves behind,
+    after 2000 ticks of warm-up: (blocks, bytes). A leak of one object per tick reads >= 10,000 blocks;
+    a handful of floats parked in CPython's float free list can show as traced bytes (24 B each)."""
+    drive(0, 2000)  # warm-up
     gc.collect()
     gc.disable()
     try:
-        drive(c, 2000, 10_000)  # refill the interpreter's free lists that gc.collect() emptied
-        # Heap blocks: a leak of one object per step would show as >= 10,000 blocks.
+        drive(2000, 10_000)  # refill the interpreter's free lists that gc.collect() emptied
         # (the int that holds a block count is itself a block: measure that overhead)
         b0 = sys.getallocatedblocks()
         b1 = sys.getallocatedblocks()
         before = sys.getallocatedblocks()
-        drive(c, 12_000, 10_000)
+        drive(12_000, 10_000)
         after = sys.getallocatedblocks()
         overhead = b1 - b0
-        # Traced memory of firmware_py's lines: a handful of floats parked in CPython's float
-        # free list can show (24 B each); one leaked float per step would be 240 kB.
         tracemalloc.start()
-        drive(c, 22_000, 1000)
+        drive(22_000, 1000)
         snap0 = tracemalloc.take_snapshot()
-        drive(c, 23_000, 10_000)
+        drive(23_000, 10_000)
         snap1 = tracemalloc.take_snapshot()
         tracemalloc.stop()
     finally:
         gc.enable()
-    assert after - before - overhead <= 0, f"allocated blocks grew by {after - before - overhead}"
     filt = [tracemalloc.Filter(True, "*firmware_py*")]
     diff = snap1.filter_traces(filt).compare_to(snap0.filter_traces(filt), "filename")
-    growth = sum(s.size_diff for s in diff)
-    assert growth <= 10 * 24, f"traced growth in firmware_py: {growth} B"
+    return after - before - overhead, sum(d.size_diff for d in diff)
+
+
+@pytest.mark.parametrize("mode", ["pid", "ndob", "ndob-pitchref"])
+@pytest.mark.parametrize("observer", ["aux", "filtered"])
+def test_step_allocation_free(mode, observer):
+    c = Controller(ControllerParams(mode=mode, observer=observer))
+    blocks, traced = heap_growth(lambda k0, n: drive(c, k0, n))
+    assert blocks <= 0, f"allocated blocks grew by {blocks}"
+    assert traced <= 10 * 24, f"traced growth in firmware_py: {traced} B"
 
 
 def _live_blocks() -> int:
@@ -109,141 +113,19 @@ def test_prediction_path_allocation_free(observer):
 
     c = Controller(ControllerParams(observer=observer))
     pr = Predictor(c.robot, c.params.dt_s)
-    predict_drive(c, pr, 0, 2000)
-    gc.collect()
-    gc.disable()
-    try:
-        predict_drive(c, pr, 2000, 10_000)
-        b0 = sys.getallocatedblocks()
-        b1 = sys.getallocatedblocks()
-        before = sys.getallocatedblocks()
-        predict_drive(c, pr, 12_000, 10_000)
-        after = sys.getallocatedblocks()
-        overhead = b1 - b0
-        tracemalloc.start()
-        predict_drive(c, pr, 22_000, 1000)
-        snap0 = tracemalloc.take_snapshot()
-        predict_drive(c, pr, 23_000, 10_000)
-        snap1 = tracemalloc.take_snapshot()
-        tracemalloc.stop()
-    finally:
-        gc.enable()
+    blocks, traced = heap_growth(lambda k0, n: predict_drive(c, pr, k0, n))
     assert pr.ticks > 10_000 and math.isfinite(c.torque_r_nm)
-    assert after - before - overhead <= 0, f"allocated blocks grew by {after - before - overhead}"
-    filt = [tracemalloc.Filter(True, "*firmware_py*")]
-    diff = snap1.filter_traces(filt).compare_to(snap0.filter_traces(filt), "filename")
-    growth = sum(s.size_diff for s in diff)
-    assert growth <= 10 * 24, f"traced growth in firmware_py: {growth} B"
+    assert blocks <= 0, f"allocated blocks grew by {blocks}"
+    assert traced <= 10 * 24, f"traced growth in firmware_py: {traced} B"
 
 
-def test_full_tick_with_ride_through_leaves_no_heap_growth():
-    """Whole firmware ticks (FirmwareLoop.step: collect, supervise, control, send) with every third
-    tick's IMU frame missing, so that a third of the ticks run on the prediction: no heap block
-    left behind, no gc collection (gc on). One kept object per tick would read 3000 here."""
+def full_tick_growth(controller, extra_frames, imu_every=None):
+    """Whole firmware ticks (FirmwareLoop.step: collect, supervise, control, send) on prepared frames:
+    DriveCmd, both MotorFb and ImuMotion (missing on the ticks where ``imu_every(k)`` is false), plus
+    ``extra_frames(frame, k)``'s. 6000 ticks of warm-up, then 3000 measured: returns (loop, ticks measured,
+    (blocks left behind, gc collections per generation, unreachable objects))."""
     import can
 
-    from firmware_py import safety as S
-    from firmware_py.loop import FirmwareLoop
-    from hal.codec import CodecSet
-    from hal.e2e import E2EProtector
-    from tools.bench.alloc import _blocks_across
-
-    codecs = CodecSet.from_dbc()
-
-    class NullBus:
-        def send(self, msg, timeout=None):
-            return True
-
-        def recv(self, timeout=None):
-            return None
-
-    prot = {n: E2EProtector(codecs[n]) for n in ("MotorFb_R", "MotorFb_L", "ImuMotion", "DriveCmd")}
-
-    def frame(name, *values):
-        m = codecs[name].encode(*values)
-        prot[name].protect(m.data)
-        return can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False)
-
-    k0, warm, n = 20_000, 3000, 3000
-    ticks = []
-    for k in range(k0, k0 + 2 * warm + n):
-        t = k * 0.002
-        fr = [
-            frame("DriveCmd", 0, 0, 2, 1, 0, 0.3, 0.0, 0),
-            frame("MotorFb_R", 0, 0, 1, int(2000 * t) % 100_000, 1.0, k & 0xFF),
-            frame("MotorFb_L", 0, 0, 1, int(2000 * t) % 100_000, 1.0, k & 0xFF),
-        ]
-        if k % 3:
-            fr.append(
-                frame("ImuMotion", 0, 0, 0, 0.01 * math.sin(t) + 1e-4 * (k % 3), 0.01 * math.cos(t), 0.0, k & 0xFF)
-            )
-        ticks.append(tuple(fr))
-    loop = FirmwareLoop(NullBus(), Controller(ControllerParams()), codecs)
-    loop.safety.boot_done()
-    loop.safety.devices_seen()
-    loop.hb_seen.update({nm: 1e18 for nm in loop.hb_seen})
-
-    def run(a, b):
-        for i in range(a, b):
-            loop.step(k0 + i, frames=ticks[i])
-
-    run(0, 2 * warm)
-    growth, counts, unreachable = _blocks_across(lambda: run(2 * warm, 2 * warm + n))
-    assert loop.safety.state == S.BALANCING, S.FAULT_NAMES[loop.safety.fault]
-    assert loop.predictor.ticks >= (2 * warm + n) // 3 - 1
-    assert growth <= 0 and sum(counts) == 0 and unreachable == 0, (growth, counts, unreachable)
-
-
-def slip_drive(c, k0, n):
-    """Ticks with the slip hold on: the accelerometer every 5th tick (as ImuAccel), and every 400 ticks
-    the wheels spin up for 40 ticks against it, so slip is declared (onset, roll-back, hold, end)."""
-    for k in range(k0, k0 + n):
-        t = k * 0.002
-        if k % 5 == 0:
-            c.accel_sample(0.05 * math.sin(t))
-        spin = 0.5 * min(k % 400, 40) * 0.002 * 40  # rad of extra wheel turn, growing over 40 ticks
-        c.step(0.05 * math.sin(t), 0.05 * math.cos(t), 0.01, 3.0 * t + spin, 3.0 * t + 0.001 + spin, 0.5, 0.1)
-
-
-@pytest.mark.parametrize("observer", ["aux", "filtered"])
-def test_slip_hold_path_allocation_free(observer):
-    """The slip detector, the roll-back ring and the held observer (firmware_py/slip.py) leave nothing
-    behind: the measurement of test_step_allocation_free."""
-    c = Controller(ControllerParams(mode="ndob-pitchref", observer=observer, slip_threshold_mps=0.1))
-    slip_drive(c, 0, 2000)
-    gc.collect()
-    gc.disable()
-    try:
-        slip_drive(c, 2000, 10_000)
-        b0 = sys.getallocatedblocks()
-        b1 = sys.getallocatedblocks()
-        before = sys.getallocatedblocks()
-        slip_drive(c, 12_000, 10_000)
-        after = sys.getallocatedblocks()
-        overhead = b1 - b0
-        tracemalloc.start()
-        slip_drive(c, 22_000, 1000)
-        snap0 = tracemalloc.take_snapshot()
-        slip_drive(c, 23_000, 10_000)
-        snap1 = tracemalloc.take_snapshot()
-        tracemalloc.stop()
-    finally:
-        gc.enable()
-    assert c.slip.events >= 50 and c.slip.ticks > 2000  # the slip path did run
-    assert after - before - overhead <= 0, f"allocated blocks grew by {after - before - overhead}"
-    filt = [tracemalloc.Filter(True, "*firmware_py*")]
-    diff = snap1.filter_traces(filt).compare_to(snap0.filter_traces(filt), "filename")
-    growth = sum(s.size_diff for s in diff)
-    assert growth <= 10 * 24, f"traced growth in firmware_py: {growth} B"
-
-
-def test_full_tick_with_imu_accel_and_the_slip_hold_leaves_no_heap_growth():
-    """Whole firmware ticks with ImuAccel read (the slip hold on): the E2E check and decode of ImuAccel,
-    the detector, the supervisor's encoder check skipping slip. Now and then the accelerometer says the
-    body brakes hard while the wheels keep their speed: slip."""
-    import can
-
-    from firmware_py import safety as S
     from firmware_py.loop import FirmwareLoop
     from hal.codec import CodecSet
     from hal.e2e import E2EProtector
@@ -273,13 +155,14 @@ def test_full_tick_with_imu_accel_and_the_slip_hold_leaves_no_heap_growth():
             frame("DriveCmd", 0, 0, 2, 1, 0, 0.3, 0.0, 0),
             frame("MotorFb_R", 0, 0, 1, int(2000 * t) % 100_000, 1.0, k & 0xFF),
             frame("MotorFb_L", 0, 0, 1, int(2000 * t) % 100_000, 1.0, k & 0xFF),
-            frame("ImuMotion", 0, 0, 0, 0.01 * math.sin(t) + 1e-4 * (k % 3), 0.01 * math.cos(t), 0.0, k & 0xFF),
         ]
-        if k % 5 == 0:
-            fr.append(frame("ImuAccel", 0, 0, -8.0 if k % 1000 < 50 else 0.0, 0.0, 9.81, 0.0))
+        if imu_every is None or imu_every(k):
+            fr.append(
+                frame("ImuMotion", 0, 0, 0, 0.01 * math.sin(t) + 1e-4 * (k % 3), 0.01 * math.cos(t), 0.0, k & 0xFF)
+            )
+        fr.extend(extra_frames(frame, k))
         ticks.append(tuple(fr))
-    c = Controller(ControllerParams(slip_threshold_mps=0.1))
-    loop = FirmwareLoop(NullBus(), c, codecs)
+    loop = FirmwareLoop(NullBus(), controller, codecs)
     loop.safety.boot_done()
     loop.safety.devices_seen()
     loop.hb_seen.update({nm: 1e18 for nm in loop.hb_seen})
@@ -289,8 +172,59 @@ def test_full_tick_with_imu_accel_and_the_slip_hold_leaves_no_heap_growth():
             loop.step(k0 + i, frames=ticks[i])
 
     run(0, 2 * warm)
-    growth, counts, unreachable = _blocks_across(lambda: run(2 * warm, 2 * warm + n))
+    return loop, 2 * warm + n, _blocks_across(lambda: run(2 * warm, 2 * warm + n))
+
+
+def test_full_tick_with_ride_through_leaves_no_heap_growth():
+    """Whole firmware ticks with every third tick's IMU frame missing, so that a third of the ticks run
+    on the prediction: no heap block left behind, no gc collection (gc on). One kept object per tick
+    would read 3000 here."""
+    from firmware_py import safety as S
+
+    loop, ticks, (growth, counts, unreachable) = full_tick_growth(
+        Controller(ControllerParams()), lambda frame, k: (), imu_every=lambda k: k % 3
+    )
     assert loop.safety.state == S.BALANCING, S.FAULT_NAMES[loop.safety.fault]
-    assert loop.imu.accel_updates >= (2 * warm + n) // 5 - 1 and c.slip.events >= 5
+    assert loop.predictor.ticks >= ticks // 3 - 1
+    assert growth <= 0 and sum(counts) == 0 and unreachable == 0, (growth, counts, unreachable)
+
+
+def slip_drive(c, k0, n):
+    """Ticks with the slip hold on: the accelerometer every 5th tick (as ImuAccel), and every 400 ticks
+    the wheels spin up for 40 ticks against it, so slip is declared (onset, roll-back, hold, end)."""
+    for k in range(k0, k0 + n):
+        t = k * 0.002
+        if k % 5 == 0:
+            c.accel_sample(0.05 * math.sin(t))
+        spin = 0.5 * min(k % 400, 40) * 0.002 * 40  # rad of extra wheel turn, growing over 40 ticks
+        c.step(0.05 * math.sin(t), 0.05 * math.cos(t), 0.01, 3.0 * t + spin, 3.0 * t + 0.001 + spin, 0.5, 0.1)
+
+
+@pytest.mark.parametrize("observer", ["aux", "filtered"])
+def test_slip_hold_path_allocation_free(observer):
+    """The slip detector, the roll-back ring and the held observer (firmware_py/slip.py) leave nothing
+    behind: the measurement of test_step_allocation_free."""
+    c = Controller(ControllerParams(mode="ndob-pitchref", observer=observer, slip_threshold_mps=0.1))
+    blocks, traced = heap_growth(lambda k0, n: slip_drive(c, k0, n))
+    assert c.slip.events >= 50 and c.slip.ticks > 2000  # the slip path did run
+    assert blocks <= 0, f"allocated blocks grew by {blocks}"
+    assert traced <= 10 * 24, f"traced growth in firmware_py: {traced} B"
+
+
+def test_full_tick_with_imu_accel_and_the_slip_hold_leaves_no_heap_growth():
+    """Whole firmware ticks with ImuAccel read (the slip hold on): the E2E check and decode of ImuAccel,
+    the detector, the supervisor's encoder check skipping slip. Now and then the accelerometer says the
+    body brakes hard while the wheels keep their speed: slip."""
+    from firmware_py import safety as S
+
+    def accel(frame, k):
+        if k % 5:
+            return ()
+        return (frame("ImuAccel", 0, 0, -8.0 if k % 1000 < 50 else 0.0, 0.0, 9.81, 0.0),)
+
+    c = Controller(ControllerParams(slip_threshold_mps=0.1))
+    loop, ticks, (growth, counts, unreachable) = full_tick_growth(c, accel)
+    assert loop.safety.state == S.BALANCING, S.FAULT_NAMES[loop.safety.fault]
+    assert loop.imu.accel_updates >= ticks // 5 - 1 and c.slip.events >= 5
     assert loop.sup.slip_skipped_ticks > 0
     assert growth <= 0 and sum(counts) == 0 and unreachable == 0, (growth, counts, unreachable)
