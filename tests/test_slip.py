@@ -280,4 +280,5 @@ def test_over_a_bus_the_firmware_reads_imu_accel_and_crosses_the_ice_patch():
     assert sh["episodes"] == ctrl.slip.events and sh["imu_accel_frames"] == loop.imu.accel_updates
     from tools.cmd_run import status_lines
 
-    assert any(line.startswith(f"slip hold: {sh['episodes']} slip episodes") for line in status_lines(status, False))
+    lines = status_lines(status, False)
+    assert any(line.startswith(f"slip hold: slip declared {sh['episodes']} times") for line in lines)

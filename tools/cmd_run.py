@@ -196,7 +196,7 @@ def status_lines(st: dict | None, realtime: bool) -> list[str]:
     sh = st.get("slip_hold")
     if sh:
         lines.append(
-            f"slip hold: {sh['episodes']} slip episodes, {sh['declared_s']} s declared, encoder check skipped "
+            f"slip hold: slip declared {sh['episodes']} times, {sh['declared_s']} s in all, encoder check skipped "
             f"{sh['encoder_check_skipped_ticks']} ticks; ImuAccel {sh['imu_accel_frames']} frames read, "
             f"{sh['imu_accel_rejected']} rejected"
         )
