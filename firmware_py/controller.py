@@ -257,8 +257,9 @@ class Controller:
 
         v_ref = self.v_ref_limiter.update(v_ref_mps)
         self.v_ref_mps = v_ref
-        # through slip the velocity loop takes the body's velocity (the encoders' less what the wheels
-        # gained on the accelerometer): on the wheels' it would answer their spin-up with more torque
+        # through slip the velocity loop pauses (no error, its integral held): on the wheels' velocity
+        # it would answer their spin-up with more torque, and on the body's (the encoders' less the
+        # slip) it asks for an acceleration the ground cannot give (docs/worlds.md "Slip hold")
         e_v = 0.0 if slipping else v - v_ref
         e_th = theta - theta_ref
         e_psi = yaw_rate_ref_rps - psid
