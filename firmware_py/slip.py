@@ -30,7 +30,10 @@ near zero (the velocity filter's lag and the accelerometer's 10 ms sample hold, 
 hard transient); a slipping wheel drives it to the threshold within milliseconds (a wheel spinning
 up on ice gains tens of m/s^2). |s| above ``threshold_mps`` is slip; it is declared over ``hold_s``
 after |s| fell below the threshold again. Until the first accelerometer sample it never declares
-slip (an IMU that sends no acceleration leaves the controller as it was).
+slip (an IMU that sends no acceleration leaves the controller as it was). The leak also forgets part
+of a long spin's excess: when the wheels grip again s overshoots the other way, and slip stays declared
+until that has leaked back (0.3 s x ln(|s| / threshold); a spin of 50 ms does not overshoot,
+``tests/test_slip.py``).
 
 No allocation, no logging: it runs in the control tick.
 """
