@@ -198,7 +198,7 @@ FILE_OPTIONS = {
     ("loop", "device_timeout_s"): "device_timeout",
     ("loop", "lockstep_timeout_s"): "lockstep_timeout",
 }
-DRIVE_FLAGS = ("drives", "drive_nodes", "drive_dirs", "drive_gears")
+DRIVE_FLAGS = ("drives", "drive_nodes", "drive_dirs", "drive_gears", "drive_model")
 
 
 def file_defaults(rf) -> dict:
@@ -303,11 +303,11 @@ def main(argv=None) -> int:
         print(f"twip-fw: error: {e}", file=sys.stderr)
         return 2
     from hal.busload import BusBudgetError, check_budget
-    from hal.drives import bus_database, configs_from_args, default_bitrate
+    from hal.drives import bus_database, configs_from_args, configs_with_file, default_bitrate
 
     try:
-        if rf is not None and all(getattr(args, k) is None for k in DRIVE_FLAGS):
-            drive_cfgs = rf.drives
+        if rf is not None:  # the file's drives; --drive-model alone changes only their model
+            drive_cfgs = configs_with_file(rf.drives, args, params.torque_limit_nm)
         else:
             drive_cfgs = configs_from_args(args, params.torque_limit_nm)
         if args.bus_limit:

@@ -78,7 +78,11 @@ measures 10,000 calls with tracemalloc).
 
 The profile (``--drives cubemars-mit``, :mod:`hal.drives`): :class:`CubeMarsWheel` is the loop's drive
 object around one :class:`CubeMarsDrive`; ``make_drive``, ``bus_ids``, ``bus_messages``,
-``record_commands`` and ``DEFAULT_BITRATE`` are the profile's functions for :mod:`hal.drives`.
+``record_commands`` and ``DEFAULT_BITRATE`` are the profile's functions for :mod:`hal.drives`. They
+take the model from ``DriveConfig.model`` (the robot file's ``[drives] model``, ``--drive-model``),
+which the profile requires: a model read with another's ranges scales every value (an AK60-6 driven
+as an AK80-9 applies 15/18 of each torque). :data:`DEFAULT_MODEL` is only the default of the
+classes below, for tools and tests that build them directly.
 
 * IDs: the motor ID is ``DriveConfig.node_id`` (commands and special frames go there); the reply comes on
   the motor's *master ID*, which this profile requires to be :func:`master_id_for` (motor ID + 8: motors
@@ -568,25 +572,44 @@ def filter_alias_ids(motor_id: int) -> tuple[int, ...]:
     return tuple(int(motor_id) + 128 * k for k in range(1, 16))
 
 
-def cubemars_database(motor_id: int, master_id: int | None = None) -> Any:
+def cubemars_database(motor_id: int, master_id: int | None = None, model: str | AkModel | None = None) -> Any:
     """``dbc/cubemars-mit.dbc`` with the command on ``motor_id`` and the reply on ``master_id``
-    (default :func:`master_id_for`)."""
+    (default :func:`master_id_for`), its factors those of ``model`` (default the file's, AK80-9's:
+    ``(max - min) / (2^bits - 1)`` and ``min`` per field)."""
     import cantools
 
     master = master_id_for(motor_id) if master_id is None else int(master_id)
     db = cantools.database.load_file(str(CUBEMARS_DBC))
     db.get_message_by_name("AkMitCmd").frame_id = int(motor_id)
     db.get_message_by_name("AkMitReply").frame_id = master
+    if model is not None:
+        from cantools.database.conversion import BaseConversion
+
+        m = get_model(model)
+        ranges = {
+            "Position": (m.p_min, m.p_max),
+            "Velocity": (m.v_min, m.v_max),
+            "Torque": (m.t_min, m.t_max),
+            "Kp": (m.kp_min, m.kp_max),
+            "Kd": (m.kd_min, m.kd_max),
+        }
+        for msg in db.messages:
+            for sig in msg.signals:
+                field = sig.name.rpartition("_")[2]
+                if field in ranges:
+                    lo, hi = ranges[field]
+                    sig.conversion = BaseConversion.factory(scale=(hi - lo) / ((1 << sig.length) - 1), offset=lo)
+                    sig.minimum, sig.maximum = lo, hi
     db.refresh()
     return db
 
 
-def reply_codec(motor_id: int, master_id: int | None = None) -> Any:
+def reply_codec(motor_id: int, master_id: int | None = None, model: str | AkModel | None = None) -> Any:
     """The compiled codec (:class:`hal.codec.MessageCodec`) of the reply on ``master_id``: what the
     simulator's fault injector takes for the twip drive's feedback frames (sim_bus/faults.py)."""
     from .codec import CodecSet
 
-    return CodecSet(cubemars_database(motor_id, master_id), names=("AkMitReply",))["AkMitReply"]
+    return CodecSet(cubemars_database(motor_id, master_id, model), names=("AkMitReply",))["AkMitReply"]
 
 
 def _message(aid: int, data: bytearray) -> can.Message:
@@ -827,11 +850,27 @@ class CubeMarsWheel:
 
 
 # -- the profile's functions for hal.drives -------------------------------------------------------
+def _config_model(config: Any) -> AkModel:
+    """The model of ``config`` (hal.drives.DriveConfig refuses a cubemars-mit drive without one)."""
+    if getattr(config, "model", None) is None:
+        raise ValueError(f"cubemars-mit drive: no model given (one of {', '.join(MODELS)})")
+    return get_model(config.model)
+
+
 def make_drive(side: str, config: Any, max_wheel_rate_rps: float, rate_hz: float) -> CubeMarsWheel:
     """The firmware's drive for ``config`` (hal.drives.DriveConfig, profile cubemars-mit): node_id is
-    the motor ID, the model :data:`DEFAULT_MODEL` (AK80-9)."""
+    the motor ID, ``model`` the motor's model (its ranges)."""
     c = config
-    return CubeMarsWheel(side, c.node_id, c.direction, c.gear_ratio, c.torque_limit_nm, max_wheel_rate_rps, rate_hz)
+    return CubeMarsWheel(
+        side,
+        c.node_id,
+        c.direction,
+        c.gear_ratio,
+        c.torque_limit_nm,
+        max_wheel_rate_rps,
+        rate_hz,
+        model=_config_model(c),
+    )
 
 
 def bus_ids(config: Any) -> tuple[int, int]:
@@ -843,7 +882,7 @@ def bus_messages(config: Any) -> list:
     """The command and the reply as cantools messages, named for hal.busload's per-tick rule:
     ``CubeMars<id>_Set_Input_Torque`` (one frame per tick: torque, zero, enter or exit) and
     ``CubeMars<id>_Get_Encoder_Estimates`` (its reply)."""
-    db = cubemars_database(config.node_id)
+    db = cubemars_database(config.node_id, model=getattr(config, "model", None))
     cmd, rep = db.get_message_by_name("AkMitCmd"), db.get_message_by_name("AkMitReply")
     cmd.name = f"CubeMars{config.node_id}_Set_Input_Torque"
     rep.name = f"CubeMars{config.node_id}_Get_Encoder_Estimates"
@@ -852,8 +891,9 @@ def bus_messages(config: Any) -> list:
 
 def record_commands(config: Any, side: str) -> dict:
     """{motor ID: payload -> wheel torque (N m)}: t_ff times direction and gear (this profile sends
-    Kp = Kd = 0); the enter, exit and zero frames share the ID and command no torque: 0.0."""
-    m = get_model(DEFAULT_MODEL)
+    Kp = Kd = 0), over the configured model's torque range; the enter, exit and zero frames share
+    the ID and command no torque: 0.0."""
+    m = _config_model(config)
     k = config.direction * config.gear_ratio
 
     def torque(data, m=m, k=k) -> float:

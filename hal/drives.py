@@ -7,7 +7,9 @@ profile a drive has.
 
 Configuration per wheel (:class:`DriveConfig`): profile, node ID, direction (+1: the drive's
 positive turn rolls the wheel forward; -1: mirrored, as a left motor usually is), gear ratio (motor
-turns per wheel turn), torque limit (wheel side, N m). The simulator's emulated drives take the same
+turns per wheel turn), torque limit (wheel side, N m), and for ``cubemars-mit`` the motor's model
+(``hal.cubemars.MODELS``: its MIT-mode ranges scale every value, so it is required; None for the
+other profiles, which refuse one). The simulator's emulated drives take the same
 configuration (``twip-sim --drives``), so the firmware and the emulation agree by construction; on a
 robot the numbers must match the drives' own configuration.
 """
@@ -18,7 +20,16 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["PROFILES", "DriveConfig", "drive_configs", "make_drives", "check_ids", "profile_args"]
+__all__ = [
+    "PROFILES",
+    "NODE_RANGE",
+    "DriveConfig",
+    "drive_configs",
+    "drive_models",
+    "make_drives",
+    "check_ids",
+    "profile_args",
+]
 
 PROFILES = ("twip", "odrive-0.5", "odrive-0.6", "cubemars-mit")
 #: profile -> (firmware module, simulator module). A profile module other than twip provides, on
@@ -46,6 +57,20 @@ def profile_module(profile: str, side: str = "hal"):
 #: CubeMars motors 6 and 7 (master IDs 14 and 15): no twip ID shares their low 7 bits, which the
 #: reference firmware's receive filter alone compares (hal.cubemars.filter_alias_ids)
 DEFAULT_NODES = {"twip": (None, None), "odrive-0.5": (3, 5), "odrive-0.6": (3, 5), "cubemars-mit": (6, 7)}
+#: node ID range per drive profile (ODrive CANSimple: a 6-bit node ID; CubeMars: 7-bit, and 0 is
+#: the master ID the motors answer on by default): checked by DriveConfig, and so by every reader
+NODE_RANGE = {"odrive-0.5": (0, 63), "odrive-0.6": (0, 63), "cubemars-mit": (1, 127)}
+#: the profiles whose drives need their model named (hal.cubemars.MODELS)
+MODEL_PROFILES = ("cubemars-mit",)
+
+
+def drive_models(profile: str = "cubemars-mit") -> tuple[str, ...]:
+    """The model names a profile takes (empty: the profile has no model setting)."""
+    if profile not in MODEL_PROFILES:
+        return ()
+    from .cubemars import MODELS
+
+    return tuple(MODELS)
 
 
 @dataclass(frozen=True)
@@ -55,6 +80,8 @@ class DriveConfig:
     direction: int = 1
     gear_ratio: float = 1.0
     torque_limit_nm: float = 12.0
+    #: the motor's model (cubemars-mit: a name of hal.cubemars.MODELS, required); None otherwise
+    model: str | None = None
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -67,10 +94,17 @@ class DriveConfig:
             raise ValueError(f"drive torque limit: a finite number > 0 N m, got {self.torque_limit_nm!r}")
         if self.profile == "twip" and (self.direction != 1 or self.gear_ratio != 1.0):
             raise ValueError("the twip drive reports the wheel itself: direction +1 and gear ratio 1 only")
-        if self.profile.startswith("odrive") and (self.node_id is None or not 0 <= self.node_id <= 0x3F):
-            raise ValueError(f"ODrive node ID: 0..63, got {self.node_id!r}")
-        if self.profile == "cubemars-mit" and (self.node_id is None or not 1 <= self.node_id <= 0x7F):
-            raise ValueError(f"CubeMars motor ID: 1..127, got {self.node_id!r}")
+        if self.profile in NODE_RANGE:
+            lo, hi = NODE_RANGE[self.profile]
+            if self.node_id is None or not lo <= self.node_id <= hi:
+                what = "CubeMars motor ID" if self.profile == "cubemars-mit" else "ODrive node ID"
+                raise ValueError(f"{what}: {lo}..{hi}, got {self.node_id!r}")
+        models = drive_models(self.profile)
+        if not models and self.model is not None:
+            raise ValueError(f"drive model: only for cubemars-mit, not for {self.profile} drives, got {self.model!r}")
+        if models and self.model not in models:
+            got = "none given" if self.model is None else f"got {self.model!r}"
+            raise ValueError(f"{self.profile} drive model: one of {', '.join(models)} (the motor's), {got}")
 
 
 def _pair(text: str | None, cast, what: str) -> tuple:
@@ -91,11 +125,24 @@ def drive_configs(
     directions: str | None = None,
     gears: str | None = None,
     torque_limit_nm: float = 12.0,
+    model: str | None = None,
 ) -> tuple[DriveConfig, DriveConfig]:
     """(right, left) from the command-line forms: ``--drives P --drive-nodes R,L --drive-dirs
-    R,L --drive-gears R,L``."""
+    R,L --drive-gears R,L --drive-model NAME`` (one model for both wheels; cubemars-mit needs it,
+    the other profiles refuse it)."""
     if profile not in PROFILES:
         raise ValueError(f"--drives: one of {', '.join(PROFILES)}, got {profile!r}")
+    models = drive_models(profile)
+    if models and model is None:
+        raise ValueError(f"--drives {profile} needs --drive-model, the motors' model: one of {', '.join(models)}")
+    if models and model not in models:
+        import difflib
+
+        near = difflib.get_close_matches(str(model), models, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise ValueError(f"--drive-model: one of {', '.join(models)}, got {model!r}{hint}")
+    if not models and model is not None:
+        raise ValueError(f"--drive-model: only for --drives cubemars-mit, not {profile}")
     node = _pair(nodes, lambda v: int(v, 0), "--drive-nodes")
     if node == (None, None):
         node = DEFAULT_NODES[profile]
@@ -110,6 +157,7 @@ def drive_configs(
                 1 if dirs[i] is None else dirs[i],
                 1.0 if gear[i] is None else gear[i],
                 torque_limit_nm,
+                model,
             )
         )
     r, l = out
@@ -127,12 +175,16 @@ def profile_args(configs: tuple[DriveConfig, DriveConfig]) -> list[str]:
     if r.node_id is not None:
         args += ["--drive-nodes", f"{r.node_id},{l.node_id}"]
     args += ["--drive-dirs", f"{r.direction},{l.direction}", "--drive-gears", f"{r.gear_ratio:g},{l.gear_ratio:g}"]
+    if r.model is not None:
+        if l.model != r.model:
+            raise ValueError(f"both drives need the same model, got {r.model!r} and {l.model!r}")
+        args += ["--drive-model", r.model]
     return args
 
 
 def add_drive_args(parser) -> None:
-    """``--drives``, ``--drive-nodes``, ``--drive-dirs``, ``--drive-gears``: twip-fw and twip-sim
-    take the same options (give both the same values)."""
+    """``--drives``, ``--drive-nodes``, ``--drive-dirs``, ``--drive-gears``, ``--drive-model``:
+    twip-fw and twip-sim take the same options (give both the same values)."""
     g = parser.add_argument_group("drives (the same options for twip-fw and twip-sim)")
     g.add_argument(
         "--drives",
@@ -142,6 +194,12 @@ def add_drive_args(parser) -> None:
     g.add_argument("--drive-nodes", metavar="R,L", help="drive node IDs (odrive-0.5 default 1,3)")
     g.add_argument("--drive-dirs", metavar="R,L", help="+1 or -1 each: -1 for a mirrored motor (default 1,1)")
     g.add_argument("--drive-gears", metavar="R,L", help="motor turns per wheel turn (default 1,1)")
+    g.add_argument(
+        "--drive-model",
+        metavar="NAME",
+        help="the motors' model, both wheels (cubemars-mit: required, one of hal.cubemars.MODELS such as "
+        "AK80-9 or AK60-6, docs/devices/cubemars.md section 3; refused for the other profiles)",
+    )
 
 
 def add_imu_arg(parser) -> None:
@@ -156,8 +214,33 @@ def add_imu_arg(parser) -> None:
     )
 
 
+#: the argparse dests of add_drive_args
+DRIVE_DESTS = ("drives", "drive_nodes", "drive_dirs", "drive_gears", "drive_model")
+
+
 def configs_from_args(args, torque_limit_nm: float = 12.0):
-    return drive_configs(args.drives or "twip", args.drive_nodes, args.drive_dirs, args.drive_gears, torque_limit_nm)
+    return drive_configs(
+        args.drives or "twip",
+        args.drive_nodes,
+        args.drive_dirs,
+        args.drive_gears,
+        torque_limit_nm,
+        getattr(args, "drive_model", None),
+    )
+
+
+def configs_with_file(file_configs, args, torque_limit_nm: float = 12.0):
+    """The drives of a program that read a robot file (``file_configs``) and took add_drive_args:
+    the file's when no drive option is given; with ``--drive-model`` alone, the file's with that
+    model (twip-sim emulating another motor than the file names); else the options' alone."""
+    given = [k for k in DRIVE_DESTS if getattr(args, k, None) is not None]
+    if not given:
+        return tuple(file_configs)
+    if given == ["drive_model"]:
+        from dataclasses import replace
+
+        return tuple(replace(c, model=args.drive_model) for c in file_configs)
+    return configs_from_args(args, torque_limit_nm)
 
 
 def check_ids(configs, codecs: Any) -> None:

@@ -7,8 +7,8 @@ Tables (``docs/robot-file.md`` lists every key with its unit, range and default)
     [controller]   mode, observer, rate and gains, or design = "lqr" with q, r (twip gains)
     [safety]       watchdogs and plausibility limits (firmware_py.params.SafetyParams)
     [bus]          interface, channel, bitrate, port (udp_multicast), bus_limit
-    [drives]       profile and the drives' own cyclic rates; [drives.right] / [drives.left]:
-                   profile, node_id, direction, gear, torque_limit_nm
+    [drives]       profile, model (cubemars-mit) and the drives' own cyclic rates;
+                   [drives.right] / [drives.left]: profile, node_id, direction, gear, torque_limit_nm
     [imu]          profile, port, baud, rate_hz, mount
     [host]         the commanding host (DriveCmd): enable = "edge" | "level", timeout_s,
                    max_speed_mps, max_yaw_rate_rps
@@ -38,7 +38,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from .drives import DEFAULT_NODES, PROFILES, DriveConfig, check_ids
+from .drives import DEFAULT_NODES, NODE_RANGE, PROFILES, DriveConfig, check_ids, drive_models
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -76,8 +76,6 @@ TABLES = ("robot", "controller", "safety", "bus", "drives", "imu", "host", "loop
 IMU_PROFILES = ("twip", "witmotion", "bno08x-rvc")
 #: the output rate a serial IMU is configured for when the file does not say (docs/devices/serial-imu.md)
 IMU_DEFAULT_RATE_HZ = {"twip": None, "witmotion": 200.0, "bno08x-rvc": 100.0}
-#: node ID range per drive profile (ODrive CANSimple: 6-bit node ID; CubeMars: 7-bit, 0 is the master)
-NODE_RANGE = {"odrive-0.5": (0, 63), "odrive-0.6": (0, 63), "cubemars-mit": (1, 127)}
 
 
 class RobotFileError(ValueError):
@@ -172,6 +170,7 @@ SCHEMA: dict[str, dict[str, Any]] = {
     },
     "drives": {
         "profile": _choice(*PROFILES),
+        "model": _choice(*drive_models("cubemars-mit")),
         "encoder_rate_ms": _number(1, 1000, "ms", integer=True),
         "heartbeat_rate_ms": _number(1, 10000, "ms", integer=True),
     },
@@ -346,6 +345,12 @@ def _drive(path, drives: dict, side: str, common: dict) -> tuple[dict, str]:
             raise RobotFileError(path, where, f"missing: a [{where}] table with node_id (and direction, gear)")
     if not isinstance(t, dict):
         raise RobotFileError(path, where, f"must be a table [{where}], got {_show(t)}")
+    if "model" in t:
+        raise RobotFileError(
+            path,
+            f"{where}.model",
+            "the model is set once, in [drives] (both wheels have the same motor): move it there",
+        )
     d = _checked(path, where, t, SCHEMA["drive"])
     prof = d.get("profile", common.get("profile", "twip"))
     if "profile" in d and "profile" in common and d["profile"] != common["profile"]:
@@ -375,6 +380,14 @@ def load(path: str | Path) -> RobotFile:
         raise RobotFileError(
             p, "drives.left.profile", f"{pl!r} differs from drives.right's {pr!r}: both wheels need the same profile"
         )
+    models = drive_models(pr)
+    model = common.get("model")
+    if models and model is None:
+        raise RobotFileError(
+            p, "drives.model", f"missing: {pr} needs the motors' model, one of {', '.join(map(repr, models))}"
+        )
+    if not models and model is not None:
+        raise RobotFileError(p, "drives.model", f"only for cubemars-mit drives (these are {pr}): remove it")
     default_limit = controller.get("torque_limit_nm", 12.0)
     configs = []
     for side, d, where in (("R", dr, "drives.right"), ("L", dl, "drives.left")):
@@ -395,7 +408,12 @@ def load(path: str | Path) -> RobotFile:
         try:
             configs.append(
                 DriveConfig(
-                    pr, node, d.get("direction", 1), d.get("gear", 1.0), d.get("torque_limit_nm", default_limit)
+                    pr,
+                    node,
+                    d.get("direction", 1),
+                    d.get("gear", 1.0),
+                    d.get("torque_limit_nm", default_limit),
+                    model,
                 )
             )
         except ValueError as exc:
@@ -413,7 +431,7 @@ def load(path: str | Path) -> RobotFile:
         raise RobotFileError(p, f"drives.{side}.node_id", str(exc).split(": ", 1)[-1]) from None
     if pr == "twip" and common.keys() & {"encoder_rate_ms", "heartbeat_rate_ms"}:
         raise RobotFileError(p, "drives", "encoder_rate_ms / heartbeat_rate_ms are ODrive settings (profile twip)")
-    options = {k: v for k, v in common.items() if k != "profile"}
+    options = {k: v for k, v in common.items() if k not in ("profile", "model")}
     imu = ImuSection(**_checked(p, "imu", _table(p, doc, "imu"), SCHEMA["imu"]))
     if imu.profile == "twip":
         for k in ("port", "baud", "rate_hz", "mount"):

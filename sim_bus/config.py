@@ -4,8 +4,11 @@
 (``sim_bus.plant.PlantParams``: a heavier body, a longer COM, more friction, a slower motor) to
 simulate model error: the firmware reads ``[robot]`` only, so ``[sim]`` is what its model does not
 know. ``[sim] imu_mount`` is the serial IMU's true mounting when it differs from ``[imu] mount``
-(a sensor turned on the robot but not in the file). The motors saturate at the drives'
-``torque_limit_nm`` unless ``[sim] motor_torque_limit_nm`` says otherwise.
+(a sensor turned on the robot but not in the file). ``[sim] drive_model`` is the AK motor the
+robot really has when it differs from ``[drives] model`` (cubemars-mit only): the emulated motors
+use its MIT ranges while the firmware uses the file's, a mismatch ``twip bringup`` must catch. The
+motors saturate at the drives' ``torque_limit_nm`` unless ``[sim] motor_torque_limit_nm`` says
+otherwise.
 
 Never imports ``firmware_py``.
 """
@@ -14,20 +17,22 @@ from __future__ import annotations
 
 from dataclasses import fields
 
-from hal.robotfile import RobotFile, RobotFileError, _Bad, _mount, build
+from hal.drives import drive_models
+from hal.robotfile import RobotFile, RobotFileError, _Bad, _choice, _mount, build
 
 from .plant import PlantParams
 
-__all__ = ["plant_params", "SIM_KEYS", "imu_mount"]
+__all__ = ["plant_params", "SIM_KEYS", "imu_mount", "drive_model"]
 
 #: [sim] keys besides the PlantParams fields
-SIM_EXTRA = ("imu_mount",)
+SIM_EXTRA = ("imu_mount", "drive_model")
 #: PlantParams fields [sim] may set (the integration rate is twip-sim's --physics-rate)
 SIM_KEYS = tuple(f.name for f in fields(PlantParams) if f.name != "physics_rate_hz") + SIM_EXTRA
 
 
 def plant_params(rf: RobotFile) -> PlantParams:
-    """The true robot of ``rf``: [robot], then [sim] over it."""
+    """The true robot of ``rf``: [robot], then [sim] over it (and [sim]'s other keys checked)."""
+    drive_model(rf)
     sim = {k: v for k, v in rf.sim.items() if k not in SIM_EXTRA}
     for k in rf.sim:
         if k not in SIM_KEYS:
@@ -51,3 +56,18 @@ def imu_mount(rf: RobotFile) -> str | None:
         except _Bad as exc:
             raise rf.error("sim.imu_mount", str(exc)) from None
     return rf.imu.mount
+
+
+def drive_model(rf: RobotFile) -> str | None:
+    """The AK model the emulated motors are: ``[sim] drive_model``, else None (the file's own,
+    ``[drives] model``). Only for cubemars-mit drives."""
+    if "drive_model" not in rf.sim:
+        return None
+    profile = rf.drives[0].profile
+    models = drive_models(profile)
+    if not models:
+        raise rf.error("sim.drive_model", f"only for cubemars-mit drives (these are {profile}): remove it")
+    try:
+        return _choice(*models)(rf.sim["drive_model"])
+    except _Bad as exc:
+        raise rf.error("sim.drive_model", str(exc)) from None

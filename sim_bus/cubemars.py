@@ -37,7 +37,7 @@ Wheel side in, wheel side out: ``direction`` and ``gear`` are those of the :clas
 that talks to it (motor angle = direction * gear * wheel angle; wheel torque = direction * gear * motor
 torque), applied in one factor set in ``__init__``.
 
-The server's drive node (``twip-sim --drives cubemars-mit``): :class:`AkMotorNode` wraps one
+The server's drive node (``twip-sim --drives cubemars-mit --drive-model NAME``): :class:`AkMotorNode` wraps one
 :class:`EmulatedAk` with the interface :mod:`sim_bus.server` uses (``read_ids``/``tx_ids``, ``on_frame``,
 ``replies = True`` and ``send_reply``, and the rest as no-ops: MIT mode has no cyclic frame, no
 heartbeat and no status frame). The reply goes out right after the frame it answers, with the wheel
@@ -336,7 +336,7 @@ class AkMotorNode:
         self.read_ids = frozenset((self.motor_id,))
         self.tx_ids = frozenset((self.master_id,))
         #: the reply as a compiled codec (sim_bus.faults aliases it to the twip drive's frames)
-        self.codec = reply_codec(self.motor_id, self.master_id)
+        self.codec = reply_codec(self.motor_id, self.master_id, self.model)
         self.good_frames = self.bad_frames = self.trips = self.replies_sent = 0
         self.wall_heartbeat = False
         self.reset()
@@ -454,16 +454,21 @@ class AkMotorNode:
 def make_node(side: str, config: Any, watchdog_s: float, options: dict) -> AkMotorNode:
     """The emulated motor of ``config`` (hal.drives.DriveConfig, profile cubemars-mit). ``watchdog_s``
     (the twip drive's command watchdog) does not apply: the AK's CAN timeout is its own setting,
-    none by default. ``options`` (twip-sim's drive options) may hold ``ak_model``,
-    ``ak_reply_length``, ``ak_timeout_cycles``, ``ak_error_code``; other keys (the ODrive's) are
-    ignored."""
+    none by default. The motor is ``config.model`` (the robot file's ``[drives] model``, the
+    firmware's too) unless ``options`` names another in ``ak_model`` (``[sim] drive_model``: the
+    motor the robot really has, to test a file that names the wrong one). ``options`` (twip-sim's
+    drive options) may also hold ``ak_reply_length``, ``ak_timeout_cycles``, ``ak_error_code``;
+    other keys (the ODrive's) are ignored."""
     c = config
+    model = options.get("ak_model") or getattr(c, "model", None)
+    if model is None:
+        raise ValueError("cubemars-mit drive: no model given (DriveConfig.model, or the option ak_model)")
     return AkMotorNode(
         side,
         c.node_id,
         c.direction,
         c.gear_ratio,
-        model=options.get("ak_model", DEFAULT_MODEL),
+        model=model,
         reply_length=options.get("ak_reply_length", 8),
         timeout_cycles=options.get("ak_timeout_cycles", 0),
         error_code=options.get("ak_error_code", 0),

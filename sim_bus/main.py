@@ -340,6 +340,17 @@ def file_defaults(rf) -> dict:
     return out
 
 
+def emulated_drive_options(args, rf) -> dict:
+    """The emulated drives' options beyond the ODrive's: ``ak_model`` from ``[sim] drive_model``
+    (the motor the robot really has), when the file names one and --drive-model does not override."""
+    from .config import drive_model
+
+    if rf is None or args.drive_model is not None:
+        return {}
+    model = drive_model(rf)
+    return {} if model is None else {"ak_model": model}
+
+
 def parse_args(argv=None):
     """(args, robot file or None, true plant parameters or None); raises RobotFileError."""
     parser = build_parser()
@@ -410,15 +421,12 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, ValueError, AttributeError) as exc:
             print(f"twip-sim: warning: --cpu {args.cpu}: not applied ({exc})", file=sys.stderr)
     codecs = make_codecs()
-    from hal.drives import check_ids, configs_from_args
+    from hal.drives import check_ids, configs_from_args, configs_with_file
 
     try:
-        if rf is not None and all(
-            getattr(args, k) is None for k in ("drives", "drive_nodes", "drive_dirs", "drive_gears")
-        ):
-            drives = rf.drives
-        else:
-            drives = configs_from_args(args)
+        # with --config, --drive-model alone changes only the model: the motor the simulator
+        # emulates (the firmware keeps the file's), to test a file that names the wrong one
+        drives = configs_from_args(args) if rf is None else configs_with_file(rf.drives, args)
         check_ids(drives, codecs)
         if args.imu_mount:
             from hal.serial_imu import parse_mounting
@@ -442,6 +450,7 @@ def main(argv: list[str] | None = None) -> int:
         "encoder_rate_ms": args.odrive_encoder_ms,
         "heartbeat_rate_ms": args.odrive_heartbeat_ms,
         **({"watchdog_timeout_s": 0.0} if args.odrive_no_watchdog else {}),
+        **emulated_drive_options(args, rf),
     }
     tx_ids = [codecs[n].frame_id for n in SIM_TX_NAMES]
     try:

@@ -38,7 +38,7 @@ from hal.cubemars import (
     record_commands,
     uint_to_float,
 )
-from hal.drives import bus_database, check_ids, drive_configs, make_drives, profile_args
+from hal.drives import DriveConfig, bus_database, check_ids, drive_configs, make_drives, profile_args
 from hal.protocol import DriveState
 from sim_bus.cubemars import AkMotorNode, EmulatedAk, make_node
 from sim_bus.devices import make_codecs
@@ -46,7 +46,7 @@ from sim_bus.devices import make_codecs
 ROOT = Path(__file__).resolve().parents[1]
 AK = MODELS["AK80-9"]
 T_LSB, P_LSB = AK.t_lsb, AK.p_lsb
-DRIVES = drive_configs("cubemars-mit", nodes="6,7", directions="1,-1")
+DRIVES = drive_configs("cubemars-mit", nodes="6,7", directions="1,-1", model="AK80-9")
 ZERO = bytes.fromhex("7fff7ff0000007ff")  # p = v = mid code, Kp = Kd = 0, torque 2047 (0 N m truncated)
 
 
@@ -92,13 +92,37 @@ def test_ids_the_master_id_is_the_motor_id_plus_8_and_clear_of_the_twip_dbc():
         master_id_for(120)
     # motor 8 answers on 16, the twip Sync: refused by hal.drives.check_ids
     with pytest.raises(ValueError, match="0x010 Sync"):
-        check_ids(drive_configs("cubemars-mit", nodes="8,3"), make_codecs())
+        check_ids(drive_configs("cubemars-mit", nodes="8,3", model="AK80-9"), make_codecs())
     # motor 14 is motor 6's master ID: the two drives would share it
     with pytest.raises(ValueError, match="shares 0x00E"):
-        check_ids(drive_configs("cubemars-mit", nodes="6,14"), make_codecs())
+        check_ids(drive_configs("cubemars-mit", nodes="6,14", model="AK80-9"), make_codecs())
     # motor 1 would take FwTiming (0x101) for a command if it filters on the low 7 bits only
     with pytest.raises(ValueError, match="0x101 FwTiming"):
-        check_ids(drive_configs("cubemars-mit", nodes="1,7"), make_codecs())
+        check_ids(drive_configs("cubemars-mit", nodes="1,7", model="AK80-9"), make_codecs())
+
+
+def test_the_model_is_required_and_passed_to_both_programs():
+    """cubemars-mit needs --drive-model (as the robot file needs [drives] model); the other profiles
+    refuse it; profile_args gives twip-fw and twip-sim the same model; the drive and the node use it."""
+    with pytest.raises(ValueError, match="needs --drive-model"):
+        drive_configs("cubemars-mit")
+    with pytest.raises(ValueError, match=r"did you mean 'AK60-6'"):
+        drive_configs("cubemars-mit", model="AK60-5")
+    with pytest.raises(ValueError, match="only for --drives cubemars-mit"):
+        drive_configs("odrive-0.6", model="AK80-9")
+    with pytest.raises(ValueError, match="drive model"):
+        DriveConfig("cubemars-mit", 6)
+    six = drive_configs("cubemars-mit", model="AK60-6")
+    assert profile_args(six)[-2:] == ["--drive-model", "AK60-6"]
+    assert "--drive-model" not in profile_args(drive_configs("odrive-0.6"))
+    r, _ = make_drives(six, make_codecs())
+    assert r.model is MODELS["AK60-6"] and make_node("R", six[0], 0.1, {}).model is MODELS["AK60-6"]
+    assert make_node("R", six[0], 0.1, {"ak_model": "AK80-9"}).model is MODELS["AK80-9"]  # [sim] drive_model
+    fn = record_commands(six[0], "R")[6]
+    r.armed = True
+    assert abs(fn(r.command(14.0, 0, True, True).data) - 12.0) <= MODELS["AK60-6"].t_lsb  # the 12 N m limit
+    assert abs(fn(r.command(10.0, 0, True, True).data) - 10.0) <= MODELS["AK60-6"].t_lsb
+    assert abs(torque_of(r.cmd_msg.data) - 10.0 * 18 / 15) < 0.05  # what an AK80-9 would apply
 
 
 def test_motor_ids_6_and_7_are_clear_of_the_7_bit_filter_aliases():
@@ -109,7 +133,7 @@ def test_motor_ids_6_and_7_are_clear_of_the_7_bit_filter_aliases():
     hit = {m: sorted(twip[i] for i in filter_alias_ids(m) if i in twip) for m in (1, 2, 6, 7)}
     assert {"FwTiming", "Heartbeat_FW"} <= set(hit[1]) and "FwCounters" in hit[2]
     assert hit[6] == hit[7] == []
-    check_ids(drive_configs("cubemars-mit", nodes="6,7"), make_codecs())
+    check_ids(drive_configs("cubemars-mit", nodes="6,7", model="AK80-9"), make_codecs())
 
 
 def test_arming_is_zero_enter_zero_until_a_reply_then_torque():
@@ -285,7 +309,9 @@ def test_without_a_can_timeout_the_motor_keeps_its_torque_through_silence():
 def test_with_a_can_timeout_set_the_motor_zeroes_its_torque_until_the_next_command():
     """[BK] fsm.c, [BKm]: after more than ``timeout_cycles`` 40 kHz cycles without a frame, in motor
     mode, Kp = Kd = t_ff = 0; the next command applies again."""
-    node = make_node("R", drive_configs("cubemars-mit", nodes="1,7")[0], 0.1, {"ak_timeout_cycles": 4000})  # 0.1 s
+    node = make_node(
+        "R", drive_configs("cubemars-mit", nodes="1,7", model="AK80-9")[0], 0.1, {"ak_timeout_cycles": 4000}
+    )  # 0.1 s
     w = armed_wheel()
     cmd = bytes(w.command(4.0, 3, True, True).data)
     node.on_frame(1, ENTER_FRAME, 0.0)

@@ -456,7 +456,7 @@ def test_drive_error_fault_sets_and_clears_the_drives_error():
     FaultInjector(["drive-error:side=R"], drives=nodes).begin_answer(0, 0.0, None)
     assert nodes[0].axis_error == AXIS_ERROR["ENCODER_FAILED"] and nodes[0].axis_state == IDLE
     # CubeMars: the reply's error code
-    nodes = make_drive_nodes(drive_configs("cubemars-mit"), None, 0.1, {})
+    nodes = make_drive_nodes(drive_configs("cubemars-mit", model="AK80-9"), None, 0.1, {})
     FaultInjector(["drive-error:side=L,bits=2"], drives=nodes).begin_answer(0, 0.0, None)
     assert nodes[1].ak.error_code == 2 and ERROR_CODES[2] == "over current"
     with pytest.raises(ValueError, match="1..255"):

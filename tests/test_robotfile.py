@@ -40,6 +40,20 @@ profile = "twip"
 """
 
 
+CUBEMARS = """
+[drives]
+profile = "cubemars-mit"
+model = "AK80-9"
+
+[drives.right]
+node_id = 6
+
+[drives.left]
+node_id = 7
+direction = -1
+"""
+
+
 def write(tmp_path, text: str, name: str = "robot.toml") -> Path:
     p = tmp_path / name
     p.write_text(text)
@@ -145,6 +159,28 @@ MISTAKES = [
     ),
     ("TOML syntax", GOOD.replace("[imu]", "[imu"), "not valid TOML"),
     ("a serial key on the CAN IMU", GOOD + 'port = "/dev/ttyUSB0"\n', "imu.port: only for a serial IMU"),
+    ("cubemars without a model", CUBEMARS.replace('model = "AK80-9"\n', ""), "drives.model: missing: cubemars-mit"),
+    (
+        "unknown model",
+        CUBEMARS.replace('model = "AK80-9"', 'model = "AK60-5"'),
+        "drives.model: must be one of 'AK10-9', 'AK60-6', ",
+    ),
+    (
+        "a model on an ODrive",
+        GOOD.replace('profile = "odrive-0.6"', 'profile = "odrive-0.6"\nmodel = "AK80-9"'),
+        "drives.model: only for cubemars-mit drives (these are odrive-0.6): remove it",
+    ),
+    (
+        "a model per wheel",
+        CUBEMARS.replace("node_id = 7", 'node_id = 7\nmodel = "AK60-6"'),
+        "drives.left.model: the model is set once, in [drives]",
+    ),
+    (
+        "an unknown emulated model",
+        CUBEMARS + '\n[sim]\ndrive_model = "AK80_9"\n',
+        "sim.drive_model: must be one of",
+    ),
+    ("an emulated model on an ODrive", GOOD + '\n[sim]\ndrive_model = "AK80-9"\n', "sim.drive_model: only for"),
 ]
 
 
@@ -166,6 +202,34 @@ def test_both_programs_exit_2_naming_the_key(tmp_path, prog):
     r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
     assert r.stderr.strip().endswith(f"{p}: drives.left.node_id: must be 0..63 for odrive-0.6, got 99"), r.stderr
+
+
+def test_the_model_reaches_the_drive_configs(tmp_path):
+    c = check(write(tmp_path, CUBEMARS.replace("AK80-9", "AK60-6")))
+    assert [d.model for d in c.rf.drives] == ["AK60-6", "AK60-6"]
+    assert [d.model for d in check(write(tmp_path, GOOD)).rf.drives] == [None, None]
+    assert "(did you mean 'AK60-6'?)" in str(
+        pytest.raises(RobotFileError, check, write(tmp_path, CUBEMARS.replace("AK80-9", "AK60-5"))).value
+    )
+
+
+#: the bad files of the drive model (what each of twip-fw, twip-sim and twip check must refuse)
+MODEL_MISTAKES = [m for m in MISTAKES if m[0] in ("cubemars without a model", "unknown model", "a model on an ODrive")]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("what,text,error", MODEL_MISTAKES, ids=[m[0] for m in MODEL_MISTAKES])
+def test_a_bad_drive_model_is_one_line_and_exit_2_from_every_program(tmp_path, what, text, error):
+    p = write(tmp_path, text)
+    for name, argv in (
+        ("twip-fw", ["-m", "firmware_py.main", "--config", str(p)]),
+        ("twip-sim", ["-m", "sim_bus.main", "ramp-climb", "--config", str(p)]),
+        ("twip check", ["-m", "tools.cli", "check", str(p)]),
+    ):
+        r = subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=120)
+        print(f"\n{name}: exit {r.returncode}: {r.stderr.strip()}")
+        assert r.returncode == 2, (name, r.stderr)
+        assert r.stderr.count("\n") == 1 and r.stderr.startswith(f"{name}: error: {p}: {error}"), (name, r.stderr)
 
 
 def test_flags_beat_the_file(tmp_path):

@@ -55,8 +55,8 @@ def _do_check(args) -> int:
         f"limit {p.torque_limit_nm:g} N m"
     )
     print(
-        f"  drives: {r.profile}{nodes}, directions {r.direction:+d}/{l.direction:+d}, gears {r.gear_ratio:g}/"
-        f"{l.gear_ratio:g}"
+        f"  drives: {r.profile}{'' if r.model is None else ' ' + r.model}{nodes}, directions "
+        f"{r.direction:+d}/{l.direction:+d}, gears {r.gear_ratio:g}/{l.gear_ratio:g}"
     )
     imu = rf.imu
     extra = f" on {imu.port}" if imu.port else ""

@@ -294,7 +294,7 @@ def _do_compare(args) -> int:
     )
     check_world(args.world, sc)
     runs_dir = os.path.join(args.plot, "runs") if args.plot else "runs"
-    from hal.drives import configs_from_args
+    from hal.drives import DRIVE_DESTS, configs_from_args
 
     try:
         drives = configs_from_args(args)
@@ -303,7 +303,7 @@ def _do_compare(args) -> int:
     checked = None
     configs = args.config or []
     if configs:
-        if args.drives or args.drive_nodes or args.drive_dirs or args.drive_gears or args.imu != "twip":
+        if any(getattr(args, k) for k in DRIVE_DESTS) or args.imu != "twip":
             raise UsageError("--config gives the drives and the IMU: leave out --drives* and --imu")
         from .robotfile import check
 

@@ -118,7 +118,9 @@ def _do_live(args) -> int:
         from hal.drives import drive_configs
 
         try:
-            drives = drive_configs(args.drives, args.drive_nodes, args.drive_dirs, args.drive_gears)
+            drives = drive_configs(
+                args.drives, args.drive_nodes, args.drive_dirs, args.drive_gears, model=args.drive_model
+            )
         except ValueError as e:
             raise UsageError(str(e)) from None
     for k, v in (("interface", args.interface), ("channel", args.channel), ("bitrate", args.bitrate)):

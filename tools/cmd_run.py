@@ -235,7 +235,7 @@ def _do_run(args) -> int:
         cfg = resolve_bus(args.bus, args.channel)
     except BusUnavailable as e:
         raise UsageError(str(e)) from None
-    from hal.drives import configs_from_args
+    from hal.drives import DRIVE_DESTS, configs_from_args
 
     try:
         drives = configs_from_args(args)
@@ -244,7 +244,7 @@ def _do_run(args) -> int:
     drives = None if drives[0].profile == "twip" else drives
     robot = None
     if args.config:
-        if args.drives or args.drive_nodes or args.drive_dirs or args.drive_gears or args.imu != "twip":
+        if any(getattr(args, k) for k in DRIVE_DESTS) or args.imu != "twip":
             raise UsageError("--config gives the drives and the IMU: leave out --drives* and --imu")
         from .robotfile import check
 

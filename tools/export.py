@@ -306,7 +306,13 @@ def run_drives(info: dict):
         return None
     from hal.drives import drive_configs
 
-    return drive_configs(opts["drives"], opts.get("drive_nodes"), opts.get("drive_dirs"), opts.get("drive_gears"))
+    return drive_configs(
+        opts["drives"],
+        opts.get("drive_nodes"),
+        opts.get("drive_dirs"),
+        opts.get("drive_gears"),
+        model=opts.get("drive_model"),
+    )
 
 
 def _version(dist: str) -> str:
