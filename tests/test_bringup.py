@@ -390,3 +390,92 @@ def test_bringup_refuses_while_a_firmware_runs(tmp_path):
         th.join(2.0)
     assert bu.returncode == 2, bu.stdout + bu.stderr
     assert "Heartbeat_FW heard" in bu.stderr, bu.stderr
+
+
+# --------------------------------------------------------------------------------------------------
+# the AK model (cubemars-mit): the reply's velocity against its position's rate
+
+
+def _cubemars_file(path, cfg, model: str) -> None:
+    path.write_text(
+        "# twip bringup test: the simulated robot on its stand, CubeMars AK motors and the twip IMU\n"
+        f'[bus]\ninterface = "udp_multicast"\nchannel = "{cfg.channel}"\nport = {cfg.kwargs["port"]}\n\n'
+        f'[drives]\nprofile = "cubemars-mit"\nmodel = "{model}"\n\n'
+        "[drives.right]\nnode_id = 6\ndirection = 1\n\n[drives.left]\nnode_id = 7\ndirection = -1\n"
+    )
+
+
+def _cubemars_bringup(tmp_path, file_model: str, motor_model: str) -> tuple[int, str, str]:
+    """twip bringup with a file naming ``file_model`` against twip-sim --wheels-up emulating
+    ``motor_model`` (the robot's true motors)."""
+    from conftest import bus_config
+
+    from tools.busrun import bus_args
+    from tools.procs import ProcessGroup
+
+    cfg = bus_config("udp")
+    robot = tmp_path / "robot.toml"
+    _cubemars_file(robot, cfg, file_model)
+    py = sys.executable
+    true_sim = ["--drives", "cubemars-mit", "--drive-nodes", "6,7", "--drive-dirs", "1,-1"]
+    true_sim += ["--drive-model", motor_model]
+    with ProcessGroup(grace_s=2.0) as pg:
+        sim = pg.start(
+            "sim",
+            [py, "-m", "sim_bus.main", "ramp-climb", "--wheels-up", *bus_args(cfg), *true_sim]
+            + ["--idle-timeout", "5", "--max-wall", "240"],
+        )
+        assert pg.wait_line("sim", '{"ready"', 300.0), sim.stderr
+        bu = pg.start("bringup", [py, "-m", "tools.cli", "bringup", "--config", str(robot), "--yes"])
+        pg.wait("bringup", 200.0)
+        pg.wait("sim", 20.0)
+    print(f"\n$ twip bringup --config robot.toml  (file {file_model}, motors {motor_model})\n{bu.stdout}")
+    assert sim.returncode == 0, sim.stderr
+    return bu.returncode, bu.stdout, bu.stderr
+
+
+def test_model_check_names_the_model_from_the_velocity_and_the_torque_scale():
+    """A file naming AK60-6 (V +-45, T +-15) on AK80-9 motors (V +-50, T +-18): the reply's velocity
+    reads 45/50 = 0.90 of its position's rate (P +-12.5 both) and the motor applies 18/15 = 1.2 of
+    each torque; AK10-9 and AK70-10 have V +-50 too, the torque scale tells AK80-9 from them."""
+    from hal.drives import drive_configs
+
+    six = drive_configs("cubemars-mit", model="AK60-6")[0]
+    ts = [i * DT for i in range(200)]
+    a = 0.5 / 0.018
+    ps = [0.5 * a * t * t for t in ts]
+    assert B.velocity_ratio(ts, ps, [0.9 * a * t for t in ts]) == pytest.approx(0.9)
+    assert B.velocity_ratio(ts, ps, [a * (t - 0.005) for t in ts]) == pytest.approx(1.0)  # a lag reads 1
+    c = B.model_check("spin right", "right", six, 0.9, 1.2, {})
+    assert c.key == "drives.model" and c.value == "AK80-9" and c.now == "AK60-6", c.line()
+    assert c.message.startswith(
+        "drive R: the reply's velocity is 0.90 of the position's rate: the motor's V range is not AK60-6's "
+        "+-45 rad/s (AK80-9's +-50 would give 1.00"
+    ), c.message
+    assert B.model_check("spin right", "right", six, 1.0, 1.0, {}) is None
+    # the spin check runs it for a cubemars-mit drive: under 1.2x the torque, velocities at 0.9
+    spin = _samples(1.2 * a, 0.0, 0.4)
+    coast = _samples(0.0, 0.4, 0.6, v0=1.2 * a * 0.4, p0=spin[1][-1])
+    vel = (spin[0], spin[1], [0.9 * 1.2 * a * t for t in spin[0]])
+    c = B.spin_check("right", six, 0.5, 0.018, spin, coast, vel)
+    assert not c.ok and c.value == "AK80-9" and c.data["velocity_ratio"] == pytest.approx(0.9), c.line()
+    assert B.spin_check("right", six, 0.5, 0.018, spin, coast, (spin[0], spin[1], [1.2 * a * t for t in spin[0]])).ok
+
+
+@pytest.mark.bus
+@pytest.mark.slow
+@pytest.mark.parametrize("file_model", ["AK80-9", "AK60-6"])
+def test_bringup_names_a_wrong_ak_model(tmp_path, file_model):
+    """The simulator's motors are AK80-9s. A file that says so passes; one that says AK60-6 fails the
+    right wheel's spin on drives.model (the reply's velocity 0.90 of its position's rate) and
+    names AK80-9. The torque scale alone (1.2) is within the spin's band: it cannot tell."""
+    rc, out, err = _cubemars_bringup(tmp_path, file_model, "AK80-9")
+    if file_model == "AK80-9":
+        assert "ok    spin right:" in out and "ok    spin left:" in out, out + err
+        return
+    assert rc == 1, out + err
+    assert (
+        "FAIL  spin right: drives.model: drive R: the reply's velocity is 0.90 of the position's rate: the "
+        "motor's V range is not AK60-6's +-45 rad/s (AK80-9's +-50 would give 1.00" in out
+    ), out
+    assert 'set drives.model = "AK80-9" (now "AK60-6")' in out and "FAIL  spin left: drives.model:" in out, out

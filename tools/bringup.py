@@ -79,6 +79,8 @@ __all__ = [
     "Bringup",
     "BringupAbort",
     "spin_check",
+    "model_check",
+    "velocity_ratio",
     "tilt_check",
     "turn_check",
     "suggest_mount",
@@ -98,6 +100,9 @@ LISTEN_S = 0.35  # three 10 Hz heartbeats of a running firmware
 MIN_TURN_RAD = 0.05
 RATIO_BAND = (0.5, 2.0)
 RATIO_BAND_RAW = (0.25, 2.0)
+#: the reply's velocity over the rate of its position (cubemars-mit: the model's V and P ranges);
+#: the AK models' ranges differ by 10 % or more where they differ (45 against 50 rad/s)
+VELOCITY_BAND = (0.95, 1.05)
 MIN_SAMPLES = 5
 TILT_RAD = 0.1
 TILT_WATCH_S = 8.0
@@ -167,6 +172,71 @@ def fit_parabola(ts, ps) -> tuple[float, float, float]:
     return float(2.0 * c2), float(c1), float(c1 + 2.0 * c2 * tau[-1])
 
 
+def velocity_ratio(ts, ps, vs) -> float | None:
+    """The drive's reported velocity over the rate of its reported position: the slope of a line
+    through (t, v) over the acceleration of a parabola through (t, p). Slopes, not values: a
+    velocity filtered with a lag (a constant offset under a constant acceleration) reads 1 too.
+    None without enough samples or acceleration."""
+    import numpy as np
+
+    if len(ts) < MIN_SAMPLES or len(vs) != len(ts):
+        return None
+    a_pos, _v0, _v1 = fit_parabola(ts, ps)
+    t = np.asarray(ts, dtype=float)
+    a_vel = float(np.polyfit(t - t[0], np.asarray(vs, dtype=float), 1)[0])
+    if not abs(a_pos) > 1e-6:
+        return None
+    return a_vel / a_pos
+
+
+def model_check(name: str, side: str, config, ratio: float, accel_ratio: float | None, data: dict) -> Check | None:
+    """cubemars-mit: the reply's velocity against its position's rate (``ratio``) is the model's
+    check. A file naming model F on a motor M decodes M's replies with F's ranges: the velocity reads
+    (F.v_max / M.v_max) / (F.p_max / M.p_max) of the position's rate, and the motor applies
+    M.t_max / F.t_max of each torque while the reply's torque echoes the command (docs/bringup.md).
+    None when the ratio fits; else a failed check naming the models that fit both the ratio and the
+    torque scale measured (``accel_ratio``: the spin's friction-corrected a / (T/J))."""
+    from hal.cubemars import MODELS, get_model
+
+    lo, hi = VELOCITY_BAND
+    if lo <= ratio <= hi:
+        return None
+    f = get_model(config.model)
+
+    def v_ratio(m):
+        return (f.v_max / m.v_max) * (m.p_max / f.p_max)
+
+    def t_ratio(m):  # the torque applied over the command, as the file's positions read it
+        return (m.t_max / f.t_max) * (f.p_max / m.p_max)
+
+    fits = [m for m in MODELS.values() if m is not f and abs(v_ratio(m) / ratio - 1.0) < hi - 1.0]
+    if accel_ratio is not None and accel_ratio > 0.0:
+        fits.sort(key=lambda m: abs(math.log(t_ratio(m) / accel_ratio)))
+    msg = (
+        f"drive {side[0].upper()}: the reply's velocity is {ratio:.2f} of the position's rate: the motor's V range "
+        f"is not {f.name}'s +-{f.v_max:g} rad/s"
+    )
+    if fits:
+        m = fits[0]
+        msg += f" ({m.name}'s +-{m.v_max:g} would give 1.00"
+        if accel_ratio is not None:
+            msg += (
+                f"; its torque range +-{m.t_max:g} N m applies {t_ratio(m):.2f} of the command, measured "
+                f"{accel_ratio:.2f}"
+            )
+        msg += ")"
+    data["velocity_ratio"] = round(ratio, 3)
+    return Check(
+        name,
+        False,
+        msg,
+        key="drives.model",
+        value=fits[0].name if fits else None,
+        now=config.model,
+        data=data,
+    )
+
+
 def spin_check(
     side: str,
     config,
@@ -174,10 +244,12 @@ def spin_check(
     j_kgm2: float,
     spin: tuple,
     coast: tuple,
+    velocities=None,
 ) -> Check:
     """The sign and scale of one wheel's spin (module docstring, step 2). ``spin``/``coast``:
     (times [s], wheel positions [rad]) under the torque (from its first tick to the first tick
-    without) and coasting after it."""
+    without) and coasting after it. ``velocities``: (times, positions, the drive's reported
+    velocities) under the torque, for the model check of cubemars-mit drives (:func:`model_check`)."""
     name = f"spin {side}"
     where = f"drives.{side}"
     ts, ps = spin
@@ -220,10 +292,21 @@ def spin_check(
         ratio, (lo, hi), what = raw, RATIO_BAND_RAW, "raw (the wheel stopped while coasting)"
     data["ratio"] = round(ratio, 3)
     data["speed_rps"] = round(v_end, 2)
+    note = ""
+    if velocities is not None:
+        vr = velocity_ratio(*velocities)
+        if vr is not None:
+            data["velocity_ratio"] = round(vr, 3)
+            if getattr(config, "model", None) is not None:
+                bad = model_check(name, side, config, vr, ratio if a_coast is not None else raw, data)
+                if bad is not None:
+                    return bad
+                note = f"; the reply's velocity {vr:.2f} of the position's rate ({config.model}'s ranges)"
     meas = (
         f"turned {delta:+.2f} rad, {a_spin:.1f} rad/s^2 under {torque_nm:g} N m"
         + (f", {a_coast:.1f} rad/s^2 coasting" if a_coast is not None else "")
         + f": {ratio:.2f} of T/J = {expect:.1f} rad/s^2 ({what})"
+        + note
     )
     if lo <= ratio <= hi:
         return Check(name, True, meas, data=data)
@@ -573,16 +656,17 @@ class Bringup:
             for _ in range(n):
                 got = self.tick(i, torque, True, True)
                 if self._fresh(got, i):
-                    rec.append((phase, self.t, d.position_rad))
+                    rec.append((phase, self.t, d.position_rad, d.velocity_rps))
         # the first tick of the next phase sees the end of the previous one
         got = self.tick(i, 0.0, False, False)
         if self._fresh(got, i):
-            rec.append(("end", self.t, d.position_rad))
+            rec.append(("end", self.t, d.position_rad, d.velocity_rps))
         t_dis = self.t + DISARM_S
         while d.armed and self.t < t_dis:
             self.tick(i, 0.0, False, False)
-        spin_s = [(t, p) for ph, t, p in rec if ph == "spin"]
-        coast_s = [(t, p) for ph, t, p in rec if ph in ("coast", "end")]
+        spin_v = [(t, p, v) for ph, t, p, v in rec if ph == "spin"]
+        spin_s = [(t, p) for t, p, _v in spin_v]
+        coast_s = [(t, p) for ph, t, p, _v in rec if ph in ("coast", "end")]
         if coast_s:
             spin_s.append(coast_s[0])  # sampled after the last torque tick: the end of the spin
         return spin_check(
@@ -592,6 +676,7 @@ class Bringup:
             self.robot.j_wheel_kgm2,
             ([t for t, _ in spin_s], [p for _, p in spin_s]),
             ([t for t, _ in coast_s], [p for _, p in coast_s]),
+            tuple(list(c) for c in zip(*spin_v)) if spin_v else None,
         )
 
     @staticmethod
