@@ -37,6 +37,13 @@ mounted; these checks compare that with what the robot does, and name the key to
    0.01 N m s/rad, gives 0.8 at 0.5 N m; a gearbox's friction may take half the torque). A
    wheel that turns less than :data:`MIN_TURN_RAD` did not move at all (blocked, on the ground,
    a drive that applies nothing, or a gear ratio in the file far too high).
+
+   *Model* (cubemars-mit): the reply's velocity against the rate of its position (slope against
+   slope, :func:`velocity_ratio`) must be in :data:`VELOCITY_BAND`. A file naming another AK model
+   than the motor's decodes the replies with the wrong ranges: an AK60-6 file (V +-45, T +-15) on
+   AK80-9s (V +-50, T +-18; P +-12.5 both) reads the velocity at 0.90 of the position's rate while
+   the motor applies 1.2x each torque, inside the scale band above. :func:`model_check` names
+   ``drives.model`` and the model whose ranges fit the velocity ratio and the torque scale measured.
 3. **IMU**: the operator tilts the robot forward by 10-20 deg and holds it (a prompt on a
    terminal; ``--yes`` or a stdin that is no terminal: no prompt); for up to
    :data:`TILT_WATCH_S` the IMU's pitch must rise by more than :data:`TILT_RAD`. Falling by as much:
