@@ -529,8 +529,10 @@ def test_dbc_special_frames_and_replies(db):
 # --- no allocation on the hot path ---------------------------------------------------------------
 
 
-def test_command_and_on_reply_do_not_grow_the_heap():
-    m = AK80_9
+@pytest.mark.parametrize("model", list(MODELS))
+def test_command_and_on_reply_do_not_grow_the_heap(model):
+    """Every model (the robot file's [drives] model picks one): the same code, other constants."""
+    m = MODELS[model]
     drive = CubeMarsDrive(m)
     emu = EmulatedAk(m)
     replies = [bytes(emu.reply(0.37 * i, 0.01 * (i % 100), 0.1 * (i % 30))) for i in range(200)]
@@ -542,8 +544,9 @@ def test_command_and_on_reply_do_not_grow_the_heap():
     tracemalloc.start()
     try:
         # warm-up while tracing, so the objects the attributes hold at the first snapshot are traced
-        # too and the comparison sees replacement, not the one live value per attribute
-        for i in range(1000):
+        # too and the comparison sees replacement, not the one live value per attribute (long
+        # enough for the counters to leave the small ints: an AK60-6 clamps a quarter of these)
+        for i in range(2000):
             drive.command(torques[i % 200])
             drive.on_reply(replies[i % 200])
         before = tracemalloc.take_snapshot()
@@ -558,4 +561,4 @@ def test_command_and_on_reply_do_not_grow_the_heap():
     growth = after.filter_traces(mine).compare_to(before.filter_traces(mine), "lineno")
     grown = [s for s in growth if s.size_diff > 0 or s.count_diff > 0]
     assert not grown, grown
-    assert drive.replies == 11_000 and math.isfinite(drive.position_rad)
+    assert drive.replies == 12_000 and math.isfinite(drive.position_rad)

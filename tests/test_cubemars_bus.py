@@ -344,9 +344,10 @@ def test_fault_aliases_put_the_twip_drive_faults_on_the_reply():
 # --- no allocation in the profile's tick ---------------------------------------------------------
 
 
-def test_zero_heap_growth_in_the_profiles_tick():
-    w = armed_wheel()
-    node = AkMotorNode("R", 1)
+@pytest.mark.parametrize("model", ["AK80-9", "AK60-6"])
+def test_zero_heap_growth_in_the_profiles_tick(model):
+    w = armed_wheel(model=model)
+    node = AkMotorNode("R", 1, model=model)
     node.on_frame(1, ENTER_FRAME, 0.0)
     rd, pl = reading(), plant()
     sent = []
@@ -396,15 +397,22 @@ TOL = {"velocity_rmse_mps": 0.05, "max_velocity_drop_mps": 0.05, "standstill_dri
 
 @pytest.mark.bus
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario", ["ramp-climb", "ramp-standstill"])
-def test_cubemars_closed_loop_agrees_with_the_twip_drives(tmp_path, scenario):
+@pytest.mark.parametrize(
+    "scenario,model",
+    [("ramp-climb", "AK80-9"), ("ramp-standstill", "AK80-9"), ("ramp-climb", "AK60-6")],
+    ids=["ramp-climb", "ramp-standstill", "ramp-climb-AK60-6"],
+)
+def test_cubemars_closed_loop_agrees_with_the_twip_drives(tmp_path, scenario, model):
+    """Both programs with the same model (profile_args passes --drive-model), the simulator emulating
+    it: an AK60-6 (T +-15 N m, LSB 7.3 mN m; V +-45) balances the climb as the AK80-9 does."""
     from sim_bus.scenarios import build
     from tools import metrics
     from tools.busrun import run_over_bus
     from tools.inprocess import run as run_inprocess
 
     sc = build(scenario)
-    rec, info = run_over_bus(sc, "ndob-pitchref", bus="udp", drives=DRIVES, out_dir=tmp_path)
+    drives = drive_configs("cubemars-mit", nodes="6,7", directions="1,-1", model=model)
+    rec, info = run_over_bus(sc, "ndob-pitchref", bus="udp", drives=drives, out_dir=tmp_path)
     assert not info["errors"], info["errors"]
     st = info["status"]
     # tick 0 has no reply to collect (no command before it) unless a last WAIT_DEVICES probe's is
@@ -413,7 +421,7 @@ def test_cubemars_closed_loop_agrees_with_the_twip_drives(tmp_path, scenario):
     assert st["bad_length"] == 0 and st["out_of_range"]["drv_r"] == st["out_of_range"]["drv_l"] == 0, st
     ref = metrics.compute(run_inprocess(sc, "ndob-pitchref"), sc)
     got = metrics.compute(rec, sc)
-    print(f"\n{scenario}: cubemars-mit over udp vs twip in process (missed feedback {st['missed_feedback']})")
+    print(f"\n{scenario}: cubemars-mit {model} over udp vs twip in process (missed feedback {st['missed_feedback']})")
     for k in ("velocity_rmse_mps", "max_velocity_drop_mps", "standstill_drift_m", "fell", "recovered"):
         print(f"  {k:24s} {got.get(k)!s:>10} {ref.get(k)!s:>10}")
     assert not got["fell"]
