@@ -263,7 +263,9 @@ MODELS: dict[str, AkModel] = {
             15.0,
             6.0,
             0.068,
-            f"{_M} (speed -45..45; [TC] has -50..50: unresolved, [M] used); {_TC_KT}; {_GEAR}",
+            f"{_M} (its AK60-6 column: speed -45..45, torque -15..15); [TC] MIT_Params['AK60-6'] has speed "
+            "-50..50 and the same torque; no other CubeMars document with the ranges found: [M] used "
+            f"(docs/devices/cubemars.md section 3); {_TC_KT}; {_GEAR}",
         ),
         _model("AK70-10", 12.5, 50.0, 25.0, 10.0, 0.095, f"{_M}; same in [TC]; {_TC_KT}; {_GEAR}"),
         _model("AK70-10-V1.1", 12.5, 50.0, 24.0, 10.0, 0.095, f"[DF] AK70_10_V1p1_params (torque +-24); {_TC_KT}"),
