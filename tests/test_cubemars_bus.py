@@ -480,3 +480,28 @@ def test_killing_twip_fw_leaves_the_ak_motors_applying_their_last_torque(tmp_pat
         assert kp_kd_codes(last.data) == (0, 0), "the last frame was no torque-only command"
         assert not after, after[:3]
         assert replies and replies[-1].timestamp >= t_last  # the last frame was answered
+
+
+def test_the_simulator_can_emulate_another_model_than_the_file(tmp_path):
+    """[sim] drive_model (or twip-sim --config FILE --drive-model NAME) is the motor the simulator
+    emulates; the firmware keeps the file's [drives] model."""
+    from firmware_py.main import parse_args as fw_parse_args
+    from hal.drives import configs_with_file
+    from sim_bus.main import emulated_drive_options
+    from sim_bus.main import parse_args as sim_parse_args
+
+    f = tmp_path / "robot.toml"
+    f.write_text(
+        '[drives]\nprofile = "cubemars-mit"\nmodel = "AK60-6"\n[drives.right]\nnode_id = 6\n'
+        '[drives.left]\nnode_id = 7\ndirection = -1\n[sim]\ndrive_model = "AK80-9"\n'
+    )
+    args, rf, _plant = sim_parse_args(["ramp-climb", "--config", str(f)])
+    assert emulated_drive_options(args, rf) == {"ak_model": "AK80-9"}
+    drives = configs_with_file(rf.drives, args)
+    assert [d.model for d in drives] == ["AK60-6", "AK60-6"] and drives[1].direction == -1
+    assert make_node("R", drives[0], 0.1, emulated_drive_options(args, rf)).model is MODELS["AK80-9"]
+    args, rf, _plant = sim_parse_args(["ramp-climb", "--config", str(f), "--drive-model", "AK10-9"])
+    assert emulated_drive_options(args, rf) == {}
+    assert [d.model for d in configs_with_file(rf.drives, args)] == ["AK10-9", "AK10-9"]
+    fw_args, fw_rf = fw_parse_args(["--config", str(f)])
+    assert [d.model for d in configs_with_file(fw_rf.drives, fw_args)] == ["AK60-6", "AK60-6"]
