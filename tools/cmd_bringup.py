@@ -9,6 +9,7 @@ import math
 import signal
 import sys
 
+from .busopts import add_bus_args, with_bus_options
 from .errors import UsageError
 
 
@@ -20,9 +21,12 @@ def add_subparser(sub) -> None:
         "devices, spins each wheel with a small torque (sign and scale: the gear ratio), asks the operator to tilt "
         "the robot forward (the IMU's pitch sign and axis) and to turn each wheel forward by hand (the drives' "
         "directions), and names every robot-file key to change with its new value. "
-        "Exit 0: all checks passed; 1: one failed; 2: a bad file or options, or a firmware is running.",
+        "Exit 0: all checks passed; 1: one failed; 2: a bad file or options, a bus that cannot be opened, or a "
+        "firmware is running. The bus options override the file's [bus] (e.g. --interface udp_multicast "
+        "--channel GROUP --port PORT: a twip-sim --wheels-up started with the same file).",
     )
     p.add_argument("--config", metavar="FILE", required=True, help="the robot file (TOML, hal.robotfile)")
+    add_bus_args(p)
     p.add_argument(
         "--torque",
         type=float,
@@ -67,6 +71,7 @@ def _do_bringup(args) -> int:
         rf = load(args.config)
     except RobotFileError as exc:
         raise UsageError(str(exc)) from None
+    rf = with_bus_options(rf, args)
     out = sys.stderr if args.json else sys.stdout
 
     def say(line: str) -> None:
@@ -74,8 +79,8 @@ def _do_bringup(args) -> int:
 
     try:
         bus = open_node_bus(None, (), **rf.bus.kwargs())
-    except BusOpenError as exc:
-        raise UsageError(f"{rf.path}: bus: {exc}") from None
+    except BusOpenError as exc:  # one line, exit 2, before anything is sent (as twip-fw)
+        raise UsageError(str(exc)) from None
     old = signal.getsignal(signal.SIGTERM)
 
     def on_term(signum, frame):

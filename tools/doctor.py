@@ -1150,9 +1150,10 @@ def diagnose(
     clock: Callable[[], float] = time.monotonic,
 ) -> dict:
     """Listen to the robot file's bus for ``listen_s`` seconds and judge what was heard (the report
-    dict; ``report["exit"]`` is 0 or 1). ``bus``: an open bus to use instead (tests); it is not shut
-    down here."""
-    from hal.bus import BusOpenError, open_bus
+    dict; ``report["exit"]`` is 0 or 1). ``bus``: an open bus to use instead (``twip doctor`` opens it
+    first with :func:`open_listener`, so that a bus that cannot be opened is its exit 2; tests); it
+    is not shut down here."""
+    from hal.bus import BusOpenError
 
     cat = catalogue(rf)
     listener = Listener(cat)
@@ -1162,7 +1163,7 @@ def diagnose(
     own = bus is None
     if own:
         try:
-            bus = open_bus(None, **_bus_kwargs(rf))
+            bus = open_listener(rf)
         except BusOpenError as exc:
             bus = None
             bus_problems.append(f"bus in error: {exc}")
@@ -1325,6 +1326,14 @@ def _bus_kwargs(rf: Any) -> dict:
     if (kw.get("interface") or "") == "udp_multicast":
         kw.setdefault("hop_limit", 0)  # kept on this host, as every twip program does
     return kw
+
+
+def open_listener(rf: Any) -> Any:
+    """The robot file's bus, opened as :func:`diagnose` listens to it (receive only).
+    :raises hal.bus.BusOpenError: one line naming interface, channel and the reason."""
+    from hal.bus import open_bus
+
+    return open_bus(None, **_bus_kwargs(rf))
 
 
 #: the listener's receive buffer: a lockstep simulation on udp_multicast brings bursts of tens of
