@@ -70,14 +70,14 @@ def firmware_config(
         params = build(rf, "controller", ControllerParams, ctl)  # checks the other keys first
         try:
             from tools.gains import design_from_table
-        except ImportError as exc:
+
+            d = design_from_table(robot, design, params.rate_hz, params.torque_limit_nm)
+        except ImportError as exc:  # python-control imports in the design (tools.extras.MissingExtra)
             raise rf.error(
                 "controller.design",
                 f'"lqr" needs python-control ({exc.name} is not installed: pip install "twip[tools]"), or paste '
                 f"the gains `twip gains --config {rf.path}` prints",
             ) from None
-        try:
-            d = design_from_table(robot, design, params.rate_hz, params.torque_limit_nm)
         except ValueError as exc:
             raise rf.error("controller", str(exc)) from None
         if not d.feasible:

@@ -1,6 +1,11 @@
 """``twip``: the command line. Each subcommand is a thin module over the packages.
 
-Exit codes: 0 success, 1 a run failed or a check did not hold, 2 bad usage or bad input.
+Exit codes: 0 success, 1 a run failed or a check did not hold, 2 bad usage or bad input (an
+optional library the command needs and the extra that brings it included: tools/extras.py).
+
+Building the parser imports no optional library (python-control, numba, matplotlib, ...): each
+``cmd_*`` module imports what its command runs inside the command, so ``twip --help`` and the
+robot's commands (check, doctor, bringup) work on the plain install (``tests/test_cli_plain.py``).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from . import (
     cmd_worlds,
 )
 from .errors import UsageError
+from .extras import missing_extra
 
 COMMANDS = (
     cmd_scenarios,
@@ -71,6 +77,12 @@ def main(argv=None) -> int:
         return 1
     except ValueError as e:  # parameter and scenario validation errors name the field
         print(f"twip {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except ImportError as e:  # an optional library this command needs (tools/extras.py)
+        missing = missing_extra(e)
+        if missing is None:
+            raise
+        print(f"twip {args.command}: error: {missing}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"twip {args.command}: interrupted", file=sys.stderr)

@@ -7,8 +7,6 @@ import shlex
 import sys
 
 from .bench.common import SECTIONS
-from .bench.report import format_report
-from .bench.suite import run_all
 from .errors import UsageError
 
 
@@ -64,6 +62,9 @@ def _steps(sections, rt_options) -> int:
 
 
 def _do_bench(args) -> int:
+    from .bench.report import format_report
+    from .bench.suite import run_all
+
     sections = tuple(s.strip() for s in args.sections.split(",") if s.strip())
     bad = [s for s in sections if s not in SECTIONS]
     if bad or not sections:

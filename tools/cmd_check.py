@@ -18,9 +18,14 @@ def add_subparser(sub) -> None:
 
 
 def _do_check(args) -> int:
+    import warnings
     from dataclasses import asdict
 
-    from .robotfile import check
+    with warnings.catch_warnings():
+        # the simulator's reading imports the plant, whose kernel warns where numba is missing (the
+        # robot's plain install); a check runs no plant, so that warning says nothing here
+        warnings.filterwarnings("ignore", message="sim_bus.kernel: numba unavailable", category=RuntimeWarning)
+        from .robotfile import check
 
     c = check(args.config)  # RobotFileError is a ValueError: the CLI prints it, exit 2
     rf, fw = c.rf, c.fw

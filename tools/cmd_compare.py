@@ -9,13 +9,15 @@ import time
 
 from firmware_py.params import MODES
 from sim_bus.scenarios import ALL_BUILDERS, BUILDERS, CONTACT_BUILDERS, build
-from sim_bus.world import WORLDS
 
-from . import inprocess
 from .busrun import RT_MAX_MISSED, BusUnavailable, default_out_dir, resolve_bus, run_over_bus
-from .compare import compare, format_table
 from .errors import UsageError
 from .progress import Progress
+
+#: sim_bus.world.WORLDS (tests/test_cli_plain.py holds them equal), not imported here: sim_bus.world
+#: loads the plant and its numba kernel, and building twip's parser imports no optional library.
+#: The runs (tools.inprocess, tools.compare) are imported by the commands that run them.
+WORLDS = ("analytic", "mujoco")
 
 
 def _scenario_options(p) -> None:
@@ -264,6 +266,8 @@ def _runner(
         imu = checked.rf.imu.profile
     timing = timing or {}
     if bus == "inprocess":
+        from . import inprocess
+
         if any(timing.values()):
             raise UsageError(
                 "--realtime/--lockstep-jitter/--fixed-dt: the timing of a bus run; choose --bus udp or socketcan"
@@ -284,6 +288,8 @@ def _runner(
 
 
 def _do_compare(args) -> int:
+    from .compare import compare, format_table
+
     sc = build(
         args.scenario,
         slope_deg=args.slope,
@@ -361,7 +367,7 @@ def _compare_sets(args, sc, sets, runs_dir, timing) -> int:
     """Several robot files on one scenario: a row per (file, controller), one overlaid figure."""
     from pathlib import Path
 
-    from .compare import run_modes
+    from .compare import format_table, run_modes
 
     labels = [Path(c.path).stem for c in sets]
     if len(set(labels)) != len(labels):
@@ -402,6 +408,8 @@ def _compare_sets(args, sc, sets, runs_dir, timing) -> int:
 
 
 def _do_demo(args) -> int:
+    from .compare import compare, format_table
+
     results = []
     runner = _runner(args.bus, os.path.join(args.plot, "runs"))
     names = list(BUILDERS)

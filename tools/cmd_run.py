@@ -12,7 +12,6 @@ import sys
 from firmware_py.params import MODES
 from sim_bus.scenarios import ALL_BUILDERS, BUILDERS, CONTACT_BUILDERS, build
 
-from . import metrics as M
 from .busrun import (
     BUS_CHOICES,
     RT_MAX_MISSED,
@@ -24,7 +23,6 @@ from .busrun import (
     speed_args,
 )
 from .cmd_compare import _scenario_options, add_world_arg, check_world
-from .compare import format_table
 from .errors import UsageError
 
 
@@ -220,6 +218,9 @@ def _start_live(args, cfg):
 
 
 def _do_run(args) -> int:
+    from . import metrics as M
+    from .compare import format_table
+
     sc = build(
         args.scenario,
         slope_deg=args.slope,

@@ -1,7 +1,10 @@
 """Offline gain design: LQR on the flat-ground linearisation, mapped to the nominal PID gains.
 
 Design-time only (numpy and python-control): the firmware, the HAL and the simulator never import
-this. States [x, x', theta, theta'] (m, m/s, rad, rad/s), input u = T_R + T_L (N m); u = -K x maps
+this. python-control (the tools extra) is imported by the functions that call it (:func:`_control`),
+so importing this module, and building ``twip``'s parser, works on the plain install.
+
+States [x, x', theta, theta'] (m, m/s, rad, rad/s), input u = T_R + T_L (N m); u = -K x maps
 to ki_vel = -K[0], kp_vel = -K[1], kp_pitch = -K[2], kd_pitch = -K[3] (the velocity integrator is
 the position state; ``firmware_py/params.py``, docs/model.md Section 7.3).
 
@@ -43,10 +46,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import control
 import numpy as np
 
 from firmware_py.params import ControllerParams, ParamError, RobotParams
+
+from .extras import require
 
 METHODS = ("continuous", "discrete")
 DEFAULT_Q = (3.0, 30.0, 300.0, 1.0)
@@ -59,6 +63,11 @@ SLOPE_RAD = math.radians(10.0)
 MARGIN_CHECK_STEP = 0.01
 #: points of the log frequency grid of the margins (the crossings are refined on its spline)
 N_FREQ = 2000
+
+
+def _control():
+    """python-control, or :class:`tools.extras.MissingExtra` naming the tools extra."""
+    return require("control")
 
 
 def linearise(p: RobotParams | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -85,12 +94,14 @@ def linearise(p: RobotParams | None = None) -> tuple[np.ndarray, np.ndarray]:
 
 def zoh(A: np.ndarray, B: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
     """Ad, Bd of the zero-order-hold discretisation at ``rate_hz`` (``control.c2d``)."""
+    control = _control()
     sysd = control.c2d(control.ss(A, B, np.eye(A.shape[0]), np.zeros((A.shape[0], B.shape[1]))), 1.0 / rate_hz, "zoh")
     return np.asarray(sysd.A), np.asarray(sysd.B)
 
 
 def lqr(q_diag=(10.0, 1.0, 100.0, 1.0), r_weight: float = 1.0, p: RobotParams | None = None):
     """K (u = -K x) of the continuous LQR (``control.lqr``) and the continuous closed-loop poles (rad/s)."""
+    control = _control()
     A, B = linearise(p)
     K, _, poles = control.lqr(A, B, np.diag(np.asarray(q_diag, float)), np.array([[float(r_weight)]]))
     return np.asarray(K).ravel(), np.asarray(poles)
@@ -197,6 +208,7 @@ def _loop_at(Ad: np.ndarray, Bd: np.ndarray, K: np.ndarray, z: complex) -> compl
 
 def loop_margins(Ad: np.ndarray, Bd: np.ndarray, K: np.ndarray, rate_hz: float) -> Margins:
     """Margins of L(z) = K (zI - Ad)^-1 Bd sampled at ``rate_hz`` (see the module docstring, :class:`Margins`)."""
+    control = _control()
     K = np.atleast_2d(np.asarray(K, float))
     dt = 1.0 / rate_hz
     w_nyq = math.pi * rate_hz
@@ -309,6 +321,7 @@ def design(
     sampled closed-loop pole inside the unit circle, (e) the gains within ControllerParams' ranges.
     Raises ValueError for bad q, r, method, rate or torque limit.
     """
+    control = _control()
     qt, rw = _check_inputs(q, r, rate_hz, torque_limit_nm, method)
     A, B = linearise(robot)
     dt = 1.0 / rate_hz

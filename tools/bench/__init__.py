@@ -51,39 +51,65 @@ them imports it back.
 
 from __future__ import annotations
 
-# re-exports (listed in ``__all__`` below): ``tools.bench.X`` as before the split into modules
-from .alloc import ALLOC_START_TICK, _blocks_across, alloc_ticks_needed, bench_alloc
-from .common import MODE, SCENARIO, SECTIONS, machine, timer_overhead_ns
-from .lockstep import (
-    BUS_CASES,
-    BUS_REPEATS,
-    INPROCESS_CASES,
-    LOCKSTEP_CASES,
-    LOCKSTEP_REPEATS,
-    POLL_US,
-    bench_lockstep,
-    rtf_bus,
-    rtf_inprocess,
-    rtf_virtual,
-    split_cpus,
-)
-from .naive import CantoolsCodec, NaiveTick
-from .plant import bench_plant
-from .realtime import bench_realtime, sleep_baseline
-from .replay import (
-    FastTick,
-    NullBus,
-    Recording,
-    RecordingBus,
-    bench_scenario,
-    heartbeat_frames,
-    record_feedback,
-    replay_torque_error,
-)
-from .report import format_report
-from .step import bench_step
-from .suite import run_all
-from .tick import bench_tick, verify_naive
+# re-exports (listed in ``__all__`` below): ``tools.bench.X`` as before the split into modules, each
+# imported when first used (PEP 562), so that ``from tools.bench.common import SECTIONS`` (twip's parser)
+# does not load every section's imports
+import importlib
+
+_WHERE = {
+    "ALLOC_START_TICK": "alloc",
+    "_blocks_across": "alloc",
+    "alloc_ticks_needed": "alloc",
+    "bench_alloc": "alloc",
+    "MODE": "common",
+    "SCENARIO": "common",
+    "SECTIONS": "common",
+    "machine": "common",
+    "timer_overhead_ns": "common",
+    "BUS_CASES": "lockstep",
+    "BUS_REPEATS": "lockstep",
+    "INPROCESS_CASES": "lockstep",
+    "LOCKSTEP_CASES": "lockstep",
+    "LOCKSTEP_REPEATS": "lockstep",
+    "POLL_US": "lockstep",
+    "bench_lockstep": "lockstep",
+    "rtf_bus": "lockstep",
+    "rtf_inprocess": "lockstep",
+    "rtf_virtual": "lockstep",
+    "split_cpus": "lockstep",
+    "CantoolsCodec": "naive",
+    "NaiveTick": "naive",
+    "bench_plant": "plant",
+    "bench_realtime": "realtime",
+    "sleep_baseline": "realtime",
+    "FastTick": "replay",
+    "NullBus": "replay",
+    "Recording": "replay",
+    "RecordingBus": "replay",
+    "bench_scenario": "replay",
+    "heartbeat_frames": "replay",
+    "record_feedback": "replay",
+    "replay_torque_error": "replay",
+    "format_report": "report",
+    "bench_step": "step",
+    "run_all": "suite",
+    "bench_tick": "tick",
+    "verify_naive": "tick",
+}
+
+
+def __getattr__(name: str):
+    mod = _WHERE.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{mod}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_WHERE))
+
 
 __all__ = [
     "SECTIONS",
