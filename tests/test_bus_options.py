@@ -74,6 +74,27 @@ def test_doctor_finds_the_simulators_drives_from_the_example_file(capsys):
     assert rc == rep["exit"] == 0, rep["problems"]
 
 
+@pytest.mark.bus
+@pytest.mark.slow
+def test_bringup_on_the_simulators_stand_from_the_example_file(tmp_path):
+    """twip-sim --wheels-up and twip bringup both from examples/table2-odrive-0.6.toml (its true
+    configuration), on one udp_multicast group and port given on the command line."""
+    cfg = bus_config("udp")
+    with ProcessGroup(grace_s=2.0) as pg:
+        sim = pg.start(
+            "sim",
+            [PY, "-m", "sim_bus.main", "ramp-climb", "--wheels-up", "--config", str(EXAMPLE), *bus_args(cfg)]
+            + ["--idle-timeout", "5", "--max-wall", "240"],
+        )
+        assert pg.wait_line("sim", '{"ready"', 300.0), sim.stderr
+        bu = pg.start("bringup", [PY, "-m", "tools.cli", "bringup", "--config", str(EXAMPLE), *bus_args(cfg), "--yes"])
+        pg.wait("bringup", 200.0)
+    print(f"\n$ twip bringup --config {EXAMPLE.name} {' '.join(bus_args(cfg))} --yes\n{bu.stdout}")
+    assert bu.returncode == 0, bu.stdout + bu.stderr
+    assert "drives odrive-0.6" in bu.stdout, bu.stdout
+    assert "ok    devices:" in bu.stdout and "FAIL" not in bu.stdout, bu.stdout
+
+
 @pytest.mark.skipif(HAS_CAN0, reason="this machine has a can0: the bus may open")
 @pytest.mark.parametrize(
     "flags", [[], ["--interface", "socketcan", "--channel", "can0"]], ids=["the-files-can0", "given-can0"]
