@@ -30,10 +30,11 @@ from . import safety as S
 from .controller import Controller
 from .params import MODES, SafetyParams
 from .predictor import Predictor
-from .supervision import FB_ALL, FB_IMU, FB_L, FB_R, Supervisor
+from .supervision import FB_ALL, FB_IMU, FB_L, FB_R, REFUSED_FEEDBACK_RATE, REFUSED_NONE, Supervisor
 from .timing import Histogram
 
 HB_PERIOD_S = 0.1  # heartbeat at 10 Hz (CANopen style)
+WAIT_POLL_S = 0.01  # the device wait's longest read, s (the drives' disarm frames go out between reads)
 TRUTH_DIST_FIELDS = ("D1", "D2", "D3", "Tick")  # the simulator's end-of-answer marker, as decoded
 NMT_PREOP, NMT_OPERATIONAL, NMT_STOPPED = (int(NmtState[n]) for n in ("PRE_OPERATIONAL", "OPERATIONAL", "STOPPED"))
 # E2E check results, as indices into each checker's counts
@@ -232,6 +233,9 @@ class FirmwareLoop:
         #: --mem-report-ticks prints the process's memory there (twip soak), outside the tick
         self.report_every = 0
         self.report = None
+        #: called once, between ticks, with the text of a refusal to arm (``refusal_text``): twip-fw
+        #: prints it on stderr at once
+        self.notice = None
 
     @property
     def missed_feedback(self) -> int:
@@ -315,21 +319,25 @@ class FirmwareLoop:
         return 0
 
     def wait_devices(self, timeout_s: float = 10.0) -> bool:
-        """WAIT_DEVICES: heartbeats of DRV_R, DRV_L and IMU seen, or False at the timeout."""
+        """WAIT_DEVICES: heartbeats of DRV_R, DRV_L and IMU seen, or False at the timeout.
+
+        The drives are held disarmed meanwhile (each drive's ``wait_frame``): an ODrive that a
+        killed firmware or another program left in closed loop gets IDLE as soon as its heartbeat
+        shows it, a CubeMars motor zero torque and the exit frame (which also makes it answer: it
+        has no heartbeat of its own)."""
         self.safety.boot_done()
         t_end = _perf() + timeout_s
         need = ("DRV_R", "DRV_L", "IMU")
-        probes = [d for d in (self.drv_r, self.drv_l) if getattr(d, "probe", None) is not None]
-        next_probe = 0.0
+        bus, drv_r, drv_l = self.bus, self.drv_r, self.drv_l
         while True:
             now = _perf()
             self._heartbeat(NMT_PREOP, now)
-            if probes and now >= next_probe:
-                # a drive that only answers frames (CubeMars MIT: a reply to each) is asked to
-                # show it is there, with a frame that moves nothing
-                next_probe = now + HB_PERIOD_S
-                for d in probes:
-                    self.bus.send(d.probe())
+            m = drv_r.wait_frame(now)
+            if m is not None:
+                bus.send(m)
+            m = drv_l.wait_frame(now)
+            if m is not None:
+                bus.send(m)
             if self.serial is not None:
                 if self.serial.poll(now):
                     self.hb_seen["IMU"] = now  # a good sample: the serial IMU is there
@@ -343,9 +351,20 @@ class FirmwareLoop:
                 return True
             if now >= t_end:
                 return False
-            msg = self.bus.recv(min(0.05, max(0.0, t_end - now)))
-            if msg is not None:
+            # short reads: a heartbeat that shows an armed drive is answered within WAIT_POLL_S
+            msg = bus.recv(min(WAIT_POLL_S, max(0.0, t_end - now)))
+            n = 64  # frames already waiting are taken at once, at most this many (a flood)
+            while msg is not None:
                 self.take(msg, -1)
+                t = _perf()
+                m = drv_r.wait_frame(t)
+                if m is not None:
+                    bus.send(m)
+                m = drv_l.wait_frame(t)
+                if m is not None:
+                    bus.send(m)
+                n -= 1
+                msg = bus.recv(0.0) if n > 0 else None
 
     # -- one tick: collect, supervise, control, send ------------------------------------------
     def collect(self, k8: int, deadline: float) -> int:
@@ -482,7 +501,9 @@ class FirmwareLoop:
         (torque mode off) in every other state. The one place that decides it."""
         state = self.safety.state
         on = state == S.BALANCING
-        arm = on or state == S.READY  # a drive that needs arming (hal.odrive) is armed in READY
+        # a drive that needs arming (hal.odrive, hal.cubemars) is armed once the host's enable is
+        # accepted in READY (Supervisor.arm_request); in every other state it is held disarmed
+        arm = on or self.sup.arm_request
         if on:
             self.torque_r = self.ctrl.torque_r_nm
             self.torque_l = self.ctrl.torque_l_nm
@@ -558,6 +579,7 @@ class FirmwareLoop:
         k = 0
         step = self.step
         every = self.report_every if self.report is not None else 0
+        noticed = False
         next_report = every if every > 0 else -1
         try:
             while not self.stopped and (ticks <= 0 or k < ticks):
@@ -595,6 +617,10 @@ class FirmwareLoop:
                     deadline = start + self.lockstep_timeout_s
                 got = step(k, deadline)
                 end = _perf()
+                if self.sup.refusal and not noticed:
+                    noticed = True
+                    if self.notice is not None:
+                        self.notice(self.refusal_text())
                 if got == FB_ALL:
                     self.feedback.add((self.t_feedback - start) * 1e6)
                 self.compute.add((end - self.t_feedback) * 1e6)
@@ -674,6 +700,24 @@ class FirmwareLoop:
         bus.send(self.tm_dist.encode(c.d1, c.d2, c.d3, k & 0xFFFF))
         bus.send(self.tm_torque.encode(self.torque_r, self.torque_l, c.comp_r_nm, c.comp_l_nm))
 
+    def refusal_text(self) -> str | None:
+        """Why the firmware refused to arm (FAULT BAD_CONFIG), in one line naming the figures and
+        the key to change; None when it did not."""
+        sup = self.sup
+        if sup.refusal == REFUSED_NONE:
+            return None
+        d = self.drv_r if sup.refusal_side == 0 else self.drv_l
+        side = "RL"[sup.refusal_side]
+        if sup.refusal == REFUSED_FEEDBACK_RATE:
+            got_ms = sup.refusal_ticks * 1e3 / self.rate_hz
+            need_ms = 1e3 / self.rate_hz
+            return (
+                f"refused to arm: drive {side} ({d.describe()}) sends its feedback every {got_ms:g} ms "
+                f"({sup.refusal_ticks} ticks); the {self.rate_hz:g} Hz loop needs it every tick ({need_ms:g} ms): "
+                f"set {d.rate_hint(need_ms)}"
+            )
+        return f"refused to arm: drive {side} ({d.describe()}): {d.refusal_text()}"
+
     def status(self) -> dict:
         sm, c = self.safety, self.ctrl
         devs = {"drv_r": self.drv_r, "drv_l": self.drv_l, "imu": self.imu, "host": self.host}
@@ -739,6 +783,8 @@ class FirmwareLoop:
             "rx_kernel_drops": self.bus.kernel_drops() if hasattr(self.bus, "kernel_drops") else None,
             "error_frames": self.error_frames,
             "asin_clamps": c.asin_clamp_count,
+            # why the firmware would not arm (FAULT BAD_CONFIG), or None
+            "refusal": self.refusal_text(),
             # the slip hold (ControllerParams.slip_threshold_mps; None: off): ImuAccel frames read and
             # rejected, slip episodes and time declared, ticks the encoder check skipped for slip
             "slip_hold": None

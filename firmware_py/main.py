@@ -406,6 +406,7 @@ def main(argv=None) -> int:
         loop.report_every = args.mem_report_ticks
         loop.report = mem_report
 
+    loop.notice = lambda text: print(f"twip-fw: error: {text}", file=sys.stderr, flush=True)
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     rc = 0

@@ -32,6 +32,7 @@ F_IMU_IMPLAUSIBLE = int(Fault.IMU_IMPLAUSIBLE)
 F_ENCODER_IMPLAUSIBLE = int(Fault.ENCODER_IMPLAUSIBLE)
 F_DRIVER_NO_TORQUE = int(Fault.DRIVER_NO_TORQUE)
 F_TX_REFUSED = int(Fault.TX_REFUSED)
+F_BAD_CONFIG = int(Fault.BAD_CONFIG)
 FAULT_NAMES = {int(f): fault_text(f) for f in Fault}  # code -> "imu timeout" (the status line's text)
 
 

@@ -29,6 +29,15 @@ from .monitor import EncoderMonitor, ImuMonitor, TorqueMonitor
 from .params import SafetyParams
 
 WALL_CHECK_TICKS = 5  # host and heartbeat timeouts are checked every 5 ticks (10 ms at 500 Hz)
+#: READY: how long a drive's feedback may be missing (torque off) before FEEDBACK_TIMEOUT, s: long
+#: enough to see SLOW_RUN gaps of a 100 ms encoder rate, so a feedback too slow for the loop is
+#: measured and named (REFUSED_FEEDBACK_RATE) rather than timed out
+READY_FEEDBACK_S = 0.5
+#: READY: fresh feedbacks in a row each more than a tick after the last that make a feedback rate
+#: "too slow for the loop" (one late frame is jitter or a loss; three in a row are the rate)
+SLOW_RUN = 3
+#: Supervisor.refusal: the firmware will not arm (FAULT BAD_CONFIG), and why
+REFUSED_NONE, REFUSED_FEEDBACK_RATE, REFUSED_CONTROL_MODE = 0, 1, 2
 FB_R, FB_L, FB_IMU, FB_ALL = int(Feedback.MOTOR_R), int(Feedback.MOTOR_L), int(Feedback.IMU), int(Feedback.ALL)
 DRIVE_TRIPPED = int(DriveState.WATCHDOG_TRIPPED)  # and above (FAULT): the drive is not applying torque
 _perf = time.perf_counter
@@ -71,6 +80,19 @@ class Supervisor:
         "slip_pause_ticks",
         "slip_pause_left",
         "slip_skipped_ticks",
+        "arm_request",
+        "ready_miss_ticks",
+        "need_r",
+        "need_l",
+        "good_r",
+        "good_l",
+        "slow_r",
+        "slow_l",
+        "slow_gap_r",
+        "slow_gap_l",
+        "refusal",
+        "refusal_side",
+        "refusal_ticks",
     )
 
     def __init__(
@@ -119,6 +141,24 @@ class Supervisor:
         self.host_timeouts = 0
         self.heartbeat_timeouts = 0
         self.wall_check = 0
+        #: the host's enable is accepted in READY: the drives arm (the loop's send_commands); in
+        #: every state but this and BALANCING they are held disarmed
+        self.arm_request = False
+        #: READY: a drive's feedback may be missing this long before FEEDBACK_TIMEOUT (torque is off:
+        #: time to measure a cyclic feedback's rate, READY_FEEDBACK_S); BALANCING: max_missed
+        self.ready_miss_ticks = max(self.max_missed, int(READY_FEEDBACK_S * rate_hz))
+        #: fresh feedbacks on consecutive ticks before READY may arm: 2 for a drive whose feedback
+        #: is cyclic (its rate is then known), else 1 (it answers each Sync or each command)
+        self.need_r = 2 if drv_r.feedback_cyclic else 1
+        self.need_l = 2 if drv_l.feedback_cyclic else 1
+        self.good_r = self.good_l = 0
+        self.slow_r = self.slow_l = 0  # fresh feedbacks in a row more than a tick after the last
+        self.slow_gap_r = self.slow_gap_l = 0  # the last such gap, ticks
+        #: why the firmware refused to arm (REFUSED_*; 0: it did not), which drive (0 R, 1 L) and
+        #: the figure (the feedback's period in ticks, or the control mode read back)
+        self.refusal = REFUSED_NONE
+        self.refusal_side = -1
+        self.refusal_ticks = 0
 
     def host_seen(self, tick: int) -> None:
         """A valid DriveCmd arrived during ``tick``."""
@@ -142,9 +182,41 @@ class Supervisor:
         state before the host's flags were applied (the loop's controller reset / hold decision)."""
         sm = self.safety
         mx = self.max_missed
-        self.miss_r = 0 if got & FB_R else self.miss_r + 1
-        self.miss_l = 0 if got & FB_L else self.miss_l + 1
+        ready = sm.state == S.READY
+        # a drive's fresh feedback: its gap since the last one (miss + 1 ticks) tells its rate; the
+        # loop needs one every tick (a cyclic feedback slower than that misses ticks every time)
+        if got & FB_R:
+            if self.miss_r:  # a gap of 2 ticks or more
+                self.slow_r += 1
+                self.slow_gap_r = self.miss_r + 1
+                self.good_r = 1  # fresh, but after a gap: the run of on-time feedback starts again
+            else:
+                self.slow_r = 0
+                if self.good_r < 2:
+                    self.good_r += 1
+            self.miss_r = 0
+        else:
+            self.miss_r += 1
+        if got & FB_L:
+            if self.miss_l:  # a gap of 2 ticks or more
+                self.slow_l += 1
+                self.slow_gap_l = self.miss_l + 1
+                self.good_l = 1  # fresh, but after a gap: the run of on-time feedback starts again
+            else:
+                self.slow_l = 0
+                if self.good_l < 2:
+                    self.good_l += 1
+            self.miss_l = 0
+        else:
+            self.miss_l += 1
         self.miss_imu = 0 if got & FB_IMU else self.miss_imu + 1
+        if ready:
+            # SLOW_RUN gaps in a row longer than a tick: a feedback rate that does not fit the loop
+            # (an ODrive's encoder rate left at its 10 ms default, ...): refuse to arm, naming it
+            if self.slow_r >= SLOW_RUN or self.slow_l >= SLOW_RUN:
+                self.refuse(REFUSED_FEEDBACK_RATE, 0 if self.slow_r >= SLOW_RUN else 1)
+            elif self.drv_r.refused or self.drv_l.refused:
+                self.refuse(REFUSED_CONTROL_MODE, 0 if self.drv_r.refused else 1)
         if got != FB_ALL:
             self.missed_feedback += 1
             self.consecutive_missed += 1
@@ -156,9 +228,10 @@ class Supervisor:
                 self.drv_l.missed_tick()
             if not got & FB_IMU:
                 self.imu.checker.timeout_tick()
+            lim = self.ready_miss_ticks if ready else mx
             if self.miss_imu > mx:
                 sm.trip(S.F_IMU_TIMEOUT)
-            elif self.miss_r > mx or self.miss_l > mx:
+            elif self.miss_r > lim or self.miss_l > lim:
                 sm.trip(S.F_FEEDBACK_TIMEOUT)
         else:
             self.consecutive_missed = 0
@@ -173,6 +246,7 @@ class Supervisor:
         # every heartbeat recent; the host's enable waits for them
         enable = h.enable and (sm.state != S.READY or self._devices_fresh(got))
         sm.host(enable, h.estop, h.fault_reset)
+        self.arm_request = sm.state == S.READY and h.enable and not h.estop and sm.enable_low_seen
         if sm.state != S.BALANCING:
             return was
         if was != S.BALANCING:
@@ -215,9 +289,25 @@ class Supervisor:
         """May READY arm: this tick's feedback complete, both drives armed, every heartbeat recent."""
         if got != FB_ALL or not (self.drv_r.armed and self.drv_l.armed):
             return False
+        if self.good_r < self.need_r or self.good_l < self.need_l:
+            return False  # a cyclic feedback's rate not known yet
         hb_old = _perf() - self.sp.heartbeat_timeout_s
         seen = self.hb_seen
         return seen["DRV_R"] >= hb_old and seen["DRV_L"] >= hb_old and seen["IMU"] >= hb_old
+
+    def refuse(self, why: int, side: int) -> None:
+        """Refuse to arm (FAULT BAD_CONFIG, latched): ``why`` a REFUSED_* code, ``side`` 0 (R) or 1 (L).
+        The loop's status names it (``refusal``) from these numbers."""
+        if self.safety.state == S.FAULT:
+            return
+        self.refusal = why
+        self.refusal_side = side
+        if why == REFUSED_FEEDBACK_RATE:
+            self.refusal_ticks = self.slow_gap_r if side == 0 else self.slow_gap_l
+        else:
+            d = self.drv_r if side == 0 else self.drv_l
+            self.refusal_ticks = d.mode_read
+        self.safety.trip(S.F_BAD_CONFIG)
 
     def _wall_checks(self, tick: int) -> None:
         sm = self.safety

@@ -159,6 +159,10 @@ MASTER_ID_OFFSET = 8
 MAX_CAN_ID = 0x7F  # [BK] fsm.c setup menu: "CAN ID 0 127", "CAN Master ID 0 127"
 ARM_RETRY_S = 0.5
 DISARM_REPEAT_TICKS = 10
+#: the device wait (no ticks): the exit frame this long after the zero command, s, and then as the
+#: probe every WAIT_PROBE_S (a heartbeat period)
+WAIT_EXIT_AFTER_S = 0.002
+WAIT_PROBE_S = 0.1
 
 #: [M p.48] "Enter motor control mode {0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0XFC}", "Exit ... 0XFD",
 #: "Set the current position of the motor to 0 ... 0XFE"; sent to the motor's own CAN ID.
@@ -634,6 +638,10 @@ class CubeMarsWheel:
     """
 
     TAKE_NONE, TAKE_REPLY = 0, 4
+    #: its feedback is the reply to each command: its rate is the loop's (hal.odrive's is cyclic)
+    feedback_cyclic = False
+    #: never refuses to be armed (hal.odrive's may: a control mode read back wrong)
+    refused = 0
     __slots__ = (
         "side",
         "motor_id",
@@ -667,6 +675,7 @@ class CubeMarsWheel:
         "disarm_step",
         "disarm_wait",
         "exit_wait",
+        "next_wait_s",
         "updates",
         "rejected",
         "out_of_range",
@@ -741,6 +750,7 @@ class CubeMarsWheel:
         self.disarm_step = 0
         self.disarm_wait = 0
         self.exit_wait = False
+        self.next_wait_s = 0.0  # the device wait's next frame (perf_counter s)
 
     # -- receive ------------------------------------------------------------------------------
     def take(self, aid: int, data, k8: int) -> int:
@@ -786,6 +796,33 @@ class CubeMarsWheel:
         t = lim if torque_nm > lim else (-lim if torque_nm < -lim else torque_nm)  # NaN passes: drive sends 0
         self.drive.command(t)  # direction, gear, the model's range: into cmd_msg's bytes
         return self.cmd_msg
+
+    def describe(self) -> str:
+        """The drive in a message."""
+        return f"cubemars-mit motor {self.motor_id}"
+
+    def rate_hint(self, period_ms: float) -> str:
+        return "each command is answered by one reply: check the bus (twip doctor)"
+
+    def wait_frame(self, now: float) -> can.Message | None:
+        """The device wait's frame at ``now`` (perf_counter s), or None: a zero-torque command first
+        (a motor left on by a killed host stops pushing), the exit frame right after it, then the
+        exit frame every ``WAIT_PROBE_S``: it keeps the motor off whatever another program did and
+        makes it reply (its sign of life; the motor answers every frame)."""
+        if now < self.next_wait_s:
+            return None
+        if self.maybe_on:
+            self.maybe_on = False
+            self.armed = False
+            self.arm_step = _ARM_IDLE
+            self.next_wait_s = now + WAIT_EXIT_AFTER_S
+            return self.zero_msg
+        self.next_wait_s = now + WAIT_PROBE_S
+        self.disarm_step = 2  # the exit is out: command() repeats it until a reply (exit_wait)
+        self.exit_wait = True
+        self.disarm_wait = DISARM_REPEAT_TICKS
+        self.exits += 1
+        return self.exit_msg
 
     def probe(self) -> can.Message:
         """A frame that moves nothing and makes the motor reply (WAIT_DEVICES): zero torque with

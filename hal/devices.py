@@ -64,6 +64,10 @@ class MotorDriver:
     )
 
     TAKE_NONE, TAKE_FEEDBACK, TAKE_STATUS, TAKE_HEARTBEAT = 0, 1, 2, 3
+    #: its feedback answers each Sync: its rate is the loop's (hal.odrive's is cyclic)
+    feedback_cyclic = False
+    #: never refuses to be armed (hal.odrive's may: a control mode read back wrong)
+    refused = 0
 
     def __init__(
         self, codecs: CodecSet, side: str, counts_per_rev: int = 16384, max_wheel_rate_rps: float = 300.0
@@ -131,6 +135,19 @@ class MotorDriver:
             self.cmd.encode(0, 0, _MODE_OFF, 0.0, tick & 0xFFFF)
         self.protector.protect(self.cmd_msg.data)
         return self.cmd_msg
+
+    def describe(self) -> str:
+        """The drive in a message."""
+        return f"twip drive {self.side}"
+
+    def rate_hint(self, period_ms: float) -> str:
+        return "its MotorFb answers each Sync: check the bus (twip doctor)"
+
+    def wait_frame(self, now: float):
+        """The device wait's frame (the drive interface's, as ``hal.odrive``): none. The twip drive
+        applies torque only on a MotorCmd in torque mode of the tick it is in, and its command
+        watchdog drops it within 0.1 s of the last one, so a killed firmware leaves nothing armed."""
+        return None
 
     def disarm_now(self, tick: int):
         """The last command of a run: torque mode off."""

@@ -6,13 +6,27 @@ The behaviour is that of ODrive's ``Firmware/communication/can/can_simple.cpp`` 
 ``axis.cpp``, read from the source, never tried on a real ODrive here:
 
 * IDs: standard 11-bit, ``node_id << 5 | cmd_id`` (node IDs 0..63).
-* Arming (the firmware in READY or BALANCING): Clear_Errors when the heartbeat shows an axis error,
-  Set_Controller_Mode (TORQUE_CONTROL 1, PASSTHROUGH 1), Set_Axis_State (CLOSED_LOOP_CONTROL 8),
-  then Set_Input_Torque 0 N m every tick until a Heartbeat shows CLOSED_LOOP_CONTROL with no axis
-  error: only then is the drive ``armed`` and may the firmware go BALANCING. A request that has not
-  taken effect after ``ARM_RETRY_S`` is sent again.
-* Disarming (any other state: FAULT, ESTOP, STOPPED, WAIT_DEVICES): Set_Axis_State IDLE 1 until a
-  Heartbeat shows IDLE (every ``DISARM_REPEAT_TICKS``), Set_Input_Torque 0 in between.
+* Arming (the host's enable accepted in READY, or BALANCING): always the whole sequence from IDLE,
+  whatever the axis reported before: an axis in any other state (CLOSED_LOOP_CONTROL left by a
+  killed firmware or by odrivetool, in any control mode) first gets Set_Axis_State IDLE every tick
+  until a Heartbeat shows IDLE; then Clear_Errors when the heartbeat shows an axis error,
+  Set_Controller_Mode (TORQUE_CONTROL 1, PASSTHROUGH 1), on 0.6 with ``control_mode_endpoint``
+  set an RxSdo read of ``axis0.controller.config.control_mode`` whose TxSdo answer must be
+  TORQUE_CONTROL (else the drive ``refused``: the firmware will not balance), Set_Axis_State
+  (CLOSED_LOOP_CONTROL 8), then Set_Input_Torque 0 N m every tick until a Heartbeat shows
+  CLOSED_LOOP_CONTROL with no axis error: only then is the drive ``armed`` and may the firmware go
+  BALANCING. An axis found in closed loop is never taken as armed: the heartbeat does not carry the
+  control mode, so only a closed loop this profile asked for after seeing IDLE counts. A request
+  that has not taken effect after ``ARM_RETRY_S`` starts the sequence again.
+* Disarmed (every other state: WAIT_DEVICES, READY without the host's enable, FAULT, ESTOP):
+  Set_Axis_State IDLE every tick (the active hold: whatever another program does to the axis, it
+  is sent back to IDLE within a tick). While the firmware waits for its devices (no ticks yet,
+  :meth:`ODriveDrive.wait_frame`), IDLE goes out as soon as a Heartbeat shows any state but IDLE
+  and then every ``DISARM_REPEAT_S`` until one shows IDLE, and every ``HOLD_REPEAT_S`` after that.
+* What can be verified: the axis state and error (Heartbeat, both lines); the control mode only on
+  0.6, through its endpoint (RxSdo/TxSdo, ``flat_endpoints.json`` of the firmware version: the
+  endpoint IDs change between versions, so the robot file gives it, ``drives.control_mode_endpoint``);
+  on 0.5 CANSimple has no way to read the mode back (docs/devices/odrive.md).
 * Watchdog: every frame to the axis feeds it (``do_command`` calls ``axis.watchdog_feed()``);
   Set_Input_Torque goes out every tick. With ``axis.config.enable_watchdog`` and
   ``watchdog_timeout`` set, a silent firmware leaves the axis with
@@ -89,11 +103,21 @@ USED = (
 )
 HB_FIELDS = ("Axis_Error", "Axis_State", "Motor_Error_Flag", "Encoder_Error_Flag", "Controller_Error_Flag")
 EST_FIELDS = ("Pos_Estimate", "Vel_Estimate")
+SDO_FIELDS = ("Reserved0", "Endpoint_ID", "Reserved1", "Value")  # TxSdo, in the DBC's order
+SDO_READ_FIELDS = ("Opcode", "Endpoint_ID", "Reserved", "Value")  # RxSdo
 ARM_RETRY_S = 0.5
 #: a position estimate may be off its constant-rate prediction by this much per tick squared, rad
 #: (2500 rad/s^2 at 500 Hz: far above what the robot's wheels do, far below a flipped exponent)
 POS_STEP_TOL_RAD = 0.01
-DISARM_REPEAT_TICKS = 10
+#: the device wait (no ticks): IDLE again this often until a Heartbeat shows IDLE, s (10 ticks at
+#: 500 Hz; in ticks the disarmed drive gets IDLE every tick)
+DISARM_REPEAT_S = 0.02
+#: ... and this often once it does (the active hold: one heartbeat period), s
+HOLD_REPEAT_S = 0.1
+# the arming sequence (ODriveDrive.arm_step)
+_ARM_START, _ARM_IDLE_WAIT, _ARM_CLEAR, _ARM_MODE, _ARM_READ, _ARM_READ_WAIT, _ARM_CLOSE, _ARM_WAIT = range(8)
+#: ODriveDrive.refused: why this axis may not be balanced on (0: it may)
+REFUSED_NONE, REFUSED_CONTROL_MODE = 0, 1
 _TWO_PI = 2.0 * math.pi
 _DRIVE_OFF, _DRIVE_TORQUE = int(DriveState.OFF), int(DriveState.TORQUE)
 _DRIVE_WATCHDOG, _DRIVE_FAULT = int(DriveState.WATCHDOG_TRIPPED), int(DriveState.FAULT)
@@ -121,6 +145,7 @@ INPUT_MODE = _values(_template(), "Set_Controller_Mode", "Input_Mode")
 IDLE, CLOSED_LOOP = AXIS_STATE["IDLE"], AXIS_STATE["CLOSED_LOOP_CONTROL"]
 ERROR_WATCHDOG = AXIS_ERROR["WATCHDOG_TIMER_EXPIRED"]
 TORQUE_CONTROL, PASSTHROUGH = CONTROL_MODE["TORQUE_CONTROL"], INPUT_MODE["PASSTHROUGH"]
+SDO_READ = _values(_template("0.6"), "RxSdo", "Opcode")["READ"]
 
 
 def odrive_database(node_id: int, version: str = "0.5") -> Any:
@@ -150,6 +175,9 @@ class ODriveDrive:
     DriveState numbering), ``armed``."""
 
     TAKE_NONE, TAKE_FEEDBACK, TAKE_STATUS, TAKE_HEARTBEAT = 0, 1, 2, 3
+    #: the encoder estimates are cyclic on the drive's own clock (encoder_rate_ms), not an answer
+    #: to the tick: the supervisor measures their rate before it lets READY arm
+    feedback_cyclic = True
     __slots__ = (
         "side",
         "node_id",
@@ -182,7 +210,6 @@ class ODriveDrive:
         "armed",
         "arm_step",
         "arm_wait",
-        "disarm_wait",
         "retry_ticks",
         "updates",
         "rejected",
@@ -201,6 +228,14 @@ class ODriveDrive:
         "tq_id",
         "torques",
         "tq_scale",
+        "sdo_read",
+        "sdo_answer",
+        "sdo_id",
+        "mode_endpoint",
+        "mode_read",
+        "refused",
+        "next_idle_s",
+        "idle_msg",
     )
 
     def __init__(
@@ -213,9 +248,12 @@ class ODriveDrive:
         max_wheel_rate_rps: float = 300.0,
         rate_hz: float = 500.0,
         version: str = "0.5",
+        control_mode_endpoint: int | None = None,
     ) -> None:
         if side not in ("R", "L"):
             raise ValueError(f"side must be 'R' or 'L', got {side!r}")
+        if control_mode_endpoint is not None and version != "0.6":
+            raise ValueError(f"ODrive {side}: control_mode_endpoint needs firmware 0.6 (RxSdo/TxSdo); 0.5 has none")
         if direction not in (1, -1):
             raise ValueError(f"ODrive {side} direction: +1 or -1, got {direction!r}")
         if not (gear_ratio > 0.0 and math.isfinite(gear_ratio)):
@@ -232,7 +270,8 @@ class ODriveDrive:
         self.version = version
         db = odrive_database(node_id, version)
         self.err_watchdog = watchdog_error(version)
-        used = USED + (("Get_Torques",) if version == "0.6" else ())
+        sdo = control_mode_endpoint is not None
+        used = USED + (("Get_Torques",) if version == "0.6" else ()) + (("RxSdo", "TxSdo") if sdo else ())
         self.codecs = c = CodecSet(db, names=used)
         self.hb, self.est = c["Heartbeat"], c["Get_Encoder_Estimates"]
         self.set_state, self.set_mode, self.set_torque = (
@@ -250,9 +289,28 @@ class ODriveDrive:
         # 0.6: Get_Torques (cyclic when torques_msg_rate_ms is set) feeds the torque monitor
         self.torques = c["Get_Torques"] if version == "0.6" else None
         self.tq_id = self.torques.frame_id if self.torques is not None else -1
-        self.read_ids = frozenset((self.fb_id, self.hb_id) + ((self.tq_id,) if self.torques is not None else ()))
+        # 0.6 with control_mode_endpoint: the control mode read back (RxSdo read, TxSdo answer)
+        self.mode_endpoint = int(control_mode_endpoint) if sdo else -1
+        self.sdo_read = c["RxSdo"] if sdo else None
+        self.sdo_answer = c["TxSdo"] if sdo else None
+        self.sdo_id = c["TxSdo"].frame_id if sdo else -1
+        if sdo:
+            c["TxSdo"].require_fields(*SDO_FIELDS)
+            c["RxSdo"].require_fields(*SDO_READ_FIELDS)
+        self.read_ids = frozenset(
+            (self.fb_id, self.hb_id)
+            + ((self.tq_id,) if self.torques is not None else ())
+            + ((self.sdo_id,) if sdo else ())
+        )
         self.tx_ids = frozenset(
             (self.set_state.frame_id, self.set_mode.frame_id, self.set_torque.frame_id, clear.frame_id)
+            + ((self.sdo_read.frame_id,) if sdo else ())
+        )
+        # the hold's frame, a message of its own: encode() rewrites one message per frame ID, and
+        # Set_Axis_State also carries CLOSED_LOOP_CONTROL
+        idle = self.set_state.encode(IDLE)
+        self.idle_msg = can.Message(
+            arbitration_id=idle.arbitration_id, is_extended_id=False, data=bytearray(idle.data), dlc=idle.dlc
         )
         # motor turns -> wheel angle [rad]; wheel torque [N m] -> motor torque [N m]
         self.pos_scale = self.direction * _TWO_PI / self.gear_ratio
@@ -278,9 +336,11 @@ class ODriveDrive:
         self.step_rate = math.nan  # wheel rate from the last two accepted positions, rad per tick
         self.jump_run = 0
         self.armed = False
-        self.arm_step = 0
+        self.arm_step = _ARM_START
         self.arm_wait = 0
-        self.disarm_wait = 0
+        self.mode_read = -1  # the control mode the TxSdo answer gave (-1: none yet)
+        self.refused = REFUSED_NONE
+        self.next_idle_s = 0.0  # the device wait's next IDLE (perf_counter s)
 
     # -- receive ------------------------------------------------------------------------------
     def take(self, aid: int, data, k8: int) -> int:
@@ -337,12 +397,24 @@ class ODriveDrive:
                 self.state = _DRIVE_WATCHDOG if error & self.err_watchdog else _DRIVE_FAULT
                 self.armed = False
             elif state == CLOSED_LOOP:
-                self.state = _DRIVE_TORQUE
-                self.armed = True
+                self.state = _DRIVE_TORQUE  # in closed loop: it may apply torque, whoever armed it
+                # armed only by the closed loop this profile requested after seeing IDLE: an axis
+                # found in closed loop (another program's, in an unknown control mode) never is
+                self.armed = self.armed or self.arm_step == _ARM_WAIT
             else:
                 self.state = _DRIVE_OFF
+                if self.armed:
+                    self.arm_step = _ARM_START  # it left closed loop: arm again from IDLE if wanted
                 self.armed = False
+            if state != IDLE and not self.armed:
+                self.next_idle_s = 0.0  # the device wait sends IDLE at once
             return 3
+        if aid == self.sdo_id:
+            _r0, endpoint, _r1, value = self.sdo_answer.decode(data)  # SDO_FIELDS
+            if endpoint == self.mode_endpoint:
+                self.mode_read = value & 0xFF  # ControlMode is a uint8 enum; the value field is 32 bits
+                self.status_updates += 1
+            return 0
         if aid == self.tq_id:
             _target, estimate = self.torques.decode(data)
             if estimate == estimate:  # not NaN
@@ -355,46 +427,107 @@ class ODriveDrive:
     def missed_tick(self) -> None:
         """A tick without fresh feedback: nothing to track (no alive counter)."""
 
+    def describe(self) -> str:
+        """The drive in a message: ``odrive-0.6 node 3``."""
+        return f"odrive-{self.version} node {self.node_id}"
+
+    def rate_hint(self, period_ms: float) -> str:
+        """What to change for a feedback period of ``period_ms``: the robot file's key and the drive's."""
+        key = "axis.config.can.encoder_rate_ms" if self.version == "0.5" else "axis0.config.can.encoder_msg_rate_ms"
+        return f"drives.encoder_rate_ms = {period_ms:g} in the robot file, and {key} = {period_ms:g} on the ODrive"
+
+    def refusal_text(self) -> str:
+        """Why this axis may not be balanced on (``refused``)."""
+        names = {v: k for k, v in CONTROL_MODE.items()}
+        got = names.get(self.mode_read, str(self.mode_read))
+        return (
+            f"its control mode read back {got} ({self.mode_read}) after Set_Controller_Mode TORQUE_CONTROL: "
+            f"check drives.control_mode_endpoint ({self.mode_endpoint}) against the firmware's flat_endpoints.json "
+            "(axis0.controller.config.control_mode)"
+        )
+
     # -- send ---------------------------------------------------------------------------------
     def disarm_now(self, tick: int):
         """The last command of a run: Set_Axis_State IDLE (the motor off)."""
         self.arm_step = 0
         return self.set_state.encode(IDLE)
 
+    def wait_frame(self, now: float):
+        """The device wait's frame at ``now`` (perf_counter s), or None: Set_Axis_State IDLE as soon as
+        a Heartbeat shows any state but IDLE (``take`` sets ``next_idle_s`` to 0), again every
+        ``DISARM_REPEAT_S`` until one shows IDLE, then every ``HOLD_REPEAT_S``. Nothing before the
+        first heartbeat (no axis seen yet)."""
+        if self.axis_state == -1 or now < self.next_idle_s:
+            return None
+        self.next_idle_s = now + (HOLD_REPEAT_S if self.axis_state == IDLE else DISARM_REPEAT_S)
+        return self.idle_msg
+
     def command(self, torque_nm: float, tick: int, on: bool, arm: bool = False):
         """The one frame of this tick: the wheel torque while ``on`` and armed; else the next step
-        of arming (``arm``: the firmware is READY or BALANCING) or of disarming."""
+        of arming (``arm``: the host's enable is accepted, or BALANCING) or the hold (IDLE)."""
         if on and self.armed:
             lim = self.torque_limit_nm
             t = lim if torque_nm > lim else (-lim if torque_nm < -lim else torque_nm)
             return self.set_torque.encode(t * self.torque_scale)
-        if arm:
-            self.disarm_wait = 0
-            if self.armed:
-                return self.set_torque.encode(0.0)
-            step = self.arm_step
-            if step == 0:
-                self.arm_step = 1
-                self.arm_requests += 1
-                if self.axis_error:
-                    return self.clear_msg
-            if self.arm_step == 1:
-                self.arm_step = 2
-                return self.set_mode.encode(TORQUE_CONTROL, PASSTHROUGH)
-            if self.arm_step == 2:
-                self.arm_step = 3
-                self.arm_wait = self.retry_ticks
-                return self.set_state.encode(CLOSED_LOOP)
-            self.arm_wait -= 1
-            if self.arm_wait <= 0:
-                self.arm_step = 0  # not armed in time: again from Clear_Errors
+        if not arm:
+            # disarmed: IDLE every tick, whatever the axis reports (another program may arm it)
+            self.arm_step = _ARM_START
+            self.armed = False
+            return self.idle_msg
+        if self.armed:
             return self.set_torque.encode(0.0)
-        self.arm_step = 0
-        if self.axis_state != IDLE and self.axis_state != -1 or self.armed:
-            self.disarm_wait -= 1
-            if self.disarm_wait <= 0:
-                self.disarm_wait = DISARM_REPEAT_TICKS
-                return self.set_state.encode(IDLE)
+        step = self.arm_step
+        if step == _ARM_START:
+            self.arm_requests += 1
+            self.arm_wait = self.retry_ticks
+            self.mode_read = -1
+            if self.axis_state != IDLE:
+                # closed loop left by someone else, a calibration, ...: IDLE first, the whole
+                # sequence from there (its control mode cannot be seen in the heartbeat)
+                self.arm_step = _ARM_IDLE_WAIT
+                return self.idle_msg
+            step = _ARM_CLEAR
+        if step == _ARM_IDLE_WAIT:
+            if self.axis_state != IDLE:
+                self.arm_wait -= 1
+                if self.arm_wait <= 0:
+                    self.arm_step = _ARM_START
+                return self.idle_msg
+            step = _ARM_CLEAR
+        if step == _ARM_CLEAR:
+            self.arm_step = _ARM_MODE
+            if self.axis_error:
+                return self.clear_msg
+            step = _ARM_MODE
+        if step == _ARM_MODE:
+            self.arm_step = _ARM_READ if self.sdo_read is not None else _ARM_CLOSE
+            return self.set_mode.encode(TORQUE_CONTROL, PASSTHROUGH)
+        if step == _ARM_READ:
+            self.arm_step = _ARM_READ_WAIT
+            self.arm_wait = self.retry_ticks
+            return self.sdo_read.encode(SDO_READ, self.mode_endpoint, 0, 0)
+        if step == _ARM_READ_WAIT:
+            m = self.mode_read
+            if m < 0:
+                self.arm_wait -= 1
+                if self.arm_wait <= 0:
+                    self.arm_step = _ARM_START  # no answer: again from IDLE
+                return self.idle_msg
+            if m != TORQUE_CONTROL:
+                # the mode did not take (or the endpoint is not control_mode): never balance on it
+                self.refused = REFUSED_CONTROL_MODE
+                self.arm_step = _ARM_START
+                return self.idle_msg
+            self.refused = REFUSED_NONE
+            step = _ARM_CLOSE
+        if step == _ARM_CLOSE:
+            self.arm_step = _ARM_WAIT
+            self.arm_wait = self.retry_ticks
+            return self.set_state.encode(CLOSED_LOOP)
+        # _ARM_WAIT: for the heartbeat in closed loop (take() arms)
+        self.arm_wait -= 1
+        if self.arm_wait <= 0:
+            self.arm_step = _ARM_START  # not armed in time: again from IDLE
         return self.set_torque.encode(0.0)
 
 
@@ -407,7 +540,15 @@ def line_of(config: Any) -> str:
 def make_drive(side: str, config: Any, max_wheel_rate_rps: float, rate_hz: float) -> ODriveDrive:
     c = config
     return ODriveDrive(
-        side, c.node_id, c.direction, c.gear_ratio, c.torque_limit_nm, max_wheel_rate_rps, rate_hz, line_of(c)
+        side,
+        c.node_id,
+        c.direction,
+        c.gear_ratio,
+        c.torque_limit_nm,
+        max_wheel_rate_rps,
+        rate_hz,
+        line_of(c),
+        getattr(c, "control_mode_endpoint", None),
     )
 
 
@@ -430,6 +571,8 @@ def record_commands(config: Any, side: str) -> dict:
     m = db.get_message_by_name("Set_Input_Torque")
     k = config.direction * config.gear_ratio
     out = {m.frame_id: lambda data, m=m, k=k: m.decode(bytes(data))["Input_Torque"] * k}
-    for name in ("Set_Axis_State", "Set_Controller_Mode", "Clear_Errors"):
+    for name in ("Set_Axis_State", "Set_Controller_Mode", "Clear_Errors") + (
+        ("RxSdo",) if line_of(config) == "0.6" else ()
+    ):
         out[db.get_message_by_name(name).frame_id] = None
     return out

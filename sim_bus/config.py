@@ -22,10 +22,10 @@ from hal.robotfile import RobotFile, RobotFileError, _Bad, _choice, _mount, buil
 
 from .plant import PlantParams
 
-__all__ = ["plant_params", "SIM_KEYS", "imu_mount", "drive_model"]
+__all__ = ["plant_params", "SIM_KEYS", "imu_mount", "drive_model", "drive_start"]
 
 #: [sim] keys besides the PlantParams fields
-SIM_EXTRA = ("imu_mount", "drive_model")
+SIM_EXTRA = ("imu_mount", "drive_model", "drive_start", "drive_start_torque_nm")
 #: PlantParams fields [sim] may set (the integration rate is twip-sim's --physics-rate)
 SIM_KEYS = tuple(f.name for f in fields(PlantParams) if f.name != "physics_rate_hz") + SIM_EXTRA
 
@@ -33,6 +33,7 @@ SIM_KEYS = tuple(f.name for f in fields(PlantParams) if f.name != "physics_rate_
 def plant_params(rf: RobotFile) -> PlantParams:
     """The true robot of ``rf``: [robot], then [sim] over it (and [sim]'s other keys checked)."""
     drive_model(rf)
+    drive_start(rf)
     sim = {k: v for k, v in rf.sim.items() if k not in SIM_EXTRA}
     for k in rf.sim:
         if k not in SIM_KEYS:
@@ -71,3 +72,30 @@ def drive_model(rf: RobotFile) -> str | None:
         return _choice(*models)(rf.sim["drive_model"])
     except _Bad as exc:
         raise rf.error("sim.drive_model", str(exc)) from None
+
+
+#: where the emulated drives start (sim_bus.odrive.START_STATES, the same for every profile that
+#: has a state: ODrive and CubeMars; the twip drive has none)
+DRIVE_STARTS = ("idle", "armed", "velocity", "error")
+
+
+def drive_start(rf: RobotFile) -> dict:
+    """``[sim] drive_start`` (and ``drive_start_torque_nm``, the torque an ``armed`` drive holds,
+    wheel side): the state a crash or another tool left the drives in, as the emulated drives'
+    options ({} when the file does not say)."""
+    out = {}
+    if "drive_start" in rf.sim:
+        if rf.drives[0].profile == "twip":
+            raise rf.error("sim.drive_start", "only for drives with a state of their own (odrive-*, cubemars-mit)")
+        try:
+            out["start"] = _choice(*DRIVE_STARTS)(rf.sim["drive_start"])
+        except _Bad as exc:
+            raise rf.error("sim.drive_start", str(exc)) from None
+    if "drive_start_torque_nm" in rf.sim:
+        v = rf.sim["drive_start_torque_nm"]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not -50.0 <= v <= 50.0:
+            raise rf.error("sim.drive_start_torque_nm", f"must be -50..50 N m, got {v!r}")
+        if out.get("start") != "armed":
+            raise rf.error("sim.drive_start_torque_nm", 'only with drive_start = "armed"')
+        out["start_torque_nm"] = float(v)
+    return out

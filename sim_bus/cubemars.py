@@ -73,6 +73,8 @@ from hal.cubemars import (
     uint_to_float,
 )
 
+from .config import DRIVE_STARTS as START_STATES
+
 __all__ = ["EmulatedAk", "AkMotorNode", "make_node", "LOOP_HZ", "firmware_uint"]
 
 Send = Callable[[Any], None]
@@ -102,6 +104,13 @@ def firmware_uint(x: float, x_min: float, x_max: float, bits: int, single: bool 
     if r <= -_INT_MAX - 1:
         return -_INT_MAX - 1
     return int(r)
+
+
+#: twip-sim --drive-start (sim_bus.config.DRIVE_STARTS): the states a crash or another host leaves
+#: a "velocity" start: the damping a velocity-hold program leaves (N m s/rad, motor side; [M]'s Kd range 0..5)
+START_KD = 1.0
+#: an "error" start: ERROR_CODES 1, over temperature ([TC]), which a host cannot clear
+START_ERROR_CODE = 1
 
 
 class EmulatedAk:
@@ -308,6 +317,8 @@ class AkMotorNode:
         "_answer",
         "_pos",
         "_vel",
+        "start",
+        "start_torque_nm",
     )
 
     def __init__(
@@ -321,9 +332,15 @@ class AkMotorNode:
         reply_length: int = 8,
         timeout_cycles: int = 0,
         error_code: int = 0,
+        start: str = "idle",
+        start_torque_nm: float = 0.0,
     ) -> None:
         if side not in ("R", "L"):
             raise ValueError(f"AkMotorNode.side: 'R' or 'L', got {side!r}")
+        if start not in START_STATES:
+            raise ValueError(f"AkMotorNode.start: one of {', '.join(START_STATES)}, got {start!r}")
+        self.start = start
+        self.start_torque_nm = float(start_torque_nm)
         self.side = side
         self.motor_id = int(motor_id)
         self.master_id = master_id_for(motor_id) if master_id is None else int(master_id)
@@ -362,6 +379,18 @@ class AkMotorNode:
         self.sync_tick = 0
         self._answer = False
         self._pos = self._vel = 0.0
+        # the state a crash or another host left (twip-sim --drive-start): motor mode on with a
+        # torque latched, or with damping (Kd, v_des 0: MIT mode's velocity hold), or an error code
+        ak, st = self.ak, self.start
+        if st in ("armed", "velocity"):
+            ak.enabled = True
+            if st == "armed":
+                ak.t_ff = self.start_torque_nm / (self.direction * self.gear_ratio)  # motor side
+            else:
+                ak.kd = START_KD
+            self.torque_nm = ak.applied_torque_nm(0.0, 0.0)
+        elif st == "error" and not ak.error_code:
+            ak.error_code = START_ERROR_CODE
 
     # -- the server's drive-node interface ------------------------------------------------------
     @property
@@ -438,7 +467,7 @@ class AkMotorNode:
     def send_feedback(self, send: Send, reading: Any, tick: int) -> None:
         """No cyclic feedback in MIT mode (the reply is the feedback)."""
 
-    def wall_tick(self, send: Send) -> None:
+    def wall_tick(self, send: Send, started: bool = True) -> None:
         """No heartbeat in MIT mode: the replies are the motor's only sign of life."""
 
     def answer_remote(self, aid: int, send: Send, reading: Any) -> None:
@@ -472,4 +501,6 @@ def make_node(side: str, config: Any, watchdog_s: float, options: dict) -> AkMot
         reply_length=options.get("ak_reply_length", 8),
         timeout_cycles=options.get("ak_timeout_cycles", 0),
         error_code=options.get("ak_error_code", 0),
+        start=options.get("start", "idle"),
+        start_torque_nm=options.get("start_torque_nm", 0.0),
     )

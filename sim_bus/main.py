@@ -20,6 +20,7 @@ from hal.bus import BusConfig, BusOpenError, open_node_bus
 from hal.reportfile import write_report_file
 
 from . import kernel
+from .config import DRIVE_STARTS
 from .devices import SIM_TX_NAMES, make_codecs
 from .faults import FAULT_HELP, parse_fault  # fault injection hook
 from .scenarios import BUILDERS, CONTACT_BUILDERS, ScenarioError, build
@@ -279,6 +280,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="axis.config.enable_watchdog = False (ODrive's default; the profile's docs say to enable "
         "it): the axis keeps its last torque when commands stop. Otherwise watchdog_timeout is --watchdog-ms",
     )
+    e = p.add_argument_group("emulated drives' start (ODrive and CubeMars)")
+    e.add_argument(
+        "--drive-start",
+        choices=DRIVE_STARTS,
+        help="the state the emulated drives start in, as a crash or another tool leaves them: idle "
+        "(power-up, default), armed (closed loop / motor mode holding --drive-start-torque), velocity "
+        "(ODrive: closed loop in VELOCITY_CONTROL; CubeMars: motor mode with Kd damping), error (an "
+        "axis error or error code). The robot file's [sim] drive_start",
+    )
+    e.add_argument(
+        "--drive-start-torque",
+        type=float,
+        metavar="NM",
+        help="with --drive-start armed: the wheel torque the drives hold from the start (default 0)",
+    )
     p.add_argument("-v", "--verbose", action="count", default=0, help="log to stderr (-v info, -vv debug)")
     return p
 
@@ -337,6 +353,22 @@ def file_defaults(rf) -> dict:
     for key, dest in (("encoder_rate_ms", "odrive_encoder_ms"), ("heartbeat_rate_ms", "odrive_heartbeat_ms")):
         if key in rf.drive_options:
             out[dest] = float(rf.drive_options[key])
+    return out
+
+
+def drive_start_options(args, rf, profile: str) -> dict:
+    """The emulated drives' start state: --drive-start / --drive-start-torque, else [sim]'s."""
+    from .config import drive_start
+
+    out = drive_start(rf) if rf is not None else {}
+    if args.drive_start is not None:
+        out = {"start": args.drive_start}
+    if args.drive_start_torque is not None:
+        if out.get("start") != "armed":
+            raise ValueError("--drive-start-torque: only with --drive-start armed")
+        out["start_torque_nm"] = args.drive_start_torque
+    if out and profile == "twip":
+        raise ValueError("--drive-start: only for drives with a state of their own (--drives odrive-*, cubemars-mit)")
     return out
 
 
@@ -428,6 +460,7 @@ def main(argv: list[str] | None = None) -> int:
         # emulates (the firmware keeps the file's), to test a file that names the wrong one
         drives = configs_from_args(args) if rf is None else configs_with_file(rf.drives, args)
         check_ids(drives, codecs)
+        start_options = drive_start_options(args, rf, drives[0].profile)
         if args.imu_mount:
             from hal.serial_imu import parse_mounting
 
@@ -451,6 +484,7 @@ def main(argv: list[str] | None = None) -> int:
         "heartbeat_rate_ms": args.odrive_heartbeat_ms,
         **({"watchdog_timeout_s": 0.0} if args.odrive_no_watchdog else {}),
         **emulated_drive_options(args, rf),
+        **start_options,
     }
     tx_ids = [codecs[n].frame_id for n in SIM_TX_NAMES]
     try:

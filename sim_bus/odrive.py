@@ -12,6 +12,19 @@ What it does, each from ODrive's ``Firmware/communication/can/can_simple.cpp`` a
 * Watchdog (``enable_watchdog``, ``watchdog_timeout_s``): in closed loop, no frame for the timeout
   sets AXIS_ERROR_WATCHDOG_TIMER_EXPIRED and the axis goes IDLE (no torque) until Clear_Errors and a
   new Set_Axis_State. Off when ``watchdog_timeout_s`` is 0 (ODrive's default is off).
+* Start state (``start``, ``twip-sim --drive-start``, the robot file's ``[sim] drive_start``): as a
+  crash or another tool leaves the axis. ``idle`` (power-up: IDLE, POSITION_CONTROL, ODrive's
+  default), ``armed`` (CLOSED_LOOP_CONTROL in TORQUE_CONTROL holding ``start_torque_nm``: a firmware
+  killed while balancing, with ODrive's watchdog off by default), ``velocity`` (CLOSED_LOOP_CONTROL
+  in VELOCITY_CONTROL with input_vel 0: as odrivetool or a velocity-mode program leaves it),
+  ``error`` (IDLE with an axis error: 0.5 MOTOR_FAILED, 0.6 DRV_FAULT, cleared by Clear_Errors).
+* VELOCITY_CONTROL in closed loop: ``torque = vel_gain * (input_vel - vel_estimate) + input_torque``
+  (controller.cpp: input_torque is the feed-forward; the velocity integrator and the limits'
+  ramps are left out), ``vel_gain`` ODrive's default 1/6 N m per turn/s, motor side. The torque
+  follows the wheel's velocity at each sample (``answer``).
+* 0.6 RxSdo/TxSdo (with ``control_mode_endpoint``, the ID the firmware's robot file names): a read
+  of that endpoint is answered at once with the control mode in force (the low byte of Value);
+  any other endpoint, or a write, is not answered (the real axis would: nothing here needs it).
 * Cyclic frames on the simulator's clock (sim time in lockstep): Heartbeat every
   ``heartbeat_rate_ms`` (axis error, state), Get_Encoder_Estimates every ``encoder_rate_ms``
   (motor turns and turns/s as float32, from the simulated encoder: direction and gear as
@@ -28,13 +41,25 @@ from typing import Any, Callable
 from hal.codec import CodecSet
 from hal.odrive import (
     CLOSED_LOOP,
+    CONTROL_MODE,
     IDLE,
+    SDO_FIELDS,
+    SDO_READ,
+    SDO_READ_FIELDS,
     TORQUE_CONTROL,
     odrive_database,
     watchdog_error,
 )
 
-__all__ = ["ODriveAxisNode"]
+from .config import DRIVE_STARTS as START_STATES  # where an axis may start: power-up, or as a crash leaves it
+
+__all__ = ["ODriveAxisNode", "START_STATES", "VEL_GAIN_NM_PER_TURN_S"]
+
+#: ODrive's default controller.config.vel_gain (0.5.x and 0.6: 1/6 N m per turn/s, motor side)
+VEL_GAIN_NM_PER_TURN_S = 1.0 / 6.0
+VELOCITY_CONTROL = CONTROL_MODE["VELOCITY_CONTROL"]
+#: the axis error an ``error`` start shows, per firmware line (a fault Clear_Errors clears)
+START_ERROR = {"0.5": "MOTOR_FAILED", "0.6": "DRV_FAULT"}
 
 Send = Callable[[Any], None]
 _TWO_PI = 2.0 * math.pi
@@ -43,9 +68,19 @@ _TWO_PI = 2.0 * math.pi
 class ODriveAxisNode:
     """One emulated ODrive axis driving wheel ``side`` ("R" or "L")."""
 
-    replies = False  # no frame answers each command (the server's send_reply hook)
-
     __slots__ = (
+        "replies",
+        "start",
+        "start_torque_nm",
+        "vel_gain",
+        "input_vel",
+        "vel_motor",
+        "_sdo_rx",
+        "_sdo_tx",
+        "_id_sdo",
+        "mode_endpoint",
+        "sdo_pending",
+        "sdo_reads",
         "side",
         "node_id",
         "direction",
@@ -104,9 +139,23 @@ class ODriveAxisNode:
         encoder_rate_ms: float = 2.0,
         version: str = "0.5",
         torques_rate_ms: float = 10.0,
+        start: str = "idle",
+        start_torque_nm: float = 0.0,
+        control_mode_endpoint: int | None = None,
     ) -> None:
         if side not in ("R", "L"):
             raise ValueError(f"ODriveAxisNode.side: 'R' or 'L', got {side!r}")
+        if start not in START_STATES:
+            raise ValueError(f"ODriveAxisNode.start: one of {', '.join(START_STATES)}, got {start!r}")
+        if control_mode_endpoint is not None and version != "0.6":
+            raise ValueError("ODriveAxisNode: control_mode_endpoint needs firmware 0.6 (RxSdo/TxSdo)")
+        self.start = start
+        self.start_torque_nm = float(start_torque_nm)
+        self.vel_gain = VEL_GAIN_NM_PER_TURN_S
+        self.mode_endpoint = -1 if control_mode_endpoint is None else int(control_mode_endpoint)
+        #: the server's send_reply hook after every frame routed here: the TxSdo answer
+        self.replies = self.mode_endpoint >= 0
+        self.sdo_reads = 0
         if not (encoder_rate_ms > 0.0 and heartbeat_rate_ms > 0.0):
             raise ValueError("ODriveAxisNode: encoder_rate_ms and heartbeat_rate_ms must be > 0")
         self.side = side
@@ -121,7 +170,14 @@ class ODriveAxisNode:
         db = odrive_database(node_id, version)
         self.err_watchdog = watchdog_error(version)
         names = ("Heartbeat", "Get_Encoder_Estimates", "Set_Axis_State", "Set_Controller_Mode", "Set_Input_Torque")
-        c = CodecSet(db, names=names + (("Get_Torques",) if version == "0.6" else ()))
+        sdo = ("RxSdo", "TxSdo") if self.replies else ()
+        c = CodecSet(db, names=names + (("Get_Torques",) if version == "0.6" else ()) + sdo)
+        self._sdo_rx = c["RxSdo"] if sdo else None
+        self._sdo_tx = c["TxSdo"] if sdo else None
+        self._id_sdo = self._sdo_rx.frame_id if sdo else -1
+        if sdo:
+            self._sdo_rx.require_fields(*SDO_READ_FIELDS)
+            self._sdo_tx.require_fields(*SDO_FIELDS)
         # 0.6: Get_Torques every torques_msg_rate_ms (0.6's axis.config.can.torques_msg_rate_ms)
         self._tq = c["Get_Torques"] if version == "0.6" else None
         self.tq_period_s = torques_rate_ms * 1e-3
@@ -137,7 +193,11 @@ class ODriveAxisNode:
         self._id_clear = db.get_message_by_name("Clear_Errors").frame_id
         self._id_est = self._est.frame_id
         self.read_ids = frozenset(range(self.node_id << 5, (self.node_id << 5) + 32)) - {self._hb.frame_id}
-        self.tx_ids = frozenset((self._hb.frame_id, self._est.frame_id) + ((self._tq.frame_id,) if self._tq else ()))
+        self.tx_ids = frozenset(
+            (self._hb.frame_id, self._est.frame_id)
+            + ((self._tq.frame_id,) if self._tq else ())
+            + ((self._sdo_tx.frame_id,) if self._sdo_tx else ())
+        )
         self.rev_per_rad = self.direction * self.gear_ratio / _TWO_PI
         self.good_frames = self.bad_frames = self.trips = 0
         self.reset()
@@ -155,8 +215,21 @@ class ODriveAxisNode:
         self.next_tq_s = 0.0
         self.tripped = False
         self.sync_tick = 0
-        self.hb_error, self.hb_state = 0, IDLE
-        #: the server sends the Heartbeat on the wall clock (real time): not in answer()
+        self.input_vel = 0.0  # turns/s, motor side (VELOCITY_CONTROL's set point)
+        self.vel_motor = 0.0  # the motor's velocity at the last sample, turns/s
+        self.sdo_pending = False
+        st = self.start
+        if st == "armed":
+            self.axis_state, self.control_mode = CLOSED_LOOP, TORQUE_CONTROL
+            self.input_torque_nm = self.start_torque_nm / self.gear_ratio * self.direction
+        elif st == "velocity":
+            self.axis_state, self.control_mode = CLOSED_LOOP, VELOCITY_CONTROL
+        elif st == "error":
+            self.axis_error = self._error_bit(START_ERROR[self.version])
+        self.hb_error, self.hb_state = self.axis_error, self.axis_state
+        self._update_torque()
+        #: the server sends the Heartbeat on the wall clock (real time, and before the first Sync
+        #: in lockstep: there is no sim clock yet, and the state a crash left must show): not in answer()
         self.wall_heartbeat = False
 
     # the server's drive-node interface (as sim_bus.devices.MotorDriverNode)
@@ -164,15 +237,23 @@ class ODriveAxisNode:
     def cmd_id(self) -> int:
         return self._id_torque
 
+    def _error_bit(self, name: str) -> int:
+        sig = odrive_database(self.node_id, self.version).get_message_by_name("Heartbeat")
+        return {str(v): int(k) for k, v in sig.get_signal_by_name("Axis_Error").choices.items()}[name]
+
     def _update_torque(self) -> None:
         if self.axis_state == CLOSED_LOOP and self.control_mode == TORQUE_CONTROL:
-            lim = self.torque_limit_nm
             t = self.input_torque_nm
-            t = lim if t > lim else (-lim if t < -lim else t)
-            # wheel torque = direction * gear * motor torque
-            self.torque_nm = self.direction * self.gear_ratio * t
+        elif self.axis_state == CLOSED_LOOP and self.control_mode == VELOCITY_CONTROL:
+            # controller.cpp: the velocity loop, input_torque its feed-forward
+            t = self.vel_gain * (self.input_vel - self.vel_motor) + self.input_torque_nm
         else:
             self.torque_nm = 0.0
+            return
+        lim = self.torque_limit_nm
+        t = lim if t > lim else (-lim if t < -lim else t)
+        # wheel torque = direction * gear * motor torque
+        self.torque_nm = self.direction * self.gear_ratio * t
 
     def on_frame(self, aid: int, data: Any, now: float, remote: bool = False) -> bool:
         """One frame to this axis at ``now`` [s]; True when the applied torque may have changed."""
@@ -206,6 +287,14 @@ class ODriveAxisNode:
             self.control_mode, self.input_mode = self._set_mode.decode(data)
         elif aid == self._id_clear:
             self.axis_error = 0
+        elif aid == self._id_sdo:
+            if len(data) != 8:
+                self.bad_frames += 1
+                return False
+            opcode, endpoint, _res, _value = self._sdo_rx.decode(data)  # SDO_READ_FIELDS
+            self.sdo_pending = opcode == SDO_READ and endpoint == self.mode_endpoint
+            self.good_frames += 1
+            return False
         else:
             return False
         self.good_frames += 1
@@ -232,6 +321,13 @@ class ODriveAxisNode:
             return self.last_rx_s + self.watchdog_s
         return math.inf
 
+    def send_reply(self, send: Send, reading: Any, plant: Any) -> None:
+        """After a frame routed here (``replies``: 0.6 with an endpoint): the TxSdo answer of a read."""
+        if self.sdo_pending:
+            self.sdo_pending = False
+            self.sdo_reads += 1
+            send(self._sdo_tx.encode(0, self.mode_endpoint, 0, self.control_mode))
+
     def _send_estimates(self, send: Send, reading: Any) -> None:
         if self.side == "R":
             pos, vel = reading.enc_r_rad, reading.wheel_vel_r_rps
@@ -243,6 +339,11 @@ class ODriveAxisNode:
     def answer(self, send: Send, reading: Any, tick: int, t_s: float) -> None:
         """The cyclic frames due at ``t_s`` [s, the simulator's clock]: Get_Encoder_Estimates
         every encoder period, the Heartbeat every heartbeat period."""
+        if self.control_mode == VELOCITY_CONTROL and self.axis_state == CLOSED_LOOP:
+            # the velocity loop's torque follows the wheel (the server applies it at the next Sync)
+            vel = reading.wheel_vel_r_rps if self.side == "R" else reading.wheel_vel_l_rps
+            self.vel_motor = vel * self.rev_per_rad
+            self._update_torque()
         if t_s + 1e-9 >= self.next_enc_s:
             self._send_estimates(send, reading)
             self.next_enc_s += self.enc_period_s
@@ -270,12 +371,16 @@ class ODriveAxisNode:
         if aid == self._id_est:
             self._send_estimates(send, reading)
 
-    def wall_tick(self, send: Send) -> None:
+    def wall_tick(self, send: Send, started: bool = True) -> None:
         """The server's 10 Hz wall-clock heartbeat: in real time the axis's own (the state now),
-        in lockstep the keep-alive of the last sim-clock one."""
+        in lockstep the keep-alive of the last sim-clock one. Before the simulation has started
+        (no Sync yet: no sim clock for the cyclic frames) 0.6's Get_Torques comes with it, so the
+        torque a start state holds, and its end, are on the bus."""
         if self.wall_heartbeat:
             self.hb_error, self.hb_state = self.axis_error, self.axis_state
         self.send_heartbeat(send)
+        if not started and self._tq is not None:
+            send(self._tq.encode(self.input_torque_nm, self.torque_nm / (self.direction * self.gear_ratio)))
 
     def send_heartbeat(self, send: Send) -> None:
         """The Heartbeat with the state of the last one due on the simulator's clock: the server
@@ -303,6 +408,8 @@ def make_node(side: str, config: Any, watchdog_s: float, options: dict) -> ODriv
     heartbeat_rate_ms, watchdog_timeout_s (default ``watchdog_s``)."""
     opts = {"watchdog_timeout_s": watchdog_s, **options}
     c = config
+    if getattr(c, "control_mode_endpoint", None) is not None:
+        opts.setdefault("control_mode_endpoint", c.control_mode_endpoint)
     return ODriveAxisNode(
         side, c.node_id, c.direction, c.gear_ratio, c.torque_limit_nm, version=c.profile.split("-", 1)[1], **opts
     )

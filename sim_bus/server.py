@@ -326,7 +326,9 @@ class SimServer:
         #: drives with a heartbeat of their own (an ODrive's), sent on the wall clock too
         self._own_hb = tuple(d for d in (self.drv_r, self.drv_l) if not isinstance(d, MotorDriverNode))
         for d in self._own_hb:
-            d.wall_heartbeat = self.realtime
+            # before the first Sync there is no sim clock: the heartbeat shows the state now (the one
+            # a crash left, and what the firmware's device wait does to it); _on_sync sets lockstep's
+            d.wall_heartbeat = True
         #: frame ID -> the drive node it is for
         self._routes = {i: self.drv_r for i in self.drv_r.read_ids}
         self._routes.update({i: self.drv_l for i in self.drv_l.read_ids})
@@ -606,6 +608,8 @@ class SimServer:
         if not self._started:
             self._started = True
             self.heartbeat.state = STATE_OPERATIONAL
+            for d in self._own_hb:
+                d.wall_heartbeat = self.realtime  # lockstep: the state changes at sim-clock instants only
             self._period_us = period_us
             self._rt_t0 = t_rx
             steps = 0
@@ -687,7 +691,7 @@ class SimServer:
                         self._measure_wall_offset()
                     self.heartbeat.send_all(self._send)
                     for d in self._own_hb:
-                        d.wall_tick(self._send)
+                        d.wall_tick(self._send, self._started)
                     if self.serial_imu is not None and not self._started and realtime:
                         # real time: the sensor streams before the firmware ticks; lockstep: its
                         # first bytes come with Sync(0) (pyserial flushes what came before its

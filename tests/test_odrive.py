@@ -165,12 +165,14 @@ def test_arming_waits_for_the_heartbeat_and_disarming_goes_idle():
     assert d.armed and d.state == int(DriveState.TORQUE)
     m = d.command(3.0, 6, on=True, arm=True)
     assert d.set_torque.decode(m.data)[0] == pytest.approx(3.0)
-    # FAULT: Set_Axis_State IDLE, repeated until the heartbeat shows IDLE
-    m = d.command(0.0, 7, on=False, arm=False)
-    assert _names(m) == "Set_Axis_State" and d.set_state.decode(m.data)[0] == IDLE
-    assert _names(d.command(0.0, 8, on=False, arm=False)) == "Set_Input_Torque"
-    _hb(d, IDLE)
-    assert all(_names(d.command(0.0, k, False, False)) == "Set_Input_Torque" for k in range(9, 40))
+    # FAULT (any state but BALANCING and an accepted enable): Set_Axis_State IDLE every tick, before
+    # and after the heartbeat shows IDLE (the active hold), and never a torque
+    for k in range(7, 40):
+        if k == 9:
+            _hb(d, IDLE)
+        m = d.command(0.0, k, on=False, arm=False)
+        assert _names(m) == "Set_Axis_State" and d.set_state.decode(m.data)[0] == IDLE, k
+    assert not d.armed
 
 
 def test_an_axis_error_is_cleared_first_and_a_watchdog_error_is_a_tripped_drive():
@@ -189,9 +191,18 @@ def test_an_unanswered_arming_starts_again():
     assert names.count("Set_Axis_State") == 2 and d.arm_requests == 2
 
 
+def _arm(d: ODriveDrive) -> None:
+    """The whole arming sequence from IDLE, answered by the heartbeat."""
+    _hb(d, IDLE)
+    for k in range(3):
+        d.command(0.0, k, False, True)
+    _hb(d, CLOSED_LOOP)
+    assert d.armed
+
+
 def test_direction_gear_and_limit_apply_in_one_place():
     d = ODriveDrive("L", 5, direction=-1, gear_ratio=4.0, torque_limit_nm=2.0)
-    _hb(d, CLOSED_LOOP)
+    _arm(d)
     m = d.command(1.0, 0, True, True)
     assert d.set_torque.decode(m.data)[0] == pytest.approx(-0.25)  # wheel 1 N m = motor -1/4 N m
     m = d.command(10.0, 1, True, True)
