@@ -125,9 +125,11 @@ def test_compare_and_demo_count_their_runs(term, monkeypatch, capsys):
                 run(sc, m)
         return {"scenario": sc.name, "results": {}}
 
+    from tools import compare as C  # the command imports its runs when it runs
+
     monkeypatch.setattr(cmd_compare, "_runner", lambda *a, **k: runner)
-    monkeypatch.setattr(cmd_compare, "compare", fake_compare)
-    monkeypatch.setattr(cmd_compare, "format_table", lambda res: f"table {res['scenario']}")
+    monkeypatch.setattr(C, "compare", fake_compare)
+    monkeypatch.setattr(C, "format_table", lambda res: f"table {res['scenario']}")
     assert cli.main(["compare", "ramp-climb", "--bus", "inprocess"]) == 0
     drawn = term.read()
     assert "compare ramp-climb: 100%" in drawn and "3/3" in drawn, drawn
@@ -151,8 +153,10 @@ def test_bench_counts_its_steps(term, monkeypatch, capsys):
             time.sleep(0.01)
         return {}
 
-    monkeypatch.setattr(cmd_bench, "run_all", fake_run_all)
-    monkeypatch.setattr(cmd_bench, "format_report", lambda res: "report")
+    from tools.bench import report, suite  # the command imports them when it runs
+
+    monkeypatch.setattr(suite, "run_all", fake_run_all)
+    monkeypatch.setattr(report, "format_report", lambda res: "report")
     assert cli.main(["bench", "--sections", "plant,realtime"]) == 0
     drawn = term.read()
     assert "bench: 100%" in drawn and "4/4" in drawn, drawn  # plant; sleep baseline, 500 Hz, 1 kHz
