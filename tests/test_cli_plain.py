@@ -83,11 +83,18 @@ def test_a_robot_file_that_designs_by_lqr_names_the_extra_on_the_plain_install(t
     assert len(lines) == 1 and "controller.design" in lines[0] and "twip[tools]" in lines[0], run["err"]
 
 
-def test_building_the_parser_loads_no_optional_library():
-    """In the full install too: ``twip --help`` must not pay for python-control or numba."""
+#: what building the parser does not import either (the plain install's heavier libraries: together
+#: 0.1-0.2 s of a twip --help of 0.3 s on the build machine)
+NOT_FOR_THE_PARSER = ("numpy", "can", "cantools")
+
+
+def test_building_the_parser_loads_no_optional_library_nor_numpy_or_python_can():
+    """In the full install too: ``twip --help`` pays for neither python-control, numba nor numpy,
+    python-can or cantools (each command imports them when it runs)."""
+    names = (*BLOCKED, *NOT_FOR_THE_PARSER)
     code = (
         "import sys, tools.cli; tools.cli.build_parser(); "
-        f"print(sorted(m for m in sys.modules if m.split('.')[0] in {BLOCKED!r}))"
+        f"print(sorted({{m.split('.')[0] for m in sys.modules}} & set({names!r})))"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 0, r.stderr
@@ -141,8 +148,12 @@ def test_a_missing_optional_module_becomes_the_line_naming_its_extra():
     assert missing_extra(ImportError("x")) is None
 
 
-def test_the_parsers_world_names_are_the_simulators():
+def test_the_parsers_choices_are_the_libraries():
+    """The choices the parser holds itself (their modules import numba or numpy)."""
     from sim_bus.world import WORLDS
     from tools.cmd_compare import WORLDS as PARSER_WORLDS
+    from tools.cmd_gains import METHODS as PARSER_METHODS
+    from tools.gains import METHODS
 
     assert PARSER_WORLDS == WORLDS
+    assert PARSER_METHODS == METHODS

@@ -7,7 +7,11 @@ examples/table2-odrive-0.6.toml --interface udp_multicast --channel GROUP --port
 ``twip-sim ... --config examples/table2-odrive-0.6.toml`` started on that group and port, without a
 robot file written for it. An interface other than the file's drops the file's channel and port
 (they belong to its own interface: socketcan can0's channel is no multicast group), as twip-fw does
-(``firmware_py.main.parse_args``). Light at import (argparse only): ``twip``'s parser uses it.
+(``firmware_py.main.parse_args``).
+
+Also the transports and defaults of the commands that start twip-sim and twip-fw on a bus (``twip
+run``, ``compare``, ``faults``, ``soak``; the runs themselves are :mod:`tools.busrun`). Light at
+import (argparse only): ``twip``'s parser uses it, and imports neither python-can nor numpy.
 """
 
 from __future__ import annotations
@@ -17,6 +21,17 @@ from typing import Any
 
 #: the options, in the order the other programs give them
 BUS_OPTIONS = ("interface", "channel", "port", "bitrate")
+
+#: ``--bus`` of the commands that run over a bus (tools.busrun.resolve_bus)
+BUS_CHOICES = ("auto", "udp", "socketcan")
+#: twip-sim's start-up: imports, and a first numba compile on a slow machine, in s
+SIM_START_TIMEOUT_S = 300.0
+#: --realtime runs of twip run and twip compare against the simulator: the firmware holds through
+#: 100 missed ticks (200 ms at 500 Hz) before its IMU timeout. The simulated devices are a Python
+#: process on a shared 2-core VM: a stall of its vCPU (50-140 ms) leaves its answers that late,
+#: and catching up takes as long again (docs/realtime.md: a climb faulted with 26 in a row
+#: at --max-missed 25). A robot's devices are hardware: its robot file keeps its own limit.
+RT_MAX_MISSED = 100
 
 
 def _udp_port(text: str) -> int:

@@ -25,14 +25,15 @@ from hal.bus import BusConfig, unique_udp_channel, vcan_available
 from sim_bus.scenarios import Scenario, build
 
 from .buslog import BusLogger
+
+# the --bus transports and the run defaults that twip's parser shows (tools/busopts.py: light at import)
+from .busopts import BUS_CHOICES, RT_MAX_MISSED, SIM_START_TIMEOUT_S  # noqa: F401 - RT_MAX_MISSED re-exported
 from .completeness import Completeness
 from .completeness import check as check_completeness
 from .logparse import record_from_log
 from .procs import ProcessGroup, ProcTimeout
 
-BUS_CHOICES = ("auto", "udp", "socketcan")
 SIM_IDLE_TIMEOUT_S = 3.0
-SIM_START_TIMEOUT_S = 300.0  # twip-sim's start-up: imports, and a first numba compile on a slow machine
 
 
 class RunError(RuntimeError):
@@ -49,14 +50,6 @@ class BusUnavailable(ValueError):
 
 # --------------------------------------------------------------------------------------------------
 # bus selection
-
-
-#: --realtime runs of twip run and twip compare against the simulator: the firmware holds through
-#: 100 missed ticks (200 ms at 500 Hz) before its IMU timeout. The simulated devices are a Python
-#: process on a shared 2-core VM: a stall of its vCPU (50-140 ms) leaves its answers that late,
-#: and catching up takes as long again (docs/realtime.md: a climb faulted with 26 in a row
-#: at --max-missed 25). A robot's devices are hardware: its robot file keeps its own limit.
-RT_MAX_MISSED = 100
 
 
 def resolve_bus(bus: Any = None, channel: str | None = None) -> BusConfig:

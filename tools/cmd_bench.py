@@ -6,7 +6,7 @@ import json
 import shlex
 import sys
 
-from .bench.common import SECTIONS
+from .bench.sections import SECTIONS
 from .errors import UsageError
 
 

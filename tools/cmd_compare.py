@@ -10,13 +10,13 @@ import time
 from firmware_py.params import MODES
 from sim_bus.scenarios import ALL_BUILDERS, BUILDERS, CONTACT_BUILDERS, build
 
-from .busrun import RT_MAX_MISSED, BusUnavailable, default_out_dir, resolve_bus, run_over_bus
+from .busopts import RT_MAX_MISSED
 from .errors import UsageError
 from .progress import Progress
 
 #: sim_bus.world.WORLDS (tests/test_cli_plain.py holds them equal), not imported here: sim_bus.world
 #: loads the plant and its numba kernel, and building twip's parser imports no optional library.
-#: The runs (tools.inprocess, tools.compare) are imported by the commands that run them.
+#: The runs (tools.inprocess, tools.compare, tools.busrun) are imported by the commands that run them.
 WORLDS = ("analytic", "mujoco")
 
 
@@ -190,6 +190,8 @@ class BusRunner:
         fixed_dt: bool = False,
         world: str = "analytic",
     ) -> None:
+        from .busrun import BusUnavailable, resolve_bus
+
         try:
             resolve_bus(bus)  # an unavailable transport is bad input (exit 2) before any run
         except BusUnavailable as e:
@@ -209,6 +211,8 @@ class BusRunner:
         self.mcaps: list[str] = []
 
     def __call__(self, sc, mode):
+        from .busrun import default_out_dir, run_over_bus
+
         rec, info = run_over_bus(
             sc,
             mode,

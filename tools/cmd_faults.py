@@ -20,15 +20,14 @@ import sys
 import time
 from dataclasses import dataclass, replace
 
-import can
-
 from firmware_py.params import ControllerParams
-from hal.dbc import load_database
-from hal.protocol import FwState
 from sim_bus.scenarios import build
 
-from .busrun import BUS_CHOICES, BusUnavailable, RunError, resolve_bus, run_over_bus
+from .busopts import BUS_CHOICES
 from .errors import UsageError
+
+# python-can, the DBC and the runs (tools.busrun) are imported where the runs and the log reading are:
+# twip's parser imports this module
 
 KEYS = (
     "fault",
@@ -117,6 +116,11 @@ def parse_sim_faults(stderr: str) -> dict:
 
 def analyse(log_path: str, onset_tick: int, torque_limit: float, tip_over: float) -> dict:
     """Read the log: detection tick, final state, fall, torque limits, torque after detection."""
+    import can
+
+    from hal.dbc import load_database
+    from hal.protocol import FwState
+
     db = load_database()
     ids = {
         db.get_message_by_name(n).frame_id: n
@@ -198,6 +202,10 @@ def run_case(
     """One fault case on one scenario, in lockstep over ``bus`` (as :func:`run_over_bus`); the row.
     ``onset_s`` / ``duration_s``: the fault's start and the run's length (default: the matrix's,
     :data:`ONSET` and :data:`DURATION`)."""
+    from hal.protocol import FwState
+
+    from .busrun import RunError, run_over_bus
+
     onset = ONSET[scenario] if onset_s is None else float(onset_s)
     dur = DURATION[scenario] if duration_s is None else float(duration_s)
     sc = replace(build(SCENARIO[scenario], seed=seed), duration_s=dur)
@@ -339,6 +347,8 @@ def format_rows(rows) -> str:
 
 
 def _do_faults(args) -> int:
+    from .busrun import BusUnavailable, resolve_bus
+
     scen = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     bad = [s for s in scen if s not in ONSET]
     if bad or not scen:

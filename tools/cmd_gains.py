@@ -14,11 +14,17 @@ import dataclasses
 import importlib
 import json
 import math
+from typing import TYPE_CHECKING
 
 from .errors import UsageError
-from .gains import METHODS, GainDesign, design_from_table
+
+if TYPE_CHECKING:
+    from .gains import GainDesign
 
 ROUND = 4  # decimals of the gains in the TOML snippet (and of "gains" in --json)
+#: tools.gains.METHODS (tests/test_cli_plain.py holds them equal), not imported here: tools.gains
+#: imports numpy, and building twip's parser imports neither it nor python-control
+METHODS = ("continuous", "discrete")
 
 
 def add_subparser(sub) -> None:
@@ -112,6 +118,8 @@ def _do_gains(args) -> int:
         table["method"] = args.method
     if args.rate is not None:
         rate_hz = float(args.rate)
+    from .gains import design_from_table
+
     d = design_from_table(robot, table, rate_hz, torque_limit)
     if args.json:
         print(json.dumps(to_json(d, label), indent=2))

@@ -12,16 +12,7 @@ import sys
 from firmware_py.params import MODES
 from sim_bus.scenarios import ALL_BUILDERS, BUILDERS, CONTACT_BUILDERS, build
 
-from .busrun import (
-    BUS_CHOICES,
-    RT_MAX_MISSED,
-    SIM_START_TIMEOUT_S,
-    BusUnavailable,
-    RunError,
-    resolve_bus,
-    run_over_bus,
-    speed_args,
-)
+from .busopts import BUS_CHOICES, RT_MAX_MISSED, SIM_START_TIMEOUT_S
 from .cmd_compare import _scenario_options, add_world_arg, check_world
 from .errors import UsageError
 
@@ -219,6 +210,7 @@ def _start_live(args, cfg):
 
 def _do_run(args) -> int:
     from . import metrics as M
+    from .busrun import BusUnavailable, RunError, resolve_bus, run_over_bus, speed_args
     from .compare import format_table
 
     sc = build(

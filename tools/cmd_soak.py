@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import math
 
-from .busrun import BUS_CHOICES, BusUnavailable, resolve_bus
+from .busopts import BUS_CHOICES
 from .errors import UsageError
 
 
@@ -41,6 +41,8 @@ def add_subparser(sub) -> None:
 
 
 def _do_soak(args) -> int:
+    from .busrun import BusUnavailable, resolve_bus
+
     if args.minutes is not None:
         sim_s = args.minutes * 60.0
         what = "--minutes"

@@ -25,11 +25,11 @@ import math
 import time
 from dataclasses import replace
 
-import numpy as np
-
 from firmware_py.params import MODES
 
 from .errors import UsageError
+
+# numpy, the plant and MuJoCo are imported in the functions that use them: twip's parser imports this module
 
 #: open-loop cases: (name, slope in deg, heading in rad, v_ref in m/s, yaw_rate_ref in rad/s of the
 #: recording controller)
@@ -75,6 +75,8 @@ def _terrain(slope_deg: float):
 def record_torques(slope_deg: float, psi_rad: float, v_ref: float, yaw_ref: float, mode: str = "ndob"):
     """The torques (per tick, right and left, in N m) of ``mode`` driving the analytic plant for
     ``OPEN_LOOP_S`` from rest at its static pitch on ``slope_deg`` heading ``psi_rad``."""
+    import numpy as np
+
     from firmware_py.controller import Controller
     from firmware_py.params import ControllerParams, RobotParams
     from sim_bus.plant import Plant, PlantParams
@@ -99,6 +101,8 @@ def record_torques(slope_deg: float, psi_rad: float, v_ref: float, yaw_ref: floa
 def replay(world: str, slope_deg: float, psi_rad: float, torques, dt_s: float, params=None) -> dict:
     """The truth of ``world`` ("analytic" or "mujoco") under ``torques`` from rest at the static pitch;
     ``params``: the PlantParams of that world (default the nominal ones)."""
+    import numpy as np
+
     from sim_bus.plant import Plant, PlantParams
 
     pp = params or PlantParams()
@@ -123,6 +127,8 @@ def open_loop_crosscheck(cases=OPEN_LOOP_CASES, mujoco_params=None) -> list[dict
     """One row per case: the largest |analytic - mujoco| of each state over the replay, the tolerance,
     the range the state swept in the analytic world, and ``ok``. ``mujoco_params``: another robot in the
     MuJoCo world (the tests' check that the cross-check can fail)."""
+    import numpy as np
+
     rows = []
     for name, slope, psi, v_ref, yaw_ref in cases:
         tq, dt = record_torques(slope, psi, v_ref, yaw_ref)
@@ -183,6 +189,8 @@ def static_pitch_deg(slope_deg: float = 10.0, mode: str = "ndob-pitchref", durat
     ideal sensors, axle friction and rolling resistance off (Eq. 3 is the frictionless statics); the mean
     true pitch over the last 2 s, when the robot is at rest (``v_max_mps``: its largest |v| there), is the
     static pitch. Beside it Eq. 3 and the same run in the analytic world."""
+    import numpy as np
+
     from sim_bus.scenarios import Command, Scenario
     from sim_bus.sensors import SensorParams
     from sim_bus.world import make_world
@@ -239,6 +247,7 @@ def slip_figure(sc, records: dict, out_dir):
     from pathlib import Path
 
     import matplotlib.pyplot as plt
+    import numpy as np
 
     from . import plots  # noqa: F401 - selects the Agg backend
     from .plots import COLORS, LABELS

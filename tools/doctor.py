@@ -44,9 +44,10 @@ import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
-import can
+if TYPE_CHECKING:  # python-can is imported where the bus is (twip's parser reads this module's constants)
+    import can
 
 __all__ = [
     "TOLERANCE",
@@ -515,6 +516,8 @@ def error_frame_text(arbitration_id: int, data: bytes) -> str:
 def bus_state_problems(bus: Any) -> tuple[str, list[str]]:
     """python-can's ``bus.state`` (where the interface implements it; the base class always says
     ACTIVE): ``(text, problems)``."""
+    import can
+
     try:
         st = bus.state
     except Exception as exc:  # noqa: BLE001 - an interface that cannot tell

@@ -63,7 +63,7 @@ _WHERE = {
     "bench_alloc": "alloc",
     "MODE": "common",
     "SCENARIO": "common",
-    "SECTIONS": "common",
+    "SECTIONS": "sections",
     "machine": "common",
     "timer_overhead_ns": "common",
     "BUS_CASES": "lockstep",

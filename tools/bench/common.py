@@ -1,5 +1,5 @@
 """What every benchmark shares: the machine's description, the clock and its cost, sample
-distributions, the benchmarked scenario and controller mode, the section names."""
+distributions, the benchmarked scenario and controller mode (the section names: tools/bench/sections.py)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ from typing import Any
 import can
 import numpy as np
 
-SECTIONS = ("step", "tick", "alloc", "plant", "lockstep", "realtime")
+from .sections import SECTIONS  # noqa: F401 - re-exported: tools.bench.common.SECTIONS as before
+
 SCENARIO = "ramp-climb"
 MODE = "ndob-pitchref"
 _pc = time.perf_counter_ns
