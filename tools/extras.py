@@ -5,7 +5,7 @@ tomli; every other library is imported where it is used, and a command that reac
 missing says which extra to install (``twip gains: error: needs python-control: pip install
 'twip[tools]'``, exit 2) instead of a traceback. :mod:`tools.cli` turns a ``ModuleNotFoundError``
 for a module of :data:`OPTIONAL` into that line; :func:`require` does it where a command wants to
-check first. ``tests/test_extras.py`` holds the table to pyproject.toml.
+check first. ``tests/test_cli_plain.py`` holds the table to pyproject.toml.
 """
 
 from __future__ import annotations
