@@ -198,7 +198,6 @@ FILE_OPTIONS = {
     ("loop", "device_timeout_s"): "device_timeout",
     ("loop", "lockstep_timeout_s"): "lockstep_timeout",
 }
-DRIVE_FLAGS = ("drives", "drive_nodes", "drive_dirs", "drive_gears", "drive_model")
 
 
 def file_defaults(rf) -> dict:

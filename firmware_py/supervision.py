@@ -30,12 +30,13 @@ from .params import SafetyParams
 
 WALL_CHECK_TICKS = 5  # host and heartbeat timeouts are checked every 5 ticks (10 ms at 500 Hz)
 #: READY: how long a drive's feedback may be missing (torque off) before FEEDBACK_TIMEOUT, s: long
-#: enough to see SLOW_RUN gaps of a 100 ms encoder rate, so a feedback too slow for the loop is
+#: enough to see RATE_GAPS gaps of a 100 ms encoder rate, so a feedback too slow for the loop is
 #: measured and named (REFUSED_FEEDBACK_RATE) rather than timed out
-READY_FEEDBACK_S = 0.5
-#: READY: fresh feedbacks in a row each more than a tick after the last that make a feedback rate
-#: "too slow for the loop" (one late frame is jitter or a loss; three in a row are the rate)
-SLOW_RUN = 3
+READY_FEEDBACK_S = 0.6
+#: READY: a cyclic feedback's rate is judged on the median of this many gaps between its fresh
+#: frames, in ticks (a median: one late frame, a stall of the machine or a loss leaves it alone;
+#: an encoder rate of 10 ms at 500 Hz makes every gap 5)
+RATE_GAPS = 5
 #: Supervisor.refusal: the firmware will not arm (FAULT BAD_CONFIG), and why
 REFUSED_NONE, REFUSED_FEEDBACK_RATE, REFUSED_CONTROL_MODE = 0, 1, 2
 FB_R, FB_L, FB_IMU, FB_ALL = int(Feedback.MOTOR_R), int(Feedback.MOTOR_L), int(Feedback.IMU), int(Feedback.ALL)
@@ -84,12 +85,12 @@ class Supervisor:
         "ready_miss_ticks",
         "need_r",
         "need_l",
-        "good_r",
-        "good_l",
-        "slow_r",
-        "slow_l",
-        "slow_gap_r",
-        "slow_gap_l",
+        "gaps_r",
+        "gaps_l",
+        "ngap_r",
+        "ngap_l",
+        "rate_ok_r",
+        "rate_ok_l",
         "refusal",
         "refusal_side",
         "refusal_ticks",
@@ -147,13 +148,18 @@ class Supervisor:
         #: READY: a drive's feedback may be missing this long before FEEDBACK_TIMEOUT (torque is off:
         #: time to measure a cyclic feedback's rate, READY_FEEDBACK_S); BALANCING: max_missed
         self.ready_miss_ticks = max(self.max_missed, int(READY_FEEDBACK_S * rate_hz))
-        #: fresh feedbacks on consecutive ticks before READY may arm: 2 for a drive whose feedback
-        #: is cyclic (its rate is then known), else 1 (it answers each Sync or each command)
-        self.need_r = 2 if drv_r.feedback_cyclic else 1
-        self.need_l = 2 if drv_l.feedback_cyclic else 1
-        self.good_r = self.good_l = 0
-        self.slow_r = self.slow_l = 0  # fresh feedbacks in a row more than a tick after the last
-        self.slow_gap_r = self.slow_gap_l = 0  # the last such gap, ticks
+        #: a drive whose feedback is cyclic (an ODrive's estimates, on its own clock) has its rate
+        #: measured in READY before it may be armed: the last RATE_GAPS gaps between its fresh
+        #: frames (ticks; -1: before the first frame); a feedback that answers each Sync or each
+        #: command (twip, CubeMars) has the loop's rate by construction
+        self.need_r = drv_r.feedback_cyclic
+        self.need_l = drv_l.feedback_cyclic
+        self.gaps_r = [0] * RATE_GAPS
+        self.gaps_l = [0] * RATE_GAPS
+        self.ngap_r = self.ngap_l = -1
+        #: the drive's feedback rate fits the loop (a median gap of one tick): only then may it be
+        #: armed (a rate that does not fit is refused, the drive never armed)
+        self.rate_ok_r = self.rate_ok_l = False
         #: why the firmware refused to arm (REFUSED_*; 0: it did not), which drive (0 R, 1 L) and
         #: the figure (the feedback's period in ticks, or the control mode read back)
         self.refusal = REFUSED_NONE
@@ -183,40 +189,23 @@ class Supervisor:
         sm = self.safety
         mx = self.max_missed
         ready = sm.state == S.READY
-        # a drive's fresh feedback: its gap since the last one (miss + 1 ticks) tells its rate; the
-        # loop needs one every tick (a cyclic feedback slower than that misses ticks every time)
+        # a drive's fresh feedback; in READY, until its rate is known, its gap since the last one
+        # (miss + 1 ticks) is measured: the loop needs one every tick
         if got & FB_R:
-            if self.miss_r:  # a gap of 2 ticks or more
-                self.slow_r += 1
-                self.slow_gap_r = self.miss_r + 1
-                self.good_r = 1  # fresh, but after a gap: the run of on-time feedback starts again
-            else:
-                self.slow_r = 0
-                if self.good_r < 2:
-                    self.good_r += 1
+            if ready and not self.rate_ok_r:
+                self._rate(0, self.miss_r + 1)
             self.miss_r = 0
         else:
             self.miss_r += 1
         if got & FB_L:
-            if self.miss_l:  # a gap of 2 ticks or more
-                self.slow_l += 1
-                self.slow_gap_l = self.miss_l + 1
-                self.good_l = 1  # fresh, but after a gap: the run of on-time feedback starts again
-            else:
-                self.slow_l = 0
-                if self.good_l < 2:
-                    self.good_l += 1
+            if ready and not self.rate_ok_l:
+                self._rate(1, self.miss_l + 1)
             self.miss_l = 0
         else:
             self.miss_l += 1
         self.miss_imu = 0 if got & FB_IMU else self.miss_imu + 1
-        if ready:
-            # SLOW_RUN gaps in a row longer than a tick: a feedback rate that does not fit the loop
-            # (an ODrive's encoder rate left at its 10 ms default, ...): refuse to arm, naming it
-            if self.slow_r >= SLOW_RUN or self.slow_l >= SLOW_RUN:
-                self.refuse(REFUSED_FEEDBACK_RATE, 0 if self.slow_r >= SLOW_RUN else 1)
-            elif self.drv_r.refused or self.drv_l.refused:
-                self.refuse(REFUSED_CONTROL_MODE, 0 if self.drv_r.refused else 1)
+        if ready and (self.drv_r.refused or self.drv_l.refused):
+            self.refuse(REFUSED_CONTROL_MODE, 0 if self.drv_r.refused else 1)
         if got != FB_ALL:
             self.missed_feedback += 1
             self.consecutive_missed += 1
@@ -246,7 +235,14 @@ class Supervisor:
         # every heartbeat recent; the host's enable waits for them
         enable = h.enable and (sm.state != S.READY or self._devices_fresh(got))
         sm.host(enable, h.estop, h.fault_reset)
-        self.arm_request = sm.state == S.READY and h.enable and not h.estop and sm.enable_low_seen
+        self.arm_request = (
+            sm.state == S.READY
+            and h.enable
+            and not h.estop
+            and sm.enable_low_seen
+            and self.rate_ok_r
+            and self.rate_ok_l
+        )
         if sm.state != S.BALANCING:
             return was
         if was != S.BALANCING:
@@ -289,11 +285,52 @@ class Supervisor:
         """May READY arm: this tick's feedback complete, both drives armed, every heartbeat recent."""
         if got != FB_ALL or not (self.drv_r.armed and self.drv_l.armed):
             return False
-        if self.good_r < self.need_r or self.good_l < self.need_l:
+        if not (self.rate_ok_r and self.rate_ok_l):
             return False  # a cyclic feedback's rate not known yet
         hb_old = _perf() - self.sp.heartbeat_timeout_s
         seen = self.hb_seen
         return seen["DRV_R"] >= hb_old and seen["DRV_L"] >= hb_old and seen["IMU"] >= hb_old
+
+    def _rate(self, side: int, gap: int) -> None:
+        """READY: a fresh feedback of drive ``side`` ``gap`` ticks after the last; once RATE_GAPS
+        gaps are in, their median decides: one tick, the rate fits (``rate_ok_*``); more, the
+        firmware refuses to arm, the median named. Runs only until the rate is known."""
+        if side == 0:
+            cyclic, gaps, n = self.need_r, self.gaps_r, self.ngap_r
+        else:
+            cyclic, gaps, n = self.need_l, self.gaps_l, self.ngap_l
+        if not cyclic:
+            n = RATE_GAPS  # answers each Sync or command: nothing to measure
+        elif n < 0:
+            n = 0  # the first frame: the gaps start from it
+        else:
+            gaps[n] = gap
+            n += 1
+        if side == 0:
+            self.ngap_r = n
+        else:
+            self.ngap_l = n
+        if n < RATE_GAPS:
+            return
+        median = 1 if not cyclic else 0
+        if cyclic:
+            # the median of RATE_GAPS ints without sorting (nothing allocated): the smallest gap
+            # that at least half of them do not exceed
+            for g in gaps:
+                below = 0
+                for h in gaps:
+                    if h <= g:
+                        below += 1
+                if below * 2 > RATE_GAPS and (median == 0 or g < median):
+                    median = g
+        if median <= 1:
+            if side == 0:
+                self.rate_ok_r = True
+            else:
+                self.rate_ok_l = True
+        else:
+            self.refusal_ticks = median
+            self.refuse(REFUSED_FEEDBACK_RATE, side)
 
     def refuse(self, why: int, side: int) -> None:
         """Refuse to arm (FAULT BAD_CONFIG, latched): ``why`` a REFUSED_* code, ``side`` 0 (R) or 1 (L).
@@ -302,9 +339,7 @@ class Supervisor:
             return
         self.refusal = why
         self.refusal_side = side
-        if why == REFUSED_FEEDBACK_RATE:
-            self.refusal_ticks = self.slow_gap_r if side == 0 else self.slow_gap_l
-        else:
+        if why == REFUSED_CONTROL_MODE:
             d = self.drv_r if side == 0 else self.drv_l
             self.refusal_ticks = d.mode_read
         self.safety.trip(S.F_BAD_CONFIG)

@@ -82,6 +82,10 @@ class DriveConfig:
     torque_limit_nm: float = 12.0
     #: the motor's model (cubemars-mit: a name of hal.cubemars.MODELS, required); None otherwise
     model: str | None = None
+    #: odrive-0.6 only: the endpoint ID of axis0.controller.config.control_mode in the firmware
+    #: version's flat_endpoints.json, to read the control mode back while arming (RxSdo/TxSdo);
+    #: None: not read back (docs/devices/odrive.md says what that leaves unverified)
+    control_mode_endpoint: int | None = None
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -99,6 +103,12 @@ class DriveConfig:
             if self.node_id is None or not lo <= self.node_id <= hi:
                 what = "CubeMars motor ID" if self.profile == "cubemars-mit" else "ODrive node ID"
                 raise ValueError(f"{what}: {lo}..{hi}, got {self.node_id!r}")
+        ep = self.control_mode_endpoint
+        if ep is not None and (self.profile != "odrive-0.6" or isinstance(ep, bool) or not 0 <= ep <= 0xFFFF):
+            raise ValueError(
+                f"drive control_mode_endpoint: an endpoint ID 0..65535, for odrive-0.6 only (0.5 has no RxSdo), "
+                f"got {ep!r} for {self.profile}"
+            )
         models = drive_models(self.profile)
         if not models and self.model is not None:
             raise ValueError(f"drive model: only for cubemars-mit, not for {self.profile} drives, got {self.model!r}")
@@ -126,6 +136,7 @@ def drive_configs(
     gears: str | None = None,
     torque_limit_nm: float = 12.0,
     model: str | None = None,
+    mode_endpoint: int | None = None,
 ) -> tuple[DriveConfig, DriveConfig]:
     """(right, left) from the command-line forms: ``--drives P --drive-nodes R,L --drive-dirs
     R,L --drive-gears R,L --drive-model NAME`` (one model for both wheels; cubemars-mit needs it,
@@ -158,6 +169,7 @@ def drive_configs(
                 1.0 if gear[i] is None else gear[i],
                 torque_limit_nm,
                 model,
+                mode_endpoint,
             )
         )
     r, l = out
@@ -179,6 +191,8 @@ def profile_args(configs: tuple[DriveConfig, DriveConfig]) -> list[str]:
         if l.model != r.model:
             raise ValueError(f"both drives need the same model, got {r.model!r} and {l.model!r}")
         args += ["--drive-model", r.model]
+    if r.control_mode_endpoint is not None:
+        args += ["--drive-mode-endpoint", str(r.control_mode_endpoint)]
     return args
 
 
@@ -191,9 +205,18 @@ def add_drive_args(parser) -> None:
         choices=PROFILES,
         help="drive profile of both wheels (default twip; odrive-0.5: ODrive CANSimple 0.5.x, docs/devices/odrive.md)",
     )
-    g.add_argument("--drive-nodes", metavar="R,L", help="drive node IDs (odrive-0.5 default 1,3)")
+    defaults = "; ".join(f"{p} {r},{l}" for p, (r, l) in DEFAULT_NODES.items() if r is not None)
+    g.add_argument("--drive-nodes", metavar="R,L", help=f"drive node IDs, right,left (defaults: {defaults})")
     g.add_argument("--drive-dirs", metavar="R,L", help="+1 or -1 each: -1 for a mirrored motor (default 1,1)")
     g.add_argument("--drive-gears", metavar="R,L", help="motor turns per wheel turn (default 1,1)")
+    g.add_argument(
+        "--drive-mode-endpoint",
+        type=int,
+        metavar="ID",
+        help="odrive-0.6: the endpoint ID of axis0.controller.config.control_mode in your firmware's "
+        "flat_endpoints.json; the firmware reads the mode back while arming and refuses to balance on "
+        "anything but TORQUE_CONTROL (robot file: [drives] control_mode_endpoint)",
+    )
     g.add_argument(
         "--drive-model",
         metavar="NAME",
@@ -215,7 +238,7 @@ def add_imu_arg(parser) -> None:
 
 
 #: the argparse dests of add_drive_args
-DRIVE_DESTS = ("drives", "drive_nodes", "drive_dirs", "drive_gears", "drive_model")
+DRIVE_DESTS = ("drives", "drive_nodes", "drive_dirs", "drive_gears", "drive_model", "drive_mode_endpoint")
 
 
 def configs_from_args(args, torque_limit_nm: float = 12.0):
@@ -226,6 +249,7 @@ def configs_from_args(args, torque_limit_nm: float = 12.0):
         args.drive_gears,
         torque_limit_nm,
         getattr(args, "drive_model", None),
+        getattr(args, "drive_mode_endpoint", None),
     )
 
 

@@ -548,7 +548,7 @@ def make_drive(side: str, config: Any, max_wheel_rate_rps: float, rate_hz: float
         max_wheel_rate_rps,
         rate_hz,
         line_of(c),
-        getattr(c, "control_mode_endpoint", None),
+        c.control_mode_endpoint,
     )
 
 

@@ -171,6 +171,7 @@ SCHEMA: dict[str, dict[str, Any]] = {
     "drives": {
         "profile": _choice(*PROFILES),
         "model": _choice(*drive_models("cubemars-mit")),
+        "control_mode_endpoint": _number(0, 65535, integer=True),
         "encoder_rate_ms": _number(1, 1000, "ms", integer=True),
         "heartbeat_rate_ms": _number(1, 10000, "ms", integer=True),
     },
@@ -388,6 +389,10 @@ def load(path: str | Path) -> RobotFile:
         )
     if not models and model is not None:
         raise RobotFileError(p, "drives.model", f"only for cubemars-mit drives (these are {pr}): remove it")
+    if "control_mode_endpoint" in common and pr != "odrive-0.6":
+        raise RobotFileError(
+            p, "drives.control_mode_endpoint", f"only for odrive-0.6 drives (RxSdo/TxSdo; these are {pr}): remove it"
+        )
     default_limit = controller.get("torque_limit_nm", 12.0)
     configs = []
     for side, d, where in (("R", dr, "drives.right"), ("L", dl, "drives.left")):
@@ -414,6 +419,7 @@ def load(path: str | Path) -> RobotFile:
                     d.get("gear", 1.0),
                     d.get("torque_limit_nm", default_limit),
                     model,
+                    common.get("control_mode_endpoint"),
                 )
             )
         except ValueError as exc:
@@ -431,7 +437,7 @@ def load(path: str | Path) -> RobotFile:
         raise RobotFileError(p, f"drives.{side}.node_id", str(exc).split(": ", 1)[-1]) from None
     if pr == "twip" and common.keys() & {"encoder_rate_ms", "heartbeat_rate_ms"}:
         raise RobotFileError(p, "drives", "encoder_rate_ms / heartbeat_rate_ms are ODrive settings (profile twip)")
-    options = {k: v for k, v in common.items() if k not in ("profile", "model")}
+    options = {k: v for k, v in common.items() if k not in ("profile", "model", "control_mode_endpoint")}
     imu = ImuSection(**_checked(p, "imu", _table(p, doc, "imu"), SCHEMA["imu"]))
     if imu.profile == "twip":
         for k in ("port", "baud", "rate_hz", "mount"):

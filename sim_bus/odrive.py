@@ -408,7 +408,7 @@ def make_node(side: str, config: Any, watchdog_s: float, options: dict) -> ODriv
     heartbeat_rate_ms, watchdog_timeout_s (default ``watchdog_s``)."""
     opts = {"watchdog_timeout_s": watchdog_s, **options}
     c = config
-    if getattr(c, "control_mode_endpoint", None) is not None:
+    if c.control_mode_endpoint is not None:
         opts.setdefault("control_mode_endpoint", c.control_mode_endpoint)
     return ODriveAxisNode(
         side, c.node_id, c.direction, c.gear_ratio, c.torque_limit_nm, version=c.profile.split("-", 1)[1], **opts

@@ -35,6 +35,7 @@ pytestmark = [pytest.mark.bus]
 
 DRIVES_06 = drive_configs("odrive-0.6", directions="1,-1", gears="2,2")
 HB_PERIOD_S = 0.1  # the emulated ODrive's heartbeat_rate_ms (ODrive's default 100 ms)
+MODE_ENDPOINT = 382  # an endpoint ID for the test (a real one comes from the firmware's flat_endpoints.json)
 PY = sys.executable
 
 
@@ -69,7 +70,7 @@ def _odrive_frames(drives):
         db = odrive_database(c.node_id, "0.6")
         out[c.node_id] = {
             m: db.get_message_by_name(m)
-            for m in ("Heartbeat", "Set_Axis_State", "Set_Controller_Mode", "Set_Input_Torque", "Get_Torques")
+            for m in ("Heartbeat", "Set_Axis_State", "Set_Controller_Mode", "Set_Input_Torque", "Get_Torques", "TxSdo")
         }
     return out
 
@@ -103,6 +104,8 @@ def test_drives_left_armed_by_a_killed_firmware_are_idled_during_the_device_wait
         wait_s=60,
     )
     assert rc == 1 and "no heartbeat from IMU within" in err, err  # no IMU within the device timeout
+    hb_fw = load_database().get_message_by_name("Heartbeat_FW")
+    t_stop = max(f.timestamp for f in frames if f.arbitration_id == hb_fw.frame_id)
     for node, msgs in _odrive_frames(DRIVES_06).items():
         ev = _events(frames, msgs)
         hbs = [(t, d["Axis_State"]) for t, n, d in ev if n == "Heartbeat"]
@@ -118,7 +121,8 @@ def test_drives_left_armed_by_a_killed_firmware_are_idled_during_the_device_wait
         t_idle = next(t for t, s in hbs if s == IDLE)
         after = [s for t, s in hbs if t >= t_idle]
         assert all(s == IDLE for s in after), after
-        assert hbs[-1][0] - t_idle >= 4.0  # the whole wait is covered
+        # the whole wait is covered: heartbeats up to the firmware's last (STOPPED) one
+        assert hbs[-1][0] >= t_stop - 2 * HB_PERIOD_S and t_stop - t_idle > 2.0, (hbs[-1][0], t_stop, t_idle)
         # the emulated drive's own torque report: the held 3 N m (1.5 N m motor side), then none
         tq = [(t, d["Torque_Estimate"]) for t, n, d in ev if n == "Get_Torques"]
         assert tq and abs(tq[0][1]) > 1.0, tq[:3]
@@ -126,9 +130,11 @@ def test_drives_left_armed_by_a_killed_firmware_are_idled_during_the_device_wait
 
 
 def test_drives_left_in_velocity_control_go_through_idle_to_torque_control(tmp_path):
-    rc, frames, err = _record(tmp_path, DRIVES_06, ["--drive-start", "velocity"], ["--ticks", "600"], wait_s=120)
+    """With the control mode read back (0.6's RxSdo/TxSdo, the endpoint given to both programs)."""
+    drives = drive_configs("odrive-0.6", directions="1,-1", gears="2,2", mode_endpoint=MODE_ENDPOINT)
+    rc, frames, err = _record(tmp_path, drives, ["--drive-start", "velocity"], ["--ticks", "600"], wait_s=120)
     assert rc == 0, err
-    for node, msgs in _odrive_frames(DRIVES_06).items():
+    for node, msgs in _odrive_frames(drives).items():
         ev = _events(frames, msgs)
         first_torque = next(i for i, (t, n, d) in enumerate(ev) if n == "Set_Input_Torque")
         before = ev[:first_torque]
@@ -146,10 +152,32 @@ def test_drives_left_in_velocity_control_go_through_idle_to_torque_control(tmp_p
         assert idle_sent and idle_seen and modes and closed, [(n, d) for t, n, d in before[:12]]
         assert idle_sent[0] < idle_seen[0] < modes[0] < closed[0] < first_torque
         assert before[modes[0]][2]["Control_Mode"] == TORQUE_CONTROL
+        # the mode read back between Set_Controller_Mode and the closed loop: TORQUE_CONTROL
+        answers = [i for i, (t, n, d) in enumerate(before) if n == "TxSdo" and d["Endpoint_ID"] == MODE_ENDPOINT]
+        assert answers and modes[0] < answers[0] < closed[0], answers
+        assert before[answers[0]][2]["Value"] & 0xFF == TORQUE_CONTROL
     # and then it balances: the firmware's status says so
     fw = load_database().get_message_by_name("FwStatus")
     states = [fw.decode(bytes(f.data))["FwStatus_State"] for f in frames if f.arbitration_id == fw.frame_id]
     assert "BALANCING" in [str(s) for s in states], states[-3:]
+
+
+def test_a_feedback_slower_than_the_loop_is_refused_before_arming(tmp_path):
+    """The encoder estimates every 100 ms (the drives' setting), the loop at 500 Hz: twip-fw refuses
+    to arm, naming both numbers and the key, and the axes never leave IDLE."""
+    rc, frames, err = _record(tmp_path, DRIVES_06, ["--odrive-encoder-ms", "100"], ["--ticks", "400"], wait_s=120)
+    assert rc == 1, err
+    line = next((x for x in err.splitlines() if "refused to arm" in x), "")
+    print(f"\n{line}")
+    assert "sends its feedback every 100 ms (50 ticks)" in line and "500 Hz loop needs it every tick (2 ms)" in line
+    assert "drives.encoder_rate_ms = 2" in line and "encoder_msg_rate_ms = 2" in line, line
+    for msgs in _odrive_frames(DRIVES_06).values():
+        ev = _events(frames, msgs)
+        asked = {d["Axis_Requested_State"] for t, n, d in ev if n == "Set_Axis_State"}
+        assert asked == {IDLE} and not [n for t, n, d in ev if n in ("Set_Controller_Mode", "Set_Input_Torque")]
+    fw = load_database().get_message_by_name("FwStatus")
+    last = [fw.decode(bytes(f.data)) for f in frames if f.arbitration_id == fw.frame_id][-1]
+    assert str(last["FwStatus_State"]) == "FAULT" and str(last["FwStatus_Fault"]) == "BAD_CONFIG", last
 
 
 def test_cubemars_motors_left_on_get_zero_torque_then_the_exit_frame(tmp_path):

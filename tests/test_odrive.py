@@ -18,7 +18,18 @@ import pytest
 
 from hal.codec import CodecSet
 from hal.drives import check_ids, drive_configs, make_drives
-from hal.odrive import CLOSED_LOOP, ERROR_WATCHDOG, IDLE, ODRIVE_DBC, ODriveDrive, odrive_database
+from hal.odrive import (
+    CLOSED_LOOP,
+    CONTROL_MODE,
+    DISARM_REPEAT_S,
+    ERROR_WATCHDOG,
+    IDLE,
+    ODRIVE_DBC,
+    PASSTHROUGH,
+    TORQUE_CONTROL,
+    ODriveDrive,
+    odrive_database,
+)
 from hal.protocol import DriveState
 from sim_bus.devices import make_codecs
 from sim_bus.odrive import ODriveAxisNode
@@ -143,7 +154,7 @@ def test_default_and_bad_configurations():
 
 
 def _hb(drive: ODriveDrive, state: int, error: int = 0) -> None:
-    data = drive.hb.encode(error, state, 0, 0, 0, 0).data
+    data = drive.hb.encode(error, state, *(0,) * (len(drive.hb.signal_names) - 2)).data
     assert drive.take(drive.hb_id, bytes(data), -1) == 3
 
 
@@ -182,6 +193,102 @@ def test_an_axis_error_is_cleared_first_and_a_watchdog_error_is_a_tripped_drive(
     assert _names(d.command(0.0, 0, False, True), 5) == "Clear_Errors"
     _hb(d, IDLE, 0x40)  # MOTOR_FAILED
     assert d.state == int(DriveState.FAULT)
+
+
+def test_an_axis_found_in_closed_loop_is_idled_first_and_never_taken_as_armed():
+    """As odrivetool or a killed firmware leaves it: CLOSED_LOOP_CONTROL in an unknown control mode."""
+    d = ODriveDrive("R", 3, rate_hz=500.0)
+    _hb(d, CLOSED_LOOP)
+    assert not d.armed and d.state == int(DriveState.TORQUE)  # applying torque, but not ours
+    names = [_names(d.command(0.0, k, on=False, arm=True)) for k in range(4)]
+    assert names == ["Set_Axis_State"] * 4 and all(d.set_state.decode(d.idle_msg.data)[0] == IDLE for _ in names)
+    _hb(d, CLOSED_LOOP)  # a heartbeat sent before the axis took the IDLE: still not armed
+    assert not d.armed
+    _hb(d, IDLE)
+    seq = [d.command(0.0, k, on=True, arm=True) for k in range(4, 8)]
+    assert [_names(m) for m in seq] == ["Set_Controller_Mode", "Set_Axis_State", "Set_Input_Torque", "Set_Input_Torque"]
+    assert tuple(d.set_mode.decode(seq[0].data)) == (TORQUE_CONTROL, PASSTHROUGH)
+    assert d.set_state.decode(seq[1].data)[0] == CLOSED_LOOP
+    assert all(d.set_torque.decode(m.data)[0] == 0.0 for m in seq[2:])  # on, but not armed: 0 N m
+    _hb(d, CLOSED_LOOP)
+    assert d.armed
+
+
+def test_the_device_wait_idles_an_armed_axis_at_its_first_heartbeat():
+    d = ODriveDrive("L", 5)
+    assert d.wait_frame(0.0) is None  # no heartbeat yet: nothing is known
+    _hb(d, CLOSED_LOOP)
+    sent = [t for t in (0.0005 * i for i in range(400)) if d.wait_frame(1.0 + t) is not None]
+    # at once, then every DISARM_REPEAT_S while the heartbeat shows closed loop
+    assert sent[0] == 0.0 and sent[1] == pytest.approx(DISARM_REPEAT_S, abs=0.001)
+    _hb(d, IDLE)
+    sent = [t for t in (0.001 * i for i in range(1000)) if d.wait_frame(2.0 + t) is not None]
+    assert len(sent) in (10, 11)  # every HOLD_REPEAT_S (0.1 s) once it shows IDLE: the active hold
+    assert d.set_state.decode(d.idle_msg.data)[0] == IDLE
+
+
+def _sdo(d: ODriveDrive, endpoint: int, value: int) -> None:
+    m = odrive_database(d.node_id, "0.6").get_message_by_name("TxSdo")
+    data = m.encode({"Reserved0": 0, "Endpoint_ID": endpoint, "Reserved1": 0, "Value": value})
+    assert d.take(m.frame_id, data, -1) == 0
+
+
+@pytest.mark.parametrize("answer, armed", [("TORQUE_CONTROL", True), ("VELOCITY_CONTROL", False)])
+def test_odrive_06_reads_its_control_mode_back_and_refuses_another(answer, armed):
+    d = ODriveDrive("R", 3, version="0.6", control_mode_endpoint=382)
+    db = odrive_database(3, "0.6")
+    rx = db.get_message_by_name("RxSdo")
+    _hb(d, IDLE)
+    m0, m1 = d.command(0.0, 0, False, True), d.command(0.0, 1, False, True)
+    assert m0.arbitration_id == db.get_message_by_name("Set_Controller_Mode").frame_id
+    assert m1.arbitration_id == rx.frame_id
+    assert rx.decode(bytes(m1.data), decode_choices=False) == {
+        "Opcode": 0,
+        "Endpoint_ID": 382,
+        "Reserved": 0,
+        "Value": 0,
+    }
+    # waiting for the answer: IDLE (no closed loop before the mode is known), another endpoint ignored
+    _sdo(d, 381, CONTROL_MODE["TORQUE_CONTROL"])
+    assert _names(d.command(0.0, 2, False, True)) == "Set_Axis_State" and d.mode_read == -1
+    _sdo(d, 382, CONTROL_MODE[answer])
+    m = d.command(0.0, 3, False, True)
+    if armed:
+        assert d.set_state.decode(m.data)[0] == CLOSED_LOOP and not d.refused
+    else:
+        assert d.set_state.decode(m.data)[0] == IDLE and d.refused
+        assert "VELOCITY_CONTROL" in d.refusal_text() and "382" in d.refusal_text()
+
+
+def test_the_emulated_06_axis_answers_a_read_of_its_control_mode():
+    node = ODriveAxisNode("R", 3, version="0.6", control_mode_endpoint=382, start="velocity")
+    fw = ODriveDrive("R", 3, version="0.6", control_mode_endpoint=382)
+    rx = fw.sdo_read.encode(0, 382, 0, 0)
+    out = []
+    node.on_frame(rx.arbitration_id, bytes(rx.data), 0.0)
+    node.send_reply(out.append, None, None)
+    assert len(out) == 1 and fw.take(out[0].arbitration_id, bytes(out[0].data), -1) == 0
+    assert fw.mode_read == CONTROL_MODE["VELOCITY_CONTROL"]
+    rx = fw.sdo_read.encode(0, 100, 0, 0)  # another endpoint: not emulated, not answered
+    node.on_frame(rx.arbitration_id, bytes(rx.data), 0.0)
+    node.send_reply(out.append, None, None)
+    assert len(out) == 1
+
+
+@pytest.mark.parametrize(
+    "start, state, mode, torque",
+    [
+        ("idle", IDLE, 3, 0.0),
+        ("armed", CLOSED_LOOP, 1, 2.0),
+        ("velocity", CLOSED_LOOP, 2, 0.0),
+        ("error", IDLE, 3, 0.0),
+    ],
+)
+def test_the_emulated_axis_starts_as_a_crash_leaves_it(start, state, mode, torque):
+    node = ODriveAxisNode("R", 3, gear_ratio=2.0, version="0.6", start=start, start_torque_nm=torque)
+    assert (node.axis_state, node.control_mode) == (state, mode)
+    assert node.torque_nm == pytest.approx(torque)  # wheel side
+    assert bool(node.axis_error) == (start == "error")
 
 
 def test_an_unanswered_arming_starts_again():

@@ -167,3 +167,48 @@ def test_ready_does_not_arm_with_an_unarmed_drive():
     loop.drv_l.armed = True
     loop.decide(int(Feedback.ALL))
     assert loop.safety.state == BAL
+
+
+def _odrive_ready_loop():
+    from hal.drives import drive_configs, make_drives
+
+    codecs = CodecSet.from_dbc()
+    drives = make_drives(drive_configs("odrive-0.6"), codecs)
+    loop = FirmwareLoop(NullBus(), Controller(ControllerParams(mode="pid")), codecs, drives=drives)
+    loop.safety.boot_done()
+    loop.safety.devices_seen()
+    loop.hb_seen.update({n: 1e18 for n in loop.hb_seen})
+    loop.host.enable = True
+    return loop
+
+
+@pytest.mark.parametrize(
+    "gaps, refused",
+    [
+        ((1,) * 8, False),  # the loop's rate
+        ((1, 1, 40, 1, 1, 1), False),  # one stall of 80 ms among them: the median is still a tick
+        ((2, 1, 2, 1, 1, 1), False),  # frames bunched by jitter now and then
+        ((5,) * 6, True),  # encoder_rate_ms 10 at 500 Hz
+        ((50,) * 6, True),  # 100 ms
+    ],
+)
+def test_ready_measures_a_cyclic_feedbacks_rate_before_it_arms(gaps, refused):
+    """An ODrive's estimates are cyclic on its own clock: READY takes the median of the gaps between
+    them; a rate that does not give one per tick is refused (FAULT BAD_CONFIG) before arming, the
+    median named; one that does may arm (the drives' arming request goes out)."""
+    loop = _odrive_ready_loop()
+    sup = loop.sup
+    tick = 0
+    for gap in (1,) + gaps:
+        for _ in range(gap - 1):
+            sup.supervise(int(Feedback.IMU), tick)
+            tick += 1
+        sup.supervise(int(Feedback.ALL), tick)
+        tick += 1
+    if refused:
+        assert loop.safety.state == F and sup.refusal and sup.refusal_ticks == gaps[0], sup.refusal_ticks
+        assert f"every {gaps[0] * 2:g} ms ({gaps[0]} ticks)" in loop.refusal_text()
+        assert not sup.arm_request
+    else:
+        assert loop.safety.state == R and not sup.refusal and sup.rate_ok_r and sup.rate_ok_l
+        assert sup.arm_request  # the host's enable is accepted: the drives arm (not armed yet: READY)
