@@ -159,7 +159,8 @@ class Supervisor:
         self.ngap_r = self.ngap_l = -1
         #: the drive's feedback rate fits the loop (a median gap of one tick): only then may it be
         #: armed (a rate that does not fit is refused, the drive never armed)
-        self.rate_ok_r = self.rate_ok_l = False
+        self.rate_ok_r = not self.need_r
+        self.rate_ok_l = not self.need_l
         #: why the firmware refused to arm (REFUSED_*; 0: it did not), which drive (0 R, 1 L) and
         #: the figure (the feedback's period in ticks, or the control mode read back)
         self.refusal = REFUSED_NONE
