@@ -11,7 +11,9 @@ One tick k (:meth:`FirmwareLoop.step`): send ``Sync(k)`` and the previous status
 telemetry, and the heartbeat when due; **collect** the tick's feedback from the bus (or take the
 frames given); **supervise** (watchdogs, plausibility, the state machine:
 :class:`firmware_py.supervision.Supervisor`); **control** (the controller's step, or hold the last
-torques when feedback is missing); **send** the two torque commands, zero unless BALANCING.
+torques when feedback is missing); **send** the two torque commands, zero unless BALANCING (each
+drive's own frame: its arming sequence once the host's enable is accepted in READY, its disarmed
+hold in every other state; before the first tick :meth:`FirmwareLoop.wait_devices` holds them).
 
 Per tick nothing is built but the python-can message objects the bus returns: devices decode into
 preallocated fields, commands reuse one message per frame, histograms are fixed arrays.

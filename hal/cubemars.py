@@ -93,9 +93,12 @@ classes below, for tools and tests that build them directly.
   POWER CYCLE!"; [AF] shows the same line, "CAN Master ID 0 127 0", on an AK80-9): it must be set on
   each motor before use, or no reply reaches the firmware (WAIT_DEVICES times out). 0..127 only, so
   a master ID of ``0x080 | motor ID`` is impossible.
-* Arming (firmware READY or BALANCING): a zero-torque command, the enter frame, zero-torque commands
-  until a reply has come after the enter frame (then ``armed``), then the torque command every tick.
+* Arming (the host's enable accepted in READY, or BALANCING): a zero-torque command, the enter
+  frame, zero-torque commands until a reply has come after the enter frame (then ``armed``), then
+  the torque command every tick.
   The enter frame is sent again when no reply has come within ``ARM_RETRY_S``.
+* The device wait (WAIT_DEVICES, :meth:`CubeMarsWheel.wait_frame`): zero torque, the exit frame
+  2 ms later, then the exit frame every 100 ms as the probe (each one answered).
 * Disarming (any other state): a zero-torque command, then the exit frame, then zero-torque commands
   (dropped by a motor that is off [BKm]; zero torque if it is still on). The exit frame is sent again
   every ``DISARM_REPEAT_TICKS`` ticks until a reply has come after it (the motor received it: it
