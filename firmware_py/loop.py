@@ -87,7 +87,7 @@ class FirmwareLoop:
             raise ValueError("the lockstep jitter mode is lockstep only (real time has its own)")
         #: the estimator differences the wheel angles over the samples' own spacing (real time:
         #: the Sync send times; jitter mode: the drawn ones); False, or plain lockstep: the
-        #: nominal period (--fixed-dt: the behaviour before issue 21)
+        #: nominal period (--fixed-dt: the behaviour before the real-time fix, docs/realtime.md)
         self.use_sample_times = bool(sample_times) and (realtime or jitter is not None)
         self.t_sample = 0.0  # this tick's sample time (the Sync's send time), in s
         self.t_sample_prev = -1.0  # the last sample the controller stepped on (-1: none)

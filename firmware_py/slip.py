@@ -1,4 +1,4 @@
-"""Wheel slip from the encoders against the accelerometer (issue 17, point 4; off by default).
+"""Wheel slip from the encoders against the accelerometer (the slip hold, docs/worlds.md; off by default).
 
 Why: the disturbance observer (``firmware_py/observer.py``) takes the encoders' forward velocity
 x' = r (phi_rel' + theta') as the robot's. A wheel that slips spins up (or locks) without the robot

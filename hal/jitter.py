@@ -1,6 +1,6 @@
 """Real time's timing, drawn deterministically: the lockstep jitter mode (``--lockstep-jitter``).
 
-In real time three things happen that lockstep leaves out (issue 21, ``docs/realtime.md``):
+In real time three things happen that lockstep leaves out (``docs/realtime.md``, the real-time climb):
 
 * the firmware's Sync leaves late by a random ``lateness`` (the OS wakes the loop late), so the
   devices sample at ``k T + lateness_k`` rather than at ``k T``;

@@ -300,7 +300,7 @@ def ice_patch(slope_deg: float = 10.0, speed_mps: float = 1.5, payload_kg: float
     up = RUN_UP_S * speed_mps
     return Scenario(
         name="ice-patch",
-        figure="issue 17",
+        figure="contact world",
         description=f"1.5 m/s up the 10 deg ramp across a 3 m low-friction patch (mu {mu:g}) 4 m after entry",
         duration_s=22.0,
         terrain=_ramp(up, 60.0, slope_deg),
@@ -321,7 +321,7 @@ def split_friction(
     up = RUN_UP_S * speed_mps
     return Scenario(
         name="split-friction",
-        figure="issue 17",
+        figure="contact world",
         description=f"1.5 m/s up the 10 deg ramp, the left wheel on ice (mu {mu:g}) for 5 m from 3 m after entry",
         duration_s=22.0,
         terrain=_ramp(up, 60.0, slope_deg),
@@ -340,7 +340,7 @@ def kerb(slope_deg: float = 0.0, speed_mps: float = 1.0, payload_kg: float = 0.0
     at = RUN_UP_S * speed_mps
     return Scenario(
         name="kerb",
-        figure="issue 17",
+        figure="contact world",
         description=f"flat ground at 1 m/s, up a {100 * height_m:g} cm kerb at {at:g} m",
         duration_s=14.0,
         terrain=((0.0, slope_deg),),
@@ -361,7 +361,7 @@ def rough(
     at = RUN_UP_S * speed_mps
     return Scenario(
         name="rough",
-        figure="issue 17",
+        figure="contact world",
         description=f"flat ground at 1 m/s over 10 m of random bumps up to {100 * amplitude_m:g} cm (seeded)",
         duration_s=20.0,
         terrain=((0.0, slope_deg),),
@@ -382,7 +382,7 @@ def ice_start(
     from the start: hold, accelerate and climb on low friction (the controller's start-up transient included)."""
     return Scenario(
         name="ice-start",
-        figure="issue 17",
+        figure="contact world",
         description=f"from rest on a 10 deg slope, 0.5 m/s up it at once, all on low friction (mu {mu:g})",
         duration_s=16.0,
         terrain=((0.0, slope_deg),),

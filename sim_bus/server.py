@@ -496,7 +496,7 @@ class SimServer:
         """Real time: advance the plant to wall time ``now``: while idle only once a physics
         substep (1/physics_rate) or more is due, and ``exact``ly at an event (a Sync: the
         devices sample at the instant it arrives; a command: its torque acts from the instant it
-        arrives). Before issue 21 the events too fell on the last whole substep, up to
+        arrives). Before the real-time fix (docs/realtime.md) the events too fell on the last whole substep, up to
         1/physics_rate (0.5 ms) early: a sampling jitter of its own that a robot's continuous
         physics does not have."""
         if not self._started:

@@ -1,5 +1,6 @@
-"""The slip hold (issue 17, point 4): firmware_py/slip.py's detector, the observer held and rolled back,
-the velocity loop paused, the encoder check skipping slip, and what it does in the MuJoCo world."""
+"""The slip hold (the contact world's remedy for wheel slip, docs/worlds.md): firmware_py/slip.py's
+detector, the observer held and rolled back, the velocity loop paused, the encoder check skipping
+slip, and what it does in the MuJoCo world."""
 
 import math
 import threading

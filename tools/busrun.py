@@ -219,7 +219,8 @@ def run_over_bus(
     ``imu``: the IMU profile (twip, witmotion, bno08x-rvc): a serial IMU's pty path comes from
     twip-sim's ready line and goes to twip-fw as ``--imu-port``.
     ``jitter``: the lockstep jitter mode's spec (hal.jitter: real time's timing drawn, both
-    programs); ``fixed_dt``: the firmware differences over the nominal period (before issue 21).
+    programs); ``fixed_dt``: the firmware differences over the nominal period (before the
+    real-time fix, docs/realtime.md).
     ``config``: a robot file both programs read (docs/robot-file.md); ``fw_command``: the firmware
     program's argv prefix (default this Python's ``-m firmware_py.main``: e.g. another install's
     ``twip-fw``).

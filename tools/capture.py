@@ -13,8 +13,8 @@ Why a process of its own, and why two phases (docs/record.md has the measurement
 
 * A lockstep run sends about 40,000 frames/s. python-can's ``recv`` with msgpack decoding and the
   two writers cost about 10-15 us a frame in Python: more than the share of a CPU a logger gets on
-  a loaded two-core machine, so the kernel's receive queue filled and dropped frames (issue 11:
-  down to 46 % of a run). Here the receive loop only takes the datagram (python-can's own
+  a loaded two-core machine, so the kernel's receive queue filled and dropped frames (in
+  the first recorder: down to 46 % of a run). Here the receive loop only takes the datagram (python-can's own
   ``recv``, without decoding) and appends it to a raw file: a few microseconds a frame. Decoding
   (python-can's ``unpack_message``) and writing the logs happen once the run is over.
 * A process of its own shares no interpreter lock with ``twip run``'s threads, and it still writes

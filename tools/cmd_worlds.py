@@ -12,7 +12,7 @@ Prints, from runs made there and then (in one process, ``tools.inprocess``):
   figure per scenario (velocity, pitch and theta_ref, the observer's estimates, wheel slip);
 - the real-time factor (``--rtf``): ramp-climb in one process in each world, one after the other;
 - determinism (``--determinism``): one seed twice in the MuJoCo world, identical metrics;
-- the slip hold (``--slip-hold``, issue 17 point 4, ``firmware_py/slip.py``): the sweep's cases, rough ground
+- the slip hold (``--slip-hold``, ``firmware_py/slip.py``): the sweep's cases, rough ground
   and ramp-climb / ramp-standstill, each controller with the hold off and on (``SLIP_HOLD_THRESHOLD_MPS``).
 
 Needs the ``mujoco`` package (the sim extra). ``tests/test_mujoco_world.py`` runs the same functions.

@@ -1,6 +1,6 @@
 """``python -m tools.realtime_table``: a scenario in lockstep and N times in real time, one table.
 
-The figures of issue 21's table for one controller: v RMSE, drop, recovery, the truth velocity's
+The figures of docs/realtime.md's table for one controller: v RMSE, drop, recovery, the truth velocity's
 standard deviation on the ramp once settled (18-22 s of ramp-climb; for ramp-standstill the drift
 while standing), the loop's lateness p99 / max and missed feedback. A benchmark: it prints figures
 of this machine (never a test), so compare rows of one run with each other (docs/realtime.md).
