@@ -3,8 +3,8 @@ limits and safety parameters, checked by their own classes (``firmware_py.params
 in the robot file's one-line form (``robot.toml: controller.kp_pitch_nm_per_rad: must be in ...``).
 
 ``[controller] design = "lqr"`` (with ``q``, ``r``, ``method``) designs the four nominal gains for
-this robot at load time with python-control (``tools.gains``, the ``tools`` extra); a robot that
-runs the plain install gets the gains pasted from ``twip gains --config FILE`` instead.
+this robot at load time (``firmware_py.design``, with python-control from the ``tools`` extra); a
+robot that runs the plain install gets the gains pasted from ``twip gains --config FILE`` instead.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ __all__ = ["FirmwareConfig", "firmware_config", "DESIGN_KEYS"]
 
 #: [controller] keys of the gain design (not ControllerParams fields)
 DESIGN_KEYS = ("design", "q", "r", "method")
-#: the four gains an LQR design gives (tools.gains.pid_gains)
+#: the four gains an LQR design gives (firmware_py.design.pid_gains)
 DESIGNED = ("ki_vel_nm_per_m", "kp_vel_nms_per_m", "kp_pitch_nm_per_rad", "kd_pitch_nms_per_rad")
 
 
@@ -69,7 +69,7 @@ def firmware_config(
             raise rf.error(f"controller.{both[0]}", 'given together with design = "lqr": give the gains or the design')
         params = build(rf, "controller", ControllerParams, ctl)  # checks the other keys first
         try:
-            from tools.gains import design_from_table
+            from .design import design_from_table
 
             d = design_from_table(robot, design, params.rate_hz, params.torque_limit_nm)
         except ImportError as exc:  # python-control imports in the design (tools.extras.MissingExtra)

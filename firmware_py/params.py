@@ -9,7 +9,7 @@ The longitudinal loops use the state-feedback sign: the wheel torque sum grows w
 (measured - reference). A TWIP is non-minimum-phase in velocity: to go faster it first has to
 lean forward, so the torque responds to a velocity *excess* with more forward torque. An LQR on
 [x, x', theta, theta'] with u = -K x is exactly this PID with ki_vel = -K[0], kp_vel = -K[1],
-kp_pitch = -K[2], kd_pitch = -K[3] (``tools/gains.py``; the velocity integral is the position).
+kp_pitch = -K[2], kd_pitch = -K[3] (``firmware_py/design.py``; the velocity integral is the position).
 """
 
 from __future__ import annotations

@@ -146,7 +146,7 @@ def test_theta_eq_reference_numbers():
 
 
 def test_lqr_design_reproduces_model_md_and_the_defaults():
-    from tools.gains import lqr, pid_gains
+    from firmware_py.design import lqr, pid_gains
 
     K, poles = lqr((10, 1, 100, 1), 1.0)
     assert K == pytest.approx([-3.1623, -5.7851, -37.194, -5.3512], abs=2e-3)

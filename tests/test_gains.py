@@ -1,4 +1,4 @@
-"""``tools.gains`` (LQR by python-control, checked as the firmware runs it) and ``twip gains``.
+"""``firmware_py.design`` (LQR by python-control, checked as the firmware runs it) and ``twip gains``.
 
 The sampled plant of these tests is discretised independently of python-control (scipy's matrix
 exponential of the augmented [[A, B], [0, 0]]), and the margins are checked against the closed
@@ -19,10 +19,11 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from firmware_py import design as gains
+from firmware_py.design import design, design_from_table, linearise
 from firmware_py.model import NominalModel
 from firmware_py.params import ControllerParams, RobotParams
-from tools import cli, gains
-from tools.gains import design, design_from_table, linearise
+from tools import cli
 
 try:
     import tomllib

@@ -1,4 +1,5 @@
-"""Layering: firmware_py and sim_bus never import each other; the control core imports no I/O."""
+"""Layering: firmware_py and sim_bus never import each other, hal neither of them, and none of the
+three imports tools; the control core imports no I/O."""
 
 import ast
 from pathlib import Path
@@ -36,7 +37,16 @@ def imports_of(path: Path) -> set:
 
 @pytest.mark.parametrize(
     "pkg,forbidden",
-    [("firmware_py", "sim_bus"), ("sim_bus", "firmware_py"), ("hal", "sim_bus"), ("hal", "firmware_py")],
+    [
+        ("firmware_py", "sim_bus"),
+        ("sim_bus", "firmware_py"),
+        ("hal", "sim_bus"),
+        ("hal", "firmware_py"),
+        # the layers point one way: tools (the CLI and its library) sits on all three
+        ("firmware_py", "tools"),
+        ("hal", "tools"),
+        ("sim_bus", "tools"),
+    ],
 )
 def test_packages_do_not_import_each_other(pkg, forbidden):
     files = list((ROOT / pkg).rglob("*.py"))

@@ -19,10 +19,10 @@ from typing import TYPE_CHECKING
 from .errors import UsageError
 
 if TYPE_CHECKING:
-    from .gains import GainDesign
+    from firmware_py.design import GainDesign
 
 ROUND = 4  # decimals of the gains in the TOML snippet (and of "gains" in --json)
-#: tools.gains.METHODS (tests/test_cli_plain.py holds them equal), not imported here: tools.gains
+#: firmware_py.design.METHODS (tests/test_cli_plain.py holds them equal), not imported here: firmware_py.design
 #: imports numpy, and building twip's parser imports neither it nor python-control
 METHODS = ("continuous", "discrete")
 
@@ -118,7 +118,7 @@ def _do_gains(args) -> int:
         table["method"] = args.method
     if args.rate is not None:
         rate_hz = float(args.rate)
-    from .gains import design_from_table
+    from firmware_py.design import design_from_table
 
     d = design_from_table(robot, table, rate_hz, torque_limit)
     if args.json:

@@ -1,8 +1,10 @@
 """Offline gain design: LQR on the flat-ground linearisation, mapped to the nominal PID gains.
 
-Design-time only (numpy and python-control): the firmware, the HAL and the simulator never import
-this. python-control (the tools extra) is imported by the functions that call it (:func:`_control`),
-so importing this module, and building ``twip``'s parser, works on the plain install.
+Design time only (numpy and python-control): the control loop never calls it. The firmware imports
+it at load time for a robot file's ``design = "lqr"`` (``firmware_py.config``), and ``twip gains``
+for its report; it sits in ``firmware_py`` so that no package below ``tools`` imports ``tools``.
+python-control (the tools extra) is imported by the functions that call it (:func:`_control`), so
+importing this module, and building ``twip``'s parser, works on the plain install.
 
 States [x, x', theta, theta'] (m, m/s, rad, rad/s), input u = T_R + T_L (N m); u = -K x maps
 to ki_vel = -K[0], kp_vel = -K[1], kp_pitch = -K[2], kd_pitch = -K[3] (the velocity integrator is
@@ -48,9 +50,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_py.params import ControllerParams, ParamError, RobotParams
-
-from .extras import require
+from .params import ControllerParams, ParamError, RobotParams
 
 METHODS = ("continuous", "discrete")
 DEFAULT_Q = (3.0, 30.0, 300.0, 1.0)
@@ -66,8 +66,12 @@ N_FREQ = 2000
 
 
 def _control():
-    """python-control, or :class:`tools.extras.MissingExtra` naming the tools extra."""
-    return require("control")
+    """python-control: a ``ModuleNotFoundError`` (name ``control``) where it is not installed, which
+    ``twip`` (tools.extras) and the robot file's reading (firmware_py.config) turn into one line
+    naming the tools extra."""
+    import control
+
+    return control
 
 
 def linearise(p: RobotParams | None = None) -> tuple[np.ndarray, np.ndarray]:
