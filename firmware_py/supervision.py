@@ -38,7 +38,7 @@ READY_FEEDBACK_S = 0.6
 #: an encoder rate of 10 ms at 500 Hz makes every gap 5)
 RATE_GAPS = 5
 #: Supervisor.refusal: the firmware will not arm (FAULT BAD_CONFIG), and why
-REFUSED_NONE, REFUSED_FEEDBACK_RATE, REFUSED_CONTROL_MODE = 0, 1, 2
+REFUSED_NONE, REFUSED_FEEDBACK_RATE, REFUSED_READBACK = 0, 1, 2
 FB_R, FB_L, FB_IMU, FB_ALL = int(Feedback.MOTOR_R), int(Feedback.MOTOR_L), int(Feedback.IMU), int(Feedback.ALL)
 DRIVE_TRIPPED = int(DriveState.WATCHDOG_TRIPPED)  # and above (FAULT): the drive is not applying torque
 _perf = time.perf_counter
@@ -206,7 +206,7 @@ class Supervisor:
             self.miss_l += 1
         self.miss_imu = 0 if got & FB_IMU else self.miss_imu + 1
         if ready and (self.drv_r.refused or self.drv_l.refused):
-            self.refuse(REFUSED_CONTROL_MODE, 0 if self.drv_r.refused else 1)
+            self.refuse(REFUSED_READBACK, 0 if self.drv_r.refused else 1)
         if got != FB_ALL:
             self.missed_feedback += 1
             self.consecutive_missed += 1
@@ -340,7 +340,7 @@ class Supervisor:
             return
         self.refusal = why
         self.refusal_side = side
-        if why == REFUSED_CONTROL_MODE:
+        if why == REFUSED_READBACK:
             d = self.drv_r if side == 0 else self.drv_l
             self.refusal_ticks = d.mode_read
         self.safety.trip(S.F_BAD_CONFIG)

@@ -117,7 +117,7 @@ HOLD_REPEAT_S = 0.1
 # the arming sequence (ODriveDrive.arm_step)
 _ARM_START, _ARM_IDLE_WAIT, _ARM_CLEAR, _ARM_MODE, _ARM_READ, _ARM_READ_WAIT, _ARM_CLOSE, _ARM_WAIT = range(8)
 #: ODriveDrive.refused: why this axis may not be balanced on (0: it may)
-REFUSED_NONE, REFUSED_CONTROL_MODE = 0, 1
+REFUSED_NONE, REFUSED_READBACK = 0, 1
 _TWO_PI = 2.0 * math.pi
 _DRIVE_OFF, _DRIVE_TORQUE = int(DriveState.OFF), int(DriveState.TORQUE)
 _DRIVE_WATCHDOG, _DRIVE_FAULT = int(DriveState.WATCHDOG_TRIPPED), int(DriveState.FAULT)
@@ -515,7 +515,7 @@ class ODriveDrive:
                 return self.idle_msg
             if m != TORQUE_CONTROL:
                 # the mode did not take (or the endpoint is not control_mode): never balance on it
-                self.refused = REFUSED_CONTROL_MODE
+                self.refused = REFUSED_READBACK
                 self.arm_step = _ARM_START
                 return self.idle_msg
             self.refused = REFUSED_NONE

@@ -11,6 +11,7 @@ import pytest
 
 from firmware_py import safety as S
 from hal import protocol as P
+from hal import protocol_gen as G
 from hal.codec import CodecError, CodecSet
 from hal.dbc import load_database
 
@@ -54,11 +55,21 @@ def test_the_enums_are_the_dbcs_value_tables():
 
 def test_a_missing_or_disagreeing_value_table_is_an_error(tmp_path):
     db = cantools.database.load_string(_DBC, database_format="dbc")
-    assert P.value_table(db, "M1", "M1_State") == {"OFF": 0, "ON": 1}
+    assert G.value_table(db, "M1", "M1_State") == {"OFF": 0, "ON": 1}
     with pytest.raises(KeyError, match="M1_Tick: no value table"):
-        P.value_table(db, "M1", "M1_Tick")
+        G.value_table(db, "M1", "M1_Tick")
     with pytest.raises(ValueError, match="M2_State: value table differs"):
-        P._same(db, (("M1", "M1_State"), ("M2", "M2_State")))
+        G.same_table(db, (("M1", "M1_State"), ("M2", "M2_State")))
+
+
+def test_the_checked_in_enums_are_what_the_dbc_generates():
+    """hal/protocol_enums.py is generated (python -m hal.protocol_gen): regenerating it from
+    dbc/twip.dbc gives the same text, so the DBC stays the one source."""
+    assert G.TARGET.read_text() == G.render(load_database()), "run: python -m hal.protocol_gen"
+    # and a changed value table changes the text (the comparison can fail)
+    db = load_database()
+    db.get_message_by_name("FwStatus").get_signal_by_name("FwStatus_State").choices[9] = "NEW_STATE"
+    assert "NEW_STATE = 9" in G.render(db) and G.render(db) != G.TARGET.read_text()
 
 
 def test_require_fields_names_both_orders():
@@ -95,8 +106,8 @@ def test_no_protocol_literal_outside_the_enum_module():
     hits = []
     for pkg in ("firmware_py", "hal", "sim_bus", "tools"):
         for path in sorted((ROOT / pkg).rglob("*.py")):
-            if path.name == "protocol.py" and pkg == "hal":
-                continue
+            if path.name in ("protocol.py", "protocol_enums.py") and pkg == "hal":
+                continue  # the enum module and its generated enums
             for n, line in enumerate(path.read_text().splitlines(), 1):
                 code = line.split("#", 1)[0]
                 if (_LITERAL.search(code) or _CONSTANT.search(code)) and not _allowed(line):
