@@ -4,9 +4,10 @@ them, frame by frame, over udp_multicast.
 
 * A firmware killed while balancing left both ODrives in CLOSED_LOOP_CONTROL (their watchdog off,
   ODrive's default), holding a torque; twip-fw starts and waits for an IMU that does not come for
-  its 5 s device timeout: each axis gets Set_Axis_State IDLE within two heartbeat periods of its
-  first heartbeat on the bus, and from its first IDLE heartbeat on, no heartbeat shows closed loop
-  and no Get_Torques a torque (the emulated drive's own status frames), to the end of the wait.
+  its 5 s device timeout: each axis gets Set_Axis_State IDLE within two heartbeat periods of the
+  firmware's first frame (so of the first heartbeat it can see), and from its first IDLE heartbeat
+  on, no heartbeat shows closed loop and no Get_Torques a torque (the emulated drive's own status
+  frames), to the end of the wait.
 * odrivetool (or a velocity-mode program) left both axes in VELOCITY_CONTROL + CLOSED_LOOP: the
   firmware goes through IDLE (a heartbeat shows it) and sets TORQUE_CONTROL before its first
   Set_Input_Torque, and balances.
@@ -51,6 +52,9 @@ def _record(tmp_path, drives, sim_extra, fw_extra, wait_s):
                 [PY, "-m", "sim_bus.main", *scenario_args(sc), *bus_args(cfg), *prof, *sim_extra]
                 + ["--idle-timeout", "20", "--max-wall", "60"],
             )
+            # the device wait's timeout counts from twip-fw's start: a simulator still importing
+            # on a loaded machine would be a missing device, so twip-fw starts once it is on the bus
+            assert pg.wait_line("sim", '{"ready"', 120.0), "twip-sim did not start"
             fw = pg.start(
                 "fw", [PY, "-m", "firmware_py.main", *bus_args(cfg), *prof, "--bitrate", "1000000", *fw_extra]
             )
@@ -105,16 +109,26 @@ def test_drives_left_armed_by_a_killed_firmware_are_idled_during_the_device_wait
     )
     assert rc == 1 and "no heartbeat from IMU within" in err, err  # no IMU within the device timeout
     hb_fw = load_database().get_message_by_name("Heartbeat_FW")
-    t_stop = max(f.timestamp for f in frames if f.arbitration_id == hb_fw.frame_id)
+    t_fw = [f.timestamp for f in frames if f.arbitration_id == hb_fw.frame_id]
+    t_start, t_stop = min(t_fw), max(t_fw)  # the firmware on the bus: its first and last heartbeat
     for node, msgs in _odrive_frames(DRIVES_06).items():
         ev = _events(frames, msgs)
         hbs = [(t, d["Axis_State"]) for t, n, d in ev if n == "Heartbeat"]
         assert hbs and hbs[0][1] == CLOSED_LOOP, hbs[:3]  # as the crash left it
-        t0 = hbs[0][0]
+        assert all(st == CLOSED_LOOP for t, st in hbs if t < t_start), hbs[:5]  # armed until the firmware came
         idles = [t for t, n, d in ev if n == "Set_Axis_State" and d["Axis_Requested_State"] == IDLE]
         assert idles, f"node {node}: no Set_Axis_State IDLE in the record"
-        print(f"\nnode {node}: first heartbeat {t0:.3f}, first IDLE after {idles[0] - t0:.4f} s")
-        assert 0.0 <= idles[0] - t0 <= 2 * HB_PERIOD_S, (idles[0] - t0, hbs[:3])
+        # the heartbeat that made the firmware send it: the last one before (the firmware reads the
+        # bus from its start, so one sent just before its own first frame may be the one it saw)
+        t_hb = max(t for t, _s in hbs if t <= idles[0])
+        print(
+            f"\nnode {node}: first IDLE {idles[0] - t_start:.4f} s after the firmware's first frame, "
+            f"{idles[0] - t_hb:.4f} s after the heartbeat before it"
+        )
+        # within two heartbeat periods of the first heartbeat the firmware can see (one comes every
+        # period from its start on), and as soon as it has seen one
+        assert -0.01 <= idles[0] - t_start <= 2 * HB_PERIOD_S, (idles[0] - t_start, hbs[:3])
+        assert idles[0] - t_hb <= HB_PERIOD_S, (idles[0], t_hb)
         # nothing but IDLE requests to the axis (no arming: the devices never all appeared)
         assert not [n for t, n, d in ev if n in ("Set_Controller_Mode", "Set_Input_Torque")]
         assert not [d for t, n, d in ev if n == "Set_Axis_State" and d["Axis_Requested_State"] != IDLE]
