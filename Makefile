@@ -1,7 +1,7 @@
 # Two commands on a fresh machine with python3 (venv, pip), gcc and make:
 #   make demo   - create .venv, install, run the comparison of the three controllers
 #   make test   - create .venv, install, run the test suite
-#   make lint   - ruff: lint and format check (configured in pyproject.toml)
+#   make lint   - ruff (lint and format check) and mypy (types), configured in pyproject.toml
 #   make test-vcan - the socketcan tests on vcan0: natively, or in a VM with Debian's kernel
 #   make check-install - the robot's install (no extras) in a fresh venv, run against the simulator
 PYTHON ?= python3
@@ -38,6 +38,7 @@ check-install: $(STAMP)
 lint: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
+	$(PY) -m mypy
 
 format: $(STAMP)
 	$(PY) -m ruff check --fix .

@@ -78,6 +78,7 @@ class Controller:
         self.tip_over = params.tip_over_rad
         self.model = NominalModel(robot)
         self.estimator = StateEstimator(robot.r_wheel_m, dt, params.velocity_cutoff_hz)
+        self.observer: AuxNdob | FilteredNdob
         if params.observer == "aux":
             self.observer = AuxNdob(self.model, params.observer_bandwidth_radps, dt)
         else:
@@ -243,6 +244,7 @@ class Controller:
         self.d1, self.d2, self.d3 = d1, d2, d3
 
         mode = self.mode_id
+        comp: ModulatedCompensation | ConventionalCompensation
         if mode == MODE_PITCHREF:
             comp = self.modulated
             comp.update(d1, d2, d3)

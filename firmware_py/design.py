@@ -380,7 +380,7 @@ def design(
                     f"or lower Q's pitch weight (q[2] = {qt[2]:g}) or raise r"
                 )
         try:
-            ControllerParams(**{k: float(v) for k, v in pid_gains(Kv).items()})
+            ControllerParams(**{k: float(v) for k, v in pid_gains(Kv).items()})  # type: ignore[arg-type]
         except ParamError as e:
             reasons.append(f"the gains do not fit the controller: {e}; change Q or R")
 
@@ -441,10 +441,10 @@ def _peak_torque_sum(Ad: np.ndarray, Bd: np.ndarray, K: np.ndarray, rate_hz: flo
     peak = 0.0
     # block the propagation: X[:, j] = Acl^j x over 256 steps at a time
     block = 256
-    P = [np.eye(4)]
+    powers = [np.eye(4)]
     for _ in range(block - 1):
-        P.append(Acl @ P[-1])
-    P = np.stack(P)  # (block, 4, 4)
+        powers.append(Acl @ powers[-1])
+    P = np.stack(powers)  # (block, 4, 4)
     Ablock = Acl @ P[-1]
     done = 0
     while done < n:

@@ -22,6 +22,7 @@ preallocated fields, commands reuse one message per frame, histograms are fixed 
 from __future__ import annotations
 
 import time
+from typing import Callable
 
 from hal.codec import CodecSet
 from hal.devices import HostLink, Imu, MotorDriver
@@ -234,10 +235,10 @@ class FirmwareLoop:
         #: between ticks, every ``report_every`` ticks (0: never), ``report(k)`` is called: twip-fw
         #: --mem-report-ticks prints the process's memory there (twip soak), outside the tick
         self.report_every = 0
-        self.report = None
+        self.report: Callable[[int], None] | None = None
         #: called once, between ticks, with the text of a refusal to arm (``refusal_text``): twip-fw
         #: prints it on stderr at once
-        self.notice = None
+        self.notice: Callable[[str], None] | None = None
 
     @property
     def missed_feedback(self) -> int:
@@ -580,13 +581,14 @@ class FirmwareLoop:
         prev_start = t0
         k = 0
         step = self.step
-        every = self.report_every if self.report is not None else 0
+        report = self.report
+        every = self.report_every if report is not None else 0
         noticed = False
         next_report = every if every > 0 else -1
         try:
             while not self.stopped and (ticks <= 0 or k < ticks):
-                if k == next_report:
-                    self.report(k)  # between ticks, never inside one
+                if k == next_report and report is not None:
+                    report(k)  # between ticks, never inside one
                     next_report += every
                 if self.realtime:
                     sched = t0 + k * period
@@ -621,8 +623,9 @@ class FirmwareLoop:
                 end = _perf()
                 if self.sup.refusal and not noticed:
                     noticed = True
-                    if self.notice is not None:
-                        self.notice(self.refusal_text())
+                    text = self.refusal_text()
+                    if self.notice is not None and text is not None:
+                        self.notice(text)
                 if got == FB_ALL:
                     self.feedback.add((self.t_feedback - start) * 1e6)
                 self.compute.add((end - self.t_feedback) * 1e6)

@@ -97,10 +97,10 @@ class FilteredNdob:
         self.reset()
 
     def reset(self) -> None:
-        for f in (self.acc_x, self.acc_th, self.acc_psi):
-            f.reset()
-        for f in (self.q1, self.q2, self.q3):
-            f.reset(0.0, primed=True)
+        for d in (self.acc_x, self.acc_th, self.acc_psi):
+            d.reset()
+        for q in (self.q1, self.q2, self.q3):
+            q.reset(0.0, primed=True)
         self.d1 = self.d2 = self.d3 = 0.0
 
     def update(self, theta: float, xd: float, thd: float, psid: float, tau_r: float, tau_l: float) -> None:

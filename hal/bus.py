@@ -41,9 +41,12 @@ import zlib
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import TYPE_CHECKING, Any, Iterable, Mapping
 
 import can
+
+if TYPE_CHECKING:
+    from can.typechecking import CanFilter
 
 from .sockstat import kernel_drops, raw_socket
 
@@ -428,7 +431,7 @@ class NodeBus:
             self.kernel_filter_state = "off (socketcan: no read set given; own frames are not delivered)"
             return
         read = read - self.tx_ids
-        filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(read)]
+        filters: list[CanFilter] = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(read)]
         if not filters:  # an empty CAN_RAW_FILTER would accept nothing at all: say so instead
             self.kernel_filter_state = "off (socketcan: empty read set)"
             return

@@ -585,10 +585,10 @@ def cubemars_database(motor_id: int, master_id: int | None = None, model: str | 
     """``dbc/cubemars-mit.dbc`` with the command on ``motor_id`` and the reply on ``master_id``
     (default :func:`master_id_for`), its factors those of ``model`` (default the file's, AK80-9's:
     ``(max - min) / (2^bits - 1)`` and ``min`` per field)."""
-    import cantools
+    from .dbc import load_database
 
     master = master_id_for(motor_id) if master_id is None else int(master_id)
-    db = cantools.database.load_file(str(CUBEMARS_DBC))
+    db = load_database(CUBEMARS_DBC)
     db.get_message_by_name("AkMitCmd").frame_id = int(motor_id)
     db.get_message_by_name("AkMitReply").frame_id = master
     if model is not None:

@@ -273,7 +273,7 @@ def check_ids(configs, codecs: Any) -> None:
     Every twip ID counts, also those of the twip drives that are not on the bus with other drives:
     the bus tools (record, completeness, busload) decode every frame with the twip DBC."""
     taken = {m.frame_id: m.name for m in codecs}
-    used = {}
+    used: dict[int, str] = {}
     for side, c in zip("RL", configs):
         if c.profile == "twip":
             continue

@@ -126,6 +126,8 @@ def layout() -> Layout:
         if rest[d] != _MSGPACK_FALSE or (ext_after is not None and d != ext_after):
             raise KernelFilterError("python-can's is_extended_id is not where the filter expects it")
         ext_after = d
+    if ext_after is None:
+        raise KernelFilterError("python-can packed no frame to find is_extended_id in")
     if ext[id_off + 3 + ext_after] == _MSGPACK_FALSE:
         raise KernelFilterError("an extended frame's is_extended_id does not differ from a standard one's")
     if len(prefix) > 64:

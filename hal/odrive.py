@@ -55,13 +55,12 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
-from typing import Any
+from typing import Any, Callable
 
 import can
-import cantools
 
 from .codec import CodecSet
-from .dbc import dbc_path
+from .dbc import dbc_path, load_database
 from .e2e import NoE2E
 from .protocol import DriveState
 
@@ -130,7 +129,7 @@ def _values(db: Any, message: str, signal: str) -> dict[str, int]:
 
 @lru_cache(maxsize=None)
 def _template(version: str = "0.5") -> Any:
-    return cantools.database.load_file(str(DBCS[version]))
+    return load_database(DBCS[version])
 
 
 def watchdog_error(version: str) -> int:
@@ -155,7 +154,7 @@ def odrive_database(node_id: int, version: str = "0.5") -> Any:
         raise ValueError(f"ODrive node_id: 0..{MAX_NODE_ID}, got {node_id!r}")
     if version not in DBCS:
         raise ValueError(f"ODrive firmware line: one of {', '.join(DBCS)}, got {version!r}")
-    db = cantools.database.load_file(str(DBCS[version]))
+    db = load_database(DBCS[version])
     for m in db.messages:
         m.frame_id = (int(node_id) << NODE_SHIFT) | m.frame_id
     db.refresh()
@@ -290,7 +289,7 @@ class ODriveDrive:
         self.torques = c["Get_Torques"] if version == "0.6" else None
         self.tq_id = self.torques.frame_id if self.torques is not None else -1
         # 0.6 with control_mode_endpoint: the control mode read back (RxSdo read, TxSdo answer)
-        self.mode_endpoint = int(control_mode_endpoint) if sdo else -1
+        self.mode_endpoint = -1 if control_mode_endpoint is None else int(control_mode_endpoint)
         self.sdo_read = c["RxSdo"] if sdo else None
         self.sdo_answer = c["TxSdo"] if sdo else None
         self.sdo_id = c["TxSdo"].frame_id if sdo else -1
@@ -304,7 +303,7 @@ class ODriveDrive:
         )
         self.tx_ids = frozenset(
             (self.set_state.frame_id, self.set_mode.frame_id, self.set_torque.frame_id, clear.frame_id)
-            + ((self.sdo_read.frame_id,) if sdo else ())
+            + ((c["RxSdo"].frame_id,) if sdo else ())
         )
         # the hold's frame, a message of its own: encode() rewrites one message per frame ID, and
         # Set_Axis_State also carries CLOSED_LOOP_CONTROL
@@ -409,14 +408,16 @@ class ODriveDrive:
             if state != IDLE and not self.armed:
                 self.next_idle_s = 0.0  # the device wait sends IDLE at once
             return 3
-        if aid == self.sdo_id:
-            _r0, endpoint, _r1, value = self.sdo_answer.decode(data)  # SDO_FIELDS
+        sdo = self.sdo_answer
+        if aid == self.sdo_id and sdo is not None:
+            _r0, endpoint, _r1, value = sdo.decode(data)  # SDO_FIELDS
             if endpoint == self.mode_endpoint:
                 self.mode_read = value & 0xFF  # ControlMode is a uint8 enum; the value field is 32 bits
                 self.status_updates += 1
             return 0
-        if aid == self.tq_id:
-            _target, estimate = self.torques.decode(data)
+        tq = self.torques
+        if aid == self.tq_id and tq is not None:
+            _target, estimate = tq.decode(data)
             if estimate == estimate:  # not NaN
                 self.torque_meas_nm = estimate * self.tq_scale
                 self.status_updates += 1
@@ -502,10 +503,11 @@ class ODriveDrive:
         if step == _ARM_MODE:
             self.arm_step = _ARM_READ if self.sdo_read is not None else _ARM_CLOSE
             return self.set_mode.encode(TORQUE_CONTROL, PASSTHROUGH)
-        if step == _ARM_READ:
+        rx = self.sdo_read
+        if step == _ARM_READ and rx is not None:
             self.arm_step = _ARM_READ_WAIT
             self.arm_wait = self.retry_ticks
-            return self.sdo_read.encode(SDO_READ, self.mode_endpoint, 0, 0)
+            return rx.encode(SDO_READ, self.mode_endpoint, 0, 0)
         if step == _ARM_READ_WAIT:
             m = self.mode_read
             if m < 0:
@@ -570,7 +572,9 @@ def record_commands(config: Any, side: str) -> dict:
     db = odrive_database(config.node_id, line_of(config))
     m = db.get_message_by_name("Set_Input_Torque")
     k = config.direction * config.gear_ratio
-    out = {m.frame_id: lambda data, m=m, k=k: m.decode(bytes(data))["Input_Torque"] * k}
+    out: dict[int, Callable[..., float] | None] = {
+        m.frame_id: lambda data, m=m, k=k: m.decode(bytes(data))["Input_Torque"] * k
+    }
     for name in ("Set_Axis_State", "Set_Controller_Mode", "Clear_Errors") + (
         ("RxSdo",) if line_of(config) == "0.6" else ()
     ):

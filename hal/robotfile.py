@@ -408,7 +408,7 @@ def load(path: str | Path) -> RobotFile:
         else:
             lo, hi = NODE_RANGE[pr]
             node = d.get("node_id", DEFAULT_NODES[pr][0 if side == "R" else 1])
-            if not lo <= node <= hi:
+            if node is None or not lo <= node <= hi:
                 raise RobotFileError(p, f"{where}.node_id", f"must be {lo}..{hi} for {pr}, got {node}")
         try:
             configs.append(
