@@ -112,13 +112,16 @@ classes below, for tools and tests that build them directly.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
 from .dbc import dbc_path
 from .e2e import NoE2E
 from .protocol import DriveState
+
+if TYPE_CHECKING:
+    from hal.drives import DriveConfig
 
 __all__ = [
     "AkModel",
@@ -892,20 +895,20 @@ class CubeMarsWheel:
 
 
 # -- the profile's functions for hal.drives -------------------------------------------------------
-def _config_model(config: Any) -> AkModel:
+def _config_model(config: DriveConfig) -> AkModel:
     """The model of ``config`` (hal.drives.DriveConfig refuses a cubemars-mit drive without one)."""
-    if getattr(config, "model", None) is None:
+    if config.model is None:
         raise ValueError(f"cubemars-mit drive: no model given (one of {', '.join(MODELS)})")
     return get_model(config.model)
 
 
-def make_drive(side: str, config: Any, max_wheel_rate_rps: float, rate_hz: float) -> CubeMarsWheel:
+def make_drive(side: str, config: DriveConfig, max_wheel_rate_rps: float, rate_hz: float) -> CubeMarsWheel:
     """The firmware's drive for ``config`` (hal.drives.DriveConfig, profile cubemars-mit): node_id is
     the motor ID, ``model`` the motor's model (its ranges)."""
     c = config
     return CubeMarsWheel(
         side,
-        c.node_id,
+        c.node,
         c.direction,
         c.gear_ratio,
         c.torque_limit_nm,
@@ -915,23 +918,23 @@ def make_drive(side: str, config: Any, max_wheel_rate_rps: float, rate_hz: float
     )
 
 
-def bus_ids(config: Any) -> tuple[int, int]:
+def bus_ids(config: DriveConfig) -> tuple[int, int]:
     """The motor ID (commands, special frames) and its master ID (replies)."""
-    return (int(config.node_id), master_id_for(config.node_id))
+    return (int(config.node), master_id_for(config.node))
 
 
-def bus_messages(config: Any) -> list:
+def bus_messages(config: DriveConfig) -> list:
     """The command and the reply as cantools messages, named for hal.busload's per-tick rule:
     ``CubeMars<id>_Set_Input_Torque`` (one frame per tick: torque, zero, enter or exit) and
     ``CubeMars<id>_Get_Encoder_Estimates`` (its reply)."""
-    db = cubemars_database(config.node_id, model=getattr(config, "model", None))
+    db = cubemars_database(config.node, model=config.model)
     cmd, rep = db.get_message_by_name("AkMitCmd"), db.get_message_by_name("AkMitReply")
-    cmd.name = f"CubeMars{config.node_id}_Set_Input_Torque"
-    rep.name = f"CubeMars{config.node_id}_Get_Encoder_Estimates"
+    cmd.name = f"CubeMars{config.node}_Set_Input_Torque"
+    rep.name = f"CubeMars{config.node}_Get_Encoder_Estimates"
     return [cmd, rep]
 
 
-def record_commands(config: Any, side: str) -> dict:
+def record_commands(config: DriveConfig, side: str) -> dict:
     """{motor ID: payload -> wheel torque (N m)}: t_ff times direction and gear (this profile sends
     Kp = Kd = 0), over the configured model's torque range; the enter, exit and zero frames share
     the ID and command no torque: 0.0."""
@@ -945,4 +948,4 @@ def record_commands(config: Any, side: str) -> dict:
             return 0.0
         return uint_to_float(((data[6] & 0xF) << 8) | data[7], m.t_min, m.t_max, FIELD_BITS) * k
 
-    return {int(config.node_id): torque}
+    return {int(config.node): torque}

@@ -87,6 +87,13 @@ class DriveConfig:
     #: None: not read back (docs/devices/odrive.md says what that leaves unverified)
     control_mode_endpoint: int | None = None
 
+    @property
+    def node(self) -> int:
+        """The node ID of a drive that has one (every profile but twip, checked at construction)."""
+        if self.node_id is None:
+            raise ValueError(f"a {self.profile} drive has no node ID")
+        return self.node_id
+
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
             raise ValueError(f"drive profile: one of {', '.join(PROFILES)}, got {self.profile!r}")

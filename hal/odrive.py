@@ -55,7 +55,7 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import can
 
@@ -63,6 +63,11 @@ from .codec import CodecSet
 from .dbc import dbc_path, load_database
 from .e2e import NoE2E
 from .protocol import DriveState
+
+if TYPE_CHECKING:
+    from cantools.database.can import Database
+
+    from hal.drives import DriveConfig
 
 __all__ = [
     "ODRIVE_DBC",
@@ -128,7 +133,7 @@ def _values(db: Any, message: str, signal: str) -> dict[str, int]:
 
 
 @lru_cache(maxsize=None)
-def _template(version: str = "0.5") -> Any:
+def _template(version: str = "0.5") -> Database:
     return load_database(DBCS[version])
 
 
@@ -147,7 +152,7 @@ TORQUE_CONTROL, PASSTHROUGH = CONTROL_MODE["TORQUE_CONTROL"], INPUT_MODE["PASSTH
 SDO_READ = _values(_template("0.6"), "RxSdo", "Opcode")["READ"]
 
 
-def odrive_database(node_id: int, version: str = "0.5") -> Any:
+def odrive_database(node_id: int, version: str = "0.5") -> Database:
     """The ODrive DBC (firmware line ``version``) with every frame ID moved to node ``node_id``
     (``node_id << 5 | cmd_id``)."""
     if not 0 <= int(node_id) <= MAX_NODE_ID:
@@ -534,16 +539,16 @@ class ODriveDrive:
 
 
 # -- the profile's functions for hal.drives -------------------------------------------------------
-def line_of(config: Any) -> str:
+def line_of(config: DriveConfig) -> str:
     """The firmware line of a DriveConfig's profile: odrive-0.5 -> "0.5", odrive-0.6 -> "0.6"."""
     return config.profile.split("-", 1)[1]
 
 
-def make_drive(side: str, config: Any, max_wheel_rate_rps: float, rate_hz: float) -> ODriveDrive:
+def make_drive(side: str, config: DriveConfig, max_wheel_rate_rps: float, rate_hz: float) -> ODriveDrive:
     c = config
     return ODriveDrive(
         side,
-        c.node_id,
+        c.node,
         c.direction,
         c.gear_ratio,
         c.torque_limit_nm,
@@ -554,22 +559,22 @@ def make_drive(side: str, config: Any, max_wheel_rate_rps: float, rate_hz: float
     )
 
 
-def bus_ids(config: Any) -> range:
-    return axis_ids(config.node_id)
+def bus_ids(config: DriveConfig) -> range:
+    return axis_ids(config.node)
 
 
-def bus_messages(config: Any) -> list:
+def bus_messages(config: DriveConfig) -> list:
     out = []
-    for m in odrive_database(config.node_id, line_of(config)).messages:
-        m.name = f"ODrive{config.node_id}_{m.name}"
+    for m in odrive_database(config.node, line_of(config)).messages:
+        m.name = f"ODrive{config.node}_{m.name}"
         out.append(m)
     return out
 
 
-def record_commands(config: Any, side: str) -> dict:
+def record_commands(config: DriveConfig, side: str) -> dict:
     """Set_Input_Torque -> the wheel torque (direction and gear); the arming and disarming frames
     take the place of a tick's torque command: no torque (None)."""
-    db = odrive_database(config.node_id, line_of(config))
+    db = odrive_database(config.node, line_of(config))
     m = db.get_message_by_name("Set_Input_Torque")
     k = config.direction * config.gear_ratio
     out: dict[int, Callable[..., float] | None] = {

@@ -54,7 +54,7 @@ from __future__ import annotations
 
 import math
 import struct
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import can
 
@@ -74,6 +74,9 @@ from hal.cubemars import (
 )
 
 from .config import DRIVE_STARTS as START_STATES
+
+if TYPE_CHECKING:
+    from hal.drives import DriveConfig
 
 __all__ = ["EmulatedAk", "AkMotorNode", "make_node", "LOOP_HZ", "firmware_uint"]
 
@@ -480,7 +483,7 @@ class AkMotorNode:
         return {f"MotorFb_{s}": c, f"MotorStatus_{s}": c, f"Heartbeat_DRV_{s}": c}
 
 
-def make_node(side: str, config: Any, watchdog_s: float, options: dict) -> AkMotorNode:
+def make_node(side: str, config: DriveConfig, watchdog_s: float, options: dict) -> AkMotorNode:
     """The emulated motor of ``config`` (hal.drives.DriveConfig, profile cubemars-mit). ``watchdog_s``
     (the twip drive's command watchdog) does not apply: the AK's CAN timeout is its own setting,
     none by default. The motor is ``config.model`` (the robot file's ``[drives] model``, the
@@ -489,7 +492,7 @@ def make_node(side: str, config: Any, watchdog_s: float, options: dict) -> AkMot
     drive options) may also hold ``ak_reply_length``, ``ak_timeout_cycles``, ``ak_error_code``;
     other keys (the ODrive's) are ignored."""
     c = config
-    model = options.get("ak_model") or getattr(c, "model", None)
+    model = options.get("ak_model") or c.model
     if model is None:
         raise ValueError("cubemars-mit drive: no model given (DriveConfig.model, or the option ak_model)")
     return AkMotorNode(

@@ -36,7 +36,7 @@ Never imports ``firmware_py``.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from hal.codec import CodecSet
 from hal.odrive import (
@@ -52,6 +52,9 @@ from hal.odrive import (
 )
 
 from .config import DRIVE_STARTS as START_STATES  # where an axis may start: power-up, or as a crash leaves it
+
+if TYPE_CHECKING:
+    from hal.drives import DriveConfig
 
 __all__ = ["ODriveAxisNode", "START_STATES", "VEL_GAIN_NM_PER_TURN_S"]
 
@@ -403,7 +406,7 @@ class ODriveAxisNode:
         self.send_heartbeat(send)
 
 
-def make_node(side: str, config: Any, watchdog_s: float, options: dict) -> ODriveAxisNode:
+def make_node(side: str, config: DriveConfig, watchdog_s: float, options: dict) -> ODriveAxisNode:
     """The emulated axis of ``config`` (hal.drives.DriveConfig); ``options``: encoder_rate_ms,
     heartbeat_rate_ms, watchdog_timeout_s (default ``watchdog_s``)."""
     opts = {"watchdog_timeout_s": watchdog_s, **options}
