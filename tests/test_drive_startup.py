@@ -18,6 +18,7 @@ them, frame by frame, over udp_multicast.
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import can
 import pytest
@@ -38,6 +39,7 @@ DRIVES_06 = drive_configs("odrive-0.6", directions="1,-1", gears="2,2")
 HB_PERIOD_S = 0.1  # the emulated ODrive's heartbeat_rate_ms (ODrive's default 100 ms)
 MODE_ENDPOINT = 382  # an endpoint ID for the test (a real one comes from the firmware's flat_endpoints.json)
 PY = sys.executable
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _record(tmp_path, drives, sim_extra, fw_extra, wait_s):
@@ -214,3 +216,24 @@ def test_cubemars_motors_left_on_get_zero_torque_then_the_exit_frame(tmp_path):
         assert not is_special(sent[-2]) and sent[-1] == EXIT_FRAME and len(sent) >= 6, len(sent)
         # it answered (its sign of life: the firmware missed only the IMU, the assert above)
         assert [f for f in frames if f.arbitration_id == master_id_for(c.node_id)]
+
+
+def test_the_robot_files_sim_table_sets_the_drives_start(tmp_path):
+    """[sim] drive_start (and drive_start_torque_nm) give the emulated drives' start state, checked
+    as every key is: a wrong value names the choices, a twip drive (no state of its own) refuses it."""
+    from hal.robotfile import RobotFileError, load
+    from sim_bus.config import drive_start
+
+    base = (ROOT / "examples" / "table2-odrive-0.6.toml").read_text()
+    path = tmp_path / "robot.toml"
+    path.write_text(base + '\n[sim]\ndrive_start = "armed"\ndrive_start_torque_nm = 2.5\n')
+    assert drive_start(load(path)) == {"start": "armed", "start_torque_nm": 2.5}
+    path.write_text(base + '\n[sim]\ndrive_start = "armd"\n')
+    with pytest.raises(RobotFileError, match=r"sim.drive_start: must be one of .*\(did you mean 'armed'\?\)"):
+        drive_start(load(path))
+    path.write_text(base + '\n[sim]\ndrive_start = "velocity"\ndrive_start_torque_nm = 1\n')
+    with pytest.raises(RobotFileError, match='sim.drive_start_torque_nm: only with drive_start = "armed"'):
+        drive_start(load(path))
+    path.write_text((ROOT / "examples" / "table2-twip.toml").read_text() + '\n[sim]\ndrive_start = "armed"\n')
+    with pytest.raises(RobotFileError, match="sim.drive_start: only for drives with a state of their own"):
+        drive_start(load(path))
