@@ -68,9 +68,9 @@ def drive_models(profile: str = "cubemars-mit") -> tuple[str, ...]:
     """The model names a profile takes (empty: the profile has no model setting)."""
     if profile not in MODEL_PROFILES:
         return ()
-    from .cubemars import MODELS
-
-    return tuple(MODELS)
+    # through the registry (MODULES), as every profile module is reached: the profile modules
+    # import this module's DriveConfig for their types, so a direct import would be a cycle
+    return tuple(profile_module(profile).MODELS)
 
 
 @dataclass(frozen=True)
