@@ -79,7 +79,7 @@ def add_subparser(sub) -> None:
         "with the firmware and virtual machines stall for tens of ms; twip-fw's own default, "
         "for a robot, is 5 = 10 ms at 500 Hz)",
     )
-    f = p.add_argument_group("lockstep speed (see the README's Performance section)")
+    f = p.add_argument_group("lockstep speed (docs/performance.md)")
     f.add_argument(
         "--lockstep-poll-us",
         type=float,
