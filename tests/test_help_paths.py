@@ -89,3 +89,15 @@ def test_the_check_finds_a_gone_section_and_a_gone_file():
     assert len(got) == 2
     assert "Performance" in got[0] and "docs/no-such-page.md" in got[1]
 
+
+def test_twip_help_groups_every_command_once():
+    from tools.cli import GROUPS, build_parser
+
+    p = build_parser()
+    (sub,) = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
+    grouped = [n for _, names in GROUPS for n in names]
+    assert sorted(grouped) == sorted(sub.choices) and len(grouped) == len(set(grouped))
+    text = p.format_help()
+    assert "other:" not in text
+    assert all(f"  {title}:" in text for title, _ in GROUPS)
+

@@ -33,35 +33,72 @@ from . import (
 from .errors import UsageError
 from .extras import missing_extra
 
+#: the modules in the order of ``twip --help`` (the order of GROUPS)
 COMMANDS = (
     cmd_scenarios,
-    cmd_compare,
+    cmd_run,
+    cmd_compare,  # compare and demo
     cmd_campaign,
+    cmd_faults,
+    cmd_worlds,
     cmd_check,
     cmd_gains,
-    cmd_run,
-    cmd_faults,
-    cmd_soak,
+    cmd_doctor,
+    cmd_bringup,
+    cmd_live,
+    cmd_export,
     cmd_busload,
     cmd_bench,
-    cmd_bringup,
-    cmd_doctor,
-    cmd_export,
-    cmd_live,
-    cmd_worlds,
+    cmd_soak,
 )
+
+#: ``twip --help``'s groups of commands: every command in one (tests/test_help_paths.py)
+GROUPS = (
+    ("on the simulator", ("scenarios", "run", "compare", "demo", "campaign", "faults", "worlds")),
+    ("on a robot", ("check", "gains", "doctor", "bringup", "live")),
+    ("analysis of recorded runs and of the bus", ("export", "busload")),
+    ("developer (timing, endurance)", ("bench", "soak")),
+)
+
+
+def _grouped(sub) -> str:
+    """The commands' one-line helps under GROUPS' titles, for ``twip --help``."""
+    helps = {a.dest: a.help or "" for a in sub._choices_actions}
+    width = max(len(n) for n in helps) + 2
+    lines = ["commands:"]
+    for title, names in GROUPS:
+        lines.append(f"  {title}:")
+        for n in names:
+            lines.append(f"    {n:<{width}}{helps.pop(n)}")
+    if helps:  # a command no group names (a test holds GROUPS complete)
+        lines.append("  other:")
+        lines.extend(f"    {n:<{width}}{h}" for n, h in helps.items())
+    return "\n".join(lines)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="twip",
+        usage="twip [-h] COMMAND [options]",
         description="TWIP balancing controller (Kim & Kwon 2022): run the seed's scenarios, compare "
-        "the PID, conventional NDOB and proposed NDOB + pitch reference controllers.",
+        "the three controllers (pid: PID; ndob: the conventional NDOB; ndob-pitchref: the proposed NDOB + "
+        "pitch reference), set up and check a robot. 'twip COMMAND --help' for a command's options.",
+        formatter_class=_Formatter,
     )
-    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True, help=argparse.SUPPRESS, prog="twip")
     for mod in COMMANDS:
         mod.add_subparser(sub)
+    p.epilog = _grouped(sub)
     return p
+
+
+class _Formatter(argparse.HelpFormatter):
+    """Wraps the description, and prints the epilog (the grouped commands) as it is."""
+
+    def _fill_text(self, text, width, indent):
+        if text.startswith("commands:"):
+            return text
+        return super()._fill_text(text, width, indent)
 
 
 def main(argv=None) -> int:
