@@ -101,3 +101,14 @@ def test_twip_help_groups_every_command_once():
     assert "other:" not in text
     assert all(f"  {title}:" in text for title, _ in GROUPS)
 
+
+def test_check_takes_config_and_keeps_the_positional(capsys):
+    from tools import cli
+
+    example = str(ROOT / "examples" / "table2-odrive-0.6.toml")
+    assert cli.main(["check", "--config", example]) == 0
+    by_option = capsys.readouterr().out
+    assert cli.main(["check", example]) == 0
+    assert capsys.readouterr().out == by_option and by_option.startswith(f"{example}: ok")
+    assert cli.main(["check"]) == 2
+    assert "twip check --config FILE" in capsys.readouterr().err

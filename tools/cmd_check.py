@@ -1,4 +1,4 @@
-"""``twip check FILE``: read a robot file as twip-fw and twip-sim will, and say what it describes."""
+"""``twip check --config FILE``: read a robot file as twip-fw and twip-sim will, and say what it describes."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ def add_subparser(sub) -> None:
         description="Read a robot file (docs/robot-file.md) as the firmware and the simulator do; print "
         "what it describes, or the one-line error (file, key, allowed range) and exit 2.",
     )
-    p.add_argument("config", metavar="FILE", help="robot file (TOML)")
+    p.add_argument("--config", metavar="FILE", help="robot file (TOML), as every other command takes it")
+    p.add_argument("file", nargs="?", metavar="FILE", help="the same, given without --config")
     p.add_argument("--json", action="store_true", help="print the resolved parameters as JSON")
     p.set_defaults(func=_do_check)
 
@@ -21,13 +22,21 @@ def _do_check(args) -> int:
     import warnings
     from dataclasses import asdict
 
+    from .errors import UsageError
+
+    if args.config and args.file and args.config != args.file:
+        raise UsageError(f"two robot files: --config {args.config} and {args.file}; give one")
+    path = args.config or args.file
+    if not path:
+        raise UsageError("give the robot file: twip check --config FILE")
+
     with warnings.catch_warnings():
         # the simulator's reading imports the plant, whose kernel warns where numba is missing (the
         # robot's plain install); a check runs no plant, so that warning says nothing here
         warnings.filterwarnings("ignore", message="sim_bus.kernel: numba unavailable", category=RuntimeWarning)
         from .robotfile import check
 
-    c = check(args.config)  # RobotFileError is a ValueError: the CLI prints it, exit 2
+    c = check(path)  # RobotFileError is a ValueError: the CLI prints it, exit 2
     rf, fw = c.rf, c.fw
     if args.json:
         out = {
