@@ -18,6 +18,9 @@ import math
 from dataclasses import dataclass, fields
 
 MODES = ("pid", "ndob", "ndob-pitchref")
+#: each controller's printed name, the same in every table, plot and summary (the keys above stay
+#: what --controller/--controllers and the JSON take)
+CONTROLLER_NAMES = {"pid": "PID", "ndob": "conventional NDOB", "ndob-pitchref": "proposed (NDOB + pitch ref)"}
 OBSERVERS = ("aux", "filtered")
 
 

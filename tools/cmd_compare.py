@@ -54,6 +54,15 @@ def check_world(world: str, sc) -> None:
         raise UsageError(f"scenario {sc.name!r} has contact ground (ice, kerbs, rough): give --world mujoco")
 
 
+def add_runs_arg(p, default: str = "runs, or PLOT_DIR/runs with --plot") -> None:
+    p.add_argument(
+        "--runs",
+        metavar="DIR",
+        help=f"where each bus run's folder goes (its bus log, info.json, the programs' output; about 60 MB "
+        f"a run; default {default}); the folders are listed at the end",
+    )
+
+
 def add_subparser(sub) -> None:
     p = sub.add_parser(
         "compare",
@@ -79,6 +88,7 @@ def add_subparser(sub) -> None:
         "auto (default: vcan0 where it is up, else udp)",
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    add_runs_arg(p)
     p.add_argument(
         "--mcap",
         action="store_true",
@@ -132,6 +142,7 @@ def add_subparser(sub) -> None:
         "(default auto: vcan0 where it is up, else udp_multicast; about 10 s per run)",
     )
     d.add_argument("--scenarios", help="comma-separated subset of the scenarios (default: all)")
+    add_runs_arg(d, "PLOT_DIR/runs")
     d.set_defaults(func=_do_demo)
 
 
@@ -207,17 +218,20 @@ class BusRunner:
         self.world = world
         self.records: list[dict] = []
         self.statuses: list[dict] = []
+        self.out_dirs: list[str] = []  # every run's folder, in order (listed at the end)
         self.mcap = False  # also write each run's MCAP (twip export) into its run directory
         self.mcaps: list[str] = []
 
     def __call__(self, sc, mode):
         from .busrun import default_out_dir, run_over_bus
 
+        out_dir = default_out_dir(sc.name, mode, self.runs_dir)
+        self.out_dirs.append(str(out_dir))
         rec, info = run_over_bus(
             sc,
             mode,
             bus=self.bus,
-            out_dir=default_out_dir(sc.name, mode, self.runs_dir),
+            out_dir=out_dir,
             drives=self.drives,
             imu=self.imu,
             config=self.config,
@@ -237,16 +251,19 @@ class BusRunner:
         return rec
 
     def timing_summary(self) -> str:
-        """Real time: each run's loop figures, one line (docs/realtime.md)."""
-        parts = []
+        """Real time: each run's loop figures, a line each, and what they mean (docs/realtime.md)."""
+        from .legend import controller_name
+
+        lines = ["real time, per run:"]
         for st in self.statuses:
             lat = st.get("lateness_us") or {}
-            parts.append(
-                f"{st.get('mode', '?')}: {st.get('state', '?')}, lateness p99/max {lat.get('p99')}/"
-                f"{lat.get('max')} us, "
-                f"missed feedback {st.get('missed_feedback')}, skipped {st.get('skipped_ticks')}"
+            lines.append(
+                f"  {controller_name(st.get('mode', '?'))}: ended in {st.get('state', '?')}, lateness p99/max "
+                f"{lat.get('p99')}/{lat.get('max')} us, overruns {st.get('overruns')}, missed feedback "
+                f"{st.get('missed_feedback')}, skipped ticks {st.get('skipped_ticks')}"
             )
-        return "real time: " + "; ".join(parts)
+        lines.append(timing_hint())
+        return "\n".join(lines)
 
     def summary(self, since: int = 0) -> str:
         """One line on the records of the runs since run ``since``."""
@@ -258,6 +275,26 @@ class BusRunner:
             f"records: {ok} of {len(rs)} runs complete, {logged:,} frames logged = frames sent "
             f"(per message, against the nodes' counters), kernel drops {drops}"
         )
+
+
+def timing_hint(max_missed: int = RT_MAX_MISSED) -> str:
+    """What overruns, missed feedback and skipped ticks of a real-time run mean, and when they matter."""
+    return (
+        "  overruns: ticks whose work ran past the 2 ms period; missed feedback: ticks a device's answer came\n"
+        "  late (the last torques held); skipped: ticks the loop let go to catch up. On a shared machine tens\n"
+        f"  of each are its stalls, harmless while the run ends in BALANCING (FAULT after {max_missed} missed\n"
+        "  in a row here, 5 on a robot: --max-missed); docs/realtime.md"
+    )
+
+
+def runs_line(out_dirs) -> str:
+    """Where a command's run folders went."""
+    if not out_dirs:
+        return ""
+    parents = sorted({os.path.dirname(d) or "." for d in out_dirs})
+    return f"run folders ({len(out_dirs)}, in {', '.join(p + '/' for p in parents)}): " + ", ".join(
+        os.path.basename(d) for d in out_dirs
+    )
 
 
 def _runner(
@@ -303,7 +340,7 @@ def _do_compare(args) -> int:
         seed=args.seed,
     )
     check_world(args.world, sc)
-    runs_dir = os.path.join(args.plot, "runs") if args.plot else "runs"
+    runs_dir = args.runs or (os.path.join(args.plot, "runs") if args.plot else "runs")
     from hal.drives import DRIVE_DESTS, configs_from_args
 
     try:
@@ -364,6 +401,8 @@ def _do_compare(args) -> int:
             print(f"figures in {args.plot}/")
         if args.mcap:
             print("mcap: " + ", ".join(runner.mcaps))
+        if isinstance(runner, BusRunner):
+            print(runs_line(runner.out_dirs))
     return 0
 
 
@@ -386,6 +425,7 @@ def _compare_sets(args, sc, sets, runs_dir, timing) -> int:
     }
     all_records = {}
     summaries = []
+    out_dirs: list[str] = []
     for label, checked in zip(labels, sets):
         runner = _runner(args.bus, os.path.join(runs_dir, label), None, "twip", checked, timing, args.world)
         results, records = run_modes(sc, runner, _modes(args.controllers), robot=checked.fw.robot)
@@ -393,6 +433,7 @@ def _compare_sets(args, sc, sets, runs_dir, timing) -> int:
         if isinstance(runner, BusRunner):
             entry["records"] = runner.records
             summaries.append(f"[{label}] {runner.summary()}")
+            out_dirs += runner.out_dirs
         res["sets"].append(entry)
         for mode, rec in records.items():
             all_records[f"{label}: {mode}"] = rec
@@ -408,6 +449,8 @@ def _compare_sets(args, sc, sets, runs_dir, timing) -> int:
             print(line)
         if args.plot:
             print(f"figures in {args.plot}/")
+        if out_dirs:
+            print(runs_line(out_dirs))
     return 0
 
 
@@ -415,7 +458,7 @@ def _do_demo(args) -> int:
     from .compare import compare, format_table
 
     results = []
-    runner = _runner(args.bus, os.path.join(args.plot, "runs"))
+    runner = _runner(args.bus, args.runs or os.path.join(args.plot, "runs"))
     names = list(BUILDERS)
     if args.scenarios:
         names = [n.strip() for n in args.scenarios.split(",") if n.strip()]
@@ -431,13 +474,20 @@ def _do_demo(args) -> int:
             n0 = len(getattr(runner, "records", ()))
             res = compare(sc, _counted(runner, bar), MODES, plot_dir=args.plot)
             results.append(res)
-            lines = [format_table(res)]
+            lines = [format_table(res, legend=False)]
             if isinstance(runner, BusRunner):
                 res["records"] = runner.records[n0:]
                 lines.append(runner.summary(n0))
             lines.append(f"({time.perf_counter() - t0:.1f} s)\n")
             _say(bar, "\n".join(lines))
+    from .compare import shown_headers
+    from .legend import legend
+
+    headers = list(dict.fromkeys(h for r in results for h in shown_headers(r)))
+    print(legend(headers))
     print(f"figures in {args.plot}/")
+    if isinstance(runner, BusRunner):
+        print(runs_line(runner.out_dirs))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

@@ -162,7 +162,7 @@ def _fmt(v, unit="") -> str:
     return f"{v}{unit}"
 
 
-def status_lines(st: dict | None, realtime: bool) -> list[str]:
+def status_lines(st: dict | None, realtime: bool, max_missed: int | None = None) -> list[str]:
     if not st:
         return ["firmware: no status (see fw.stderr.log)"]
     lat = st.get("lateness_us") or {}
@@ -171,9 +171,11 @@ def status_lines(st: dict | None, realtime: bool) -> list[str]:
     e2e = st.get("e2e") or {}
     rej = sum(int(d.get("rejected", 0)) for d in e2e.values() if isinstance(d, dict))
     crc = sum(int(d.get("wrong_crc", 0)) for d in e2e.values() if isinstance(d, dict))
+    fault = st.get("fault")
     lines = [
-        f"firmware: {st.get('ticks')} ticks ({st.get('clock')}), state {st.get('state')}, "
-        f"fault {st.get('fault')}, overruns {st.get('overruns')}, missed feedback {st.get('missed_feedback')}, "
+        f"firmware: {st.get('ticks')} ticks ({st.get('clock')}), ended in {st.get('state')}, "
+        + ("no fault" if fault in (None, "none") else f"fault {fault}")
+        + f", overruns {st.get('overruns')}, missed feedback {st.get('missed_feedback')}, "
         f"e2e rejected {rej} (crc {crc})"
     ]
     if realtime or lat.get("n"):
@@ -182,6 +184,10 @@ def status_lines(st: dict | None, realtime: bool) -> list[str]:
             f"{_fmt(lat.get('p999'))}/{_fmt(lat.get('max'))} us, period jitter p99 "
             f"{_fmt(jit.get('p99'))} us, compute p99 {_fmt(comp.get('p99'))} us"
         )
+    if realtime:
+        from .cmd_compare import timing_hint
+
+        lines.append(timing_hint() if max_missed is None else timing_hint(max_missed))
     sh = st.get("slip_hold")
     if sh:
         lines.append(
@@ -369,7 +375,10 @@ def _do_run(args) -> int:
             "world": args.world,
             "results": {args.controller: m},
         }
+        if args.config:
+            res["config"] = args.config
         print(format_table(res))
+        print(f"run folder: {info['out_dir']}/ (bus log, info.json, the programs' output; twip export it)")
         b = info["bus"]
         print(
             f"bus: {b['interface']} {b['channel']}"
@@ -385,7 +394,7 @@ def _do_run(args) -> int:
             f"real-time factor {loop}{_fmt(info['rtf'])} with start-up ({info['sim_s']:g} s simulated in "
             f"{_fmt(info['fw_wall_s'])} s of twip-fw wall time)"
         )
-        for line in status_lines(info["status"], args.realtime):
+        for line in status_lines(info["status"], args.realtime, missed):
             print(line)
         if mcap is not None:
             print("mcap: " + mcap.line())

@@ -82,10 +82,12 @@ def _cell(key, fmt, m):
         if key == "recovery_time_s" and m.get("recovered") is False:
             return "never"
         return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
     return fmt.format(v)
 
 
-def format_table(result: dict) -> str:
+def _rows(result: dict) -> list:
     rows = []
     if "sets" in result:
         for st in result["sets"]:
@@ -98,17 +100,46 @@ def format_table(result: dict) -> str:
     else:
         for mode, m in result["results"].items():
             rows.append(("", mode, m))
+    return rows
+
+
+def _columns(rows) -> list:
     # the columns with a value in some row (a flat scenario has no climb, a climb no heading)
-    cols = [c for c in COLUMNS if c[0] in ALWAYS or any(_cell(c[0], c[2], m) != "-" for _, _, m in rows)]
+    return [c for c in COLUMNS if c[0] in ALWAYS or any(_cell(c[0], c[2], m) != "-" for _, _, m in rows)]
+
+
+def shown_headers(result: dict) -> list[str]:
+    """The headers of the columns :func:`format_table` shows for ``result``."""
+    return [h for _, h, _ in _columns(_rows(result))]
+
+
+def shown_modes(result: dict) -> list[str]:
+    return list(dict.fromkeys(mode for _, mode, _ in _rows(result)))
+
+
+def format_table(result: dict, legend: bool = True) -> str:
+    """The table of ``result``: a header naming the scenario and the robot, a row per (variant or
+    set, controller), and with ``legend`` what each column and controller name means."""
+    from .legend import controller_name
+    from .legend import legend as legend_text
+
+    rows = _rows(result)
+    cols = _columns(rows)
     head = ["", "controller"] + [h for _, h, _ in cols]
-    body = [[a, mode] + [_cell(k, f, m) for k, _, f in cols] for a, mode, m in rows]
+    body = [[a, controller_name(mode)] + [_cell(k, f, m) for k, _, f in cols] for a, mode, m in rows]
     widths = [max(len(str(r[i])) for r in [head] + body) for i in range(len(head))]
     if not any(r[0] for r in body):
         widths[0] = 0
+    if "sets" in result:
+        robot = ""  # one file per row: named under the table
+    elif result.get("config"):
+        robot = f"; robot file {result['config']}"
+    else:
+        robot = "; robot: the built-in one (Table 2)"
+    world = f", world {result['world']}" if result.get("world", "analytic") != "analytic" else ""
     lines = [
         f"== {result['scenario']} (slope {result['slope_deg']:g} deg, speed {result['speed_mps']:g} m/s, "
-        f"friction {'on' if result['friction'] else 'off'}, seed {result['seed']}"
-        + (f", world {result['world']})" if result.get("world", "analytic") != "analytic" else ")")
+        f"friction {'on' if result['friction'] else 'off'}, seed {result['seed']}{world}{robot})"
     ]
 
     def fmt_row(r):
@@ -117,4 +148,8 @@ def format_table(result: dict) -> str:
     lines.append(fmt_row(head))
     lines.append(fmt_row(["-" * w for w in widths]))
     lines.extend(fmt_row(r) for r in body)
+    if "sets" in result:
+        lines.append("robot files: " + ", ".join(f"{st['label']} = {st['config']}" for st in result["sets"]))
+    if legend:
+        lines.append(legend_text([h for _, h, _ in cols], shown_modes(result)))
     return "\n".join(lines)

@@ -11,9 +11,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from firmware_py.params import CONTROLLER_NAMES  # noqa: E402
+
 COLORS = {"pid": "tab:blue", "ndob": "tab:orange", "ndob-pitchref": "tab:green"}
 SET_STYLES = ("-", "--", "-.")
-LABELS = {"pid": "PID", "ndob": "conventional NDOB", "ndob-pitchref": "proposed (NDOB + pitch ref)"}
+LABELS = CONTROLLER_NAMES  # the printed names, the same as the tables'
 
 
 def scenario_figure(sc, records: dict, out_dir, suffix: str = "") -> Path:
