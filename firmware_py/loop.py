@@ -783,9 +783,13 @@ class FirmwareLoop:
             # frames the kernel refused to send (ENOBUFS), per ID, and the ticks with a refused torque
             "tx_refused": self.bus.refused_report() if hasattr(self.bus, "refused_report") else None,
             "cmd_refused_ticks": self.cmd_refused,
-            # receive-queue overflows the kernel counted for this socket (socketcan; on udp also
-            # what the BPF filter dropped), and CAN error frames received
-            "rx_kernel_drops": self.bus.kernel_drops() if hasattr(self.bus, "kernel_drops") else None,
+            # the kernel's drop counter of this socket: receive-queue overflows (socketcan, whose
+            # CAN_RAW_FILTER is not counted), on udp with the BPF filter also every frame the filter
+            # dropped by design ("filtered+overflow"); and CAN error frames received
+            "rx_dropped_in_kernel": self.bus.kernel_drops() if hasattr(self.bus, "kernel_drops") else None,
+            "rx_dropped_in_kernel_counts": "filtered+overflow"
+            if str(getattr(self.bus, "kernel_filter_state", "")).startswith("bpf")
+            else "overflow",
             "error_frames": self.error_frames,
             "asin_clamps": c.asin_clamp_count,
             # why the firmware would not arm (FAULT BAD_CONFIG), or None

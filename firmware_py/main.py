@@ -71,6 +71,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--ticks", type=int, default=0, help="stop after N ticks (default 0: run until SIGTERM)")
     t.add_argument(
+        "--json",
+        action="store_true",
+        help='print the final status as one JSON line {"status": ...} on stdout (every counter; what twip '
+        "run, twip compare and twip soak read) instead of the summary for a person; the one-line summary "
+        "then goes to stderr",
+    )
+    t.add_argument(
         "--report-file",
         metavar="PATH",
         help='also write the final {"status": ...} line (counters, frames sent per ID) to PATH, before '
@@ -409,6 +416,7 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     rc = 0
+    channel = bus.channel_info  # for the summary (read while the bus is open)
     try:
         if not loop.wait_devices(args.device_timeout):
             missing = [n for n in ("DRV_R", "DRV_L", "IMU") if not loop.hb_seen[n]]
@@ -420,7 +428,11 @@ def main(argv=None) -> int:
             loop.shutdown_commands(0)
             status = loop.status()  # what it sent while waiting (tx_frames) is still reported
             status["error"] = f"no heartbeat from {', '.join(missing)} within {args.device_timeout:g} s"
-            print(json.dumps({"status": status}), flush=True)
+            line = json.dumps({"status": status})
+            if args.report_file:
+                write_report_file(args.report_file, line)
+            if args.json:
+                print(line, flush=True)
             return 1
         from .rt import apply as apply_rt
 
@@ -440,14 +452,13 @@ def main(argv=None) -> int:
     line = json.dumps({"status": status})
     if args.report_file:  # first: a parent killed with SIGKILL takes the stdout pipe with it
         write_report_file(args.report_file, line)
-    print(line, flush=True)
-    st = status
-    print(
-        f"twip-fw: {st['ticks']} ticks, state {st['state']} ({st['fault']}), overruns {st['overruns']}, "
-        f"missed feedback {st['missed_feedback']}, lateness p50/p99/max {st['lateness_us']['p50']}/"
-        f"{st['lateness_us']['p99']}/{st['lateness_us']['max']} us, rtf {st['rtf']}",
-        file=sys.stderr,
-    )
+    from .summary import format_summary, one_line
+
+    if args.json:
+        print(line, flush=True)
+        print(one_line(status), file=sys.stderr, flush=True)
+    else:
+        print(format_summary(status, channel), flush=True)
     return rc
 
 

@@ -523,7 +523,15 @@ class NodeBus:
 
     @property
     def channel_info(self) -> str:
-        return self.bus.channel_info
+        """python-can's channel_info, or where it has none ("unknown" on udp_multicast) the
+        transport's own address: ``udp_multicast GROUP port PORT``."""
+        info = getattr(self.bus, "channel_info", None)
+        if info and info != "unknown":
+            return info
+        mc = getattr(self.bus, "_multicast", None)
+        if mc is not None and getattr(mc, "group", None):
+            return f"udp_multicast {mc.group} port {mc.port}"
+        return info or type(self.bus).__name__
 
     def __enter__(self) -> "NodeBus":
         return self
@@ -540,6 +548,6 @@ class NodeBus:
     def __repr__(self) -> str:
         ids = ",".join(f"0x{i:X}" for i in sorted(self.tx_ids))
         return (
-            f"<NodeBus {self.bus.channel_info} own=[{ids}] dropped={self.own_dropped} "
+            f"<NodeBus {self.channel_info} own=[{ids}] dropped={self.own_dropped} "
             f"kernel filter {self.kernel_filter_state}>"
         )

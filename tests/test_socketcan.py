@@ -352,13 +352,13 @@ def test_cangen_flood_is_dropped_in_the_kernel_and_the_climb_goes_on(tmp_path):
         f"\ncangen -g 0 -I {UNUSED_ID:03X} during ramp-climb: {flood} flood frames on vcan0 (tx_packets less the "
         f"run's {info['frames'] - in_record} frames; {in_record} of the flood in the record); "
         f"firmware {st['state']} after {st['ticks']} ticks, unknown frames "
-        f"{st['unknown_frames']}, kernel drops {st['rx_kernel_drops']}, filter {st['kernel_filter']}; "
+        f"{st['unknown_frames']}, kernel drops {st['rx_dropped_in_kernel']}, filter {st['kernel_filter']}; "
         f"v RMSE {m['velocity_rmse_mps']:.4f} m/s, fell {m['fell']}"
     )
     assert flood > 10 * st["ticks"], flood  # a flood: many frames per tick, on the bus the whole climb
     assert st["state"] == "BALANCING" and not m["fell"]
     assert st["kernel_filter"].startswith("can_filters")
-    assert st["unknown_frames"] == 0 and st["rx_kernel_drops"] == 0  # never reached the firmware
+    assert st["unknown_frames"] == 0 and st["rx_dropped_in_kernel"] == 0  # never reached the firmware
     assert st["missed_feedback"] == 0
 
 

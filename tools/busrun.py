@@ -295,6 +295,7 @@ def run_over_bus(
         *rt,
         *bargs,
         *fw_args,
+        "--json",  # the status line on stdout (parse_status); the summary for a person without it
         "--report-file",
         str(out / "fw.report.json"),
     ]
@@ -360,6 +361,11 @@ def run_over_bus(
         (out / f"{n}.stderr.log").write_text(p.stderr)
         (out / f"{n}.stdout.log").write_text(p.stdout)
     status = parse_status(fw.stdout)
+    if status is None:  # stdout lost (a killed pipe) or a firmware without --json: its report file
+        try:
+            status = parse_status((out / "fw.report.json").read_text())
+        except OSError:
+            pass
     info["status"] = status
     fw_wall = fw.wall_s
     info["fw_wall_s"] = None if fw_wall is None else round(fw_wall, 3)

@@ -92,7 +92,7 @@ def run_soak(
     # one scenario name for the argument parser; the soak runs its own sequence (sim_bus/soak.py)
     sim_argv = [py, "-m", "sim_bus.main", "ramp-climb", *bargs, "--soak-s", f"{sim_s:g}", "--soak-seed", str(seed)]
     sim_argv += ["--idle-timeout", f"{SIM_IDLE_S:g}"]
-    fw_argv = [py, "-m", "firmware_py.main", "--controller", "ndob-pitchref", "--ticks", str(ticks)]
+    fw_argv = [py, "-m", "firmware_py.main", "--json", "--controller", "ndob-pitchref", "--ticks", str(ticks)]
     fw_argv += ["--rate", f"{RATE_HZ:g}", *bargs, "--mem-report-ticks", str(int(mem_every_ticks))]
     timeout = timeout_s if timeout_s is not None else max(300.0, 2.0 * sim_s)  # lockstep runs ~5x real time
     report: dict[str, Any] = {"sim_s_planned": sim_s, "ticks_planned": ticks, "seed": seed, "bus": bus_info(cfg)}
