@@ -129,7 +129,7 @@ def test_compare_and_demo_count_their_runs(term, monkeypatch, capsys):
 
     monkeypatch.setattr(cmd_compare, "_runner", lambda *a, **k: runner)
     monkeypatch.setattr(C, "compare", fake_compare)
-    monkeypatch.setattr(C, "format_table", lambda res: f"table {res['scenario']}")
+    monkeypatch.setattr(C, "format_table", lambda res, **_: f"table {res['scenario']}")
     assert cli.main(["compare", "ramp-climb", "--bus", "inprocess"]) == 0
     drawn = term.read()
     assert "compare ramp-climb: 100%" in drawn and "3/3" in drawn, drawn
