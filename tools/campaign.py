@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_py.params import MODES, ControllerParams
+from firmware_py.params import CONTROLLER_NAMES, MODES, ControllerParams
 from sim_bus.plant import PlantParams
 from sim_bus.scenarios import BUILDERS, FrictionPatch, PayloadEvent, Scenario, build
 from sim_bus.sensors import SensorParams
@@ -757,12 +757,14 @@ def _table(head, body) -> str:
 
 
 def format_report(rep: dict) -> str:
+    from .legend import controller_name
+
     head = ["controller", "runs", "fell", "recovered", "success"]
     for _, h in TABLE_METRICS:
         head += [f"{h} med", f"{h} p95"]
     body = []
     for e in rep["table"]:
-        line = [e["controller"], e["runs"], e["fell"], e["recovered"], e["success"]]
+        line = [controller_name(e["controller"]), e["runs"], e["fell"], e["recovered"], e["success"]]
         for k, _ in TABLE_METRICS:
             line += [_fmt(e[f"{k}_median"]), _fmt(e[f"{k}_p95"])]
         body.append(line)
@@ -778,35 +780,62 @@ def format_report(rep: dict) -> str:
             f">= {p['min_runs']} runs and >= {p['success_pct']:g} % success):"
         )
         body = []
+        short = False
         for e in fr:
             ff = e["first_failing_bin"]
+            short = short or (ff is not None and ff["runs"] < p["min_runs"])
             body.append(
                 [
-                    e["controller"],
-                    (">= " if e.get("at_least") else "") + _fmt(e["frontier_slope_deg"], "{:g} deg"),
-                    "none: the spec's slopes end there"
-                    if ff is None
-                    else f"{ff['slope_deg'][0]:g}-{ff['slope_deg'][1]:g} deg: {ff['success']}/{ff['runs']}",
+                    controller_name(e["controller"]),
+                    (">= " if e.get("at_least") else "") + _fmt(e["frontier_slope_deg"], "{:g} deg")
+                    if e["frontier_slope_deg"] is not None
+                    else "none",
+                    "the spec's slopes end there" if ff is None else stop_reason(ff, p),
                 ]
             )
-        out.append(_table(["controller", "frontier", "first failing bin"], body))
-    out.append("\nten worst runs (fell, never recovered, largest v RMSE):")
+        out.append(_table(["controller", "frontier", "where it ends"], body))
+        if short:
+            out.append(
+                f"(too few runs: a bin with fewer than {p['min_runs']} runs ends the frontier, however they went; "
+                "more --runs move it on)"
+            )
+    out.append("\nten worst runs (fallen first, then never recovered, then the largest v RMSE):")
     body = [
         [
             w["index"],
-            w["controller"],
+            controller_name(w["controller"]),
             _fmt(w["slope_deg"], "{:.1f}"),
             _fmt(w["payload_kg"], "{:.1f}"),
             _fmt(w["max_model_error_pct"], "{:.0f}"),
-            "yes" if w["fell"] else "no",
-            {True: "yes", False: "never", None: "-"}[w["recovered"]],
+            outcome(w),
             _fmt(w["velocity_rmse_mps"]),
             w["rerun"],
         ]
         for w in rep["worst"]
     ]
-    out.append(_table(["#", "controller", "slope", "kg", "err %", "fell", "recov", "RMSE", "re-run"], body))
+    out.append(_table(["#", "controller", "slope", "kg", "err %", "outcome", "RMSE", "re-run"], body))
+    out.append(
+        "(slope: deg; kg: payload; err %: the largest |model error|; RMSE: speed error on the climb, m/s; "
+        "re-run: the case alone)"
+    )
     return "\n".join(out)
+
+
+def stop_reason(ff: dict, rule: dict) -> str:
+    """Why the frontier stops at bin ``ff``: too few runs in it, or too few of them successful."""
+    lo, hi = ff["slope_deg"]
+    n, ok = ff["runs"], ff["success"]
+    where = f"{lo:g}-{hi:g} deg"
+    if n < rule["min_runs"]:
+        return f"{where}: only {n} runs (fewer than {rule['min_runs']}: too few to say), {ok} of them succeeded"
+    return f"{where}: {ok} of {n} runs succeeded ({100.0 * ok / n:.0f} % < {rule['success_pct']:g} %)"
+
+
+def outcome(row: dict) -> str:
+    """A worst run in words: fell (after recovering, when it had), never recovered, recovered."""
+    if row["fell"]:
+        return "fell after recovering" if row["recovered"] is True else "fell"
+    return {True: "recovered", False: "never recovered", None: "-"}[row["recovered"]]
 
 
 def report(rows: list[dict], spec: Spec, out_dir=None, plots: bool = True) -> dict:
@@ -859,16 +888,24 @@ def make_plots(rows, ctrls, spec: Spec, out_dir: Path, fr: list) -> list:
                 if inside:
                     cx.append(e + bin_w / 2)
                     cy.append(100.0 * sum(r["success"] for r in inside) / len(inside))
-            (line,) = ax.plot(cx, cy, marker="o", ms=3, label=c)
+            (line,) = ax.plot(cx, cy, marker="o", ms=3, label=CONTROLLER_NAMES.get(c, c))
             if marks and marks.get(c) is not None:
-                ax.axvline(marks[c], color=line.get_color(), ls="--", lw=1)
+                ax.axvline(
+                    marks[c], color=line.get_color(), ls="--", lw=1, label=f"frontier, {CONTROLLER_NAMES.get(c, c)}"
+                )
         if marks:
-            ax.axhline(spec.frontier.success_pct, color="grey", ls=":", lw=1)
+            ax.axhline(
+                spec.frontier.success_pct,
+                color="grey",
+                ls=":",
+                lw=1,
+                label=f"{spec.frontier.success_pct:g} % success: a bin's pass mark (with >= {spec.frontier.min_runs} runs)",
+            )
         ax.set_xlabel(xlabel)
         ax.set_ylabel("success, % of runs")
         ax.set_ylim(-5, 105)
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize=7, loc="lower left")
         ax.set_title(f"{Path(spec.path).stem}: {len(rows) // max(1, len(ctrls))} cases, seed {spec.seed}")
         fig.tight_layout()
         p = out_dir / fname
@@ -877,7 +914,7 @@ def make_plots(rows, ctrls, spec: Spec, out_dir: Path, fr: list) -> list:
         paths.append(p)
 
     marks = {e["controller"]: e["frontier_slope_deg"] for e in fr}
-    success_against("slope_deg", "slope, deg (dashed: frontier)", "success_vs_slope.png", spec.frontier.bin_deg, marks)
+    success_against("slope_deg", "slope, deg", "success_vs_slope.png", spec.frontier.bin_deg, marks)
     success_against("max_model_error_pct", "largest |model error|, %", "success_vs_model_error.png", 2.5)
     if any(r["friction"] is not None for r in rows):  # the MuJoCo world's ground friction
         success_against("friction", "ground sliding friction", "success_vs_friction.png", 0.1)
@@ -891,7 +928,7 @@ def make_plots(rows, ctrls, spec: Spec, out_dir: Path, fr: list) -> list:
             for c in ctrls:
                 vals = [r[k] for r in rows if r["controller"] == c and r[k] is not None and not r["fell"]]
                 if vals:
-                    ax.hist(vals, bins=edges, alpha=0.5, label=c)
+                    ax.hist(vals, bins=edges, alpha=0.5, label=CONTROLLER_NAMES.get(c, c))
             ax.set_xlabel(k)
             ax.grid(alpha=0.3)
         axes[0][0].set_ylabel("runs (not fallen)")
