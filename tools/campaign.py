@@ -899,7 +899,8 @@ def make_plots(rows, ctrls, spec: Spec, out_dir: Path, fr: list) -> list:
                 color="grey",
                 ls=":",
                 lw=1,
-                label=f"{spec.frontier.success_pct:g} % success: a bin's pass mark (with >= {spec.frontier.min_runs} runs)",
+                label=f"{spec.frontier.success_pct:g} % success: a bin's pass mark "
+                f"(with >= {spec.frontier.min_runs} runs)",
             )
         ax.set_xlabel(xlabel)
         ax.set_ylabel("success, % of runs")
