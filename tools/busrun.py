@@ -127,6 +127,33 @@ def default_out_dir(scenario: str, mode: str, root: str | Path = "runs") -> Path
     return out
 
 
+#: in a run directory while its run has not finished: created when the run starts, removed when its
+#: info.json is written; left behind by an interrupted run (Ctrl-C, a kill), whose log ends mid-run
+PARTIAL_NAME = "PARTIAL"
+
+
+def _start_partial(out: Path) -> None:
+    (out / PARTIAL_NAME).write_text(
+        "started and not finished: interrupted (Ctrl-C or a kill) unless it is still running; the bus log "
+        "ends mid-run, no info.json\n"
+    )
+
+
+def _write_info(out: Path, info: dict) -> None:
+    """info.json, and the run no longer partial."""
+    (out / "info.json").write_text(json.dumps(info, indent=2, default=str))
+    (out / PARTIAL_NAME).unlink(missing_ok=True)
+
+
+def partial_reason(run_dir: str | Path) -> str | None:
+    """Why ``run_dir`` holds a partial run (its PARTIAL marker's text), or None."""
+    f = Path(run_dir) / PARTIAL_NAME
+    try:
+        return f.read_text().strip() or "interrupted"
+    except OSError:
+        return None
+
+
 def default_timeout(duration_s: float, realtime: bool) -> float:
     return 2.0 * duration_s + 30.0 if realtime else max(120.0, 20.0 * duration_s)
 
@@ -265,6 +292,7 @@ def run_over_bus(
     timeout = default_timeout(sc.duration_s, realtime) if timeout is None else float(timeout)
     out = Path(out_dir) if out_dir is not None else default_out_dir(sc.name, mode)
     out.mkdir(parents=True, exist_ok=True)
+    _start_partial(out)
     py = sys.executable
     bargs = bus_args(cfg)
     rt = ["--realtime"] if realtime else []
@@ -333,7 +361,7 @@ def run_over_bus(
                     )
                 errors.append(why)
                 info["stderr_tail"] = {"sim": _tail(sim.stderr)}
-                (out / "info.json").write_text(json.dumps(info, indent=2, default=str))
+                _write_info(out, info)
                 raise RunError(why, info)
             info["sim_ready_s"] = round(time.monotonic() - t0, 3)
             if imu != "twip":
@@ -382,7 +410,7 @@ def run_over_bus(
         errors.append("twip-fw printed no status line")
     info["stderr_tail"] = {n: _tail(p.stderr) for n, p in procs.items()}
     if logger is None:
-        (out / "info.json").write_text(json.dumps(info, indent=2, default=str))
+        _write_info(out, info)
         return None, info
     rec = None
     try:
@@ -404,7 +432,7 @@ def run_over_bus(
         errors.append(comp.message() + _drop_hint(comp, info.get("recorder") or {}))
     elif rec is not None and rec.n == 0:
         errors.append(f"the bus log holds no tick ({logger.frames} frames)")
-    (out / "info.json").write_text(json.dumps(info, indent=2, default=str))
+    _write_info(out, info)
     if rec is None or rec.n == 0 or not comp.complete:
         # no metrics from a record that is missing or may be incomplete (docs/record.md)
         raise RunError("; ".join(errors), info)

@@ -146,16 +146,58 @@ def add_subparser(sub) -> None:
     d.set_defaults(func=_do_demo)
 
 
-def _counted(runner, bar):
-    """``runner`` that names each run on the progress bar and advances it when the run is done."""
+def _counted(runner, bar, done: list | None = None):
+    """``runner`` that names each run on the progress bar and advances it when the run is done;
+    ``done`` collects each finished run's (scenario, mode, record)."""
 
     def run(sc, mode):
         bar.note(f"{sc.name} {mode}")
         rec = runner(sc, mode)
         bar.update(1)
+        if done is not None:
+            done.append((sc, mode, rec))
         return rec
 
     return run
+
+
+def _interrupted(args, sc, done, runner, robot, n_runs: int) -> None:
+    """Ctrl-C: the rows of the runs that finished, and the interrupted run's folder (marked PARTIAL)."""
+    from . import metrics as M
+    from .busrun import partial_reason
+    from .compare import format_table
+
+    res = {
+        "scenario": sc.name,
+        "slope_deg": sc.slope_deg,
+        "speed_mps": sc.speed_mps,
+        "friction": sc.friction,
+        "seed": sc.seed,
+        "world": args.world,
+        "interrupted": True,
+    }
+    if args.config:
+        res["config"] = args.config[0]
+    by_slope: dict = {}
+    for v, mode, rec in done:
+        by_slope.setdefault(v.slope_deg, {})[mode] = M.compute(rec, v, robot)
+    if sc.variants:
+        res["variants"] = [{"slope_deg": k, "results": r} for k, r in by_slope.items()]
+    else:
+        res["results"] = by_slope.get(sc.slope_deg, {})
+    partial = [d for d in getattr(runner, "out_dirs", []) if partial_reason(d) is not None]
+    res["partial_runs"] = partial
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        if done:
+            print(format_table(res))
+        print(f"interrupted: {len(done)} of {n_runs} runs finished" + (", their rows above" if done else ""))
+        for d in partial:
+            print(f"partial run: {d} (marked PARTIAL: twip export refuses it without --partial)")
+        if isinstance(runner, BusRunner):
+            print(runs_line(runner.out_dirs))
+    sys.stdout.flush()
 
 
 def _n_runs(sc, n_modes: int) -> int:
@@ -379,8 +421,13 @@ def _do_compare(args) -> int:
             raise UsageError("--mcap: the MCAP is written from a run's bus log: choose --bus udp or socketcan")
         runner.mcap = True
     modes = _modes(args.controllers)
-    with Progress(_n_runs(sc, len(modes)), desc=f"compare {sc.name}", unit="run", quiet=args.json) as bar:
-        res = compare(sc, _counted(runner, bar), modes, plot_dir=args.plot, robot=robot)
+    done: list = []
+    try:
+        with Progress(_n_runs(sc, len(modes)), desc=f"compare {sc.name}", unit="run", quiet=args.json) as bar:
+            res = compare(sc, _counted(runner, bar, done), modes, plot_dir=args.plot, robot=robot)
+    except KeyboardInterrupt:
+        _interrupted(args, sc, done, runner, robot, _n_runs(sc, len(modes)))
+        raise
     res["world"] = args.world
     if args.mcap:
         res["mcap"] = runner.mcaps

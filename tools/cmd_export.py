@@ -34,6 +34,12 @@ def add_subparser(sub) -> None:
         "recorder's receive time) or auto (default: tick for lockstep runs, bus for real-time runs and logs "
         "without info.json); publish_time is always the receive time",
     )
+    p.add_argument(
+        "--partial",
+        action="store_true",
+        help="export an interrupted run too (its folder holds PARTIAL: the log ends mid-run, no info.json); "
+        "refused without it",
+    )
     p.add_argument("--json", action="store_true", help="print what was written as one JSON object (and no progress)")
     p.set_defaults(func=_do_export)
 
@@ -44,7 +50,7 @@ def _do_export(args) -> int:
     if args.mcap is None:
         raise UsageError("choose the output: --mcap [FILE] (MCAP, for Foxglove and PlotJuggler)")
     try:
-        s = export_mcap(args.run_dir, args.mcap or None, clock=args.clock, quiet=args.json)
+        s = export_mcap(args.run_dir, args.mcap or None, clock=args.clock, quiet=args.json, partial_ok=args.partial)
     except ExportError as e:
         raise UsageError(str(e)) from None
     if args.json:

@@ -35,6 +35,7 @@ import json
 import os
 import platform
 import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -467,11 +468,13 @@ def export_mcap(
     clock: str = "auto",
     quiet: bool = False,
     drives: Any = "run",
+    partial_ok: bool = False,
 ) -> ExportSummary:
     """Write the run's MCAP (default ``<RUN_DIR>/run.mcap``); returns what was written.
 
     ``drives``: ``"run"`` (from the run's command lines), None (twip) or a DriveConfig pair.
-    :raises ExportError: no log, an unreadable log or bad options.
+    ``partial_ok``: export a partial run too (an interrupted run's PARTIAL marker; refused otherwise).
+    :raises ExportError: no log, an unreadable log, a partial run or bad options.
     """
     from mcap.writer import CompressionType, Writer
 
@@ -480,7 +483,21 @@ def export_mcap(
     if clock not in CLOCKS:
         raise ExportError(f"--clock: one of {', '.join(CLOCKS)}, got {clock!r}")
     log_path, run_dir = find_log(run)
+    if run_dir is not None and not partial_ok:
+        from .busrun import PARTIAL_NAME, partial_reason
+
+        why = partial_reason(run_dir)
+        if why is not None:
+            raise ExportError(
+                f"RUN_DIR: {run_dir} is a partial run ({PARTIAL_NAME}: {why}); give --partial to export what it logged"
+            )
     info = _read_info(run_dir)
+    if run_dir is not None and not info and not quiet:
+        print(
+            f"twip export: warning: {run_dir} has no info.json (not a finished run of twip run or twip compare): "
+            "no metadata, the bus clock",
+            file=sys.stderr,
+        )
     if clock == "auto":
         clock = "tick" if info and info.get("realtime") is False else "bus"
     if drives == "run":
