@@ -44,5 +44,7 @@ format: $(STAMP)
 	$(PY) -m ruff check --fix .
 	$(PY) -m ruff format .
 
+# what the product writes here (out/: make demo's figures and out/runs/; runs/: twip run, compare,
+# faults, soak; campaign-out/: twip campaign) and the venv
 clean:
-	rm -rf $(VENV) $(OUT) .pytest_cache
+	rm -rf $(VENV) $(OUT) runs campaign-out .pytest_cache .hypothesis MUJOCO_LOG.TXT
