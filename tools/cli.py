@@ -63,16 +63,25 @@ GROUPS = (
 
 def _grouped(sub) -> str:
     """The commands' one-line helps under GROUPS' titles, for ``twip --help``."""
+    import shutil
+    import textwrap
+
     helps = {a.dest: a.help or "" for a in sub._choices_actions}
     width = max(len(n) for n in helps) + 2
+    cols = max(60, shutil.get_terminal_size((100, 24)).columns - 2)  # as argparse wraps
+
+    def entry(n, h):
+        return textwrap.fill(
+            h, cols, initial_indent=f"    {n:<{width}}", subsequent_indent=" " * (4 + width), break_on_hyphens=False
+        )
+
     lines = ["commands:"]
     for title, names in GROUPS:
         lines.append(f"  {title}:")
-        for n in names:
-            lines.append(f"    {n:<{width}}{helps.pop(n)}")
+        lines.extend(entry(n, helps.pop(n)) for n in names)
     if helps:  # a command no group names (a test holds GROUPS complete)
         lines.append("  other:")
-        lines.extend(f"    {n:<{width}}{h}" for n, h in helps.items())
+        lines.extend(entry(n, h) for n, h in helps.items())
     return "\n".join(lines)
 
 
