@@ -301,8 +301,9 @@ class BusRunner:
             lat = st.get("lateness_us") or {}
             lines.append(
                 f"  {controller_name(st.get('mode', '?'))}: ended in {st.get('state', '?')}, lateness p99/max "
-                f"{lat.get('p99')}/{lat.get('max')} us, overruns {st.get('overruns')}, missed feedback "
-                f"{st.get('missed_feedback')}, skipped ticks {st.get('skipped_ticks')}"
+                f"{lat.get('p99')}/{lat.get('max')} us, overruns {pct_of_ticks(st.get('overruns'), st.get('ticks'))}, "
+                f"missed feedback {pct_of_ticks(st.get('missed_feedback'), st.get('ticks'))}, skipped ticks "
+                f"{st.get('skipped_ticks')}"
             )
         lines.append(timing_hint())
         return "\n".join(lines)
@@ -322,11 +323,19 @@ class BusRunner:
 def timing_hint(max_missed: int = RT_MAX_MISSED) -> str:
     """What overruns, missed feedback and skipped ticks of a real-time run mean, and when they matter."""
     return (
-        "  overruns: ticks whose work ran past the 2 ms period; missed feedback: ticks a device's answer came\n"
-        "  late (the last torques held); skipped: ticks the loop let go to catch up. On a shared machine tens\n"
-        f"  of each are its stalls, harmless while the run ends in BALANCING (FAULT after {max_missed} missed\n"
-        "  in a row here, 5 on a robot: --max-missed); docs/realtime.md"
+        "  overruns: ticks whose work ran past the 2 ms period; missed feedback: ticks without a device's\n"
+        "  answer in time (the last torques held); skipped: ticks let go to catch up. An idle machine with\n"
+        "  real-time priority gives about 0; a busy or shared one tens to thousands, and the result drifts\n"
+        "  from lockstep's (the same command without --realtime). The firmware faults after\n"
+        f"  {max_missed} missed in a row here (5 on a robot: --max-missed); docs/realtime.md"
     )
+
+
+def pct_of_ticks(n, ticks) -> str:
+    """``n`` and its share of ``ticks`` (" (1.2 % of ticks)"), for the real-time counters."""
+    if not n or not ticks:
+        return f"{n}"
+    return f"{n} ({100.0 * n / ticks:.1f} % of ticks)"
 
 
 def runs_line(out_dirs) -> str:

@@ -171,11 +171,14 @@ def status_lines(st: dict | None, realtime: bool, max_missed: int | None = None)
     e2e = st.get("e2e") or {}
     rej = sum(int(d.get("rejected", 0)) for d in e2e.values() if isinstance(d, dict))
     crc = sum(int(d.get("wrong_crc", 0)) for d in e2e.values() if isinstance(d, dict))
+    from .cmd_compare import pct_of_ticks
+
     fault = st.get("fault")
     lines = [
         f"firmware: {st.get('ticks')} ticks ({st.get('clock')}), ended in {st.get('state')}, "
         + ("no fault" if fault in (None, "none") else f"fault {fault}")
-        + f", overruns {st.get('overruns')}, missed feedback {st.get('missed_feedback')}, "
+        + f", overruns {pct_of_ticks(st.get('overruns'), st.get('ticks'))}, missed feedback "
+        f"{pct_of_ticks(st.get('missed_feedback'), st.get('ticks'))}, "
         f"e2e rejected {rej} (crc {crc})"
     ]
     if realtime or lat.get("n"):
