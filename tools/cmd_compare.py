@@ -338,13 +338,28 @@ def pct_of_ticks(n, ticks) -> str:
     return f"{n} ({100.0 * n / ticks:.1f} % of ticks)"
 
 
+def _size_mb(d: str) -> float:
+    total = 0
+    for root, _, files in os.walk(d):
+        for f in files:
+            try:
+                total += os.path.getsize(os.path.join(root, f))
+            except OSError:
+                pass
+    return total / 1e6
+
+
 def runs_line(out_dirs) -> str:
-    """Where a command's run folders went."""
+    """Where a command's run folders went, and the disk they take."""
     if not out_dirs:
         return ""
     parents = sorted({os.path.dirname(d) or "." for d in out_dirs})
-    return f"run folders ({len(out_dirs)}, in {', '.join(p + '/' for p in parents)}): " + ", ".join(
-        os.path.basename(d) for d in out_dirs
+    names = [os.path.basename(d) for d in out_dirs]
+    listed = ", ".join(names) if len(names) <= 3 else f"{names[0]} ... {names[-1]}"
+    mb = sum(_size_mb(d) for d in out_dirs)
+    return (
+        f"run folders: {len(names)} in {', '.join(p + '/' for p in parents)} ({listed}), {mb:.0f} MB "
+        "on disk (make clean removes runs/ and out/)"
     )
 
 
