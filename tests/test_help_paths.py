@@ -112,3 +112,12 @@ def test_check_takes_config_and_keeps_the_positional(capsys):
     assert capsys.readouterr().out == by_option and by_option.startswith(f"{example}: ok")
     assert cli.main(["check"]) == 2
     assert "twip check --config FILE" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("prog", ["twip", "twip-fw", "twip-sim"])
+def test_no_help_text_shows_rst_markup(prog):
+    parser = dict(_parsers())[prog]
+    marked = [
+        f"{where}: {text[:60]}" for where, text in _texts(parser, prog) if re.search(r"``|:(mod|func|class):`", text)
+    ]
+    assert marked == []

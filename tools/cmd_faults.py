@@ -24,7 +24,7 @@ from firmware_py.params import ControllerParams
 from sim_bus.scenarios import build
 
 from .busopts import BUS_CHOICES
-from .errors import UsageError
+from .errors import UsageError, plain
 
 # python-can, the DBC and the runs (tools.busrun) are imported where the runs and the log reading are:
 # twip's parser imports this module
@@ -287,7 +287,7 @@ def add_subparser(sub) -> None:
     p = sub.add_parser(
         "faults",
         help="run the fault matrix in lockstep and print the reliability table",
-        description=__doc__.split("\n\n")[0],
+        description=plain(__doc__),
     )
     p.add_argument("--quick", action="store_true", help="one severity per fault (about half the runs)")
     p.add_argument("--scenarios", default="climb,standstill", help="climb, standstill or both (default)")

@@ -10,14 +10,14 @@ import json
 import math
 
 from .busopts import BUS_CHOICES
-from .errors import UsageError
+from .errors import UsageError, plain
 
 
 def add_subparser(sub) -> None:
     p = sub.add_parser(
         "soak",
         help="hours of climb and standstill in lockstep with random faults; memory and record checked",
-        description=__doc__.split("\n\n")[0],
+        description=plain(__doc__),
     )
     g = p.add_mutually_exclusive_group()
     g.add_argument("--hours", type=float, help="simulated hours (default 1)")

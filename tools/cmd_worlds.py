@@ -27,7 +27,7 @@ from dataclasses import replace
 
 from firmware_py.params import MODES
 
-from .errors import UsageError
+from .errors import UsageError, plain
 
 # numpy, the plant and MuJoCo are imported in the functions that use them: twip's parser imports this module
 
@@ -509,7 +509,7 @@ def add_subparser(sub) -> None:
     p = sub.add_parser(
         "worlds",
         help="the analytic plant against the MuJoCo world: cross-check, contact scenarios, speed",
-        description=__doc__.split("\n\n")[0] + " See docs/worlds.md. With no part named, all of them.",
+        description=plain(__doc__) + " With no part named, all of them.",
     )
     p.add_argument("--crosscheck", action="store_true", help="open- and closed-loop cross-check, static pitch")
     p.add_argument("--scenarios", action="store_true", help="the contact scenarios, three controllers")

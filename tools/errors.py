@@ -6,3 +6,12 @@ from __future__ import annotations
 
 class UsageError(Exception):
     """Bad input from the user: printed as one line, exit code 2."""
+
+
+def plain(doc: str) -> str:
+    """A docstring's first paragraph as --help prints it: without RST markup (``x``, :mod:`x`)."""
+    import re
+
+    text = doc.split("\n\n")[0]
+    text = re.sub(r":(?:mod|func|class|meth|attr):`~?([^`]+)`", r"\1", text)
+    return text.replace("``", "")
