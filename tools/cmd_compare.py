@@ -54,6 +54,15 @@ def check_world(world: str, sc) -> None:
         raise UsageError(f"scenario {sc.name!r} has contact ground (ice, kerbs, rough): give --world mujoco")
 
 
+def add_runs_arg(p, default: str = "runs, or PLOT_DIR/runs with --plot") -> None:
+    p.add_argument(
+        "--runs",
+        metavar="DIR",
+        help=f"where each bus run's folder goes (its bus log, info.json, the programs' output; about 60 MB "
+        f"a run; default {default}); the folders are listed at the end",
+    )
+
+
 def add_subparser(sub) -> None:
     p = sub.add_parser(
         "compare",
@@ -79,6 +88,7 @@ def add_subparser(sub) -> None:
         "auto (default: vcan0 where it is up, else udp)",
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    add_runs_arg(p)
     p.add_argument(
         "--mcap",
         action="store_true",
@@ -132,19 +142,62 @@ def add_subparser(sub) -> None:
         "(default auto: vcan0 where it is up, else udp_multicast; about 10 s per run)",
     )
     d.add_argument("--scenarios", help="comma-separated subset of the scenarios (default: all)")
+    add_runs_arg(d, "PLOT_DIR/runs")
     d.set_defaults(func=_do_demo)
 
 
-def _counted(runner, bar):
-    """``runner`` that names each run on the progress bar and advances it when the run is done."""
+def _counted(runner, bar, done: list | None = None):
+    """``runner`` that names each run on the progress bar and advances it when the run is done;
+    ``done`` collects each finished run's (scenario, mode, record)."""
 
     def run(sc, mode):
         bar.note(f"{sc.name} {mode}")
         rec = runner(sc, mode)
         bar.update(1)
+        if done is not None:
+            done.append((sc, mode, rec))
         return rec
 
     return run
+
+
+def _interrupted(args, sc, done, runner, robot, n_runs: int) -> None:
+    """Ctrl-C: the rows of the runs that finished, and the interrupted run's folder (marked PARTIAL)."""
+    from . import metrics as M
+    from .busrun import partial_reason
+    from .compare import format_table
+
+    res = {
+        "scenario": sc.name,
+        "slope_deg": sc.slope_deg,
+        "speed_mps": sc.speed_mps,
+        "friction": sc.friction,
+        "seed": sc.seed,
+        "world": args.world,
+        "interrupted": True,
+    }
+    if args.config:
+        res["config"] = args.config[0]
+    by_slope: dict = {}
+    for v, mode, rec in done:
+        by_slope.setdefault(v.slope_deg, {})[mode] = M.compute(rec, v, robot)
+    if sc.variants:
+        res["variants"] = [{"slope_deg": k, "results": r} for k, r in by_slope.items()]
+    else:
+        res["results"] = by_slope.get(sc.slope_deg, {})
+    partial = [d for d in getattr(runner, "out_dirs", []) if partial_reason(d) is not None]
+    res["partial_runs"] = partial
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        if done:
+            print(format_table(res))
+        print(f"interrupted: {len(done)} of {n_runs} runs finished" + (", their rows above" if done else ""))
+        for d in partial:
+            print(f"partial run: {d} (marked PARTIAL: twip export refuses it without --partial)")
+        if isinstance(runner, BusRunner):
+            print(runs_line(runner.out_dirs))
+    sys.stdout.flush()
 
 
 def _n_runs(sc, n_modes: int) -> int:
@@ -207,17 +260,20 @@ class BusRunner:
         self.world = world
         self.records: list[dict] = []
         self.statuses: list[dict] = []
+        self.out_dirs: list[str] = []  # every run's folder, in order (listed at the end)
         self.mcap = False  # also write each run's MCAP (twip export) into its run directory
         self.mcaps: list[str] = []
 
     def __call__(self, sc, mode):
         from .busrun import default_out_dir, run_over_bus
 
+        out_dir = default_out_dir(sc.name, mode, self.runs_dir)
+        self.out_dirs.append(str(out_dir))
         rec, info = run_over_bus(
             sc,
             mode,
             bus=self.bus,
-            out_dir=default_out_dir(sc.name, mode, self.runs_dir),
+            out_dir=out_dir,
             drives=self.drives,
             imu=self.imu,
             config=self.config,
@@ -237,16 +293,20 @@ class BusRunner:
         return rec
 
     def timing_summary(self) -> str:
-        """Real time: each run's loop figures, one line (docs/realtime.md)."""
-        parts = []
+        """Real time: each run's loop figures, a line each, and what they mean (docs/realtime.md)."""
+        from .legend import controller_name
+
+        lines = ["real time, per run:"]
         for st in self.statuses:
             lat = st.get("lateness_us") or {}
-            parts.append(
-                f"{st.get('mode', '?')}: {st.get('state', '?')}, lateness p99/max {lat.get('p99')}/"
-                f"{lat.get('max')} us, "
-                f"missed feedback {st.get('missed_feedback')}, skipped {st.get('skipped_ticks')}"
+            lines.append(
+                f"  {controller_name(st.get('mode', '?'))}: ended in {st.get('state', '?')}, lateness p99/max "
+                f"{lat.get('p99')}/{lat.get('max')} us, overruns {pct_of_ticks(st.get('overruns'), st.get('ticks'))}, "
+                f"missed feedback {pct_of_ticks(st.get('missed_feedback'), st.get('ticks'))}, skipped ticks "
+                f"{st.get('skipped_ticks')}"
             )
-        return "real time: " + "; ".join(parts)
+        lines.append(timing_hint())
+        return "\n".join(lines)
 
     def summary(self, since: int = 0) -> str:
         """One line on the records of the runs since run ``since``."""
@@ -258,6 +318,49 @@ class BusRunner:
             f"records: {ok} of {len(rs)} runs complete, {logged:,} frames logged = frames sent "
             f"(per message, against the nodes' counters), kernel drops {drops}"
         )
+
+
+def timing_hint(max_missed: int = RT_MAX_MISSED) -> str:
+    """What overruns, missed feedback and skipped ticks of a real-time run mean, and when they matter."""
+    return (
+        "  overruns: ticks whose work ran past the 2 ms period; missed feedback: ticks without a device's\n"
+        "  answer in time (the last torques held); skipped: ticks let go to catch up. An idle machine with\n"
+        "  real-time priority gives about 0; a busy or shared one tens to thousands, and the result drifts\n"
+        "  from lockstep's (the same command without --realtime). The firmware faults after\n"
+        f"  {max_missed} missed in a row here (5 on a robot: --max-missed); docs/realtime.md"
+    )
+
+
+def pct_of_ticks(n, ticks) -> str:
+    """``n`` and its share of ``ticks`` (" (1.2 % of ticks)"), for the real-time counters."""
+    if not n or not ticks:
+        return f"{n}"
+    return f"{n} ({100.0 * n / ticks:.1f} % of ticks)"
+
+
+def _size_mb(d: str) -> float:
+    total = 0
+    for root, _, files in os.walk(d):
+        for f in files:
+            try:
+                total += os.path.getsize(os.path.join(root, f))
+            except OSError:
+                pass
+    return total / 1e6
+
+
+def runs_line(out_dirs) -> str:
+    """Where a command's run folders went, and the disk they take."""
+    if not out_dirs:
+        return ""
+    parents = sorted({os.path.dirname(d) or "." for d in out_dirs})
+    names = [os.path.basename(d) for d in out_dirs]
+    listed = ", ".join(names) if len(names) <= 3 else f"{names[0]} ... {names[-1]}"
+    mb = sum(_size_mb(d) for d in out_dirs)
+    return (
+        f"run folders: {len(names)} in {', '.join(p + '/' for p in parents)} ({listed}), {mb:.0f} MB "
+        "on disk (make clean removes runs/ and out/)"
+    )
 
 
 def _runner(
@@ -303,7 +406,7 @@ def _do_compare(args) -> int:
         seed=args.seed,
     )
     check_world(args.world, sc)
-    runs_dir = os.path.join(args.plot, "runs") if args.plot else "runs"
+    runs_dir = args.runs or (os.path.join(args.plot, "runs") if args.plot else "runs")
     from hal.drives import DRIVE_DESTS, configs_from_args
 
     try:
@@ -342,8 +445,13 @@ def _do_compare(args) -> int:
             raise UsageError("--mcap: the MCAP is written from a run's bus log: choose --bus udp or socketcan")
         runner.mcap = True
     modes = _modes(args.controllers)
-    with Progress(_n_runs(sc, len(modes)), desc=f"compare {sc.name}", unit="run", quiet=args.json) as bar:
-        res = compare(sc, _counted(runner, bar), modes, plot_dir=args.plot, robot=robot)
+    done: list = []
+    try:
+        with Progress(_n_runs(sc, len(modes)), desc=f"compare {sc.name}", unit="run", quiet=args.json) as bar:
+            res = compare(sc, _counted(runner, bar, done), modes, plot_dir=args.plot, robot=robot)
+    except KeyboardInterrupt:
+        _interrupted(args, sc, done, runner, robot, _n_runs(sc, len(modes)))
+        raise
     res["world"] = args.world
     if args.mcap:
         res["mcap"] = runner.mcaps
@@ -364,6 +472,8 @@ def _do_compare(args) -> int:
             print(f"figures in {args.plot}/")
         if args.mcap:
             print("mcap: " + ", ".join(runner.mcaps))
+        if isinstance(runner, BusRunner):
+            print(runs_line(runner.out_dirs))
     return 0
 
 
@@ -386,6 +496,7 @@ def _compare_sets(args, sc, sets, runs_dir, timing) -> int:
     }
     all_records = {}
     summaries = []
+    out_dirs: list[str] = []
     for label, checked in zip(labels, sets):
         runner = _runner(args.bus, os.path.join(runs_dir, label), None, "twip", checked, timing, args.world)
         results, records = run_modes(sc, runner, _modes(args.controllers), robot=checked.fw.robot)
@@ -393,6 +504,7 @@ def _compare_sets(args, sc, sets, runs_dir, timing) -> int:
         if isinstance(runner, BusRunner):
             entry["records"] = runner.records
             summaries.append(f"[{label}] {runner.summary()}")
+            out_dirs += runner.out_dirs
         res["sets"].append(entry)
         for mode, rec in records.items():
             all_records[f"{label}: {mode}"] = rec
@@ -408,6 +520,8 @@ def _compare_sets(args, sc, sets, runs_dir, timing) -> int:
             print(line)
         if args.plot:
             print(f"figures in {args.plot}/")
+        if out_dirs:
+            print(runs_line(out_dirs))
     return 0
 
 
@@ -415,7 +529,7 @@ def _do_demo(args) -> int:
     from .compare import compare, format_table
 
     results = []
-    runner = _runner(args.bus, os.path.join(args.plot, "runs"))
+    runner = _runner(args.bus, args.runs or os.path.join(args.plot, "runs"))
     names = list(BUILDERS)
     if args.scenarios:
         names = [n.strip() for n in args.scenarios.split(",") if n.strip()]
@@ -431,13 +545,20 @@ def _do_demo(args) -> int:
             n0 = len(getattr(runner, "records", ()))
             res = compare(sc, _counted(runner, bar), MODES, plot_dir=args.plot)
             results.append(res)
-            lines = [format_table(res)]
+            lines = [format_table(res, legend=False)]
             if isinstance(runner, BusRunner):
                 res["records"] = runner.records[n0:]
                 lines.append(runner.summary(n0))
             lines.append(f"({time.perf_counter() - t0:.1f} s)\n")
             _say(bar, "\n".join(lines))
+    from .compare import shown_headers
+    from .legend import legend
+
+    headers = list(dict.fromkeys(h for r in results for h in shown_headers(r)))
+    print(legend(headers))
     print(f"figures in {args.plot}/")
+    if isinstance(runner, BusRunner):
+        print(runs_line(runner.out_dirs))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)
