@@ -98,7 +98,9 @@ def _run_and_kill(tmp_path, victim: str, realtime: bool, transport: str):
             # the firmware's device wait starts when the simulator is up (as twip run does): in the
             # emulated machine of make test-vcan its start takes longer than the 10 s wait
             assert pg.wait_line("sim", '{"ready"', 600.0), "twip-sim never said it was ready"
-            procs["fw"] = pg.start("fw", [py, "-m", "firmware_py.main", *rt, "--max-missed", "100", *bus_args(cfg)])
+            procs["fw"] = pg.start(
+                "fw", [py, "-m", "firmware_py.main", "--json", *rt, "--max-missed", "100", *bus_args(cfg)]
+            )
             # killed once the firmware has balanced 4 s of ticks: never after a fixed wait (in the
             # emulated machine of make test-vcan the two programs take half a minute to start)
             wait_balancing(cfg, min_ticks=2000, procs=list(procs.values()))

@@ -138,6 +138,8 @@ def test_compare_table_of_several_robot_files():
         "sets": [{"label": "case-a", "results": {"pid": m}}, {"label": "case-b", "results": {"pid": m}}],
     }
     lines = format_table(res).splitlines()
-    assert [ln.split()[:2] for ln in lines[3:]] == [["case-a", "pid"], ["case-b", "pid"]]
+    # one row per robot file and controller (the controller's printed name), then the legend
+    assert [ln.split()[:2] for ln in lines[3:5]] == [["case-a", "PID"], ["case-b", "PID"]]
+    assert lines[5].startswith("legend"), lines[5:]
     assert "track RMSE m/s" in lines[1] and "peak pitch deg" in lines[1]
     assert "heading deg" not in lines[1]  # a column empty in every row is left out

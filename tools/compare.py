@@ -148,7 +148,7 @@ def format_table(result: dict, legend: bool = True) -> str:
     lines.append(fmt_row(head))
     lines.append(fmt_row(["-" * w for w in widths]))
     lines.extend(fmt_row(r) for r in body)
-    if "sets" in result:
+    if "sets" in result and all(st.get("config") for st in result["sets"]):
         lines.append("robot files: " + ", ".join(f"{st['label']} = {st['config']}" for st in result["sets"]))
     if legend:
         lines.append(legend_text([h for _, h, _ in cols], shown_modes(result)))
