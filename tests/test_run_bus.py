@@ -129,8 +129,11 @@ def test_procs_wall_timeout():
 
 def test_procs_orchestrator_sigint_and_sigterm(tmp_path):
     """A real orchestrator process interrupted by SIGINT (Ctrl-C) or SIGTERM stops its children."""
+    # SIGINT as a terminal's Ctrl-C delivers it: a process started from a background job (make test &,
+    # a CI runner) inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler
     script = textwrap.dedent(f"""
-        import sys, time
+        import signal, sys, time
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         sys.path.insert(0, {str(REPO)!r})
         from tools.procs import ProcessGroup
         with ProcessGroup(grace_s=0.5) as pg:
