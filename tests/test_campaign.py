@@ -259,7 +259,15 @@ def test_a_killed_campaign_resumes_with_no_run_lost_or_run_twice(tmp_path, how):
     out = tmp_path / "out"
     argv = [*TWIP, "campaign", str(spec_path), "--workers", "2", "--out", str(out), "--json"]
     proc = subprocess.Popen(
-        argv, cwd=tmp_path, env=twip_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True
+        argv,
+        cwd=tmp_path,
+        env=twip_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+        # SIGINT as a terminal's Ctrl-C delivers it, even where this test runs in a background job
+        # (which inherits SIGINT ignored: Python then installs no KeyboardInterrupt handler)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         _wait_lines(out / "runs.jsonl", 6, proc)
