@@ -179,10 +179,13 @@ KINDS = ("alone", "live", "live+client")
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["probe"]:
-        if len(argv) != 2:
-            print("usage: python -m tools.live_speed probe WS_URL", file=sys.stderr)
+        wait = "--wait" in argv[2:]
+        if len(argv) not in (2, 3) or (len(argv) == 3 and not wait):
+            print("usage: python -m tools.live_speed probe WS_URL [--wait]", file=sys.stderr)
             return 2
         try:
+            if wait:  # started ahead, connects when a line comes on standard input (tests/test_live.py)
+                sys.stdin.readline()
             probe(argv[1])
         except KeyboardInterrupt:
             pass
