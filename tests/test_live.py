@@ -213,7 +213,10 @@ def test_live_on_a_lockstep_run_leaves_it_untouched(tmp_path):
             if told:
                 adv2 = {json.loads(x)["advertised"] for x in list(late_lines) if x.startswith('{"advertised"')}
                 got2 = {json.loads(x)["first"] for x in list(late_lines) if x.startswith('{"first"')}
-                if adv2 and adv2 <= got2:
+                adv1 = {json.loads(x)["advertised"] for x in list(lines) if x.startswith('{"advertised"')}
+                got1 = {json.loads(x)["first"] for x in list(lines) if x.startswith('{"first"')}
+                # both clients have a message on every channel (the wall-clock heartbeats come last)
+                if adv2 and adv2 <= got2 and adv1 <= got1:
                     os.kill(late.pid, signal.SIGKILL)
                     os.kill(probe.pid, signal.SIGKILL)
                     killed_at = max(ticks)
