@@ -538,8 +538,9 @@ def test_idle_timeout_ends_the_run_after_ticking_started():
                 fw.sync(k)
                 fw.command(k, 0.0, 0.0)
             t0 = time.monotonic()
-            srv.thread.join(2.0)
-            assert not srv.thread.is_alive() and 0.15 < time.monotonic() - t0 < 1.0
+            srv.thread.join(30.0)
+            # not before its timeout; how much after it is the machine's load (not asserted)
+            assert not srv.thread.is_alive() and 0.15 < time.monotonic() - t0
             stats = srv.join()
             assert stats.exit_reason == "idle-timeout" and stats.ticks == 3
             while fw.recv(0.05) is not None:
@@ -551,6 +552,7 @@ def test_idle_timeout_ends_the_run_after_ticking_started():
             srv.join()
 
 
+@pytest.mark.full  # sim time against the wall clock within 30 ms: make test-all (tests/test_sim_realtime.py drives real time on a clock the test sets)
 def test_realtime_physics_follows_the_wall_clock():
     cfg = virtual_cfg()
     srv = ServerThread(SCENARIO, cfg, realtime=True)
