@@ -254,6 +254,7 @@ def test_cli_bad_sections(capsys):
 
 @pytest.mark.slow
 @pytest.mark.bus
+@pytest.mark.full  # a benchmark (real-time cases included): its pieces are tested above one by one
 def test_cli_quick_everything(capsys):
     """The whole ``twip bench --quick``, processes included (about a minute)."""
     rc, out = twip(["bench", "--quick", "--json"], capsys)

@@ -67,7 +67,9 @@ def both(name, modes, tmp_path, transport):
     return out
 
 
-@pytest.mark.parametrize("transport", ["udp", SOCKETCAN_LONG])
+#: the whole climb and standstill over udp: make test-all (make test runs the bus in lockstep in
+#: test_two_lockstep_runs_with_the_same_seed_are_identical and tests/test_run_bus.py)
+@pytest.mark.parametrize("transport", [pytest.param("udp", marks=pytest.mark.full), SOCKETCAN_LONG])
 def test_climb_over_bus_agrees_and_keeps_the_ordering(tmp_path, transport):
     r = both("ramp-climb", MODES, tmp_path, transport)
     for m, (bus, ref, info) in r.items():
@@ -84,7 +86,7 @@ def test_climb_over_bus_agrees_and_keeps_the_ordering(tmp_path, transport):
     assert ndob["velocity_rmse_mps"] >= pid["velocity_rmse_mps"]
 
 
-@pytest.mark.parametrize("transport", ["udp", SOCKETCAN_LONG])
+@pytest.mark.parametrize("transport", [pytest.param("udp", marks=pytest.mark.full), SOCKETCAN_LONG])
 def test_standstill_over_bus_agrees_and_holds(tmp_path, transport):
     r = both("ramp-standstill", MODES, tmp_path, transport)
     for m, (bus, ref, _) in r.items():
@@ -150,7 +152,8 @@ def test_two_lockstep_runs_with_the_same_seed_are_identical(tmp_path, transport)
     assert c["ImuMotion"] != a["ImuMotion"]
 
 
-@pytest.mark.parametrize("transport", ["udp", SOCKETCAN_LONG])  # socketcan: lockstep, long in the VM
+# udp: real time, its trip timed on the wall clock: make test-all; socketcan: lockstep, long in the VM
+@pytest.mark.parametrize("transport", [pytest.param("udp", marks=pytest.mark.full), SOCKETCAN_LONG])
 def test_killing_twip_fw_makes_the_drivers_drop_torque(tmp_path, transport):
     """SIGKILL twip-fw mid-run (real time): the simulated drivers' watchdog (100 ms) trips and the
     log shows it. Slack: these virtual machines stall a process for up to ~90 ms (measured), so

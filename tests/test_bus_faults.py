@@ -134,9 +134,19 @@ def test_killing_twip_sim_makes_the_firmware_fault_within_its_timeout(tmp_path, 
     assert cmds and all(c["MotorCmd_R_TorqueCmd"] == 0.0 for c in cmds)
 
 
-@pytest.mark.parametrize("transport", ["udp", SOCKETCAN_LONG])  # socketcan: lockstep, long in the VM
-def test_log_of_a_killed_run_is_complete_and_readable(tmp_path, transport):
-    paths = _run_and_kill(tmp_path, "fw", realtime=True, transport=transport)
+@pytest.mark.parametrize(
+    "transport, realtime",
+    [
+        # lockstep (the drives trip once no Sync came for a while): make test
+        pytest.param("udp", False, id="udp-lockstep"),
+        # real time, which a loaded machine may fault before the kill: make test-all
+        pytest.param("udp", True, id="udp", marks=pytest.mark.full),
+        # socketcan: lockstep, long in the VM
+        pytest.param(SOCKETCAN_LONG.values[0], True, id="socketcan", marks=SOCKETCAN_LONG.marks),
+    ],
+)
+def test_log_of_a_killed_run_is_complete_and_readable(tmp_path, transport, realtime):
+    paths = _run_and_kill(tmp_path, "fw", realtime=realtime, transport=transport)
     fr = frames(paths["candump"])
     blf = frames(paths["blf"])
     assert len(fr) > 10_000 and abs(len(blf) - len(fr)) <= 1

@@ -399,8 +399,11 @@ TOL = {"velocity_rmse_mps": 0.05, "max_velocity_drop_mps": 0.05, "standstill_dri
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "scenario,model",
-    [("ramp-climb", "AK80-9"), ("ramp-standstill", "AK80-9"), ("ramp-climb", "AK60-6")],
-    ids=["ramp-climb", "ramp-standstill", "ramp-climb-AK60-6"],
+    [
+        pytest.param("ramp-climb", "AK80-9", id="ramp-climb", marks=pytest.mark.full),
+        pytest.param("ramp-standstill", "AK80-9", id="ramp-standstill"),
+        pytest.param("ramp-climb", "AK60-6", id="ramp-climb-AK60-6", marks=pytest.mark.full),
+    ],
 )
 def test_cubemars_closed_loop_agrees_with_the_twip_drives(tmp_path, scenario, model):
     """Both programs with the same model (profile_args passes --drive-model), the simulator emulating
@@ -432,6 +435,7 @@ def test_cubemars_closed_loop_agrees_with_the_twip_drives(tmp_path, scenario, mo
 
 @pytest.mark.bus
 @pytest.mark.slow
+@pytest.mark.full  # real time: make test-all
 def test_killing_twip_fw_leaves_the_ak_motors_applying_their_last_torque(tmp_path):
     """SIGKILL of twip-fw in real time while BALANCING: nothing more is sent to the motors, so the last
     frame each motor got is the torque command of the last tick (no exit frame after it; its torque

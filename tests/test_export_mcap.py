@@ -189,6 +189,7 @@ def test_bad_input_is_named(tmp_path, capsys):
 
 @pytest.mark.slow
 @pytest.mark.bus
+@pytest.mark.full  # the whole climb: make test-all (the export itself: the synthetic log above)
 def test_a_recorded_climb_exports_as_mcap(tmp_path, capsys):
     """``twip run ramp-climb --mcap``: the recorded climb, read back and checked against cantools."""
     from tools import cli

@@ -37,7 +37,8 @@ TOL = {"velocity_rmse_mps": 0.10, "max_velocity_drop_mps": 0.10, "standstill_dri
 
 @pytest.mark.parametrize(
     "scenario, drives",
-    [("ramp-climb", DRIVES), ("ramp-standstill", DRIVES), ("ramp-climb", DRIVES_06)],
+    # both profiles in make test; the 0.5 climb in make test-all
+    [pytest.param("ramp-climb", DRIVES, marks=pytest.mark.full), ("ramp-standstill", DRIVES), ("ramp-climb", DRIVES_06)],
     ids=["climb-0.5", "standstill-0.5", "climb-0.6"],
 )
 def test_odrive_closed_loop_agrees_with_the_twip_drives(tmp_path, scenario, drives):
@@ -97,6 +98,7 @@ def _kill_run(tmp_path, sim_extra=(), drives=DRIVES):
     return after
 
 
+@pytest.mark.full  # real time, the trip timed on the wall clock: make test-all
 @pytest.mark.parametrize("drives", [DRIVES, DRIVES_06], ids=["0.5", "0.6"])
 def test_killing_twip_fw_trips_the_odrive_watchdog(tmp_path, drives):
     """With the watchdog on (timeout 100 ms, --watchdog-ms): the axis reports
@@ -113,6 +115,7 @@ def test_killing_twip_fw_trips_the_odrive_watchdog(tmp_path, drives):
         assert 0.05 <= tripped[0][0] <= 0.3, tripped[0]
 
 
+@pytest.mark.full  # real time: make test-all
 def test_without_its_watchdog_an_odrive_keeps_its_torque_when_twip_fw_dies(tmp_path):
     """ODrive's own default (enable_watchdog False): nothing stops the motor. The heartbeats go
     on showing CLOSED_LOOP_CONTROL without an error for the 1.5 s observed (docs/devices/odrive.md

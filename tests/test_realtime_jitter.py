@@ -11,7 +11,9 @@ from sim_bus.scenarios import build
 from tools import metrics
 from tools.busrun import run_over_bus
 
-pytestmark = [pytest.mark.bus, pytest.mark.slow]
+#: four whole climbs: make test-all; the fix itself (the estimator over the samples' own spacing)
+#: and the draws are tested in short form in tests/test_jitter.py
+pytestmark = [pytest.mark.bus, pytest.mark.slow, pytest.mark.full]
 
 
 def _climb(tmp_path, name, **kw):

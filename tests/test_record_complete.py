@@ -114,8 +114,9 @@ LOSSY = {"TWIP_CAPTURE_STALL": "3000:1.5", "TWIP_CAPTURE_RCVBUF": "65536"}
     "argv",
     [
         ["compare", "payload-longitudinal", "--controllers", "pid"],
-        ["demo", "--scenarios", "payload-longitudinal"],
-        ["faults", "--only", "none", "--scenarios", "climb"],
+        # the same check in each command: compare in make test, demo and faults in make test-all
+        pytest.param(["demo", "--scenarios", "payload-longitudinal"], marks=pytest.mark.full),
+        pytest.param(["faults", "--only", "none", "--scenarios", "climb"], marks=pytest.mark.full),
     ],
     ids=["compare", "demo", "faults"],
 )

@@ -27,7 +27,8 @@ BOUNDS = {
 }
 
 
-@pytest.mark.parametrize("scenario", ["ramp-climb", "ramp-standstill"])
+# each profile's standstill in make test, the climbs in make test-all
+@pytest.mark.parametrize("scenario", [pytest.param("ramp-climb", marks=pytest.mark.full), "ramp-standstill"])
 @pytest.mark.parametrize("imu", ["witmotion", "bno08x-rvc"])
 def test_serial_imu_closed_loop(tmp_path, imu, scenario):
     sc = build(scenario)

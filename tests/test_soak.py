@@ -9,7 +9,7 @@ import pytest
 
 from tools.soak import format_report, run_soak
 
-pytestmark = [pytest.mark.bus, pytest.mark.slow]
+pytestmark = [pytest.mark.bus, pytest.mark.slow, pytest.mark.full]  # make test-all
 
 
 def test_a_two_minute_soak(tmp_path):
