@@ -1,6 +1,8 @@
 # Two commands on a fresh machine with python3 (venv, pip), gcc and make:
 #   make demo   - create .venv, install, run the comparison of the three controllers
-#   make test   - create .venv, install, run the test suite
+#   make test   - create .venv, install, run the quick tier of the tests on every CPU (a few minutes)
+#   make test-all - the same, every test but the socketcan ones: the quick tier and the slower one
+#                 (the marker full: whole scenarios, real-time runs, benchmarks, the soak); CI runs it
 #   make lint   - ruff (lint and format check) and mypy (types), configured in pyproject.toml
 #   make test-vcan - the socketcan tests on vcan0: natively, or in a VM with Debian's kernel
 #   make check-install - the robot's install (no extras) in a fresh venv, run against the simulator
@@ -10,7 +12,7 @@ PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
 OUT    ?= out
 
-.PHONY: demo test test-vcan lint format venv clean check-install
+.PHONY: demo test test-all test-vcan lint format venv clean check-install
 
 venv: $(STAMP)
 
@@ -23,8 +25,14 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/twip demo --plot $(OUT)
 
+# pytest-xdist workers: auto is one per CPU; PYTEST_N=0 runs the tests in this one process
+PYTEST_N ?= auto
+# the socketcan tests are make test-vcan's; the slower tier (the marker full) is make test-all's
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(PYTEST_N) -m "not full and not socketcan"
+
+test-all: $(STAMP)
+	$(PY) -m pytest -q -n $(PYTEST_N) -m "not socketcan"
 
 # VCAN_SET=ci: without the long tests (CI); all: every socketcan test (default)
 VCAN_SET ?= all
