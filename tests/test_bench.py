@@ -107,6 +107,7 @@ def test_bench_alloc(rec):
     assert r["state"] == "BALANCING"
 
 
+@pytest.mark.full  # 36,000 recorded ticks: make test-all (test_bench_alloc measures the same in short form)
 def test_full_tick_leaves_no_heap_growth():
     """The measurement behind heap_growth_blocks, asserted: 4000 full ticks (gc on) after the
     counters have left the small-int cache (those updated every 50th tick pass 256 by tick 12,800)

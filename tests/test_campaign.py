@@ -252,8 +252,10 @@ def _wait_lines(path, n, proc, timeout_s=300.0):
     raise AssertionError(f"fewer than {n} rows in {path} after {timeout_s} s")
 
 
-# SIGKILL in make test; SIGINT (the parent cancels the pool) in make test-all
-@pytest.mark.parametrize("how", ["SIGKILL", pytest.param("SIGINT", marks=pytest.mark.full)])
+# 50 runs, killed and resumed: make test-all (make test resumes a store cut short in
+# test_resume_drops_a_line_cut_short_and_runs_that_task_again, and runs campaigns of a few runs)
+@pytest.mark.full
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGINT"])
 def test_a_killed_campaign_resumes_with_no_run_lost_or_run_twice(tmp_path, how):
     spec_path = short_spec(tmp_path, runs=50, controllers=("pid", "ndob"), duration=2.0)
     spec = C.load_spec(spec_path)

@@ -152,6 +152,7 @@ def test_all_present_and_at_their_rates(tmp_path, capsys):
 
 @pytest.mark.bus
 @pytest.mark.slow
+@pytest.mark.full  # make test-all (make test: all present, an ODrive in error, a wrong rate over the bus)
 def test_a_silent_drive_is_named(tmp_path, capsys):
     """DRV_L silenced from the start: the firmware waits for its heartbeat (no Sync ever), the doctor
     names DRV_L and says the answers to Sync are not expected without the firmware."""
@@ -166,6 +167,7 @@ def test_a_silent_drive_is_named(tmp_path, capsys):
 
 @pytest.mark.bus
 @pytest.mark.slow
+@pytest.mark.full  # make test-all (make test: all present, an ODrive in error, a wrong rate over the bus)
 def test_a_twip_drive_in_error_is_named_by_its_dbc_fault_bit(tmp_path, capsys):
     rc, rep = doctor_over_bus(tmp_path, capsys, sim_extra=["--fault", "drive-error:side=L,at=0.5"], min_tick=600)
     assert rc == 1

@@ -19,6 +19,7 @@ from tools.busrun import run_over_bus, speed_args
 pytestmark = pytest.mark.bus
 
 
+@pytest.mark.full  # three bus runs: make test-all (the options' argv and the PM QoS request are checked below)
 def test_polling_and_blocking_runs_record_the_same_run(tmp_path):
     sc = replace(build("ramp-climb"), duration_s=2.0)
     sim_fast, fw_fast = speed_args(500, "0,0", 0)  # one CPU: runs on any machine

@@ -166,6 +166,7 @@ def test_bench_counts_its_steps(term, monkeypatch, capsys):
 
 @pytest.mark.slow
 @pytest.mark.bus
+@pytest.mark.full  # two bus runs: make test-all (test_faults_draws_a_bar_on_a_terminal draws the bar in process)
 def test_twip_faults_shows_its_progress_in_a_terminal(tmp_path):
     """The real command, its standard error on a pseudo-terminal: two lockstep runs over udp."""
     t = Pty()

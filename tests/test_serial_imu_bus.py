@@ -47,6 +47,7 @@ def test_serial_imu_closed_loop(tmp_path, imu, scenario):
             assert got[k] <= ratio * ref[k] + 1e-3, (k, got[k], ref[k])
 
 
+@pytest.mark.full  # two closed-loop runs: make test-all (tests/test_serial_imu.py checks the mountings frame by frame)
 def test_the_mounting_is_configuration_and_a_wrong_one_is_a_fault(tmp_path):
     """A sensor turned 90 deg about z (``--imu-mount y+,x-``: its y forward) on both sides balances
     as the default mounting does; the firmware told the default while the sensor is turned reads
