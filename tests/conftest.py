@@ -18,6 +18,19 @@ def no_leaked_buses():
     assert not leaked, f"test leaked open buses: {leaked}"
 
 
+def scenario_of(spec: str):
+    """A scenario by name, or ``NAME:SECONDS`` cut to its first SECONDS: the short form of a claim
+    in make test (e.g. ``ramp-climb:12``: the run-up and 5 s of the ramp), the whole one in make
+    test-all. The figures it is compared with come from the same cut scenario."""
+    from dataclasses import replace
+
+    from sim_bus.scenarios import build
+
+    name, _, seconds = spec.partition(":")
+    sc = build(name)
+    return replace(sc, duration_s=float(seconds)) if seconds else sc
+
+
 def run_twip(argv, capsys):
     """Run the ``twip`` command line in-process: (exit code, stdout)."""
     from tools import cli

@@ -330,7 +330,8 @@ def test_bringup_passes_the_true_configuration(tmp_path):
 
 @pytest.mark.bus
 @pytest.mark.slow
-@pytest.mark.full  # make test-all (make test: the true configuration and a wrong gear ratio over the bus, every check in process above)
+# make test-all; make test: the true configuration and a wrong gear ratio over the bus, every check in process above
+@pytest.mark.full
 def test_bringup_names_a_flipped_left_direction(tmp_path):
     rc, out, err = _bringup_against_the_stand(tmp_path, left_direction=1)
     assert rc == 1, out + err
@@ -340,7 +341,8 @@ def test_bringup_names_a_flipped_left_direction(tmp_path):
 
 @pytest.mark.bus
 @pytest.mark.slow
-@pytest.mark.full  # make test-all (make test: the true configuration and a wrong gear ratio over the bus, every check in process above)
+# make test-all; make test: the true configuration and a wrong gear ratio over the bus, every check in process above
+@pytest.mark.full
 def test_bringup_names_a_negated_imu_pitch(tmp_path):
     rc, out, err = _bringup_against_the_stand(tmp_path, mount="x-,y-")
     assert rc == 1, out + err

@@ -19,6 +19,8 @@ from tools import campaign as C  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 
 
+# a Ray cluster started and 50 runs: make test-all (make test: the local pool, campaigns of a few runs)
+@pytest.mark.full
 def test_ray_local_cluster_gives_the_local_pools_rows_on_50_runs(tmp_path):
     spec = replace(C.load_spec(REPO / "campaigns" / "smoke.toml"), duration_s=2.0)
     assert spec.runs == 50 and len(spec.controllers) == 3

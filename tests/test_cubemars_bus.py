@@ -397,23 +397,27 @@ TOL = {"velocity_rmse_mps": 0.05, "max_velocity_drop_mps": 0.05, "standstill_dri
 
 @pytest.mark.bus
 @pytest.mark.slow
+# make test: the first 12 s of the climb (the run-up and 5 s of the ramp) with the AK80-9; make
+# test-all: the whole scenarios, and the AK60-6's climb
 @pytest.mark.parametrize(
     "scenario,model",
     [
         pytest.param("ramp-climb", "AK80-9", id="ramp-climb", marks=pytest.mark.full),
-        pytest.param("ramp-standstill", "AK80-9", id="ramp-standstill"),
+        pytest.param("ramp-standstill", "AK80-9", id="ramp-standstill", marks=pytest.mark.full),
         pytest.param("ramp-climb", "AK60-6", id="ramp-climb-AK60-6", marks=pytest.mark.full),
+        pytest.param("ramp-climb:12", "AK80-9", id="ramp-climb-12s"),
     ],
 )
 def test_cubemars_closed_loop_agrees_with_the_twip_drives(tmp_path, scenario, model):
     """Both programs with the same model (profile_args passes --drive-model), the simulator emulating
     it: an AK60-6 (T +-15 N m, LSB 7.3 mN m; V +-45) balances the climb as the AK80-9 does."""
-    from sim_bus.scenarios import build
+    from conftest import scenario_of
+
     from tools import metrics
     from tools.busrun import run_over_bus
     from tools.inprocess import run as run_inprocess
 
-    sc = build(scenario)
+    sc = scenario_of(scenario)
     drives = drive_configs("cubemars-mit", nodes="6,7", directions="1,-1", model=model)
     rec, info = run_over_bus(sc, "ndob-pitchref", bus="udp", drives=drives, out_dir=tmp_path)
     assert not info["errors"], info["errors"]

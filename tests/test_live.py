@@ -153,6 +153,7 @@ def _reader(p: subprocess.Popen, lines: list) -> threading.Thread:
 
 @pytest.mark.slow
 @pytest.mark.bus
+@pytest.mark.full  # two 12 s runs and three processes: make test-all (make test: a client and the server in process)
 def test_live_on_a_lockstep_run_leaves_it_untouched(tmp_path):
     from hal.bus import unique_udp_channel
     from sim_bus.scenarios import build

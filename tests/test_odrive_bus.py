@@ -12,7 +12,7 @@ import time
 
 import can
 import pytest
-from conftest import bus_config, wait_balancing
+from conftest import bus_config, scenario_of, wait_balancing
 
 from hal.drives import drive_configs, profile_args
 from hal.odrive import IDLE, odrive_database, watchdog_error
@@ -37,12 +37,18 @@ TOL = {"velocity_rmse_mps": 0.10, "max_velocity_drop_mps": 0.10, "standstill_dri
 
 @pytest.mark.parametrize(
     "scenario, drives",
-    # both profiles in make test; the 0.5 climb in make test-all
-    [pytest.param("ramp-climb", DRIVES, marks=pytest.mark.full), ("ramp-standstill", DRIVES), ("ramp-climb", DRIVES_06)],
-    ids=["climb-0.5", "standstill-0.5", "climb-0.6"],
+    # make test: each profile on the first 12 s of the climb (the run-up and 5 s of the ramp); make
+    # test-all: the whole scenarios
+    [
+        pytest.param("ramp-climb", DRIVES, id="climb-0.5", marks=pytest.mark.full),
+        pytest.param("ramp-standstill", DRIVES, id="standstill-0.5", marks=pytest.mark.full),
+        pytest.param("ramp-climb", DRIVES_06, id="climb-0.6", marks=pytest.mark.full),
+        pytest.param("ramp-climb:12", DRIVES, id="climb-12s-0.5"),
+        pytest.param("ramp-climb:12", DRIVES_06, id="climb-12s-0.6"),
+    ],
 )
 def test_odrive_closed_loop_agrees_with_the_twip_drives(tmp_path, scenario, drives):
-    sc = build(scenario)
+    sc = scenario_of(scenario)
     rec, info = run_over_bus(sc, "ndob-pitchref", bus="udp", drives=drives, out_dir=tmp_path)
     assert not info["errors"], info["errors"]
     st = info["status"]

@@ -141,7 +141,8 @@ def test_compare_demo_and_faults_fail_on_an_incomplete_record(tmp_path, argv):
 
 
 @pytest.mark.bus
-@pytest.mark.full  # make test-all; make test fails an incomplete record in test_compare_demo_and_faults_fail_on_an_incomplete_record[compare]
+# make test-all; make test fails an incomplete record in test_compare_demo_and_faults_fail_on_an_incomplete_record
+@pytest.mark.full
 def test_a_recorder_that_cannot_keep_up_fails_the_run_and_names_the_loss(tmp_path):
     """The recorder stops reading for 1.5 s with a 64 KiB receive buffer: thousands of frames
     overflow it. The run must fail (exit 1), name the loss per message, print no table."""

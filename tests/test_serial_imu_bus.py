@@ -12,6 +12,7 @@ balancing, not falling, and to the bounds below, which the docs give with the nu
 from __future__ import annotations
 
 import pytest
+from conftest import scenario_of
 
 from sim_bus.scenarios import build
 from tools import metrics
@@ -27,11 +28,19 @@ BOUNDS = {
 }
 
 
-# each profile's standstill in make test, the climbs in make test-all
-@pytest.mark.parametrize("scenario", [pytest.param("ramp-climb", marks=pytest.mark.full), "ramp-standstill"])
+# make test: each profile on the first 12 s of the climb (the run-up and 5 s of the ramp); make
+# test-all: the whole scenarios
+@pytest.mark.parametrize(
+    "scenario",
+    [
+        pytest.param("ramp-climb", marks=pytest.mark.full),
+        pytest.param("ramp-standstill", marks=pytest.mark.full),
+        pytest.param("ramp-climb:12", id="ramp-climb-12s"),
+    ],
+)
 @pytest.mark.parametrize("imu", ["witmotion", "bno08x-rvc"])
 def test_serial_imu_closed_loop(tmp_path, imu, scenario):
-    sc = build(scenario)
+    sc = scenario_of(scenario)
     rec, info = run_over_bus(sc, "ndob-pitchref", bus="udp", imu=imu, out_dir=tmp_path)
     assert not info["errors"], info["errors"]
     st = info["status"]

@@ -552,7 +552,9 @@ def test_idle_timeout_ends_the_run_after_ticking_started():
             srv.join()
 
 
-@pytest.mark.full  # sim time against the wall clock within 30 ms: make test-all (tests/test_sim_realtime.py drives real time on a clock the test sets)
+# sim time against the wall clock within 30 ms: make test-all (tests/test_sim_realtime.py drives real
+# time on a clock the test sets)
+@pytest.mark.full
 def test_realtime_physics_follows_the_wall_clock():
     cfg = virtual_cfg()
     srv = ServerThread(SCENARIO, cfg, realtime=True)
