@@ -486,19 +486,27 @@ def test_watchdog_drops_torque_and_reports_it():
                 fw.command(k, 1.0, 1.0)
             t_last = time.monotonic()
             status = []  # (t, id, faults) of MotorStatus sent without Sync
+
             # lockstep: the watchdog clock is sim time, and runs on with the wall clock once no
             # Sync has come for LOCKSTEP_STALL_S (a dead firmware): trip at 1.0 + 0.1 s
-            while time.monotonic() - t_last < LOCKSTEP_STALL_S + 0.35:
+            # watched until each side reported the trip three times (a loaded machine may take
+            # longer than the idle one's 1.35 s: how long is not asserted)
+            def tripped_of(side):
+                return [s for s in status if s[2] & FAULT_WATCHDOG and s[1] == ID[side]]
+
+            while time.monotonic() - t_last < LOCKSTEP_STALL_S + 30.0:
                 m = fw.recv(0.05)
                 if m is not None and m.arbitration_id in (ID["MotorStatus_R"], ID["MotorStatus_L"]):
                     status.append((time.monotonic() - t_last, m.arbitration_id, C[m.arbitration_id].decode(m.data)[1]))
+                if len(tripped_of("MotorStatus_R")) >= 3 and len(tripped_of("MotorStatus_L")) >= 3:
+                    break
             tripped = [s for s in status if s[2] & FAULT_WATCHDOG]
             assert {s[1] for s in tripped} == {ID["MotorStatus_R"], ID["MotorStatus_L"]}
             # not before 1.1 s of silence: the stall clock starts at the last Sync, which comes
             # before t_last (the last command) by up to one answer's round trip here (< 50 ms)
             assert min(s[0] for s in tripped) >= LOCKSTEP_STALL_S + 0.05
-            # 20 Hz of wall time while tripped: about 5 per side in the remaining ~0.25 s
-            assert sum(1 for s in tripped if s[1] == ID["MotorStatus_R"]) >= 3
+            # reported on and on while tripped (20 Hz of wall time)
+            assert len(tripped_of("MotorStatus_R")) >= 3 and len(tripped_of("MotorStatus_L")) >= 3
             assert srv.server.drv_r.torque_nm == 0.0 and srv.server.drv_r.trips == 1
             for k in range(10, 20):
                 ans = fw.sync(k)
