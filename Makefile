@@ -27,12 +27,16 @@ demo: $(STAMP)
 
 # pytest-xdist workers: auto is one per CPU; PYTEST_N=0 runs the tests in this one process
 PYTEST_N ?= auto
-# the socketcan tests are make test-vcan's; the slower tier (the marker full) is make test-all's
+# the socketcan tests are make test-vcan's; the slower tier (the marker full) is make test-all's.
+# The tests that count the process's allocated blocks (one_process) run after, in one process:
+# an xdist worker's channel thread allocates while a test runs.
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(PYTEST_N) -m "not full and not socketcan"
+	$(PY) -m pytest -q -n $(PYTEST_N) -m "not full and not socketcan and not one_process"
+	$(PY) -m pytest -q -p no:xdist -m "one_process and not full and not socketcan"
 
 test-all: $(STAMP)
-	$(PY) -m pytest -q -n $(PYTEST_N) -m "not socketcan"
+	$(PY) -m pytest -q -n $(PYTEST_N) -m "not socketcan and not one_process"
+	$(PY) -m pytest -q -p no:xdist -m "one_process and not socketcan"
 
 # VCAN_SET=ci: without the long tests (CI); all: every socketcan test (default)
 VCAN_SET ?= all

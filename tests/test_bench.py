@@ -127,6 +127,7 @@ def test_full_tick_leaves_no_heap_growth():
     assert max(growth.values()) <= 2 and growth[8000] <= growth[4000], growth
 
 
+@pytest.mark.one_process  # counts the whole process's allocated blocks: outside pytest-xdist's workers
 def test_block_counter_sees_a_leak():
     """_blocks_across is not blind: a run that keeps one small object per call is counted."""
     keep = []

@@ -339,6 +339,7 @@ def test_encode_dict_errors():
         )
 
 
+@pytest.mark.one_process  # counts the whole process's allocated blocks: outside pytest-xdist's workers
 def test_hot_path_does_not_grow_the_heap():
     c = CodecSet(DB)["MotorFb_R"]
     buf = bytearray(8)
@@ -753,6 +754,7 @@ def test_short_and_empty_frames():
         r.decode(bytes(8))
 
 
+@pytest.mark.one_process  # counts the whole process's allocated blocks: outside pytest-xdist's workers
 def test_extra_hot_path_does_not_grow_the_heap():
     cmd = MessageCodec(BDB.get_message_by_name("AK_MitCmd"))
     pos = MessageCodec(FDB.get_message_by_name("Axis0_Set_Input_Pos"))

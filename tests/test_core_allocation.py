@@ -10,6 +10,10 @@ import pytest
 from firmware_py.controller import Controller
 from firmware_py.params import ControllerParams
 
+#: these count the whole process's allocated blocks: run outside pytest-xdist's workers, whose
+#: channel thread allocates while a test runs (make test runs them in a second, single process)
+pytestmark = pytest.mark.one_process
+
 
 def drive(c, k0, n):
     for k in range(k0, k0 + n):

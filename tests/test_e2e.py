@@ -175,6 +175,7 @@ def test_protector_sequence_is_ok_and_codec_aware():
         E2EChecker(0x020, max_delta=0)
 
 
+@pytest.mark.one_process  # counts the whole process's allocated blocks: outside pytest-xdist's workers
 def test_check_does_not_grow_the_heap():
     chk = E2EChecker(0x040)
     tx = E2EProtector(0x040)

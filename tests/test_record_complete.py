@@ -286,6 +286,7 @@ def test_bus_logger_refuses_to_start_when_the_recorder_cannot_listen(tmp_path):
         BusLogger(bad, tmp_path).start()
 
 
+@pytest.mark.one_process  # counts the whole process's allocated blocks: outside pytest-xdist's workers
 def test_counting_sent_frames_adds_no_heap_growth():
     """NodeBus.send counts every frame (the record's reference): after the first frame of each
     ID, counting allocates nothing that outlives the send (the firmware's tick stays

@@ -705,6 +705,7 @@ def _growth(run, filters):
     return after - before - (b1 - b0), sum(s.size_diff for s in diff)
 
 
+@pytest.mark.one_process  # counts the whole process's allocated blocks: outside pytest-xdist's workers
 @pytest.mark.parametrize("profile", ["witmotion", "bno08x-rvc"])
 def test_feed_holds_no_new_memory_over_10000_frames(profile):
     p = PROFILES[profile].parser()
@@ -726,6 +727,7 @@ def test_feed_holds_no_new_memory_over_10000_frames(profile):
     assert traced <= 10 * 24, f"traced growth in hal/serial_imu.py: {traced} B"
 
 
+@pytest.mark.one_process  # counts the whole process's allocated blocks: outside pytest-xdist's workers
 def test_poll_over_a_pty_holds_no_new_memory_over_10000_frames(request, pty):
     imu = open_imu(request, "bno08x-rvc", pty.slave_path)
     frames = [bytearray(19) for _ in range(256)]
