@@ -13,7 +13,7 @@ import time
 
 import can
 import pytest
-from conftest import SOCKETCAN_LONG, bus_config, wait_balancing
+from conftest import SOCKETCAN_LONG, bus_config, scenario_of, wait_balancing
 
 from firmware_py.params import SafetyParams
 from hal.dbc import load_database
@@ -38,8 +38,10 @@ def decode(m):
     return DB.decode_message(m.arbitration_id, m.data, decode_choices=False)
 
 
-def test_climb_with_5_percent_feedback_loss_does_not_fault(tmp_path):
-    sc = build("ramp-climb")
+# make test: the first 12 s of the climb (the run-up and 5 s of the ramp); make test-all: the whole one
+@pytest.mark.parametrize("scenario", ["ramp-climb:12", pytest.param("ramp-climb", marks=pytest.mark.full)])
+def test_climb_with_5_percent_feedback_loss_does_not_fault(tmp_path, scenario):
+    sc = scenario_of(scenario)
     rec, info = run_over_bus(
         sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "run", sim_args=("--fault", "drop:msg=feedback,rate=0.05")
     )
@@ -50,8 +52,17 @@ def test_climb_with_5_percent_feedback_loss_does_not_fault(tmp_path):
     assert not m["fell"] and m["velocity_rmse_mps"] < 0.1 and m["recovered"]
 
 
-def test_imu_silence_of_100_ms_faults_with_zero_torque_within_the_timeout(tmp_path):
-    row = run_case(Case("silence", "IMU 100 ms", "silence:node=IMU,duration=0.1"), "climb", out_root=str(tmp_path))
+# make test: the silence at 3 s of a 6 s run (on flat ground: the firmware's reaction does not depend on
+# the ramp, as in test_a_subset_of_twip_faults_over_socketcan); make test-all: the matrix's 10 s of 14
+@pytest.mark.parametrize("onset_s, duration_s", [(3.0, 6.0), pytest.param(10.0, 14.0, marks=pytest.mark.full)])
+def test_imu_silence_of_100_ms_faults_with_zero_torque_within_the_timeout(tmp_path, onset_s, duration_s):
+    row = run_case(
+        Case("silence", "IMU 100 ms", "silence:node=IMU,duration=0.1"),
+        "climb",
+        out_root=str(tmp_path),
+        onset_s=onset_s,
+        duration_s=duration_s,
+    )
     assert row["detected"] and row["final_state"] == "FAULT" and row["fault_code"] == "imu timeout"
     assert not row["torque_out_of_limits"] and row["bad_frames_used"] == 0
     # from the log: the first zero-torque command comes at most the ride-through budget + 1 ticks
@@ -59,14 +70,14 @@ def test_imu_silence_of_100_ms_faults_with_zero_torque_within_the_timeout(tmp_pa
     # command after it is zero
     log = tmp_path / "climb-silence-imu-100-ms" / "bus.log"
     fr = frames(log)
-    onset = 5000
+    onset = round(onset_s * 500)
     imu_ticks = [decode(m)["ImuMotion_Tick"] for m in fr if m.arbitration_id == ID["ImuMotion"]]
     cmds = [decode(m) for m in fr if m.arbitration_id == ID["MotorCmd_R"]]
     first_off = next(c["MotorCmd_R_Tick"] for c in cmds if c["MotorCmd_R_Tick"] >= onset and c["MotorCmd_R_Mode"] == 0)
     sp = SafetyParams()
     assert first_off - onset <= 1 + max(sp.max_missed_ticks, int(sp.ride_through_s * 500 + 1e-9))
     assert all(c["MotorCmd_R_TorqueCmd"] == 0.0 for c in cmds if c["MotorCmd_R_Tick"] >= first_off)
-    assert len(imu_ticks) < 7000  # the IMU was silent from the onset on for 100 ms
+    assert len(imu_ticks) < round(duration_s * 500)  # the IMU was silent from the onset on for 100 ms
 
 
 def _run_and_kill(tmp_path, victim: str, realtime: bool, transport: str):
