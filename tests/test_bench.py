@@ -107,6 +107,7 @@ def test_bench_alloc(rec):
     assert r["state"] == "BALANCING"
 
 
+@pytest.mark.full  # 36,000 recorded ticks: make test-all (test_bench_alloc measures the same in short form)
 def test_full_tick_leaves_no_heap_growth():
     """The measurement behind heap_growth_blocks, asserted: 4000 full ticks (gc on) after the
     counters have left the small-int cache (those updated every 50th tick pass 256 by tick 12,800)
@@ -126,6 +127,7 @@ def test_full_tick_leaves_no_heap_growth():
     assert max(growth.values()) <= 2 and growth[8000] <= growth[4000], growth
 
 
+@pytest.mark.one_process  # counts the whole process's allocated blocks: outside pytest-xdist's workers
 def test_block_counter_sees_a_leak():
     """_blocks_across is not blind: a run that keeps one small object per call is counted."""
     keep = []
@@ -254,6 +256,7 @@ def test_cli_bad_sections(capsys):
 
 @pytest.mark.slow
 @pytest.mark.bus
+@pytest.mark.full  # a benchmark (real-time cases included): its pieces are tested above one by one
 def test_cli_quick_everything(capsys):
     """The whole ``twip bench --quick``, processes included (about a minute)."""
     rc, out = twip(["bench", "--quick", "--json"], capsys)

@@ -114,8 +114,9 @@ LOSSY = {"TWIP_CAPTURE_STALL": "3000:1.5", "TWIP_CAPTURE_RCVBUF": "65536"}
     "argv",
     [
         ["compare", "payload-longitudinal", "--controllers", "pid"],
-        ["demo", "--scenarios", "payload-longitudinal"],
-        ["faults", "--only", "none", "--scenarios", "climb"],
+        # the same check in each command: compare in make test, demo and faults in make test-all
+        pytest.param(["demo", "--scenarios", "payload-longitudinal"], marks=pytest.mark.full),
+        pytest.param(["faults", "--only", "none", "--scenarios", "climb"], marks=pytest.mark.full),
     ],
     ids=["compare", "demo", "faults"],
 )
@@ -140,6 +141,8 @@ def test_compare_demo_and_faults_fail_on_an_incomplete_record(tmp_path, argv):
 
 
 @pytest.mark.bus
+# make test-all; make test fails an incomplete record in test_compare_demo_and_faults_fail_on_an_incomplete_record
+@pytest.mark.full
 def test_a_recorder_that_cannot_keep_up_fails_the_run_and_names_the_loss(tmp_path):
     """The recorder stops reading for 1.5 s with a 64 KiB receive buffer: thousands of frames
     overflow it. The run must fail (exit 1), name the loss per message, print no table."""
@@ -283,6 +286,7 @@ def test_bus_logger_refuses_to_start_when_the_recorder_cannot_listen(tmp_path):
         BusLogger(bad, tmp_path).start()
 
 
+@pytest.mark.one_process  # counts the whole process's allocated blocks: outside pytest-xdist's workers
 def test_counting_sent_frames_adds_no_heap_growth():
     """NodeBus.send counts every frame (the record's reference): after the first frame of each
     ID, counting allocates nothing that outlives the send (the firmware's tick stays

@@ -12,6 +12,7 @@ balancing, not falling, and to the bounds below, which the docs give with the nu
 from __future__ import annotations
 
 import pytest
+from conftest import scenario_of
 
 from sim_bus.scenarios import build
 from tools import metrics
@@ -27,10 +28,19 @@ BOUNDS = {
 }
 
 
-@pytest.mark.parametrize("scenario", ["ramp-climb", "ramp-standstill"])
+# make test: each profile on the first 12 s of the climb (the run-up and 5 s of the ramp); make
+# test-all: the whole scenarios
+@pytest.mark.parametrize(
+    "scenario",
+    [
+        pytest.param("ramp-climb", marks=pytest.mark.full),
+        pytest.param("ramp-standstill", marks=pytest.mark.full),
+        pytest.param("ramp-climb:12", id="ramp-climb-12s"),
+    ],
+)
 @pytest.mark.parametrize("imu", ["witmotion", "bno08x-rvc"])
 def test_serial_imu_closed_loop(tmp_path, imu, scenario):
-    sc = build(scenario)
+    sc = scenario_of(scenario)
     rec, info = run_over_bus(sc, "ndob-pitchref", bus="udp", imu=imu, out_dir=tmp_path)
     assert not info["errors"], info["errors"]
     st = info["status"]
@@ -46,6 +56,7 @@ def test_serial_imu_closed_loop(tmp_path, imu, scenario):
             assert got[k] <= ratio * ref[k] + 1e-3, (k, got[k], ref[k])
 
 
+@pytest.mark.full  # two closed-loop runs: make test-all (tests/test_serial_imu.py checks the mountings frame by frame)
 def test_the_mounting_is_configuration_and_a_wrong_one_is_a_fault(tmp_path):
     """A sensor turned 90 deg about z (``--imu-mount y+,x-``: its y forward) on both sides balances
     as the default mounting does; the firmware told the default while the sensor is turned reads
