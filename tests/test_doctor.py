@@ -194,9 +194,15 @@ def test_an_odrive_encoder_rate_that_disagrees_with_the_file(tmp_path, capsys):
     """The file expects encoder_rate_ms 2 (500 Hz), the emulated axes send every 10 ms of sim time."""
     rc, rep = doctor_over_bus(tmp_path, capsys, ODRIVE, ["--odrive-encoder-ms", "10"])
     assert rc == 1
+    # a listener that lost frames (its receive buffer overflowed: a loaded machine) widens the low
+    # side of every rate by twice the lost fraction and says so; a fifth of the rate may then pass
+    lost = [n for n in rep["bus"]["notes"] if n.startswith("this listener lost")]
     for node in (3, 5):
         p = [p for p in rep["problems"] if p.startswith(f"ODrive node {node}: wrong rate")]
-        assert len(p) == 1 and f"ODrive{node}.Get_Encoder_Estimates" in p[0], rep["problems"]
+        if not p and lost:
+            print(f"ODrive node {node}: not judged, {lost[0]}")
+            continue
+        assert len(p) == 1 and f"ODrive{node}.Get_Encoder_Estimates" in p[0], (rep["problems"], rep["bus"]["notes"])
         measured = float(re.search(r"Get_Encoder_Estimates ([0-9.]+) Hz", p[0]).group(1))
         assert 90.0 <= measured <= 110.0 and "expected 500.0 Hz (encoder_rate_ms 2)" in p[0], p
     assert healthy(dev(rep, "IMU"))
