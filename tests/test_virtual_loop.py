@@ -38,7 +38,9 @@ def test_virtual_bus_run_matches_direct_calls():
         sim_bus_.shutdown()
         fw_bus.shutdown()
     assert not th.is_alive()
-    assert status["state"] == "BALANCING" and status["missed_feedback"] == 0
+    assert status["state"] == "BALANCING" and status["missed_feedback"] == 0, {
+        k: status[k] for k in ("state", "fault", "missed_feedback", "heartbeat_timeouts", "wall_s")
+    }
     # the truth the simulator sent, against the one-process run
     from hal.codec import CodecSet
 
