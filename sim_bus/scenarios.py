@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
+
+if TYPE_CHECKING:
+    from hal.plan import Plan
 
 
 @dataclass(frozen=True)
@@ -472,3 +475,25 @@ def variant(sc: Scenario, slope_deg: float) -> Scenario:
         seed=sc.seed,
     )
     return out
+
+
+def with_plan(sc: Scenario, plan: Plan) -> Scenario:
+    """The scenario's world (terrain, ground, payload) driven by a plan's commands instead of its own.
+
+    Each plan step becomes a :class:`Command` at the same time; a step with the dead-man released
+    (``enable = false``) and the plan's end both command zero (the host ramps the references down;
+    the scenario's commander, which has no ramp, steps them). The run lasts the plan's duration.
+    """
+    commands = tuple(
+        Command(s.t_s, s.speed_mps if s.enable else 0.0, s.yaw_rate_rps if s.enable else 0.0) for s in plan.steps
+    )
+    if commands[0].t_s > 0.0:
+        commands = (Command(0.0, 0.0),) + commands
+    end = (Command(plan.duration_s, 0.0),) if plan.duration_s < sc.duration_s else ()
+    return replace(
+        sc,
+        name=f"{sc.name}+plan:{plan.name}" if plan.name else f"{sc.name}+plan",
+        commands=commands + end,
+        duration_s=plan.duration_s,
+        speed_mps=max((abs(c.v_ref_mps) for c in commands), default=0.0),
+    )

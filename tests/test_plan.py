@@ -67,3 +67,15 @@ def test_limits_refuse_a_plan_above_the_host_limits():
         hplan.check_limits(p, 1.0, 1.0)
     with pytest.raises(hplan.PlanError, match="max_yaw_rate_rps"):
         hplan.check_limits(p, 2.0, 0.2)
+
+
+def test_a_scenario_driven_by_a_plan_keeps_its_world_and_takes_the_plan_commands():
+    from sim_bus import scenarios
+
+    sc = scenarios.build("ramp-climb")
+    p = hplan.loads(GOOD)
+    out = scenarios.with_plan(sc, p)
+    assert out.terrain == sc.terrain and out.duration_s == 10.0
+    assert out.command_at(1.0).v_ref_mps == 0.0
+    assert out.command_at(3.0).v_ref_mps == 1.5 and out.command_at(3.0).yaw_rate_ref_rps == -0.25
+    assert out.command_at(8.5).v_ref_mps == 0.0  # dead-man released
