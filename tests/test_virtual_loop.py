@@ -11,7 +11,7 @@ import pytest
 
 from firmware_py.controller import Controller
 from firmware_py.loop import FirmwareLoop
-from firmware_py.params import ControllerParams
+from firmware_py.params import ControllerParams, SafetyParams
 from hal.bus import NodeBus
 from sim_bus.scenarios import build
 from sim_bus.server import SimServer
@@ -26,11 +26,23 @@ def test_virtual_bus_run_matches_direct_calls():
     sim_bus_ = NodeBus(can.Bus(interface="virtual", channel=ch))
     fw_bus = NodeBus(can.Bus(interface="virtual", channel=ch))
     tap = can.Bus(interface="virtual", channel=ch)
-    server = SimServer(sc, sim_bus_, idle_timeout_s=2.0)
+    # The claim is the bus path's equivalence with direct calls, not the watchdogs' timing: the
+    # simulator and the firmware share this process, and on a loaded machine (two busy loops and
+    # the other xdist worker on two cores) the simulator's thread was once silent for more than the
+    # 0.35 s heartbeat timeout (its heartbeats are on the wall clock, in lockstep too), and the run
+    # ended in FAULT "heartbeat timeout" (4 of 8 runs with three busy loops). The wall-clock
+    # watchdogs get 10 s here; a silent device's heartbeat is tested where it is the point
+    # (test_safety_table's stale heartbeat, test_bus_faults' silenced nodes).
+    server = SimServer(sc, sim_bus_, idle_timeout_s=10.0)
     th = threading.Thread(target=server.run, daemon=True)
     th.start()
     try:
-        loop = FirmwareLoop(fw_bus, Controller(ControllerParams(mode="ndob-pitchref")), lockstep_timeout_s=2.0)
+        loop = FirmwareLoop(
+            fw_bus,
+            Controller(ControllerParams(mode="ndob-pitchref")),
+            lockstep_timeout_s=10.0,
+            safety=SafetyParams(heartbeat_timeout_s=10.0),
+        )
         assert loop.wait_devices(5.0)
         status = loop.run(2000)
         th.join(10)
