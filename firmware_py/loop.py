@@ -199,9 +199,6 @@ class FirmwareLoop:
         self.cmd_refused = 0  # ticks whose torque command (either wheel) the kernel refused
         self.refused_run = 0  # ... in a row, now
         self.hb_seen = {n: 0.0 for n in ("DRV_R", "DRV_L", "IMU", *self.hb_ids.values())}
-        #: the tick at each device's last heartbeat: lockstep judges a heartbeat's age in ticks
-        #: (control time), since the wall time between two ticks is the machine's speed there
-        self.hb_tick = dict.fromkeys(self.hb_seen, 0)
         robot = controller.robot
         self.sup = sup = Supervisor(
             sp,
@@ -214,8 +211,6 @@ class FirmwareLoop:
             robot.r_wheel_m,
             robot.d_track_m,
             rate_hz,
-            hb_tick=self.hb_tick,
-            lockstep_timeout_s=None if realtime else lockstep_timeout_s,
         )
         self.safety = sup.safety
         self._supervise = sup.supervise
@@ -257,11 +252,6 @@ class FirmwareLoop:
             self.hb_counter = (self.hb_counter + 1) & 0xFFFF
             self.bus.send(self.hb.encode(state, self.hb_counter))
 
-    def _seen(self, name: str, now: float) -> None:
-        """Device ``name``'s sign of life, at ``now`` (perf_counter s) and this tick."""
-        self.hb_seen[name] = now
-        self.hb_tick[name] = self.tick
-
     def take(self, msg, k8: int) -> int:
         """Route one received frame; returns the Feedback bit it completes for tick ``k8`` (0 if
         none; ``k8`` -1: no tick is being collected)."""
@@ -286,7 +276,7 @@ class FirmwareLoop:
             if r == 1:  # the tick's fresh feedback
                 return FB_R if side == 0 else FB_L
             if r == 4:  # fresh feedback that is also the drive's sign of life (a reply: CubeMars)
-                self._seen("DRV_R" if side == 0 else "DRV_L", _perf())
+                self.hb_seen["DRV_R" if side == 0 else "DRV_L"] = _perf()
                 return (FB_R if side == 0 else FB_L) if k8 >= 0 else 0
             if r == 2:  # a status frame with the measured torque
                 sup = self.sup
@@ -295,7 +285,7 @@ class FirmwareLoop:
                 else:
                     sup.drive_status(sup.tq_l, self.last_cmd_l, d.torque_meas_nm)
             elif r == 3:  # the drive's own heartbeat
-                self._seen("DRV_R" if side == 0 else "DRV_L", _perf())
+                self.hb_seen["DRV_R" if side == 0 else "DRV_L"] = _perf()
             elif r == 5:  # a frame of the wrong length
                 self.bad_length += 1
             return 0
@@ -326,7 +316,7 @@ class FirmwareLoop:
             return 0
         name = self.hb_ids.get(aid)
         if name is not None:
-            self._seen(name, _perf())
+            self.hb_seen[name] = _perf()
         elif aid not in self.known_ids:
             self.unknown_frames += 1
         return 0
@@ -353,12 +343,12 @@ class FirmwareLoop:
                 bus.send(m)
             if self.serial is not None:
                 if self.serial.poll(now):
-                    self._seen("IMU", now)  # a good sample: the serial IMU is there
+                    self.hb_seen["IMU"] = now  # a good sample: the serial IMU is there
                     self.imu_updates_seen = self.serial.updates
                 elif not self.realtime and self.hb_seen["IMU"] == 0.0:
                     # lockstep: the simulator's serial IMU sends its first sample with Sync(0);
                     # the port is open, which is all that can be seen before
-                    self._seen("IMU", now)
+                    self.hb_seen["IMU"] = now
             if all(self.hb_seen[n] > 0.0 for n in need):
                 self.safety.devices_seen()
                 return True
@@ -387,7 +377,7 @@ class FirmwareLoop:
         bus = self.bus
         self.answer_done = False
         lockstep = not self.realtime
-        hb_timeout = self.sup.hb_wall_s
+        hb_timeout = self.sp.heartbeat_timeout_s
         seen = self.hb_seen
         poll_end = _perf() + self.lockstep_poll_s if lockstep else 0.0
         # with a serial IMU the CAN frames complete the drives only; in lockstep the simulator's
@@ -405,8 +395,7 @@ class FirmwareLoop:
                 continue
             if lockstep and remaining > 0.05:
                 # a long lockstep wait keeps an eye on the devices' heartbeats: a dead simulator
-                # is a heartbeat timeout (none for lockstep_timeout_s of wall time), not a wait of
-                # lockstep_timeout_s per tick
+                # is a heartbeat timeout, not a wait of lockstep_timeout_s per tick
                 remaining = 0.05
             msg = bus.recv(remaining)
             if msg is None:
@@ -442,7 +431,7 @@ class FirmwareLoop:
         if new:
             self.imu_updates_seen = s.updates
             self.imu_sample_tick = self.tick
-            self._seen("IMU", now)
+            self.hb_seen["IMU"] = now
         return FB_IMU if self.tick - self.imu_sample_tick <= self.imu_max_age_ticks else 0
 
     def decide(self, got: int) -> None:

@@ -55,11 +55,6 @@ class Supervisor:
         "imu",
         "host",
         "hb_seen",
-        "hb_tick",
-        "lockstep",
-        "hb_ticks",
-        "hb_wall_s",
-        "tick",
         "max_missed",
         "ride_through_ticks",
         "imu_monitor",
@@ -113,26 +108,11 @@ class Supervisor:
         r_wheel_m: float,
         d_track_m: float,
         rate_hz: float,
-        *,
-        hb_tick: dict | None = None,
-        lockstep_timeout_s: float | None = None,
     ) -> None:
         self.sp = sp
         self.safety = S.SafetyStateMachine(sp.enable_edge)
         self.drv_r, self.drv_l, self.imu, self.host = drv_r, drv_l, imu, host
         self.hb_seen = hb_seen  # device name -> perf_counter time of its last heartbeat (the loop writes it)
-        #: device name -> the tick of its last heartbeat (the loop writes it; lockstep reads it)
-        self.hb_tick = hb_tick if hb_tick is not None else dict.fromkeys(hb_seen, 0)
-        #: lockstep (lockstep_timeout_s given): a device's heartbeat is stale when it is older than
-        #: heartbeat_timeout_s of control time (ticks: the simulator sends it on its clock, which the
-        #: ticks drive), or, a dead simulator, when none came for lockstep_timeout_s of wall time
-        #: (the longest a lockstep answer may take). Real time: heartbeat_timeout_s of wall time.
-        self.lockstep = lockstep_timeout_s is not None
-        self.hb_ticks = int(round(sp.heartbeat_timeout_s * rate_hz))
-        self.hb_wall_s = sp.heartbeat_timeout_s
-        if lockstep_timeout_s is not None:
-            self.hb_wall_s = max(sp.heartbeat_timeout_s, lockstep_timeout_s)
-        self.tick = 0  # the tick being supervised
         #: ticks a device's feedback may be missing in a row: the ride-through budget (ticks bridged
         #: by a prediction) where it is longer than max_missed_ticks
         self.ride_through_ticks = int(sp.ride_through_s * rate_hz + 1e-9)
@@ -208,7 +188,6 @@ class Supervisor:
         """Supervise tick ``tick`` whose fresh feedback is ``got`` (Feedback bits); returns the
         state before the host's flags were applied (the loop's controller reset / hold decision)."""
         sm = self.safety
-        self.tick = tick
         mx = self.max_missed
         ready = sm.state == S.READY
         # a drive's fresh feedback; in READY, until its rate is known, its gap since the last one
@@ -309,7 +288,9 @@ class Supervisor:
             return False
         if not (self.rate_ok_r and self.rate_ok_l):
             return False  # a cyclic feedback's rate not known yet
-        return not self._hb_stale(self.tick)
+        hb_old = _perf() - self.sp.heartbeat_timeout_s
+        seen = self.hb_seen
+        return seen["DRV_R"] >= hb_old and seen["DRV_L"] >= hb_old and seen["IMU"] >= hb_old
 
     def _rate(self, side: int, gap: int) -> None:
         """READY: a fresh feedback of drive ``side`` ``gap`` ticks after the last; once RATE_GAPS
@@ -373,22 +354,12 @@ class Supervisor:
                 self.host_lost = True
                 self.host_timeouts += 1
             self.host.stop()
-        if self._hb_stale(tick):
+        hb_old = _perf() - self.sp.heartbeat_timeout_s
+        seen = self.hb_seen
+        if seen["DRV_R"] < hb_old or seen["DRV_L"] < hb_old or seen["IMU"] < hb_old:
             if sm.state == S.READY or sm.state == S.BALANCING:
                 self.heartbeat_timeouts += 1
                 sm.trip(S.F_HEARTBEAT_TIMEOUT)
-
-    def _hb_stale(self, tick: int) -> bool:
-        """A heartbeat of DRV_R, DRV_L or the IMU is too old (see ``hb_wall_s``, ``hb_ticks``)."""
-        hb_old = _perf() - self.hb_wall_s
-        seen = self.hb_seen
-        if seen["DRV_R"] < hb_old or seen["DRV_L"] < hb_old or seen["IMU"] < hb_old:
-            return True
-        if self.lockstep:
-            old = tick - self.hb_ticks
-            ticks = self.hb_tick
-            return ticks["DRV_R"] < old or ticks["DRV_L"] < old or ticks["IMU"] < old
-        return False
 
     def reset_monitors(self) -> None:
         """BALANCING (re)starts: the monitors start from the next samples."""
