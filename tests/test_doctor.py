@@ -376,7 +376,9 @@ def test_a_serial_imu_is_read_and_its_sample_rate_checked(tmp_path, sent_hz, ok)
     r = imu["messages"][0]
     print(D.format_text(rep))
     assert imu["status"] == "present" and r["clock"] == "wall"
-    assert abs(r["rate_hz"] - sent_hz) < 0.1 * sent_hz, r
+    # the feeder catches up after a stall (its samples are due on its own schedule), so the count over
+    # the window is the rate sent; the bound is the doctor's own tolerance, which its verdict uses
+    assert abs(r["rate_hz"] / sent_hz - 1.0) <= D.TOLERANCE, r
     wrong = [p for p in imu["problems"] if p.startswith("wrong rate: samples")]
     assert (not wrong) if ok else (len(wrong) == 1 and "expected 100.0 Hz (rate_hz 100)" in wrong[0]), imu
 
