@@ -13,6 +13,7 @@ import signal
 import sys
 from dataclasses import replace
 
+from hal.imus import IMU_PROFILES
 from hal.reportfile import write_report_file
 
 from .controller import Controller
@@ -152,7 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     i = p.add_argument_group("IMU")
     i.add_argument(
         "--imu",
-        choices=("twip", "witmotion", "bno08x-rvc"),
+        choices=IMU_PROFILES,
         help="IMU profile (default twip: ImuMotion on CAN); witmotion (WT901 family) and bno08x-rvc "
         "(BNO08x UART-RVC) read a serial line (--imu-port), docs/devices/serial-imu.md",
     )
@@ -344,8 +345,11 @@ def main(argv=None) -> int:
     from .loop import FirmwareLoop
 
     serial_imu = None
-    imu_rate = args.imu_rate or {"witmotion": 200.0, "bno08x-rvc": 100.0}.get(args.imu, 100.0)
-    if args.imu != "twip":
+    from hal.imus import imu_profile
+
+    imu_kind = imu_profile(args.imu)
+    imu_rate = args.imu_rate or imu_kind.default_rate_hz or 100.0
+    if imu_kind.serial:
         if not args.imu_port:
             bus.shutdown()
             print(f"twip-fw: error: --imu {args.imu} needs --imu-port (the serial device)", file=sys.stderr)

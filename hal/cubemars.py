@@ -112,16 +112,18 @@ classes below, for tools and tests that build them directly.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import can
 
 from .dbc import dbc_path
+from .drives import BaseProfile
 from .e2e import NoE2E
 from .protocol import DriveState
 
 if TYPE_CHECKING:
-    from hal.drives import DriveConfig
+    from hal.catalogue import DeviceSpec, Judgement
+    from hal.drives import DoctorContext, DriveConfig
 
 __all__ = [
     "AkModel",
@@ -155,6 +157,7 @@ __all__ = [
     "record_commands",
     "filter_alias_ids",
     "DEFAULT_BITRATE",
+    "PROFILE",
 ]
 
 #: [M] "CAN Speed: 1 MHZ"
@@ -894,7 +897,7 @@ class CubeMarsWheel:
         return self.zero_msg
 
 
-# -- the profile's functions for hal.drives -------------------------------------------------------
+# -- the profile (hal.drives) -------------------------------------------------------------------
 def _config_model(config: DriveConfig) -> AkModel:
     """The model of ``config`` (hal.drives.DriveConfig refuses a cubemars-mit drive without one)."""
     if config.model is None:
@@ -949,3 +952,139 @@ def record_commands(config: DriveConfig, side: str) -> dict:
         return uint_to_float(((data[6] & 0xF) << 8) | data[7], m.t_min, m.t_max, FIELD_BITS) * k
 
     return {int(config.node): torque}
+
+
+def doctor_device(config: DriveConfig, side: str, ctx: DoctorContext) -> DeviceSpec:
+    """The doctor's catalogue entry of a CubeMars motor: the command on its motor ID (listed under
+    the firmware), the reply on its master ID (one per command; its error code by its ``VAL_``
+    name, its first byte the motor ID), and the judgement of replies against commands."""
+    from .catalogue import CLOCK_REPLY, DeviceSpec, Expect, MsgSpec, value_names
+    from .codec import CodecSet
+
+    master = master_id_for(config.node)
+    db = cubemars_database(config.node, master)
+    codecs = CodecSet(db)
+    key = f"CubeMars motor {config.node_id}"
+    reply = db.get_message_by_name("AkMitReply")
+    dev = DeviceSpec(
+        key,
+        f"cubemars-mit drive {side}, master ID {master}",
+        config.profile,
+        True,
+        kind="cubemars",
+        side=side,
+        info={"motor_id": config.node_id, "master_id": master, "errors": value_names(reply, "AkMitReply_Error")},
+        judge_signal=_doctor_signal,
+        judge_device=_doctor_verdict,
+        hint=_doctor_hint,
+    )
+    cmd = db.get_message_by_name("AkMitCmd")
+    fw = ctx.fw
+    ctx.add(
+        fw, MsgSpec(cmd.frame_id, f"AkMitCmd to motor {config.node_id}", fw.key, None, "command", codecs["AkMitCmd"])
+    )
+    ctx.add(
+        dev,
+        MsgSpec(
+            reply.frame_id,
+            f"AkMitReply on master ID {master}",
+            key,
+            Expect(CLOCK_REPLY, period_ticks=1.0, why="one reply per command, a command every Sync"),
+            "feedback",
+            codecs["AkMitReply"],
+            ("AkMitReply_Error",),
+            (("motor_id", 0),),
+        ),
+    )
+    dev.info["cmd_id"] = cmd.frame_id
+    return dev
+
+
+def _doctor_verdict(
+    dev: DeviceSpec, count_of: Callable[[int], int], n_sync: int, heard: int, v: Judgement, rows: list
+) -> str | None:
+    """Replies against the commands heard (one reply per command); a motor nothing commands is
+    unverified, not missing."""
+    from .catalogue import MIN_EXPECTED_FRAMES, TOLERANCE
+
+    n_cmd = count_of(dev.info["cmd_id"])
+    n_rep = count_of(next(s.frame_id for s in dev.messages))
+    if n_cmd >= MIN_EXPECTED_FRAMES and n_rep < n_cmd * (1.0 - TOLERANCE):
+        v.problem(f"wrong rate: {n_rep} replies to {n_cmd} commands (one reply per command expected)")
+    if rows:
+        rows[0]["commands"] = n_cmd
+    if not heard and n_sync < 2:
+        v.note("answers commands only, and nothing commands it (no Sync on the bus: no firmware)")
+        return "unverified"
+    return None
+
+
+def _doctor_signal(dev: DeviceSpec, sig: str, values: dict, latest: Any, count: int, v: Judgement, state: dict) -> bool:
+    if sig == "AkMitReply_Error":
+        names = dev.info["errors"]
+        state["error"] = names.get(latest, f"unknown {latest}")
+        for r, c in {r: c for r, c in values.items() if r}.items():
+            v.problem(f"in error: AkMitReply_Error {names.get(r, f'unknown code {r}')} in {c} of {count} replies")
+    elif sig == "motor_id":
+        other = sorted(r for r in values if r != dev.info["motor_id"])
+        if other:
+            v.note(f"replies on master ID {dev.info['master_id']} from motor IDs {other} too")
+    else:
+        return False
+    return True
+
+
+def _doctor_hint(dev: DeviceSpec, aid: int, lengths: dict, first_bytes: Any) -> str | None:
+    """An unknown ID that looks like this motor's reply on the wrong master ID."""
+    if aid <= MAX_CAN_ID and dev.info["motor_id"] in first_bytes and set(lengths) <= set(REPLY_LENGTHS):
+        return (
+            f"looks like the reply of CubeMars motor {dev.info['motor_id']} on master ID {aid}; "
+            f"the profile needs master ID {dev.info['master_id']} (docs/devices/cubemars.md)"
+        )
+    return None
+
+
+class CubeMarsProfile(BaseProfile):
+    """``cubemars-mit``: a CubeMars AK motor per wheel in MIT mode."""
+
+    name = "cubemars-mit"
+    #: motors 6 and 7 (master IDs 14 and 15): no twip ID shares their low 7 bits, which the
+    #: reference firmware's receive filter alone compares (filter_alias_ids)
+    default_nodes = (6, 7)
+    #: a 7-bit ID, and 0 is the master ID the motors answer on by default
+    node_range = (1, MAX_CAN_ID)
+    node_what = "CubeMars motor ID"
+    default_bitrate = DEFAULT_BITRATE
+    models = tuple(MODELS)
+
+    def make_drive(
+        self,
+        side: str,
+        config: DriveConfig,
+        codecs: Any,
+        counts_per_rev: int,
+        max_wheel_rate_rps: float,
+        rate_hz: float,
+    ) -> CubeMarsWheel:
+        return make_drive(side, config, max_wheel_rate_rps, rate_hz)
+
+    def bus_ids(self, config: DriveConfig) -> tuple[int, int]:
+        return bus_ids(config)
+
+    def filter_alias_ids(self, config: DriveConfig) -> tuple[int, ...]:
+        return filter_alias_ids(config.node)
+
+    def bus_messages(self, config: DriveConfig) -> list:
+        return bus_messages(config)
+
+    def record_commands(self, config: DriveConfig, side: str) -> dict:
+        return record_commands(config, side)
+
+    def dbc_name(self) -> str:
+        return CUBEMARS_DBC.name
+
+    def doctor_device(self, config: DriveConfig, side: str, ctx: DoctorContext) -> DeviceSpec:
+        return doctor_device(config, side, ctx)
+
+
+PROFILE = CubeMarsProfile()

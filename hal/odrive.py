@@ -61,13 +61,15 @@ import can
 
 from .codec import CodecSet
 from .dbc import dbc_path, load_database
+from .drives import BaseProfile
 from .e2e import NoE2E
 from .protocol import DriveState
 
 if TYPE_CHECKING:
     from cantools.database.can import Database
 
-    from hal.drives import DriveConfig
+    from hal.catalogue import DeviceSpec
+    from hal.drives import DoctorContext, DriveConfig
 
 __all__ = [
     "ODRIVE_DBC",
@@ -81,6 +83,8 @@ __all__ = [
     "bus_messages",
     "record_commands",
     "DEFAULT_BITRATE",
+    "PROFILE_05",
+    "PROFILE_06",
 ]
 
 #: ODrive's default CAN bit rate (odrv.can.config.baud_rate, 250000)
@@ -538,7 +542,7 @@ class ODriveDrive:
         return self.set_torque.encode(0.0)
 
 
-# -- the profile's functions for hal.drives -------------------------------------------------------
+# -- the profile (hal.drives) -------------------------------------------------------------------
 def line_of(config: DriveConfig) -> str:
     """The firmware line of a DriveConfig's profile: odrive-0.5 -> "0.5", odrive-0.6 -> "0.6"."""
     return config.profile.split("-", 1)[1]
@@ -585,3 +589,130 @@ def record_commands(config: DriveConfig, side: str) -> dict:
     ):
         out[db.get_message_by_name(name).frame_id] = None
     return out
+
+
+def doctor_device(config: DriveConfig, side: str, ctx: DoctorContext) -> DeviceSpec:
+    """The doctor's catalogue entry of an ODrive node: its 32 IDs ``N << 5 | cmd``, the commands
+    the firmware sends listed under the firmware, Heartbeat (axis state and error by the names of
+    the line's ``VAL_`` tables) and Get_Encoder_Estimates on the drive's own clock (the robot file's
+    ``encoder_rate_ms`` and ``heartbeat_rate_ms``)."""
+    from .catalogue import CLOCK_DEVICE, CLOCK_DEVICE_HB, DeviceSpec, Expect, MsgSpec, value_names
+
+    enc_ms = float(ctx.options.get("encoder_rate_ms", 2.0))
+    hb_ms = float(ctx.options.get("heartbeat_rate_ms", 100.0))
+    line = line_of(config)
+    db = odrive_database(config.node, line)
+    codecs = CodecSet(db)
+    key = f"ODrive node {config.node_id}"
+    dev = DeviceSpec(key, f"{config.profile} drive {side}", config.profile, True, kind="odrive", side=side)
+    hb = db.get_message_by_name("Heartbeat")
+    dev.info = {
+        "node_id": config.node_id,
+        "axis_error": value_names(hb, "Axis_Error"),
+        "axis_state": value_names(hb, "Axis_State"),
+        "flags": tuple(s.name for s in hb.signals if s.name.endswith("_Error_Flag")),
+        "encoder_rate_ms": enc_ms,
+        "heartbeat_rate_ms": hb_ms,
+    }
+    dev.judge_signal = _doctor_signal
+    fw = ctx.fw
+    known = set()
+    for m in db.messages:
+        known.add(m.frame_id)
+        name = f"ODrive{config.node_id}.{m.name}"
+        codec = codecs[m.name]
+        if "FW" in m.senders:
+            ctx.add(fw, MsgSpec(m.frame_id, name, fw.key, None, "command", codec))
+            continue
+        exp, role, watch = None, "other", ()
+        if m.name == "Heartbeat":
+            role = "heartbeat"
+            watch = ("Axis_Error", "Axis_State") + dev.info["flags"]
+            exp = Expect(CLOCK_DEVICE_HB, period_s=hb_ms * 1e-3, why=f"heartbeat_rate_ms {hb_ms:g}")
+        elif m.name == "Get_Encoder_Estimates":
+            role = "feedback"
+            exp = Expect(CLOCK_DEVICE, period_s=enc_ms * 1e-3, why=f"encoder_rate_ms {enc_ms:g}")
+        ctx.add(dev, MsgSpec(m.frame_id, name, key, exp, role, codec, watch))
+    for aid in axis_ids(config.node):
+        if aid not in known:  # a command ID of this node that the DBC does not use
+            ctx.add(dev, MsgSpec(aid, f"ODrive{config.node_id} cmd 0x{aid & 0x1F:02X} (not in {line}'s DBC)", key))
+    return dev
+
+
+def _doctor_signal(dev: DeviceSpec, sig: str, values: dict, latest: Any, count: int, v: Any, state: dict) -> bool:
+    """The doctor's judgement of one watched Heartbeat signal (``v``: hal.catalogue.Judgement);
+    False: not one of this drive's."""
+    from .catalogue import bits_text
+
+    if sig == "Axis_Error":
+        errs = 0
+        for raw in values:
+            errs |= int(raw)
+        names = dev.info["axis_error"]
+        state["axis_error"] = bits_text(latest, names)
+        if errs:
+            frames = sum(n for raw, n in values.items() if raw)
+            v.problem(f"in error: Axis_Error 0x{errs:X} {bits_text(errs, names)} in {frames} of {count} heartbeats")
+    elif sig == "Axis_State":
+        state["axis_state"] = dev.info["axis_state"].get(latest, f"unknown {latest}")
+    elif sig.endswith("_Error_Flag"):
+        n = sum(c for raw, c in values.items() if raw)
+        if n:
+            v.problem(f"in error: {sig} set in {n} of {count} heartbeats")
+    else:
+        return False
+    return True
+
+
+class ODriveProfile(BaseProfile):
+    """``odrive-0.5`` and ``odrive-0.6``: an ODrive axis per wheel (CANSimple, a DBC per line)."""
+
+    default_nodes = (3, 5)
+    #: CANSimple: a 6-bit node ID
+    node_range = (0, MAX_NODE_ID)
+    node_what = "ODrive node ID"
+    default_bitrate = DEFAULT_BITRATE
+
+    def __init__(self, line: str) -> None:
+        self.line = line
+        self.name = f"odrive-{line}"
+        #: 0.6 can read the control mode back (RxSdo/TxSdo): the endpoint ID is its setting
+        self.settings = ("control_mode_endpoint",) if line == "0.6" else ()
+
+    def check(self, config: DriveConfig) -> None:
+        ep = config.control_mode_endpoint
+        if ep is not None and (isinstance(ep, bool) or not 0 <= ep <= 0xFFFF):
+            raise ValueError(
+                f"drive control_mode_endpoint: an endpoint ID 0..65535, for odrive-0.6 only (0.5 has no RxSdo), "
+                f"got {ep!r} for {config.profile}"
+            )
+
+    def make_drive(
+        self,
+        side: str,
+        config: DriveConfig,
+        codecs: Any,
+        counts_per_rev: int,
+        max_wheel_rate_rps: float,
+        rate_hz: float,
+    ) -> ODriveDrive:
+        return make_drive(side, config, max_wheel_rate_rps, rate_hz)
+
+    def bus_ids(self, config: DriveConfig) -> range:
+        return bus_ids(config)
+
+    def bus_messages(self, config: DriveConfig) -> list:
+        return bus_messages(config)
+
+    def record_commands(self, config: DriveConfig, side: str) -> dict:
+        return record_commands(config, side)
+
+    def dbc_name(self) -> str:
+        return DBCS[self.line].name
+
+    def doctor_device(self, config: DriveConfig, side: str, ctx: DoctorContext) -> DeviceSpec:
+        return doctor_device(config, side, ctx)
+
+
+PROFILE_05 = ODriveProfile("0.5")
+PROFILE_06 = ODriveProfile("0.6")

@@ -38,7 +38,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from .drives import DEFAULT_NODES, NODE_RANGE, PROFILES, DriveConfig, check_ids, drive_models
+from .drives import DEFAULT_PROFILE, PROFILES, DriveConfig, check_ids, get_profile, profiles_with
+from .imus import DEFAULT_IMU, IMU_PROFILES, imu_profile
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -73,9 +74,9 @@ ROBOT_KEYS = (
     "g_mps2",
 )
 TABLES = ("robot", "controller", "safety", "bus", "drives", "imu", "host", "loop", "sim")
-IMU_PROFILES = ("twip", "witmotion", "bno08x-rvc")
-#: the output rate a serial IMU is configured for when the file does not say (docs/devices/serial-imu.md)
-IMU_DEFAULT_RATE_HZ = {"twip": None, "witmotion": 200.0, "bno08x-rvc": 100.0}
+#: the output rate a serial IMU is configured for when the file does not say (docs/devices/serial-imu.md),
+#: per IMU profile (hal.imus)
+IMU_DEFAULT_RATE_HZ = {p: imu_profile(p).default_rate_hz for p in IMU_PROFILES}
 
 
 class RobotFileError(ValueError):
@@ -170,7 +171,7 @@ SCHEMA: dict[str, dict[str, Any]] = {
     },
     "drives": {
         "profile": _choice(*PROFILES),
-        "model": _choice(*drive_models("cubemars-mit")),
+        "model": _choice(*(m for p in profiles_with("model") for m in get_profile(p).models)),
         "control_mode_endpoint": _number(0, 65535, integer=True),
         "encoder_rate_ms": _number(1, 1000, "ms", integer=True),
         "heartbeat_rate_ms": _number(1, 10000, "ms", integer=True),
@@ -265,7 +266,7 @@ class BusSection:
 
 @dataclass(frozen=True)
 class ImuSection:
-    profile: str = "twip"
+    profile: str = DEFAULT_IMU
     port: str | None = None
     baud: int | None = None
     rate_hz: float | None = None
@@ -273,7 +274,7 @@ class ImuSection:
 
     @property
     def serial(self) -> bool:
-        return self.profile != "twip"
+        return imu_profile(self.profile).serial
 
 
 @dataclass(frozen=True)
@@ -340,7 +341,7 @@ def _drive(path, drives: dict, side: str, common: dict) -> tuple[dict, str]:
     where = f"drives.{name}"
     t = drives.get(name)
     if t is None:
-        if common.get("profile", "twip") == "twip":
+        if get_profile(common.get("profile", DEFAULT_PROFILE)).node_range is None:
             t = {}
         else:
             raise RobotFileError(path, where, f"missing: a [{where}] table with node_id (and direction, gear)")
@@ -353,7 +354,7 @@ def _drive(path, drives: dict, side: str, common: dict) -> tuple[dict, str]:
             "the model is set once, in [drives] (both wheels have the same motor): move it there",
         )
     d = _checked(path, where, t, SCHEMA["drive"])
-    prof = d.get("profile", common.get("profile", "twip"))
+    prof = d.get("profile", common.get("profile", DEFAULT_PROFILE))
     if "profile" in d and "profile" in common and d["profile"] != common["profile"]:
         raise RobotFileError(
             path, f"{where}.profile", f"{d['profile']!r} differs from drives.profile {common['profile']!r}"
@@ -381,33 +382,34 @@ def load(path: str | Path) -> RobotFile:
         raise RobotFileError(
             p, "drives.left.profile", f"{pl!r} differs from drives.right's {pr!r}: both wheels need the same profile"
         )
-    models = drive_models(pr)
+    prof = get_profile(pr)
+    models = tuple(prof.models)
     model = common.get("model")
     if models and model is None:
         raise RobotFileError(
             p, "drives.model", f"missing: {pr} needs the motors' model, one of {', '.join(map(repr, models))}"
         )
     if not models and model is not None:
-        raise RobotFileError(p, "drives.model", f"only for cubemars-mit drives (these are {pr}): remove it")
-    if "control_mode_endpoint" in common and pr != "odrive-0.6":
+        takers = ", ".join(profiles_with("model"))
+        raise RobotFileError(p, "drives.model", f"only for {takers} drives (these are {pr}): remove it")
+    if "control_mode_endpoint" in common and "control_mode_endpoint" not in prof.settings:
+        takers = ", ".join(profiles_with("control_mode_endpoint"))
         raise RobotFileError(
-            p, "drives.control_mode_endpoint", f"only for odrive-0.6 drives (RxSdo/TxSdo; these are {pr}): remove it"
+            p, "drives.control_mode_endpoint", f"only for {takers} drives (RxSdo/TxSdo; these are {pr}): remove it"
         )
     default_limit = controller.get("torque_limit_nm", 12.0)
     configs = []
     for side, d, where in (("R", dr, "drives.right"), ("L", dl, "drives.left")):
-        if pr == "twip":
+        if prof.node_range is None:
             if "node_id" in d:
-                raise RobotFileError(p, f"{where}.node_id", "the twip drives have fixed IDs (dbc/twip.dbc): remove it")
-            for k, ok in (("direction", 1), ("gear", 1.0)):
+                raise RobotFileError(p, f"{where}.node_id", f"{prof.no_node_why}: remove it")
+            for k, ok in prof.fixed.items():
                 if k in d and d[k] != ok:
-                    raise RobotFileError(
-                        p, f"{where}.{k}", f"the twip drive reports the wheel itself: must be {ok:g}, got {d[k]:g}"
-                    )
+                    raise RobotFileError(p, f"{where}.{k}", f"{prof.fixed_why}: must be {ok:g}, got {d[k]:g}")
             node = None
         else:
-            lo, hi = NODE_RANGE[pr]
-            node = d.get("node_id", DEFAULT_NODES[pr][0 if side == "R" else 1])
+            lo, hi = prof.node_range
+            node = d.get("node_id", prof.default_nodes[0 if side == "R" else 1])
             if node is None or not lo <= node <= hi:
                 raise RobotFileError(p, f"{where}.node_id", f"must be {lo}..{hi} for {pr}, got {node}")
         try:
@@ -435,11 +437,12 @@ def load(path: str | Path) -> RobotFile:
     except ValueError as exc:
         side = "right" if "drive R" in str(exc) else "left"
         raise RobotFileError(p, f"drives.{side}.node_id", str(exc).split(": ", 1)[-1]) from None
-    if pr == "twip" and common.keys() & {"encoder_rate_ms", "heartbeat_rate_ms"}:
-        raise RobotFileError(p, "drives", "encoder_rate_ms / heartbeat_rate_ms are ODrive settings (profile twip)")
+    refused, why = prof.refused_options
+    if common.keys() & set(refused):
+        raise RobotFileError(p, "drives", why)
     options = {k: v for k, v in common.items() if k not in ("profile", "model", "control_mode_endpoint")}
     imu = ImuSection(**_checked(p, "imu", _table(p, doc, "imu"), SCHEMA["imu"]))
-    if imu.profile == "twip":
+    if not imu.serial:
         for k in ("port", "baud", "rate_hz", "mount"):
             if getattr(imu, k) is not None:
                 raise RobotFileError(p, f"imu.{k}", "only for a serial IMU (profile witmotion or bno08x-rvc)")

@@ -539,6 +539,10 @@ class Profile:
     default_baud: int  # baud rate out of the box [bit/s]
     default_mounting: Mounting
     nominal_rate_hz: float  # output rate out of the box [Hz]
+    #: the output rate a robot file that does not say is taken to have configured [Hz]
+    #: (docs/devices/serial-imu.md; hal.imus.ImuProfile)
+    default_rate_hz: float | None = None
+    serial: bool = True  # hal.imus.ImuProfile: read from a serial port
 
 
 #: WitMotion: right-handed axes, roll about x, pitch about y, yaw about z, Z-Y-X order [WT901] 5.1.4
@@ -547,11 +551,11 @@ class Profile:
 #: the documents show the axes, never say "counter-clockwise": assumed right-hand like its gyro).
 #: 9600 baud and 10 Hz out of the box [WT901MAN] 2.4.2: too slow to balance on; set 115200 baud and
 #: 200 Hz with the vendor's tool first.
-WITMOTION = Profile("witmotion", WitMotionParser, 9600, Mounting(), 10.0)
+WITMOTION = Profile("witmotion", WitMotionParser, 9600, Mounting(), 10.0, 200.0)
 #: BNO08x RVC: "A positive value is reported for counter-clockwise rotations" [BNO080DS] 4;
 #: yaw about Z, pitch about Y, roll about X [BNO080DS] 1.3.5.2. Mounted x forward, y left, z up,
 #: pitch = +sensor pitch (counter-clockwise about +y seen from +y = top forward).
-BNO08X_RVC = Profile("bno08x-rvc", BnoRvcParser, RVC_BAUD, Mounting(), 1.0 / RVC_PERIOD_S)
+BNO08X_RVC = Profile("bno08x-rvc", BnoRvcParser, RVC_BAUD, Mounting(), 1.0 / RVC_PERIOD_S, 100.0)
 PROFILES = {p.name: p for p in (WITMOTION, BNO08X_RVC)}
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import fields
 
-from hal.drives import drive_models
+from hal.drives import drive_models, profiles_with
 from hal.robotfile import RobotFile, RobotFileError, _Bad, _choice, _mount, build
 
 from .plant import PlantParams
@@ -67,7 +67,8 @@ def drive_model(rf: RobotFile) -> str | None:
     profile = rf.drives[0].profile
     models = drive_models(profile)
     if not models:
-        raise rf.error("sim.drive_model", f"only for cubemars-mit drives (these are {profile}): remove it")
+        takers = ", ".join(profiles_with("model"))
+        raise rf.error("sim.drive_model", f"only for {takers} drives (these are {profile}): remove it")
     try:
         return _choice(*models)(rf.sim["drive_model"])
     except _Bad as exc:
@@ -85,7 +86,9 @@ def drive_start(rf: RobotFile) -> dict:
     options ({} when the file does not say)."""
     out = {}
     if "drive_start" in rf.sim:
-        if rf.drives[0].profile == "twip":
+        from .drives import sim_profile
+
+        if not sim_profile(rf.drives[0].profile).has_start_state:
             raise rf.error("sim.drive_start", "only for drives with a state of their own (odrive-*, cubemars-mit)")
         try:
             out["start"] = _choice(*DRIVE_STARTS)(rf.sim["drive_start"])

@@ -67,6 +67,7 @@ from hal.cubemars import (
     REPLY_LENGTHS,
     ZERO_FRAME,
     AkModel,
+    cubemars_database,
     get_model,
     master_id_for,
     reply_codec,
@@ -476,6 +477,22 @@ class AkMotorNode:
     def answer_remote(self, aid: int, send: Send, reading: Any) -> None:
         """Remote frames are not part of MIT mode."""
 
+    twip_node = None  # a DBC of its own (sim_bus.drives.EmulatedDrive)
+    error_kind = "cubemars"
+
+    def error_field(self, side: str) -> tuple[int, int]:
+        """(ENCODER_FAULT, the reply's error byte's largest value)."""
+        sig = cubemars_database(self.motor_id, self.master_id).get_message_by_name("AkMitReply")
+        table = {str(v): int(k) for k, v in sig.get_signal_by_name("AkMitReply_Error").choices.items()}
+        return table["ENCODER_FAULT"], 0xFF
+
+    def set_error(self, bits: int, on: bool) -> None:
+        """The reply's error code ``bits`` (0 when no longer ``on``), no torque while in error."""
+        self.error_code = bits if on else 0
+        self.ak.error_code = self.error_code
+        if on:
+            self.torque_nm = 0.0
+
     def fault_aliases(self) -> dict:
         """The twip drive frames whose role the reply plays (sim_bus.faults aliases): the feedback,
         and the heartbeat and status (the reply is the motor's sign of life and carries the torque)."""
@@ -507,3 +524,15 @@ def make_node(side: str, config: DriveConfig, watchdog_s: float, options: dict) 
         start=options.get("start", "idle"),
         start_torque_nm=options.get("start_torque_nm", 0.0),
     )
+
+
+class AkSimProfile:
+    """The CubeMars AK emulation (sim_bus.drives): it starts in the state ``drive_start`` names."""
+
+    has_start_state = True
+
+    def make_node(self, side: str, config: DriveConfig, codecs: Any, watchdog_s: float, options: dict) -> AkMotorNode:
+        return make_node(side, config, watchdog_s, options)
+
+
+SIM_PROFILE = AkSimProfile()

@@ -49,6 +49,7 @@ STATE_STOPPED, STATE_OPERATIONAL, STATE_PRE_OPERATIONAL = (
     int(NmtState[n]) for n in ("STOPPED", "OPERATIONAL", "PRE_OPERATIONAL")
 )
 DRV_OFF, DRV_TORQUE, DRV_WATCHDOG = (int(DriveState[n]) for n in ("OFF", "TORQUE", "WATCHDOG_TRIPPED"))
+_DRV_FAULT = int(DriveState.FAULT)
 _CMD_OFF, _CMD_TORQUE = int(DriveMode.OFF), int(DriveMode.TORQUE)  # MotorCmd_*_Mode
 _IMU_OK, _IMU_SATURATED = int(ImuStatus.OK), int(ImuStatus.SATURATED)
 _MODE_PID = int(ControlMode.PID)  # DriveCmd_Mode the scenario host sends
@@ -106,6 +107,7 @@ class MotorDriverNode:
     """
 
     replies = False  # no frame answers each command (the server's send_reply hook)
+    error_kind = "twip"  # sim_bus.drives.EmulatedDrive
 
     __slots__ = (
         "side",
@@ -170,6 +172,30 @@ class MotorDriverNode:
     @property
     def cmd_id(self) -> int:
         return self._cmd.frame_id
+
+    @property
+    def twip_node(self) -> str:
+        """The twip DBC node it is (sim_bus.drives.EmulatedDrive)."""
+        return f"DRV_{self.side}"
+
+    def error_field(self, side: str) -> tuple[int, int]:
+        """(the bit MotorStatus_*_Faults' DBC comment calls "encoder error", the field's largest value)."""
+        from hal.catalogue import bit_names
+
+        msg = default_database().get_message_by_name(f"MotorStatus_{self.side}")
+        field = next(s for s in msg.signals if s.name.endswith("_Faults"))
+        names = {n: b for b, n in bit_names(field).items()}
+        return names["encoder error"], (1 << field.length) - 1
+
+    def set_error(self, bits: int, on: bool) -> None:
+        """The driver reports ``bits`` in its faults, in state FAULT with no torque (or no longer)."""
+        if on:
+            self.faults |= bits
+            self.state = _DRV_FAULT
+            self.torque_nm = 0.0
+        else:
+            self.faults &= ~bits
+            self.state = DRV_OFF
 
     def on_cmd(self, data: Any, now: float) -> bool:
         """Handle one received MotorCmd payload at wall time ``now`` [s]; True if applied."""
@@ -490,3 +516,15 @@ class HeartbeatNode:
         for codec in self._codecs:
             send(codec.encode(st, c))
         self.counter = (c + 1) & 0xFFFF
+
+
+class TwipSimProfile:
+    """The twip drive's emulated node (sim_bus.drives): no state of its own to start in."""
+
+    has_start_state = False
+
+    def make_node(self, side: str, config: Any, codecs: CodecSet, watchdog_s: float, options: dict) -> MotorDriverNode:
+        return MotorDriverNode(side, codecs, watchdog_s)
+
+
+SIM_PROFILE = TwipSimProfile()

@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import math
 import random
-import re
 from collections import deque
 from functools import lru_cache
 from typing import Any, Callable, Iterable
@@ -31,7 +30,6 @@ from typing import Any, Callable, Iterable
 import can
 
 from hal.e2e import e2e_crc, protect
-from hal.protocol import DriveState
 
 from .devices import SIM_TX_NAMES, make_codecs
 
@@ -46,7 +44,6 @@ __all__ = [
 ]
 
 _EPS_S = 1e-9
-_DRV_FAULT, _DRV_OFF = int(DriveState.FAULT), int(DriveState.OFF)
 
 #: Message groups accepted by ``msg=`` (besides single DBC message names; combine with ``+``).
 GROUPS: dict[str, tuple[str, ...]] = {
@@ -743,11 +740,11 @@ class FaultInjector:
             if f.active(t_s):
                 f.counts["frames"] += 1
                 if node is not None:
-                    _set_drive_error(node, f.bits, True)
+                    node.set_error(f.bits, True)  # as that drive does (sim_bus.drives)
                     f.applied = True
                 f.acted()
             elif f.applied and node is not None:
-                _set_drive_error(node, f.bits, False)
+                node.set_error(f.bits, False)
                 f.applied = False
 
     def end_answer(self, tick: int) -> None:
@@ -783,78 +780,18 @@ class FaultInjector:
 
 
 def _drive_error_bits(f: _Fault, drives) -> int | None:
-    """The error a drive-error fault reports: its ``bits=``, else the profile's default (by name,
-    from the DBCs); checked against the field it goes into. Without drives: ``bits=`` as given."""
+    """The error a drive-error fault reports: its ``bits=``, else the drive's default (by name,
+    from the DBCs: the emulated node says, ``error_field``); checked against the field it goes
+    into. Without drives: ``bits=`` as given."""
     if not drives:
         return f.bits
     node = drives[0 if f.side == "R" else 1]
-    kind = _drive_kind(node)
-    if kind == "twip":
-        from hal.dbc import default_database
-
-        msg = default_database().get_message_by_name(f"MotorStatus_{f.side}")
-        field = next(s for s in msg.signals if s.name.endswith("_Faults"))
-        if f.bits is None:  # the bit the DBC's comment calls "encoder error"
-            names = {m.group(2).strip(): 1 << int(m.group(1)) for m in _BIT_RE.finditer(field.comment or "")}
-            return names["encoder error"]
-        limit = (1 << field.length) - 1
-    elif kind == "odrive":
-        from hal.odrive import odrive_database
-
-        sig = odrive_database(node.node_id, node.version).get_message_by_name("Heartbeat")
-        table = {str(v): int(k) for k, v in sig.get_signal_by_name("Axis_Error").choices.items()}
-        if f.bits is None:
-            return next(table[n] for n in ("ENCODER_FAILED", "MISSING_ESTIMATE") if n in table)
-        limit = 0xFFFFFFFF
-    else:  # cubemars
-        from hal.cubemars import cubemars_database
-
-        sig = cubemars_database(node.motor_id, node.master_id).get_message_by_name("AkMitReply")
-        if f.bits is None:
-            table = {str(v): int(k) for k, v in sig.get_signal_by_name("AkMitReply_Error").choices.items()}
-            return table["ENCODER_FAULT"]
-        limit = 0xFF
+    default, limit = node.error_field(f.side)
+    if f.bits is None:
+        return default
     if not 1 <= f.bits <= limit:
-        raise ValueError(f"fault {f.spec}: bits={f.bits}: a {kind} drive's error field holds 1..{limit}")
+        raise ValueError(f"fault {f.spec}: bits={f.bits}: a {node.error_kind} drive's error field holds 1..{limit}")
     return f.bits
-
-
-#: "bit4 encoder error" in a bit field's DBC comment (MotorStatus_*_Faults has no value table)
-_BIT_RE = re.compile(r"\bbit\s?(\d+)\s+([A-Za-z][A-Za-z ]*?)\s*(?=[,.;]|$)")
-
-
-def _drive_kind(node: Any) -> str:
-    if hasattr(node, "axis_error"):
-        return "odrive"
-    if hasattr(node, "ak"):
-        return "cubemars"
-    return "twip"
-
-
-def _set_drive_error(node: Any, bits: int, on: bool) -> None:
-    """Put a drive node into its error (``on``) or, for a twip drive or a CubeMars motor, out of it
-    (an ODrive keeps its axis error until Clear_Errors, as the real axis does)."""
-    kind = _drive_kind(node)
-    if kind == "twip":
-        if on:
-            node.faults |= bits
-            node.state = _DRV_FAULT
-            node.torque_nm = 0.0
-        else:
-            node.faults &= ~bits
-            node.state = _DRV_OFF
-    elif kind == "odrive":
-        if on:
-            from hal.odrive import IDLE
-
-            node.axis_error |= bits
-            node.axis_state = IDLE
-            node._update_torque()
-    else:
-        node.error_code = bits if on else 0
-        node.ak.error_code = node.error_code
-        if on:
-            node.torque_nm = 0.0
 
 
 def format_counts(counts: dict[str, dict]) -> str:

@@ -17,6 +17,7 @@ import sys
 import time
 
 from hal.bus import BusConfig, BusOpenError, open_node_bus
+from hal.imus import IMU_PROFILES
 from hal.reportfile import write_report_file
 
 from . import kernel
@@ -245,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     im = p.add_argument_group("IMU")
     im.add_argument(
         "--imu",
-        choices=("twip", "witmotion", "bno08x-rvc"),
+        choices=IMU_PROFILES,
         help="IMU profile (default twip: ImuMotion on CAN); witmotion / bno08x-rvc: the sensor's serial "
         "bytes on a pseudo-terminal, whose path the ready line gives (imu_port) for twip-fw --imu-port",
     )
@@ -367,7 +368,9 @@ def drive_start_options(args, rf, profile: str) -> dict:
         if out.get("start") != "armed":
             raise ValueError("--drive-start-torque: only with --drive-start armed")
         out["start_torque_nm"] = args.drive_start_torque
-    if out and profile == "twip":
+    from .drives import sim_profile
+
+    if out and not sim_profile(profile).has_start_state:
         raise ValueError("--drive-start: only for drives with a state of their own (--drives odrive-*, cubemars-mit)")
     return out
 
@@ -512,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
             max_wall_s=args.max_wall,
             lockstep_poll_s=args.lockstep_poll_us * 1e-6,
             faults=args.fault,  # fault injection hook
-            drives=None if drives[0].profile == drives[1].profile == "twip" else drives,
+            drives=drives,
             odrive_options=odrive_options,
             imu_profile=args.imu,
             imu_rate_hz=args.imu_rate,

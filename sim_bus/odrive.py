@@ -240,6 +240,24 @@ class ODriveAxisNode:
     def cmd_id(self) -> int:
         return self._id_torque
 
+    twip_node = None  # a DBC of its own (sim_bus.drives.EmulatedDrive)
+    error_kind = "odrive"
+
+    def error_field(self, side: str) -> tuple[int, int]:
+        """(ENCODER_FAILED, or MISSING_ESTIMATE where the line has no such bit; the Axis_Error field's
+        largest value)."""
+        sig = odrive_database(self.node_id, self.version).get_message_by_name("Heartbeat")
+        table = {str(v): int(k) for k, v in sig.get_signal_by_name("Axis_Error").choices.items()}
+        return next(table[n] for n in ("ENCODER_FAILED", "MISSING_ESTIMATE") if n in table), 0xFFFFFFFF
+
+    def set_error(self, bits: int, on: bool) -> None:
+        """The axis error set, the axis IDLE (no torque); it keeps the error until Clear_Errors, as
+        the real axis does: ``on`` False changes nothing."""
+        if on:
+            self.axis_error |= bits
+            self.axis_state = IDLE
+            self._update_torque()
+
     def _error_bit(self, name: str) -> int:
         sig = odrive_database(self.node_id, self.version).get_message_by_name("Heartbeat")
         return {str(v): int(k) for k, v in sig.get_signal_by_name("Axis_Error").choices.items()}[name]
@@ -416,3 +434,17 @@ def make_node(side: str, config: DriveConfig, watchdog_s: float, options: dict) 
     return ODriveAxisNode(
         side, c.node_id, c.direction, c.gear_ratio, c.torque_limit_nm, version=c.profile.split("-", 1)[1], **opts
     )
+
+
+class ODriveSimProfile:
+    """The ODrive axis emulation (sim_bus.drives): it starts in the state ``drive_start`` names."""
+
+    has_start_state = True
+
+    def make_node(
+        self, side: str, config: DriveConfig, codecs: Any, watchdog_s: float, options: dict
+    ) -> ODriveAxisNode:
+        return make_node(side, config, watchdog_s, options)
+
+
+SIM_PROFILE = ODriveSimProfile()

@@ -33,6 +33,8 @@ import time
 from typing import Any, Callable
 
 from hal.bus import NodeBus
+from hal.drives import default_configs
+from hal.imus import DEFAULT_IMU, is_serial
 
 from .devices import (
     DRIVE_PERIOD_S,
@@ -41,11 +43,11 @@ from .devices import (
     STATE_STOPPED,
     HeartbeatNode,
     ImuNode,
-    MotorDriverNode,
     ScenarioNode,
     TruthNode,
     make_codecs,
 )
+from .drives import make_drive_nodes
 from .faults import FaultInjector, format_counts  # fault injection hook
 from .scenarios import Scenario
 from .sensors import SensorParams
@@ -141,22 +143,6 @@ class SimStats:
             f"bad={self.bad_frames} repeats={self.repeats} tx_errors={self.tx_errors} "
             f"wall={self.wall_s:.2f}s" + (f" {format_counts(self.faults)}" if self.faults else "")
         )  # fault hook
-
-
-def make_drive_nodes(drives, codecs, watchdog_s: float, odrive_options: dict | None = None):
-    # odrive_options: the emulated drives' own configuration (sim_bus.main --odrive-*)
-    """The two emulated drives for ``drives`` (``hal.drives.DriveConfig`` pair; None: twip)."""
-    if drives is None:
-        return MotorDriverNode("R", codecs, watchdog_s), MotorDriverNode("L", codecs, watchdog_s)
-    from hal.drives import profile_module
-
-    out = []
-    for side, c in zip("RL", drives):
-        if c.profile == "twip":
-            out.append(MotorDriverNode(side, codecs, watchdog_s))
-        else:
-            out.append(profile_module(c.profile, "sim").make_node(side, c, watchdog_s, odrive_options or {}))
-    return tuple(out)
 
 
 class SimServer:
@@ -255,7 +241,7 @@ class SimServer:
         drive_period_s: float = DRIVE_PERIOD_S,
         drives=None,
         odrive_options: dict | None = None,
-        imu_profile: str = "twip",
+        imu_profile: str = DEFAULT_IMU,
         imu_rate_hz: float | None = None,
         imu_mount: str | None = None,
         plant_params=None,
@@ -309,14 +295,14 @@ class SimServer:
         params = self.plant.params
         self.reading = self.sensors.reading
         # nodes
-        self.drv_r, self.drv_l = make_drive_nodes(drives, codecs, watchdog_s, odrive_options)
+        self.drv_r, self.drv_l = make_drive_nodes(drives or default_configs(), codecs, watchdog_s, odrive_options)
         self.imu = ImuNode(codecs)
         self.host = ScenarioNode(scenario, codecs, drive_period_s, enable_edge)
         self.truth = TruthNode(params, codecs)
-        twip_drives = [n for n, d in (("DRV_R", self.drv_r), ("DRV_L", self.drv_l)) if isinstance(d, MotorDriverNode)]
+        twip_drives = [d.twip_node for d in (self.drv_r, self.drv_l) if d.twip_node is not None]
         #: a serial IMU (sim_bus.serial_imu) instead of ImuMotion on CAN: bytes on a pty
         self.serial_imu = None
-        if imu_profile != "twip":
+        if is_serial(imu_profile):
             from .serial_imu import SerialImuNode
 
             self.serial_imu = SerialImuNode(imu_profile, imu_rate_hz, imu_mount)
@@ -324,7 +310,7 @@ class SimServer:
         imu_hb = ("IMU",) if self.serial_imu is None else ()
         self.heartbeat = HeartbeatNode(codecs, (*twip_drives, *imu_hb, "SIM", "HOST"))
         #: drives with a heartbeat of their own (an ODrive's), sent on the wall clock too
-        self._own_hb = tuple(d for d in (self.drv_r, self.drv_l) if not isinstance(d, MotorDriverNode))
+        self._own_hb = tuple(d for d in (self.drv_r, self.drv_l) if d.twip_node is None)
         for d in self._own_hb:
             # before the first Sync there is no sim clock: the heartbeat shows the state now (the one
             # a crash left, and what the firmware's device wait does to it); _on_sync sets lockstep's
@@ -340,8 +326,8 @@ class SimServer:
         # the bus, with our own TX IDs dropped on receive
         twip_only = set()
         for side, d in (("R", self.drv_r), ("L", self.drv_l)):
-            if not isinstance(d, MotorDriverNode):
-                twip_only |= {f"MotorFb_{side}", f"MotorStatus_{side}", f"Heartbeat_DRV_{side}"}
+            if d.twip_node is None:  # the twip drive node's frames that no drive of this bus sends
+                twip_only |= {n for n in SIM_TX_NAMES if tuple(codecs[n].senders[:1]) == (f"DRV_{side}",)}
         if self.serial_imu is not None:
             twip_only |= {"ImuMotion", "ImuAccel", "Heartbeat_IMU"}
         tx_ids = [codecs[n].frame_id for n in SIM_TX_NAMES if n not in twip_only]

@@ -12,10 +12,13 @@ import pytest
 from firmware_py.main import DEFAULTS, build_parser
 from firmware_py.params import ControllerParams, SafetyParams
 from hal.cubemars import master_id_for
-from hal.drives import DEFAULT_NODES, NODE_RANGE
+from hal.drives import PROFILES, get_profile
 from hal.robotfile import IMU_DEFAULT_RATE_HZ
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
+#: every profile's default node IDs and node ID range, as the profiles give them
+DEFAULT_NODES = {p: get_profile(p).default_nodes for p in PROFILES}
+NODE_RANGE = {p: get_profile(p).node_range for p in PROFILES}
 
 
 def _help() -> dict[str, str]:

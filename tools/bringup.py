@@ -80,6 +80,7 @@ from typing import Any, Callable
 
 from firmware_py.loop import NMT_OPERATIONAL
 from firmware_py.supervision import FB_IMU, FB_L, FB_R
+from hal.drives import get_profile
 
 __all__ = [
     "Check",
@@ -317,8 +318,8 @@ def spin_check(
     )
     if lo <= ratio <= hi:
         return Check(name, True, meas, data=data)
-    if config.profile == "twip":
-        # the twip drive has no gear setting: the inertia in the file (or the drive's torque) is off
+    if "gear" in get_profile(config.profile).fixed:
+        # a drive without a gear setting (twip's): the inertia in the file (or the drive's torque) is off
         j_new = round(j_kgm2 / ratio, 4)
         return Check(
             name,
@@ -365,7 +366,9 @@ def tilt_check(imu_profile: str, mount: str | None, d_pitch: float, d_roll: floa
     data = {"d_pitch_rad": round(d_pitch, 4), "watched_s": round(watched_s, 2)}
     if d_roll is not None:
         data["d_roll_rad"] = round(d_roll, 4)
-    serial = imu_profile != "twip"
+    from hal.imus import is_serial
+
+    serial = is_serial(imu_profile)
     now = mount or "x+,y+"
     right = suggest_mount(*d_raw) if serial and d_raw is not None else None
     if d_raw is not None:
@@ -405,8 +408,9 @@ def turn_check(side: str, configs, d_self: float, d_other: float, watched_s: flo
         return Check(name, True, f"a forward turn by hand read {d_self:+.2f} rad", data=data)
     if d_self < -TURN_RAD:
         msg = f"a forward turn by hand read as backward ({d_self:+.2f} rad)"
-        if c.profile == "twip":
-            return Check(name, False, msg + ": the twip drive reports the wheel itself (its own setting)", data=data)
+        prof = get_profile(c.profile)
+        if "direction" in prof.fixed:
+            return Check(name, False, msg + f": {prof.fixed_why} (its own setting)", data=data)
         return Check(name, False, msg, key=f"drives.{side}.direction", value=-c.direction, now=c.direction, data=data)
     if abs(d_other) > TURN_RAD:
         msg = f"the {other} drive reported the turn of the {side} wheel ({d_other:+.2f} rad): the drives are swapped"
@@ -496,7 +500,7 @@ class Bringup:
         self.codecs = codecs = CodecSet.from_dbc()
         sp = SafetyParams()
         self.serial = None
-        if rf.imu.profile != "twip":
+        if rf.imu.serial:
             from hal.serial_imu import SerialImu, parse_mounting
 
             port = imu_port or rf.imu.port

@@ -22,6 +22,8 @@ from typing import Any
 
 from firmware_py.params import MODES, ControllerParams
 from hal.bus import BusConfig, unique_udp_channel, vcan_available
+from hal.drives import profile_args
+from hal.imus import DEFAULT_IMU, is_serial
 from sim_bus.scenarios import Scenario, build
 
 from .buslog import BusLogger
@@ -220,7 +222,7 @@ def run_over_bus(
     foreign_ids=(),
     ignore_ids=(),
     drives=None,
-    imu: str = "twip",
+    imu: str = DEFAULT_IMU,
     config=None,
     fw_command=None,
     jitter: str | None = None,
@@ -262,19 +264,17 @@ def run_over_bus(
         from hal.robotfile import load
 
         rf = load(config)
-        drives = None if rf.drives[0].profile == "twip" else rf.drives
+        drives = rf.drives
         imu = rf.imu.profile
         rate_hz = rate_hz or rf.rate_hz
         fw_args = ["--config", str(config), *([] if realtime else ["--no-realtime"]), *fw_args]
         sim_args = ["--config", str(config), *sim_args]
-    elif drives is not None:
-        from hal.drives import profile_args
-
+    elif drives is not None and profile_args(drives):
         # the emulated drives run at 1 Mbit/s (odrv.can.config.baud_rate = 1000000): the firmware's
-        # bus budget would otherwise assume ODrive's default 250 kbit/s and refuse 500 Hz
+        # bus budget would otherwise assume the drive's default (ODrive's 250 kbit/s) and refuse 500 Hz
         fw_args = [*profile_args(drives), "--bitrate", "1000000", *fw_args]
         sim_args = [*profile_args(drives), *sim_args]
-    if imu != "twip" and config is None:
+    if imu != DEFAULT_IMU and config is None:
         sim_args = [*sim_args, "--imu", imu]
         fw_args = [*fw_args, "--imu", imu]
     if jitter is not None:
@@ -364,7 +364,7 @@ def run_over_bus(
                 _write_info(out, info)
                 raise RunError(why, info)
             info["sim_ready_s"] = round(time.monotonic() - t0, 3)
-            if imu != "twip":
+            if is_serial(imu):
                 port = (json.loads(ready_line).get("ready") or {}).get("imu_port")
                 if not port:
                     raise RunError(f"twip-sim --imu {imu} gave no imu_port in its ready line", info)

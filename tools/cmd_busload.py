@@ -96,7 +96,7 @@ def _do_busload(args) -> int:
         drives = configs_from_args(args)
     except ValueError as e:
         raise UsageError(str(e)) from None
-    db = None if drives[0].profile == drives[1].profile == "twip" else bus_database(drives)
+    db = bus_database(drives)
     s = BL.summary(args.rate, args.limit, args.status_every, args.with_sim, db=db)
     if args.json:
         print(json.dumps(s, indent=2))

@@ -8,6 +8,7 @@ import sys
 import time
 
 from firmware_py.params import MODES
+from hal.imus import DEFAULT_IMU
 from sim_bus.scenarios import ALL_BUILDERS, BUILDERS, CONTACT_BUILDERS, build
 
 from .busopts import RT_MAX_MISSED
@@ -236,7 +237,7 @@ class BusRunner:
         bus: str,
         runs_dir="runs",
         drives=None,
-        imu: str = "twip",
+        imu: str = DEFAULT_IMU,
         config=None,
         realtime: bool = False,
         jitter: str | None = None,
@@ -364,12 +365,12 @@ def runs_line(out_dirs) -> str:
 
 
 def _runner(
-    bus: str, runs_dir="runs", drives=None, imu: str = "twip", checked=None, timing=None, world: str = "analytic"
+    bus: str, runs_dir="runs", drives=None, imu: str = DEFAULT_IMU, checked=None, timing=None, world: str = "analytic"
 ):
     """inprocess.run, or a :class:`BusRunner`; ``checked``: a robot file (tools.robotfile.check);
     ``world``: the simulator's physics (sim_bus.world.WORLDS)."""
     if checked is not None:
-        drives = None if checked.rf.drives[0].profile == "twip" else checked.rf.drives
+        drives = checked.rf.drives
         imu = checked.rf.imu.profile
     timing = timing or {}
     if bus == "inprocess":
@@ -379,7 +380,9 @@ def _runner(
             raise UsageError(
                 "--realtime/--lockstep-jitter/--fixed-dt: the timing of a bus run; choose --bus udp or socketcan"
             )
-        if (drives is not None and any(c.profile != "twip" for c in drives)) or imu != "twip":
+        from hal.drives import profile_args
+
+        if (drives is not None and profile_args(drives)) or imu != DEFAULT_IMU:
             raise UsageError("--drives/--imu: a device profile is a bus protocol; choose --bus udp or socketcan")
         if checked is not None:
             fw = checked.fw
@@ -416,7 +419,7 @@ def _do_compare(args) -> int:
     checked = None
     configs = args.config or []
     if configs:
-        if any(getattr(args, k) for k in DRIVE_DESTS) or args.imu != "twip":
+        if any(getattr(args, k) for k in DRIVE_DESTS) or args.imu != DEFAULT_IMU:
             raise UsageError("--config gives the drives and the IMU: leave out --drives* and --imu")
         from .robotfile import check
 
@@ -436,9 +439,7 @@ def _do_compare(args) -> int:
         raise UsageError("--mcap: with one --config at a time")
     if len(configs) > 1:
         return _compare_sets(args, sc, sets, runs_dir, timing)
-    runner = _runner(
-        args.bus, runs_dir, None if drives[0].profile == "twip" else drives, args.imu, checked, timing, args.world
-    )
+    runner = _runner(args.bus, runs_dir, drives, args.imu, checked, timing, args.world)
     robot = None if checked is None else checked.fw.robot
     if args.mcap:
         if not isinstance(runner, BusRunner):
@@ -498,7 +499,7 @@ def _compare_sets(args, sc, sets, runs_dir, timing) -> int:
     summaries = []
     out_dirs: list[str] = []
     for label, checked in zip(labels, sets):
-        runner = _runner(args.bus, os.path.join(runs_dir, label), None, "twip", checked, timing, args.world)
+        runner = _runner(args.bus, os.path.join(runs_dir, label), None, DEFAULT_IMU, checked, timing, args.world)
         results, records = run_modes(sc, runner, _modes(args.controllers), robot=checked.fw.robot)
         entry = {"label": label, "config": str(checked.path), "results": results}
         if isinstance(runner, BusRunner):

@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass, replace
 
 from firmware_py.params import ControllerParams
+from hal.imus import DEFAULT_IMU
 from sim_bus.scenarios import build
 
 from .busopts import BUS_CHOICES
@@ -197,7 +198,7 @@ def run_case(
     onset_s: float | None = None,
     duration_s: float | None = None,
     drives=None,
-    imu: str = "twip",
+    imu: str = DEFAULT_IMU,
 ) -> dict:
     """One fault case on one scenario, in lockstep over ``bus`` (as :func:`run_over_bus`); the row.
     ``onset_s`` / ``duration_s``: the fault's start and the run's length (default: the matrix's,
@@ -370,7 +371,6 @@ def _do_faults(args) -> int:
         drives = configs_from_args(args)
     except ValueError as e:
         raise UsageError(str(e)) from None
-    drives = None if drives[0].profile == "twip" else drives
     from .cmd_compare import _say
     from .progress import Progress
 

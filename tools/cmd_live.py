@@ -111,7 +111,7 @@ def _do_live(args) -> int:
         except RobotFileError as e:
             raise UsageError(str(e)) from None
         kw.update(rf.bus.kwargs())
-        drives = None if rf.drives[0].profile == "twip" else rf.drives
+        drives = rf.drives
         if args.drives:
             raise UsageError("--config gives the drives: leave out --drives*")
     if args.drives:

@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 from firmware_py.params import MODES
+from hal.imus import DEFAULT_IMU
 from sim_bus.scenarios import ALL_BUILDERS, BUILDERS, CONTACT_BUILDERS, build
 
 from .busopts import BUS_CHOICES, RT_MAX_MISSED, SIM_START_TIMEOUT_S
@@ -243,10 +244,9 @@ def _do_run(args) -> int:
         drives = configs_from_args(args)
     except ValueError as e:
         raise UsageError(str(e)) from None
-    drives = None if drives[0].profile == "twip" else drives
     robot = None
     if args.config:
-        if any(getattr(args, k) for k in DRIVE_DESTS) or args.imu != "twip":
+        if any(getattr(args, k) for k in DRIVE_DESTS) or args.imu != DEFAULT_IMU:
             raise UsageError("--config gives the drives and the IMU: leave out --drives* and --imu")
         from .robotfile import check
 

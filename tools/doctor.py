@@ -8,10 +8,11 @@ seconds it records every frame, then attributes each ID to a node (:func:`catalo
 * the twip nodes of ``dbc/twip.dbc`` (``BU_``: FW, DRV_R, DRV_L, IMU, HOST, SIM; each message by its
   sender), states through the DBC's value tables (``hal.protocol``), the MotorStatus fault bits by the
   names the DBC's comment gives them;
-* an ODrive node N (``hal.odrive``: its 32 IDs ``N << 5 | cmd``; Heartbeat axis state and axis error
-  bits by the names of the firmware line's ``VAL_`` tables);
-* a CubeMars motor N (``hal.cubemars``: commands on N, replies on its master ID; the reply's error
-  code by its ``VAL_`` name);
+* every drive of another profile as its profile describes it (``DriveProfile.doctor_device``, the
+  types in ``hal.catalogue``): an ODrive node N (``hal.odrive``: its 32 IDs ``N << 5 | cmd``;
+  Heartbeat axis state and axis error bits by the names of the firmware line's ``VAL_`` tables), a
+  CubeMars motor N (``hal.cubemars``: commands on N, replies on its master ID; the reply's error
+  code by its ``VAL_`` name), with the profile's own verdicts and hints;
 * anything else is "unknown".
 
 Rates (:data:`TOLERANCE`): a message the devices send in answer to the firmware's Sync is counted per
@@ -42,9 +43,24 @@ import os
 import re
 import subprocess
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
+
+from hal.catalogue import (  # noqa: F401 - the catalogue's types, re-exported (twip doctor's API)
+    CLOCK_DEVICE,
+    CLOCK_DEVICE_HB,
+    CLOCK_REPLY,
+    CLOCK_SYNC,
+    CLOCK_WALL,
+    MIN_EXPECTED_FRAMES,
+    TOLERANCE,
+    DeviceSpec,
+    Expect,
+    MsgSpec,
+    bit_names,
+)
+from hal.catalogue import bits_text as _bits_text
 
 if TYPE_CHECKING:  # python-can is imported where the bus is (twip's parser reads this module's constants)
     import can
@@ -68,11 +84,6 @@ __all__ = [
     "bit_names",
 ]
 
-#: a measured rate may be off the expected one by this fraction (plus one frame's worth of counting
-#: over the window). Wrong configurations are factors (encoder_rate_ms 10 instead of 2, heartbeat
-#: 1000 ms instead of 100, status every 10 ticks instead of 5), far outside; a loaded Linux host's
-#: scheduling delays (tens of ms now and then) and the phase of the window stay well inside.
-TOLERANCE = 0.20
 DEFAULT_LISTEN_S = 3.0
 #: a message is silent when the last part of the window holds none of it: the last
 #: max(SILENT_MIN_S, SILENT_PERIODS periods) of wall time (wall-clock messages), or the last
@@ -80,14 +91,6 @@ DEFAULT_LISTEN_S = 3.0
 SILENT_MIN_S = 0.5
 SILENT_MIN_TICKS = 50
 SILENT_PERIODS = 3.0
-#: fewer expected frames than this in the window: the rate is shown, not judged
-MIN_EXPECTED_FRAMES = 5
-
-CLOCK_SYNC = "sync"  # answers the firmware's Sync: counted per tick
-CLOCK_WALL = "wall"  # the sender's wall clock
-CLOCK_DEVICE = "device"  # the device's own clock (wall on a robot; the simulator's clock in the emulation)
-CLOCK_DEVICE_HB = "device-heartbeat"  # as CLOCK_DEVICE, and repeated on the wall clock by the emulation
-CLOCK_REPLY = "reply"  # one per command received (CubeMars)
 
 # linux/can/error.h: the error class in the ID of an error frame, and data[1] of a controller error
 CAN_ERR_CLASSES = (
@@ -121,40 +124,6 @@ LINK_WARN = ("ERROR-WARNING",)
 
 
 @dataclass
-class Expect:
-    """How often a message should come. ``clock`` one of the CLOCK_* names; ``period_ticks`` (Sync
-    ticks, CLOCK_SYNC and CLOCK_REPLY) or ``period_s`` (the others); ``why`` says where from."""
-
-    clock: str
-    period_ticks: float | None = None
-    period_s: float | None = None
-    why: str = ""
-
-
-@dataclass
-class MsgSpec:
-    frame_id: int
-    name: str
-    device: str
-    expect: Expect | None = None
-    role: str = "other"  # feedback, heartbeat, status, command, other
-    codec: Any = None  # hal.codec.MessageCodec (None: the frame is not decoded)
-    watch: tuple = ()  # signal names whose raw values are counted (states, errors)
-
-
-@dataclass
-class DeviceSpec:
-    key: str  # what the report calls it: DRV_R, "ODrive node 3", "CubeMars motor 6", IMU, FW, ...
-    what: str  # the profile and role: "twip drive R", "odrive-0.5 drive L", ...
-    profile: str
-    expected: bool
-    messages: list = field(default_factory=list)
-    kind: str = "twip"  # twip, odrive, cubemars, serial-imu
-    side: str | None = None
-    info: dict = field(default_factory=dict)
-
-
-@dataclass
 class Catalogue:
     devices: list
     by_id: dict  # frame ID -> MsgSpec
@@ -166,34 +135,6 @@ class Catalogue:
 
     def device(self, key: str) -> DeviceSpec:
         return next(d for d in self.devices if d.key == key)
-
-
-def bit_names(signal: Any) -> dict[int, str]:
-    """``{bit mask: name}`` of a bit-field signal whose DBC comment lists its bits as ``bitN name``
-    (MotorStatus_*_Faults: "bit4 encoder error, ..."); empty when the comment has none."""
-    text = getattr(signal, "comment", None) or ""
-    out = {}
-    for m in re.finditer(r"\bbit\s?(\d+)\s+([A-Za-z][A-Za-z ]*?)\s*(?=[,.;]|$)", text):
-        out[1 << int(m.group(1))] = m.group(2).strip()
-    return out
-
-
-def _value_names(message: Any, signal: str) -> dict[int, str]:
-    sig = message.get_signal_by_name(signal)
-    return {int(k): str(v) for k, v in (sig.choices or {}).items()}
-
-
-def _bits_text(value: int, names: dict[int, str]) -> str:
-    """A bit field by the names of its bits (value tables and comments); bits without a name in hex."""
-    parts = []
-    rest = int(value)
-    for bit, name in sorted(names.items()):
-        if bit and bit & (bit - 1) == 0 and rest & bit:
-            parts.append(name)
-            rest &= ~bit
-    if rest:
-        parts.append(f"0x{rest:X} (no name in the DBC)")
-    return ", ".join(parts) if parts else "none"
 
 
 def _ticks_of(message: Any, sync: Any) -> float | None:
@@ -214,9 +155,9 @@ def catalogue(rf: Any) -> Catalogue:
     codecs = CodecSet(db)
     sync = db.get_message_by_name("Sync")
     status_every = int(rf.status_every)
-    r_cfg, l_cfg = rf.drives
-    twip_drive = {"R": r_cfg.profile == "twip", "L": l_cfg.profile == "twip"}
-    serial_imu = rf.imu.profile != "twip"
+    # a wheel whose drive speaks the twip DBC's drive frames (its profile says: twip_frames)
+    twip_drive = {side: bool(c.kind.twip_frames(side)) for side, c in zip("RL", rf.drives)}
+    serial_imu = rf.imu.serial
     devices: list[DeviceSpec] = []
     by_id: dict[int, MsgSpec] = {}
 
@@ -282,15 +223,11 @@ def catalogue(rf: Any) -> Catalogue:
         devices.append(dev)
 
     # -- drives of the other profiles -------------------------------------------------------------
-    fw = next(d for d in devices if d.key == "FW")
-    opts = dict(rf.drive_options or {})
-    enc_ms = float(opts.get("encoder_rate_ms", 2.0))
-    hb_ms = float(opts.get("heartbeat_rate_ms", 100.0))
+    ctx = _DoctorContext(next(d for d in devices if d.key == "FW"), dict(rf.drive_options or {}), add)
     for side, cfg in zip("RL", rf.drives):
-        if cfg.profile.startswith("odrive"):
-            _odrive_device(devices, add, fw, side, cfg, enc_ms, hb_ms)
-        elif cfg.profile == "cubemars-mit":
-            _cubemars_device(devices, add, fw, side, cfg)
+        own = cfg.kind.doctor_device(cfg, side, ctx)  # hal.drives.DriveProfile: its own catalogue entry
+        if own is not None:
+            devices.append(own)
 
     # -- a serial IMU -----------------------------------------------------------------------------
     if serial_imu:
@@ -310,81 +247,13 @@ def catalogue(rf: Any) -> Catalogue:
     return Catalogue(devices, by_id, sync.frame_id, codecs["Sync"], float(rf.rate_hz), status_every, db)
 
 
-def _odrive_device(devices, add, fw, side, cfg, enc_ms, hb_ms) -> None:
-    from hal.codec import CodecSet
-    from hal.odrive import axis_ids, line_of, odrive_database
+class _DoctorContext:
+    """What a profile's ``doctor_device`` gets (hal.drives.DoctorContext)."""
 
-    line = line_of(cfg)
-    db = odrive_database(cfg.node_id, line)
-    codecs = CodecSet(db)
-    key = f"ODrive node {cfg.node_id}"
-    dev = DeviceSpec(key, f"{cfg.profile} drive {side}", cfg.profile, True, kind="odrive", side=side)
-    hb = db.get_message_by_name("Heartbeat")
-    dev.info = {
-        "node_id": cfg.node_id,
-        "axis_error": _value_names(hb, "Axis_Error"),
-        "axis_state": _value_names(hb, "Axis_State"),
-        "flags": tuple(s.name for s in hb.signals if s.name.endswith("_Error_Flag")),
-        "encoder_rate_ms": enc_ms,
-        "heartbeat_rate_ms": hb_ms,
-    }
-    known = set()
-    for m in db.messages:
-        known.add(m.frame_id)
-        name = f"ODrive{cfg.node_id}.{m.name}"
-        codec = codecs[m.name]
-        if "FW" in m.senders:
-            add(fw, MsgSpec(m.frame_id, name, fw.key, None, "command", codec))
-            continue
-        exp, role, watch = None, "other", ()
-        if m.name == "Heartbeat":
-            role = "heartbeat"
-            watch = ("Axis_Error", "Axis_State") + dev.info["flags"]
-            exp = Expect(CLOCK_DEVICE_HB, period_s=hb_ms * 1e-3, why=f"heartbeat_rate_ms {hb_ms:g}")
-        elif m.name == "Get_Encoder_Estimates":
-            role = "feedback"
-            exp = Expect(CLOCK_DEVICE, period_s=enc_ms * 1e-3, why=f"encoder_rate_ms {enc_ms:g}")
-        add(dev, MsgSpec(m.frame_id, name, key, exp, role, codec, watch))
-    for aid in axis_ids(cfg.node_id):
-        if aid not in known:  # a command ID of this node that the DBC does not use
-            add(dev, MsgSpec(aid, f"ODrive{cfg.node_id} cmd 0x{aid & 0x1F:02X} (not in {line}'s DBC)", key))
-    devices.append(dev)
-
-
-def _cubemars_device(devices, add, fw, side, cfg) -> None:
-    from hal.codec import CodecSet
-    from hal.cubemars import cubemars_database, master_id_for
-
-    master = master_id_for(cfg.node_id)
-    db = cubemars_database(cfg.node_id, master)
-    codecs = CodecSet(db)
-    key = f"CubeMars motor {cfg.node_id}"
-    reply = db.get_message_by_name("AkMitReply")
-    dev = DeviceSpec(
-        key,
-        f"cubemars-mit drive {side}, master ID {master}",
-        cfg.profile,
-        True,
-        kind="cubemars",
-        side=side,
-        info={"motor_id": cfg.node_id, "master_id": master, "errors": _value_names(reply, "AkMitReply_Error")},
-    )
-    cmd = db.get_message_by_name("AkMitCmd")
-    add(fw, MsgSpec(cmd.frame_id, f"AkMitCmd to motor {cfg.node_id}", fw.key, None, "command", codecs["AkMitCmd"]))
-    add(
-        dev,
-        MsgSpec(
-            reply.frame_id,
-            f"AkMitReply on master ID {master}",
-            key,
-            Expect(CLOCK_REPLY, period_ticks=1.0, why="one reply per command, a command every Sync"),
-            "feedback",
-            codecs["AkMitReply"],
-            ("AkMitReply_Error",),
-        ),
-    )
-    dev.info["cmd_id"] = cmd.frame_id
-    devices.append(dev)
+    def __init__(self, fw: DeviceSpec, options: dict, add: Callable[[DeviceSpec, MsgSpec], None]) -> None:
+        self.fw = fw
+        self.options = options
+        self.add = add
 
 
 # --------------------------------------------------------------------------------------------------
@@ -481,10 +350,11 @@ class Listener:
         o.add(now, self.n_sync)
         if spec.watch and spec.codec is not None:
             seen, latest = o.seen, o.latest
-            if spec.device.startswith("CubeMars") and n:
-                d = seen.setdefault("motor_id", {})
-                d[data[0]] = d.get(data[0], 0) + 1
-                latest["motor_id"] = data[0]
+            for name, at in spec.watch_bytes:  # raw payload bytes a profile watches
+                if n > at:
+                    d = seen.setdefault(name, {})
+                    d[data[at]] = d.get(data[at], 0) + 1
+                    latest[name] = data[at]
             if n != spec.codec.length:  # a 6-byte CubeMars reply carries no error code
                 return
             for sig in spec.watch:
@@ -494,6 +364,11 @@ class Listener:
                     d = seen[sig] = {}
                 d[raw] = d.get(raw, 0) + 1
                 latest[sig] = raw
+
+    def count_of(self, frame_id: int) -> int:
+        """Frames heard of ``frame_id`` (0: none)."""
+        o = self.obs.get(frame_id)
+        return o.count if o is not None else 0
 
     def samples(self, k: int, now: float) -> None:
         for _ in range(k):
@@ -767,6 +642,19 @@ class _Verdicts:
         self.notes: list[str] = []
 
 
+class _Judgement:
+    """One device's verdicts, as a profile gives them (hal.catalogue.Judgement)."""
+
+    def __init__(self, dev: DeviceSpec, v: _Verdicts) -> None:
+        self.dev, self.v = dev, v
+
+    def problem(self, text: str) -> None:
+        _problem(self.dev, self.v, text)
+
+    def note(self, text: str) -> None:
+        self.v.notes.append(text)
+
+
 def _judge_rate(spec: MsgSpec, o: Obs | None, w: Window, dev: DeviceSpec, v: _Verdicts, row: dict) -> None:
     """One message's measured rate against its expectation (``row`` gets the figures)."""
     e = spec.expect
@@ -880,11 +768,16 @@ def _state_checks(dev: DeviceSpec, cat: Catalogue, listener: Listener, w: Window
     from hal.protocol import DriveState, Fault, FwState, ImuStatus, NmtState
 
     fw_running = w.n_sync >= 2
+    judge = _Judgement(dev, v)
     for spec in dev.messages:
         o = listener.obs.get(spec.frame_id)
         if o is None or not o.seen:
             continue
         for sig, values in o.seen.items():
+            if dev.judge_signal is not None and dev.judge_signal(
+                dev, sig, values, _last_value(o, sig, values), o.count, judge, state
+            ):
+                continue  # the profile's own signal
             if spec.role == "heartbeat" and dev.kind == "twip":
                 latest = _last_value(o, sig, values)
                 name = _enum_name(NmtState, latest)
@@ -941,42 +834,6 @@ def _state_checks(dev: DeviceSpec, cat: Catalogue, listener: Listener, w: Window
                 if name in (FwState.FAULT.name, FwState.ESTOP.name):
                     fault = _last_value(o, "FwStatus_Fault", o.seen.get("FwStatus_Fault", {}))
                     _problem(dev, v, f"in error: FwStatus_State {name}, FwStatus_Fault {_enum_name(Fault, fault)}")
-            elif sig == "Axis_Error":
-                errs = 0
-                for raw in values:
-                    errs |= int(raw)
-                names = dev.info["axis_error"]
-                state["axis_error"] = _bits_text(_last_value(o, sig, values), names)
-                if errs:
-                    frames = sum(n for raw, n in values.items() if raw)
-                    _problem(
-                        dev,
-                        v,
-                        f"in error: Axis_Error 0x{errs:X} {_bits_text(errs, names)} "
-                        f"in {frames} of {o.count} heartbeats",
-                    )
-            elif sig == "Axis_State":
-                raw = _last_value(o, sig, values)
-                state["axis_state"] = dev.info["axis_state"].get(raw, f"unknown {raw}")
-            elif sig.endswith("_Error_Flag"):
-                n = sum(c for raw, c in values.items() if raw)
-                if n:
-                    _problem(dev, v, f"in error: {sig} set in {n} of {o.count} heartbeats")
-            elif sig == "AkMitReply_Error":
-                names = dev.info["errors"]
-                raw = _last_value(o, sig, values)
-                state["error"] = names.get(raw, f"unknown {raw}")
-                bad = {r: c for r, c in values.items() if r}
-                for r, c in bad.items():
-                    _problem(
-                        dev,
-                        v,
-                        f"in error: AkMitReply_Error {names.get(r, f'unknown code {r}')} in {c} of {o.count} replies",
-                    )
-            elif sig == "motor_id":
-                other = sorted(r for r in values if r != dev.info["motor_id"])
-                if other:
-                    v.notes.append(f"replies on master ID {dev.info['master_id']} from motor IDs {other} too")
 
 
 def _last_value(o: Obs, sig: str, values: dict):
@@ -1026,14 +883,9 @@ def evaluate(cat: Catalogue, listener: Listener, w: Window) -> dict:
         status = "present" if heard else "missing"
         if dev.kind == "serial-imu":
             status = _serial_verdict(dev, listener, w, v, rows)
-        elif dev.kind == "cubemars":
-            _cubemars_verdict(dev, cat, listener, w, v, rows)
-            if not heard and w.n_sync < 2:
-                status = "unverified"
-                v.notes.append("answers commands only, and nothing commands it (no Sync on the bus: no firmware)")
         else:
-            _state_checks(dev, cat, listener, w, v, state)
-        if dev.kind == "cubemars":
+            if dev.judge_device is not None:  # the profile's verdict on the device as a whole
+                status = dev.judge_device(dev, listener.count_of, w.n_sync, heard, _Judgement(dev, v), rows) or status
             _state_checks(dev, cat, listener, w, v, state)
         if dev.expected and status == "missing" and dev.kind != "serial-imu":
             names = ", ".join(s.name for s in dev.messages if s.expect is not None and s.role != "command")
@@ -1074,7 +926,7 @@ def evaluate(cat: Catalogue, listener: Listener, w: Window) -> dict:
         problems += [f"{dev.key}: {p}" for p in v.problems]
     unknown = []
     for (aid, ext), o in sorted(listener.unknown.items()):
-        hint = _cubemars_hint(cat, aid, o)
+        hint = _unknown_hint(cat, aid, o)
         unknown.append(
             {
                 "id": aid,
@@ -1088,27 +940,13 @@ def evaluate(cat: Catalogue, listener: Listener, w: Window) -> dict:
     return {"devices": devices_out, "unknown": unknown, "problems": problems}
 
 
-def _cubemars_verdict(dev, cat, listener, w, v, rows) -> None:
-    """Replies against the commands heard (one reply per command)."""
-    cmd = listener.obs.get(dev.info["cmd_id"])
-    rep = listener.obs.get(next(s.frame_id for s in dev.messages))
-    n_cmd = cmd.count if cmd is not None else 0
-    n_rep = rep.count if rep is not None else 0
-    if n_cmd >= MIN_EXPECTED_FRAMES and n_rep < n_cmd * (1.0 - TOLERANCE):
-        _problem(dev, v, f"wrong rate: {n_rep} replies to {n_cmd} commands (one reply per command expected)")
-    if rows:
-        rows[0]["commands"] = n_cmd
-
-
-def _cubemars_hint(cat: Catalogue, aid: int, o: Obs) -> str | None:
-    """An unknown ID that looks like a CubeMars reply on the wrong master ID."""
+def _unknown_hint(cat: Catalogue, aid: int, o: Obs) -> str | None:
+    """What an unknown ID may be: a device of the catalogue misconfigured (its profile's hint)."""
     first = (o.seen.get("byte0") or {}).keys()
     for d in cat.devices:
-        if d.kind == "cubemars" and aid <= 0x7F and d.info["motor_id"] in first and set(o.lengths) <= {6, 8}:
-            return (
-                f"looks like the reply of CubeMars motor {d.info['motor_id']} on master ID {aid}; "
-                f"the profile needs master ID {d.info['master_id']} (docs/devices/cubemars.md)"
-            )
+        hint = d.hint(d, aid, o.lengths, first) if d.hint is not None else None
+        if hint:
+            return hint
     return None
 
 

@@ -228,17 +228,16 @@ def bus_signals(drives=None) -> BusSignals:
     from hal.dbc import load_database
 
     base = load_database()
-    if drives is None or all(c.profile == "twip" for c in drives):
-        return BusSignals(base)
-    from hal.drives import bus_database
+    from hal.drives import bus_database, get_profile
 
-    db = bus_database(drives, base)
-    twip_names = {m.name for m in base.messages}
+    db = base if drives is None else bus_database(drives, base)
+    if db is base:
+        return BusSignals(base)
     sources = {}
-    for m in db.messages:
-        if m.name not in twip_names:
-            prof = next(c.profile for c in drives if c.profile != "twip")
-            sources[m.name] = f"{prof}.dbc"
+    for c in drives:
+        prof = get_profile(c.profile)
+        for m in prof.bus_messages(c):
+            sources[m.name] = prof.dbc_name()
     return BusSignals(db, sources)
 
 
@@ -302,7 +301,7 @@ def run_drives(info: dict):
             rf = load(opts["config"])
         except Exception as e:  # noqa: BLE001 - a robot file moved since the run: say so
             raise ExportError(f"the run's robot file {opts['config']}: {e}") from None
-        return None if rf.drives[0].profile == "twip" else rf.drives
+        return rf.drives
     if not opts.get("drives"):
         return None
     from hal.drives import drive_configs
