@@ -68,7 +68,24 @@ class Drive(Protocol):
     armed: bool
     read_ids: frozenset
     tx_ids: frozenset
+    #: its feedback comes on its own clock (cyclic), not in answer to each Sync
+    feedback_cyclic: bool
+    #: why it may not be balanced on (0: it may; a drive that can refuse says why in refusal_text())
+    refused: int
+    # the feedback, wheel side: angle relative to the body [rad], rate [rad/s], measured torque
+    # [N m], the twip DriveState, and the counters the firmware's status reports
+    position_rad: float
+    velocity_rps: float
+    torque_meas_nm: float
+    state: int
+    faults: int
+    updates: int
+    status_updates: int
+    rejected: int
+    out_of_range: int
+    stale: int
 
+    def reset(self) -> None: ...
     def take(self, aid: int, data: Any, k8: int) -> int: ...
     def command(self, torque_nm: float, tick: int, on: bool, arm: bool = False) -> Any: ...
     def disarm_now(self, tick: int) -> Any: ...

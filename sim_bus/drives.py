@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 if TYPE_CHECKING:
     from hal.drives import DriveConfig
 
-__all__ = ["REGISTRY", "EmulatedDrive", "SimDriveProfile", "sim_profile", "make_drive_nodes"]
+__all__ = ["REGISTRY", "EmulatedDrive", "OwnDbcDrive", "SimDriveProfile", "sim_profile", "make_drive_nodes"]
 
 #: profile name -> (module, attribute) of its SimDriveProfile; the same names as hal.drives.REGISTRY
 REGISTRY: dict[str, tuple[str, str]] = {
@@ -31,21 +31,50 @@ class EmulatedDrive(Protocol):
     ``sim_bus.odrive.ODriveAxisNode``, ``sim_bus.cubemars.AkMotorNode``)."""
 
     side: str
+    read_ids: frozenset
+    tx_ids: frozenset
+    cmd_id: int
+    #: a frame answers each command (send_reply), as a CubeMars motor's reply
+    replies: bool
+    #: the applied torque, wheel side [N m]; its command watchdog tripped; the last Sync's tick
     torque_nm: float
+    tripped: bool
+    sync_tick: int
+    bad_frames: int
     #: the twip DBC node it is (DRV_R, DRV_L: it sends that node's frames and heartbeat), or None
     #: for a drive with a DBC of its own
     twip_node: str | None
     #: the word for its error field in a fault's message ("odrive": "a odrive drive's error field")
     error_kind: str
 
+    def reset(self) -> None: ...
     def on_frame(self, aid: int, data: Any, now: float, remote: bool = False) -> bool: ...
+    def on_cmd(self, data: Any, now: float) -> bool: ...
     def poll(self, now: float) -> bool: ...
+    def deadline(self) -> float: ...
+    def answer(self, send: Any, reading: Any, tick: int, t_s: float) -> None: ...
+    def send_feedback(self, send: Any, reading: Any, tick: int) -> None: ...
+    def send_status(self, send: Any, applied_torque_nm: float) -> None: ...
+
     def error_field(self, side: str) -> tuple[int, int]:
         """(the error a drive-error fault reports when it names none, the largest its field holds)."""
         ...
 
     def set_error(self, bits: int, on: bool) -> None:
         """Into its error (``on``), or out of it where the real drive leaves it by itself."""
+        ...
+
+
+class OwnDbcDrive(EmulatedDrive, Protocol):
+    """An emulated drive with a DBC of its own (``twip_node`` None): its heartbeat on the wall
+    clock too, and the twip frames whose role its frames play for the fault injector."""
+
+    #: its own heartbeat goes out on the wall clock (before the first Sync, and in real time)
+    wall_heartbeat: bool
+
+    def wall_tick(self, send: Any, started: bool = True) -> None: ...
+    def fault_aliases(self) -> dict:
+        """The twip drive frames whose role its own frames play (sim_bus.faults aliases)."""
         ...
 
 

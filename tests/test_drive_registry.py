@@ -45,7 +45,8 @@ def test_every_drive_profile_supplies_the_whole_interface(profile):
         assert not missing, f"{profile} drive lacks {missing}"
     nodes = SD.make_drive_nodes(configs, None if profile != "twip" else codecs, 0.1, {})
     for node in nodes:
-        missing = sorted(n for n in _members(SD.EmulatedDrive) if not hasattr(node, n))
+        proto = SD.EmulatedDrive if node.twip_node is not None else SD.OwnDbcDrive
+        missing = sorted(n for n in _members(SD.EmulatedDrive) | _members(proto) if not hasattr(node, n))
         assert not missing, f"{profile} emulated drive lacks {missing}"
         default, limit = node.error_field(node.side)
         assert 1 <= default <= limit
