@@ -84,6 +84,8 @@ class Drive(Protocol):
     rejected: int
     out_of_range: int
     stale: int
+    #: its E2E receive counters (``count(status)``; hal.e2e.NoE2E for a drive without E2E)
+    checker: Any
 
     def reset(self) -> None: ...
     def take(self, aid: int, data: Any, k8: int) -> int: ...
