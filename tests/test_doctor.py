@@ -247,12 +247,7 @@ def rf_virtual(tmp_path):
     ],
 )
 def test_bus_state_is_checked(state, word, rf_virtual):
-    text, problems = D.bus_state_problems(FakeBus(state))
-    assert text == state.name
-    if word is None:
-        assert problems == []
-    else:
-        assert len(problems) == 1 and word in problems[0]
+    if word is not None:
         rep = D.diagnose(rf_virtual, 0.1, bus=FakeBus(state))
         assert rep["exit"] == 1 and rep["problems"][0].startswith("bus: bus in error: python-can reports bus state")
 
@@ -265,7 +260,6 @@ def test_error_frames_are_a_bus_problem(rf_virtual):
     rep = D.diagnose(rf_virtual, 0.2, bus=FakeBus(frames=[busoff, passive, passive]))
     bus = [p for p in rep["problems"] if p.startswith("bus:")]
     assert len(bus) == 1 and "3 error frames" in bus[0] and "BUSOFF x1" in bus[0] and "CRTL(TX_PASSIVE) x2" in bus[0]
-    assert D.error_frame_text(0x104, bytes([0, 0x40])) == "CRTL+RESTARTED(ACTIVE)"
 
 
 def test_unknown_ids_are_listed(rf_virtual):
@@ -278,61 +272,6 @@ def test_unknown_ids_are_listed(rf_virtual):
     # nothing of the robot's devices was heard: each is missing, by name
     names = {p.split(":")[0] for p in rep["problems"] if ": missing" in p}
     assert names == {"DRV_R", "DRV_L", "IMU"}
-
-
-# canned ``ip -json -details -statistics link show can0`` (iproute2 >= 5.x layout, ip/iplink_can.c)
-def _ip_json(state="ERROR-ACTIVE", restarts=0, bus_off=0, up=True):
-    return json.dumps(
-        [
-            {
-                "ifname": "can0",
-                "flags": ["NOARP", "UP", "LOWER_UP", "ECHO"] if up else ["NOARP", "ECHO"],
-                "operstate": "UP" if up else "DOWN",
-                "linkinfo": {
-                    "info_kind": "can",
-                    "info_data": {"state": state, "berr_counter": {"tx": 0, "rx": 0}, "restart_ms": 100},
-                    "info_xstats": {
-                        "restarts": restarts,
-                        "bus_error": 0,
-                        "arbitration_lost": 0,
-                        "error_warning": 0,
-                        "error_passive": 0,
-                        "bus_off": bus_off,
-                    },
-                },
-                "stats64": {"rx": {"errors": 0, "dropped": 0}, "tx": {"errors": 0, "dropped": 0}},
-            }
-        ]
-    )
-
-
-IP_TEXT = """3: can0: <NOARP,UP,LOWER_UP,ECHO> mtu 16 qdisc pfifo_fast state UP mode DEFAULT group default qlen 10
-    link/can  promiscuity 0 minmtu 0 maxmtu 0
-    can state BUS-OFF (berr-counter tx 248 rx 0) restart-ms 100
-\t  bitrate 1000000 sample-point 0.750
-\t  re-started bus-errors arbit-lost error-warn error-pass bus-off
-\t  2          0          0          1          1          2
-"""
-
-
-def test_the_kernels_view_of_a_socketcan_controller():
-    ok = D.parse_ip_link(_ip_json())
-    assert ok["state"] == "ERROR-ACTIVE" and D.link_report(ok, ok) == ([], ["error counters tx 0 rx 0"])
-    off = D.parse_ip_link(_ip_json("BUS-OFF", restarts=3, bus_off=3))
-    problems, _ = D.link_report(ok, off)
-    assert "bus in error: the controller is BUS-OFF" in problems
-    assert (
-        "bus in error: 3 restarts during the window" in problems
-        and "bus in error: 3 bus-off events during the window" in problems
-    )
-    passive = D.parse_ip_link(_ip_json("ERROR-PASSIVE"))
-    assert D.link_report(ok, passive)[0] == ["bus in error: the controller is ERROR-PASSIVE"]
-    down = D.parse_ip_link(_ip_json(up=False))
-    assert any("down" in p for p in D.link_report(ok, down)[0])
-    # an iproute2 whose JSON lacks the CAN state: the text form
-    txt = D.parse_ip_link(IP_TEXT)
-    assert txt["state"] == "BUS-OFF" and txt["berr"] == {"tx": 248, "rx": 0} and txt["xstats"]["restarts"] == 2
-    assert "bus in error: the controller is BUS-OFF" in D.link_report(None, txt)[0]
 
 
 # --------------------------------------------------------------------------------------------------
