@@ -41,11 +41,11 @@ test-all: $(STAMP)
 # VCAN_SET=ci: without the long tests (CI); all: every socketcan test (default)
 VCAN_SET ?= all
 test-vcan: $(STAMP)
-	$(PY) -m tools.vcan_tests --set $(VCAN_SET)
+	$(PY) -m tools.dev.vcan_tests --set $(VCAN_SET)
 
 # the firmware-only install (no extras) in a fresh venv, and that firmware against the simulator
 check-install: $(STAMP)
-	$(PY) -m tools.check_install
+	$(PY) -m tools.dev.check_install
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

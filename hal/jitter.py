@@ -33,7 +33,7 @@ __all__ = ["JitterModel", "parse_jitter", "LATENESS_QUANTILES_US", "LATENCY_QUAN
 _MASK = (1 << 64) - 1
 
 #: lateness of the firmware's Sync, in us: (cumulative probability, value), piecewise linear in
-#: between. Measured: ``python -m tools.realtime_table --runs 5`` (ramp-climb, ndob-pitchref,
+#: between. Measured: ``python -m tools.dev.realtime_table --runs 5`` (ramp-climb, ndob-pitchref,
 #: udp_multicast, 500 Hz, 2026-12-18, these 2-core machines): the medians over the runs of the
 #: firmware's status lateness quantiles (p1 as the lower end; docs/realtime.md). The model caps a draw at 0.45 T.
 LATENESS_QUANTILES_US = ((0.0, 75.0), (0.5, 105.0), (0.9, 130.0), (0.99, 1205.0), (0.999, 2165.0), (1.0, 3066.0))

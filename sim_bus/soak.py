@@ -35,7 +35,7 @@ from .server import SimServer
 SCENARIOS = ("ramp-climb", "ramp-standstill")
 RESET_ANSWERS = 10  # answers with Enable 0 + FaultReset 1 (the first is an E2E resync: ignored)
 DISABLE_ANSWERS = 5  # answers with Enable 0 at a scenario's end
-#: the faults a segment draws from: the kinds and severities of ``twip faults`` (tools/cmd_faults.py)
+#: the faults a segment draws from: the kinds and severities of ``twip faults`` (tools/fault_matrix.py)
 FAULT_MENU = (
     "drop:msg=feedback,rate=0.05",
     "drop:msg=feedback,rate=0.2",

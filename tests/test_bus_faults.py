@@ -21,7 +21,7 @@ from sim_bus.scenarios import build
 from tools import metrics
 from tools.buslog import BusLogger
 from tools.busrun import bus_args, check_record, run_over_bus, scenario_args
-from tools.cmd_faults import MATRIX, Case, run_case
+from tools.fault_matrix import MATRIX, Case, run_case
 from tools.procs import ProcessGroup
 
 pytestmark = [pytest.mark.bus, pytest.mark.slow]

@@ -416,7 +416,7 @@ def test_the_frontier_is_the_last_passing_bin_of_the_unbroken_run_from_the_shall
 
 def test_ray_is_imported_only_for_the_ray_backend():
     code = (
-        "import sys; import tools.cli, tools.campaign, tools.cmd_campaign; "
+        "import sys; import tools.cli, tools.campaign, tools.cli.campaign; "
         "assert 'ray' not in sys.modules, 'ray imported'; print('ok')"
     )
     res = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=False)

@@ -152,8 +152,8 @@ def test_the_parsers_choices_are_the_libraries():
     """The choices the parser holds itself (their modules import numba or numpy)."""
     from firmware_py.design import METHODS
     from sim_bus.world import WORLDS
-    from tools.cmd_compare import WORLDS as PARSER_WORLDS
-    from tools.cmd_gains import METHODS as PARSER_METHODS
+    from tools.cli.gains import METHODS as PARSER_METHODS
+    from tools.cli.options import WORLDS as PARSER_WORLDS
 
     assert PARSER_WORLDS == WORLDS
     assert PARSER_METHODS == METHODS

@@ -131,10 +131,21 @@ def test_a_client_gets_the_decoded_frames(tmp_path):
 def test_bad_input_is_named(capsys):
     from tools import cli
 
-    assert cli.main(["live", "--bus", "no-such-interface", "--port", "0", "--nice", "0"]) == 2
+    assert cli.main(["live", "--interface", "no-such-interface", "--port", "0", "--nice", "0"]) == 2
     assert "cannot open the bus" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["live", "--port", "70000"])
+
+
+def test_live_takes_the_interface_as_interface_and_bus_only_as_a_deprecated_alias(capsys):
+    """--bus is the transport of twip run, compare and faults; in live it was the python-can interface."""
+    from tools import cli
+
+    assert cli.main(["live", "--bus", "no-such-interface", "--port", "0", "--nice", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "--bus is deprecated here, give --interface" in err and "cannot open the bus" in err
+    help_text = cli.build_parser()._subparsers._group_actions[0].choices["live"].format_help()
+    assert "--interface INTERFACE" in help_text and "--bus " not in help_text
 
 
 # --------------------------------------------------------------------------------------------------
@@ -159,7 +170,7 @@ def test_live_on_a_lockstep_run_leaves_it_untouched(tmp_path):
     from sim_bus.scenarios import build
     from tools import metrics as M
     from tools.busrun import run_over_bus
-    from tools.live_speed import start_live
+    from tools.dev.live_speed import start_live
 
     sc = replace(build("ramp-climb"), duration_s=12.0)
     cfg = unique_udp_channel()
@@ -167,7 +178,7 @@ def test_live_on_a_lockstep_run_leaves_it_untouched(tmp_path):
     probe = late = None
     try:
         probe = subprocess.Popen(
-            [sys.executable, "-m", "tools.live_speed", "probe", ready["ws"]],
+            [sys.executable, "-m", "tools.dev.live_speed", "probe", ready["ws"]],
             stdout=subprocess.PIPE,
             text=True,
             cwd=REPO,
@@ -191,7 +202,7 @@ def test_live_on_a_lockstep_run_leaves_it_untouched(tmp_path):
         # the machine lets it, and the start of a Python process on a loaded machine took most of
         # the run once (the client then missed the last channels before the run ended)
         late = subprocess.Popen(
-            [sys.executable, "-m", "tools.live_speed", "probe", ready["ws"], "--wait"],
+            [sys.executable, "-m", "tools.dev.live_speed", "probe", ready["ws"], "--wait"],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,

@@ -1,6 +1,6 @@
 """The MuJoCo world (sim_bus/mujoco_world.py, docs/worlds.md): the cross-check against the analytic plant
 on high-friction ground, the static pitch against Eq. 3, determinism, the contact scenarios, and the
-error where mujoco is missing. The functions are twip worlds' (tools/cmd_worlds.py)."""
+error where mujoco is missing. The functions are twip worlds' (tools/worlds.py)."""
 
 from __future__ import annotations
 
@@ -16,9 +16,9 @@ pytest.importorskip("mujoco", reason="the MuJoCo world needs the mujoco package 
 
 from sim_bus.plant import Plant, PlantParams  # noqa: E402
 from sim_bus.scenarios import CONTACT_SCENARIOS, FrictionPatch, Kerb, Rough, build  # noqa: E402
-from tools import cmd_worlds as W  # noqa: E402
 from tools import inprocess  # noqa: E402
 from tools import metrics as M  # noqa: E402
+from tools import worlds as W  # noqa: E402
 
 
 def test_open_loop_crosscheck_within_tolerances():

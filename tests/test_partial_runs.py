@@ -29,7 +29,8 @@ def test_export_refuses_a_partial_run(tmp_path, capsys):
 
 
 def test_ctrl_c_of_compare_prints_the_finished_rows(monkeypatch, capsys):
-    from tools import cli, cmd_compare, inprocess
+    from tools import cli, inprocess
+    from tools.cli import compare as cmd_compare
 
     calls = []
 
@@ -39,7 +40,7 @@ def test_ctrl_c_of_compare_prints_the_finished_rows(monkeypatch, capsys):
             raise KeyboardInterrupt
         return inprocess.run(sc, mode)
 
-    monkeypatch.setattr(cmd_compare, "_runner", lambda *a, **k: runner)
+    monkeypatch.setattr(cmd_compare, "make_runner", lambda *a, **k: runner)
     assert cli.main(["compare", "ramp-climb", "--bus", "inprocess"]) == 130
     out, err = capsys.readouterr()
     rows = [line.split() for line in out.splitlines() if line.strip().startswith(("PID", "conventional", "proposed"))]

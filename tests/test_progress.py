@@ -78,7 +78,8 @@ def _fake_row(case, scenario, **_):
 
 
 def test_faults_draws_a_bar_on_a_terminal(term, monkeypatch, capsys):
-    from tools import cli, cmd_faults
+    from tools import cli
+    from tools.cli import faults as cmd_faults
 
     term.attach()
     monkeypatch.setattr(cmd_faults, "run_case", _fake_row)
@@ -95,7 +96,8 @@ def test_faults_draws_a_bar_on_a_terminal(term, monkeypatch, capsys):
 
 
 def test_no_bar_with_json_or_without_a_terminal(term, monkeypatch, capsys):
-    from tools import cli, cmd_faults
+    from tools import cli
+    from tools.cli import faults as cmd_faults
 
     term.attach()
     monkeypatch.setattr(cmd_faults, "run_case", _fake_row)
@@ -108,7 +110,8 @@ def test_no_bar_with_json_or_without_a_terminal(term, monkeypatch, capsys):
 
 
 def test_compare_and_demo_count_their_runs(term, monkeypatch, capsys):
-    from tools import cli, cmd_compare
+    from tools import cli
+    from tools.cli import compare as cmd_compare
 
     term.attach()
     calls = []
@@ -127,7 +130,7 @@ def test_compare_and_demo_count_their_runs(term, monkeypatch, capsys):
 
     from tools import compare as C  # the command imports its runs when it runs
 
-    monkeypatch.setattr(cmd_compare, "_runner", lambda *a, **k: runner)
+    monkeypatch.setattr(cmd_compare, "make_runner", lambda *a, **k: runner)
     monkeypatch.setattr(C, "compare", fake_compare)
     monkeypatch.setattr(C, "format_table", lambda res, **_: f"table {res['scenario']}")
     assert cli.main(["compare", "ramp-climb", "--bus", "inprocess"]) == 0
@@ -143,7 +146,8 @@ def test_compare_and_demo_count_their_runs(term, monkeypatch, capsys):
 
 
 def test_bench_counts_its_steps(term, monkeypatch, capsys):
-    from tools import cli, cmd_bench
+    from tools import cli
+    from tools.cli import bench as cmd_bench
 
     term.attach()
 

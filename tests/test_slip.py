@@ -218,7 +218,7 @@ def test_in_the_mujoco_world_the_slip_hold_keeps_ndob_up_on_the_ice_patch():
     """The case of docs/worlds.md: ndob reaches the 10 deg ramp's mu 0.2 patch slow and accelerating,
     its wheels spin and it falls; with the slip hold (0.1 m/s) it crosses. In-process, seed 0."""
     _mujoco()
-    from tools.cmd_worlds import SLIP_HOLD_THRESHOLD_MPS, format_slip_hold, slip_hold
+    from tools.worlds import SLIP_HOLD_THRESHOLD_MPS, format_slip_hold, slip_hold
 
     (row,) = slip_hold(modes=("ndob",), cases=(("ice-patch", None, (None,)),))
     assert row["off"]["fell"] and not row["on"]["fell"]
@@ -279,7 +279,7 @@ def test_over_a_bus_the_firmware_reads_imu_accel_and_crosses_the_ice_patch():
     assert abs(server.plant.theta_rad) < 0.5
     sh = status["slip_hold"]  # what twip run prints of it
     assert sh["episodes"] == ctrl.slip.events and sh["imu_accel_frames"] == loop.imu.accel_updates
-    from tools.cmd_run import status_lines
+    from tools.cli.run import status_lines
 
     lines = status_lines(status, False)
     assert any(line.startswith(f"slip hold: slip declared {sh['episodes']} times") for line in lines)

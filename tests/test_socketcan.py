@@ -3,7 +3,7 @@ a kernel CAN stack does: receive filters in the kernel, no echo of a socket's ow
 refused with ENOBUFS when the transmit queue is full.
 
 Every test here carries the ``socketcan`` marker and needs vcan0 up: ``make test-vcan`` runs them
-natively where the kernel has CAN, else in a VM with Debian's stock kernel (tools/vcan_tests.py).
+natively where the kernel has CAN, else in a VM with Debian's stock kernel (tools/dev/vcan_tests.py).
 The can-utils tests need ``candump``, ``cansend``, ``cangen`` and ``canbusload`` (Debian's
 ``can-utils``); the ENOBUFS test needs root and ``tc`` (a rate-limiting qdisc on vcan1).
 """

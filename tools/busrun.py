@@ -6,7 +6,7 @@ and BLF writers) and ``twip-fw`` (the controller) share one bus: socketcan ``vca
 kernel has it, else udp_multicast on loopback with a fresh group and port. The metrics are computed
 from the recorded log alone (:func:`tools.logparse.record_from_log`), so they measure what went
 over the bus. :func:`run_over_bus` is the same run as a ``tools.compare`` runner; the ``twip run``
-command line is ``tools/cmd_run.py``.
+command line is ``tools/cli/run.py``.
 """
 
 from __future__ import annotations

@@ -80,3 +80,14 @@ def track(
         for item in items:
             yield item
             bar.update(1)
+
+
+def say(bar, text: str) -> None:
+    """Print ``text`` on stdout, above the progress bar when one is drawn (tools/progress.py)."""
+    if bar.shown:
+        from tqdm import tqdm
+
+        tqdm.write(text, file=sys.stdout)
+        sys.stdout.flush()
+    else:
+        print(text, flush=True)

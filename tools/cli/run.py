@@ -13,9 +13,9 @@ from firmware_py.params import MODES
 from hal.imus import DEFAULT_IMU
 from sim_bus.scenarios import ALL_BUILDERS, BUILDERS, CONTACT_BUILDERS, build
 
-from .busopts import BUS_CHOICES, RT_MAX_MISSED, SIM_START_TIMEOUT_S
-from .cmd_compare import _scenario_options, add_world_arg, check_world
-from .errors import UsageError
+from ..busopts import RT_MAX_MISSED, SIM_START_TIMEOUT_S
+from ..errors import UsageError
+from .options import add_robot_file_arg, add_scenario_options, add_transport_arg, add_world_arg, check_world
 
 
 def add_subparser(sub) -> None:
@@ -33,12 +33,11 @@ def add_subparser(sub) -> None:
     )
     add_world_arg(p)
     p.add_argument("--controller", required=True, choices=MODES, metavar="MODE", help="one of: " + ", ".join(MODES))
-    p.add_argument(
-        "--bus",
-        choices=BUS_CHOICES,
-        default="auto",
-        help="transport: socketcan (vcan0), udp (udp_multicast on loopback, fresh group and port) "
+    add_transport_arg(
+        p,
+        "transport: socketcan (vcan0), udp (udp_multicast on loopback, fresh group and port) "
         "or auto (default: socketcan vcan0 where it is up, else udp)",
+        default="auto",
     )
     p.add_argument("--channel", help="socketcan device (default vcan0) or udp multicast group")
     p.add_argument(
@@ -46,7 +45,7 @@ def add_subparser(sub) -> None:
         action="store_true",
         help="wall-clock 500 Hz loop and physics (default: lockstep, as fast as possible)",
     )
-    _scenario_options(p)
+    add_scenario_options(p)
     p.add_argument("--out", metavar="DIR", help="run directory (default: runs/<scenario>-<mode>-<timestamp>)")
     p.add_argument(
         "--timeout",
@@ -113,8 +112,8 @@ def add_subparser(sub) -> None:
         help="also serve the run live over Foxglove's WebSocket protocol on this TCP port (twip live on the "
         "run's bus, a process of its own that only listens; docs/visualize.md), e.g. --live 8765 --realtime",
     )
-    p.add_argument(
-        "--config",
+    add_robot_file_arg(
+        p,
         metavar="FILE",
         help="robot file (docs/robot-file.md) for both programs: that robot simulated, the firmware with "
         "its gains, drives and IMU (instead of --drives/--imu)",
@@ -172,7 +171,7 @@ def status_lines(st: dict | None, realtime: bool, max_missed: int | None = None)
     e2e = st.get("e2e") or {}
     rej = sum(int(d.get("rejected", 0)) for d in e2e.values() if isinstance(d, dict))
     crc = sum(int(d.get("wrong_crc", 0)) for d in e2e.values() if isinstance(d, dict))
-    from .cmd_compare import pct_of_ticks
+    from ..runner import pct_of_ticks
 
     fault = st.get("fault")
     lines = [
@@ -189,7 +188,7 @@ def status_lines(st: dict | None, realtime: bool, max_missed: int | None = None)
             f"{_fmt(jit.get('p99'))} us, compute p99 {_fmt(comp.get('p99'))} us"
         )
     if realtime:
-        from .cmd_compare import timing_hint
+        from ..runner import timing_hint
 
         lines.append(timing_hint() if max_missed is None else timing_hint(max_missed))
     sh = st.get("slip_hold")
@@ -208,7 +207,7 @@ def _start_live(args, cfg):
         return None
     if not 0 <= args.live <= 65535:
         raise UsageError(f"--live: a TCP port 0..65535, got {args.live}")
-    from .live import spawn
+    from ..live import spawn
 
     try:
         p, ready = spawn(cfg, args.live)
@@ -219,9 +218,9 @@ def _start_live(args, cfg):
 
 
 def _do_run(args) -> int:
-    from . import metrics as M
-    from .busrun import BusUnavailable, RunError, resolve_bus, run_over_bus, speed_args
-    from .compare import format_table
+    from .. import metrics as M
+    from ..busrun import BusUnavailable, RunError, resolve_bus, run_over_bus, speed_args
+    from ..compare import format_table
 
     sc = build(
         args.scenario,
@@ -248,7 +247,7 @@ def _do_run(args) -> int:
     if args.config:
         if any(getattr(args, k) for k in DRIVE_DESTS) or args.imu != DEFAULT_IMU:
             raise UsageError("--config gives the drives and the IMU: leave out --drives* and --imu")
-        from .robotfile import check
+        from ..robotfile import check
 
         robot = check(args.config).fw.robot  # a bad file: exit 2 before anything starts
     if args.lockstep_jitter:
@@ -345,7 +344,7 @@ def _do_run(args) -> int:
     ok = not info["errors"]
     mcap = None
     if args.mcap is not None:
-        from .export import export_mcap
+        from ..export import export_mcap
 
         mcap = export_mcap(info["out_dir"], args.mcap or None, quiet=args.json)
     if args.json:

@@ -40,7 +40,7 @@ import threading
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 APT = ("qemu-system-x86", "linux-image-amd64", "kmod", "busybox-static", "can-utils")
 #: the marker expression of each set: all socketcan tests, or CI's subset without the ``long`` ones
 #: (whole climbs and standstills, the faults subset, the flood, real-time runs: a 22 s run takes 3
@@ -464,7 +464,7 @@ def run_in_vm(py: str, extra, timeout_s: float, shards: int = 2) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.vcan_tests", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m tools.dev.vcan_tests", description=__doc__.split("\n\n")[0])
     p.add_argument("--vm", action="store_true", help="use the VM even where vcan0 could be used natively")
     p.add_argument("--timeout", type=float, default=3000.0, metavar="S", help="limit for the VM run (default 3000)")
     p.add_argument(

@@ -6,8 +6,8 @@ import json
 import shlex
 import sys
 
-from .bench.sections import SECTIONS
-from .errors import UsageError
+from ..bench.sections import SECTIONS
+from ..errors import UsageError
 
 
 def add_subparser(sub) -> None:
@@ -50,7 +50,7 @@ def add_subparser(sub) -> None:
 
 def _steps(sections, rt_options) -> int:
     """How many times tools.bench.suite.run_all reports progress (one per step) for ``sections``."""
-    from .bench.lockstep import LOCKSTEP_CASES
+    from ..bench.lockstep import LOCKSTEP_CASES
 
     n = 1 if {"step", "tick", "alloc"} & set(sections) else 0  # recording the feedback
     n += sum(1 for s in ("step", "tick", "alloc", "plant") if s in sections)
@@ -62,8 +62,8 @@ def _steps(sections, rt_options) -> int:
 
 
 def _do_bench(args) -> int:
-    from .bench.report import format_report
-    from .bench.suite import run_all
+    from ..bench.report import format_report
+    from ..bench.suite import run_all
 
     sections = tuple(s.strip() for s in args.sections.split(",") if s.strip())
     bad = [s for s in sections if s not in SECTIONS]
@@ -76,7 +76,7 @@ def _do_bench(args) -> int:
     if args.realtime_s is not None and not (0.0 < args.realtime_s <= 3600.0):
         raise UsageError(f"--realtime-s: must be in (0, 3600] s, got {args.realtime_s:g}")
 
-    from .progress import Progress
+    from ..progress import Progress
 
     with Progress(_steps(sections, opts), desc="bench", unit="step", quiet=args.json) as bar:
         started = [False]

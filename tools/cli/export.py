@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 
-from .errors import UsageError
+from ..errors import UsageError
 
 
 def add_subparser(sub) -> None:
@@ -45,7 +45,7 @@ def add_subparser(sub) -> None:
 
 
 def _do_export(args) -> int:
-    from .export import ExportError, export_mcap
+    from ..export import ExportError, export_mcap
 
     if args.mcap is None:
         raise UsageError("choose the output: --mcap [FILE] (MCAP, for Foxglove and PlotJuggler)")

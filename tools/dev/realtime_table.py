@@ -1,11 +1,11 @@
-"""``python -m tools.realtime_table``: a scenario in lockstep and N times in real time, one table.
+"""``python -m tools.dev.realtime_table``: a scenario in lockstep and N times in real time, one table.
 
 The figures of docs/realtime.md's table for one controller: v RMSE, drop, recovery, the truth velocity's
 standard deviation on the ramp once settled (18-22 s of ramp-climb; for ramp-standstill the drift
 while standing), the loop's lateness p99 / max and missed feedback. A benchmark: it prints figures
 of this machine (never a test), so compare rows of one run with each other (docs/realtime.md).
 
-    python -m tools.realtime_table [--scenario ramp-climb] [--runs 5] [--controller ndob-pitchref]
+    python -m tools.dev.realtime_table [--scenario ramp-climb] [--runs 5] [--controller ndob-pitchref]
                                    [--fixed-dt] [--lockstep-jitter SPEC] [--json]
 """
 
@@ -22,8 +22,8 @@ import numpy as np
 
 from sim_bus.scenarios import build
 
-from . import metrics
-from .busrun import RT_MAX_MISSED, RunError, run_over_bus
+from .. import metrics
+from ..busrun import RT_MAX_MISSED, RunError, run_over_bus
 
 #: the window of the settled climb: on the ramp (it starts at 7.5 m, about 8 s) well after the entry
 STD_WINDOW_S = (18.0, 22.0)
@@ -190,7 +190,7 @@ def print_table(doc: dict) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tools.realtime_table", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m tools.dev.realtime_table", description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default="ramp-climb", choices=("ramp-climb", "ramp-standstill"))
     ap.add_argument("--controller", default="ndob-pitchref")
     ap.add_argument("--runs", type=int, default=5, help="real-time runs (default 5)")

@@ -9,8 +9,8 @@ import time
 
 from firmware_py.params import MODES
 
-from .errors import UsageError
-from .progress import Progress
+from ..errors import UsageError
+from ..progress import Progress
 
 
 def add_subparser(sub) -> None:
@@ -48,7 +48,7 @@ def add_subparser(sub) -> None:
 
 
 def _spec(args):
-    from . import campaign as C
+    from .. import campaign as C
 
     controllers = None
     if args.controllers:
@@ -76,7 +76,7 @@ def _out_dir(args, spec) -> str:
 
 
 def _do_campaign(args) -> int:
-    from . import campaign as C
+    from .. import campaign as C
 
     spec = _spec(args)
     if args.only is not None:
@@ -127,7 +127,7 @@ def _do_campaign(args) -> int:
 
 
 def _print_report(args, spec, rows, out, timing) -> int:
-    from . import campaign as C
+    from .. import campaign as C
 
     rep = C.report(rows, spec, out)
     if timing:
@@ -147,7 +147,7 @@ def _print_report(args, spec, rows, out, timing) -> int:
 
 
 def _only(args, spec) -> int:
-    from . import campaign as C
+    from .. import campaign as C
 
     if not 0 <= args.only:
         raise UsageError(f"--only: an index >= 0, got {args.only}")
@@ -169,9 +169,9 @@ def _bench(args, spec) -> int:
     the per-run cost of the campaign's task against inprocess.run + metrics of case 0."""
     import tempfile
 
-    from . import campaign as C
-    from . import inprocess
-    from . import metrics as M
+    from .. import campaign as C
+    from .. import inprocess
+    from .. import metrics as M
 
     out = {}
     tasks = C.tasks_of(spec)

@@ -9,8 +9,9 @@ import math
 import signal
 import sys
 
-from .busopts import add_bus_args, with_bus_options
-from .errors import UsageError
+from ..busopts import add_bus_args, with_bus_options
+from ..errors import UsageError
+from .options import add_robot_file_arg
 
 
 def add_subparser(sub) -> None:
@@ -25,7 +26,7 @@ def add_subparser(sub) -> None:
         "firmware is running. The bus options override the file's [bus] (e.g. --interface udp_multicast "
         "--channel GROUP --port PORT: a twip-sim --wheels-up started with the same file).",
     )
-    p.add_argument("--config", metavar="FILE", required=True, help="the robot file (TOML, hal.robotfile)")
+    add_robot_file_arg(p, metavar="FILE", required=True, help="the robot file (TOML, hal.robotfile)")
     add_bus_args(p)
     p.add_argument(
         "--torque",
@@ -61,7 +62,7 @@ def _do_bringup(args) -> int:
     from hal.codec import CodecSet
     from hal.robotfile import RobotFileError, load
 
-    from . import bringup as B
+    from .. import bringup as B
 
     if not (math.isfinite(args.spin_s) and 0.0 < args.spin_s <= 2.0):
         raise UsageError(f"--spin-s: must be in (0, 2] s, got {args.spin_s:g}")

@@ -16,7 +16,8 @@ import json
 import math
 from typing import TYPE_CHECKING
 
-from .errors import UsageError
+from ..errors import UsageError
+from .options import add_robot_file_arg
 
 if TYPE_CHECKING:
     from firmware_py.design import GainDesign
@@ -35,9 +36,7 @@ def add_subparser(sub) -> None:
         "the [controller] gains it maps to (TOML), the closed-loop poles, the margins of the sampled loop and "
         "whether the robot's torque limit can hold the design. Exit 0 feasible, 1 not feasible.",
     )
-    p.add_argument(
-        "--config", metavar="ROBOT.toml", help="robot file: its robot, rate, torque limit and [controller] q/r"
-    )
+    add_robot_file_arg(p, metavar="ROBOT.toml", help="robot file: its robot, rate, torque limit and [controller] q/r")
     p.add_argument(
         "--q", default=None, help="diagonal of Q for x, x', theta, theta' (default: the file's, else 3,30,300,1)"
     )

@@ -7,7 +7,7 @@ import math
 
 from hal import busload as BL
 
-from .errors import UsageError
+from ..errors import UsageError
 
 
 def add_subparser(sub) -> None:

@@ -1,4 +1,4 @@
-"""``python -m tools.check_install``: the robot's install (no extras), checked as a robot would get it.
+"""``python -m tools.dev.check_install``: the robot's install (no extras), checked as a robot would get it.
 
 1. a fresh venv, ``pip install <this repository>`` with no extras;
 2. ``pip list`` holds none of the simulator's and tools' packages (numba, llvmlite, matplotlib,
@@ -31,7 +31,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 NOT_ON_THE_ROBOT = ("numba", "llvmlite", "matplotlib", "control", "scipy")
 #: runs of ``twip --help`` whose median is reported
 HELP_RUNS = 5
@@ -77,7 +77,7 @@ def _lqr(path: Path) -> bool:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tools.check_install", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m tools.dev.check_install", description=__doc__.split("\n")[0])
     ap.add_argument("--venv", help="where to create the venv (default: a temporary directory)")
     ap.add_argument("--config", default=str(ROOT / "examples" / "table2-odrive-0.6.toml"), help="robot file")
     args = ap.parse_args(argv)
@@ -205,8 +205,8 @@ def doctor_against_the_simulator(twip: Path, config: str, cwd: str, report) -> N
     the same robot file (its [bus]: socketcan can0) with one udp_multicast group and port."""
     from hal.bus import unique_udp_channel
 
-    from .busrun import bus_args
-    from .procs import ProcessGroup
+    from ..busrun import bus_args
+    from ..procs import ProcessGroup
 
     cfg = unique_udp_channel()
     bus = bus_args(cfg)

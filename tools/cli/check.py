@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+from .options import add_robot_file_arg
+
 
 def add_subparser(sub) -> None:
     p = sub.add_parser(
@@ -12,7 +14,7 @@ def add_subparser(sub) -> None:
         description="Read a robot file (docs/robot-file.md) as the firmware and the simulator do; print "
         "what it describes, or the one-line error (file, key, allowed range) and exit 2.",
     )
-    p.add_argument("--config", metavar="FILE", help="robot file (TOML), as every other command takes it")
+    add_robot_file_arg(p, metavar="FILE", help="robot file (TOML), as every other command takes it")
     p.add_argument("file", nargs="?", metavar="FILE", help="the same, given without --config")
     p.add_argument("--json", action="store_true", help="print the resolved parameters as JSON")
     p.set_defaults(func=_do_check)
@@ -22,7 +24,7 @@ def _do_check(args) -> int:
     import warnings
     from dataclasses import asdict
 
-    from .errors import UsageError
+    from ..errors import UsageError
 
     if args.config and args.file and args.config != args.file:
         raise UsageError(f"two robot files: --config {args.config} and {args.file}; give one")
@@ -34,7 +36,7 @@ def _do_check(args) -> int:
         # the simulator's reading imports the plant, whose kernel warns where numba is missing (the
         # robot's plain install); a check runs no plant, so that warning says nothing here
         warnings.filterwarnings("ignore", message="sim_bus.kernel: numba unavailable", category=RuntimeWarning)
-        from .robotfile import check
+        from ..robotfile import check
 
     c = check(path)  # RobotFileError is a ValueError: the CLI prints it, exit 2
     rf, fw = c.rf, c.fw

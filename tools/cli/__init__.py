@@ -1,55 +1,43 @@
-"""``twip``: the command line. Each subcommand is a thin module over the packages.
+"""``twip``: the command line. Each subcommand is a thin module over the packages: one module per
+command in this package (``add_subparser(sub)`` and its ``_do_<command>(args)``, as cantools'
+subparsers), the options several share in :mod:`tools.cli.options`; the library they call is
+``tools`` itself. A new command is a module here and one line in :data:`COMMANDS`.
 
 Exit codes: 0 success, 1 a run failed or a check did not hold, 2 bad usage or bad input (an
 optional library the command needs and the extra that brings it included: tools/extras.py).
 
 Building the parser imports no optional library (python-control, numba, matplotlib, ...): each
-``cmd_*`` module imports what its command runs inside the command, so ``twip --help`` and the
+command module imports what its command runs inside the command, so ``twip --help`` and the
 robot's commands (check, doctor, bringup) work on the plain install (``tests/test_cli_plain.py``).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 
-from . import (
-    cmd_bench,
-    cmd_bringup,
-    cmd_busload,
-    cmd_campaign,
-    cmd_check,
-    cmd_compare,
-    cmd_doctor,
-    cmd_export,
-    cmd_faults,
-    cmd_gains,
-    cmd_live,
-    cmd_run,
-    cmd_scenarios,
-    cmd_soak,
-    cmd_worlds,
-)
-from .errors import UsageError
-from .extras import missing_extra
+from ..errors import UsageError
+from ..extras import missing_extra
 
-#: the modules in the order of ``twip --help`` (the order of GROUPS)
+#: the command modules of this package, in the order of ``twip --help`` (the order of GROUPS): one
+#: line per command
 COMMANDS = (
-    cmd_scenarios,
-    cmd_run,
-    cmd_compare,  # compare and demo
-    cmd_campaign,
-    cmd_faults,
-    cmd_worlds,
-    cmd_check,
-    cmd_gains,
-    cmd_doctor,
-    cmd_bringup,
-    cmd_live,
-    cmd_export,
-    cmd_busload,
-    cmd_bench,
-    cmd_soak,
+    "scenarios",
+    "run",
+    "compare",  # compare and demo
+    "campaign",
+    "faults",
+    "worlds",
+    "check",
+    "gains",
+    "doctor",
+    "bringup",
+    "live",
+    "export",
+    "busload",
+    "bench",
+    "soak",
 )
 
 #: ``twip --help``'s groups of commands: every command in one (tests/test_help_paths.py)
@@ -95,8 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=_Formatter,
     )
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True, help=argparse.SUPPRESS, prog="twip")
-    for mod in COMMANDS:
-        mod.add_subparser(sub)
+    for name in COMMANDS:
+        importlib.import_module(f"{__name__}.{name}").add_subparser(sub)
     p.epilog = _grouped(sub)
     return p
 

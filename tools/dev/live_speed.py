@@ -1,6 +1,6 @@
 """Lockstep speed with ``twip live`` listening, against without, in one run of this script.
 
-    python -m tools.live_speed [--rounds 3] [--duration 8] [--record] [--max-rate HZ] [--live-options OPTS]
+    python -m tools.dev.live_speed [--rounds 3] [--duration 8] [--record] [--max-rate HZ] [--live-options OPTS]
 
 Runs ``ramp-climb`` (its first ``--duration`` simulated seconds, controller ndob-pitchref) in
 lockstep over udp_multicast, alternately without and with ``twip live`` on the run's bus and a
@@ -10,7 +10,7 @@ ratio (with / without), the live process's counts and the client's latency. With
 the runs are recorded (as ``twip run``) and their figures compared: lockstep is deterministic, so
 the metrics must be identical with and without the listener.
 
-``python -m tools.live_speed probe WS_URL``: the client alone: subscribes to every channel the
+``python -m tools.dev.live_speed probe WS_URL``: the client alone: subscribes to every channel the
 server advertises and prints one JSON line per channel's first message (``first``: topic,
 ``after_s``: seconds from the advertisement, ``after_connect_s``: from the connection,
 ``latency_ms``: now against the message's log time),
@@ -93,18 +93,18 @@ def probe(url: str, out=None) -> None:
 
 def start_live(cfg, max_rate_hz: float = 0.0, extra=()) -> tuple[subprocess.Popen, dict]:
     """``twip live`` on the bus ``cfg`` (a udp_multicast BusConfig), any free port; (process, ready)."""
-    from .live import spawn
+    from ..live import spawn
 
     return spawn(cfg, 0, ("--max-rate", f"{max_rate_hz:g}", *extra))
 
 
 def start_probe(url: str) -> subprocess.Popen:
     p = subprocess.Popen(
-        [sys.executable, "-m", "tools.live_speed", "probe", url],
+        [sys.executable, "-m", "tools.dev.live_speed", "probe", url],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        cwd=Path(__file__).resolve().parent.parent,
+        cwd=Path(__file__).resolve().parents[2],
     )
     line = p.stdout.readline()
     if '"connected"' not in line:
@@ -128,8 +128,8 @@ def one_run(
 ) -> dict:
     from hal.bus import unique_udp_channel
 
-    from . import metrics as M
-    from .busrun import run_over_bus
+    from .. import metrics as M
+    from ..busrun import run_over_bus
 
     cfg = unique_udp_channel()
     live = client = None
@@ -181,7 +181,7 @@ def main(argv=None) -> int:
     if argv[:1] == ["probe"]:
         wait = "--wait" in argv[2:]
         if len(argv) not in (2, 3) or (len(argv) == 3 and not wait):
-            print("usage: python -m tools.live_speed probe WS_URL [--wait]", file=sys.stderr)
+            print("usage: python -m tools.dev.live_speed probe WS_URL [--wait]", file=sys.stderr)
             return 2
         try:
             if wait:  # started ahead, connects when a line comes on standard input (tests/test_live.py)
@@ -190,7 +190,7 @@ def main(argv=None) -> int:
         except KeyboardInterrupt:
             pass
         return 0
-    p = argparse.ArgumentParser(prog="python -m tools.live_speed", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m tools.dev.live_speed", description=__doc__.split("\n\n")[0])
     p.add_argument(
         "--rounds",
         type=int,
@@ -213,7 +213,7 @@ def main(argv=None) -> int:
 
     from sim_bus.scenarios import build
 
-    from .progress import Progress
+    from ..progress import Progress
 
     extra = shlex.split(a.live_options)
     sc = replace(build("ramp-climb"), duration_s=a.duration)

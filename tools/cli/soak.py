@@ -9,8 +9,8 @@ from __future__ import annotations
 import json
 import math
 
-from .busopts import BUS_CHOICES
-from .errors import UsageError, plain
+from ..errors import UsageError, plain
+from .options import add_transport_arg
 
 
 def add_subparser(sub) -> None:
@@ -30,18 +30,17 @@ def add_subparser(sub) -> None:
         default=50_000,
         help="the firmware's memory is sampled every N ticks (default 50000: 100 simulated s)",
     )
-    p.add_argument(
-        "--bus",
-        choices=BUS_CHOICES,
+    add_transport_arg(
+        p,
+        "transport: udp (default: udp_multicast on loopback), socketcan (vcan0) or auto",
         default="udp",
-        help="transport: udp (default: udp_multicast on loopback), socketcan (vcan0) or auto",
     )
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.set_defaults(func=_do_soak)
 
 
 def _do_soak(args) -> int:
-    from .busrun import BusUnavailable, resolve_bus
+    from ..busrun import BusUnavailable, resolve_bus
 
     if args.minutes is not None:
         sim_s = args.minutes * 60.0
@@ -57,8 +56,8 @@ def _do_soak(args) -> int:
         resolve_bus(args.bus)
     except BusUnavailable as e:
         raise UsageError(str(e)) from None
-    from .progress import Progress
-    from .soak import format_report, run_soak
+    from ..progress import Progress
+    from ..soak import format_report, run_soak
 
     with Progress(int(sim_s * 500), desc="soak", unit="tick", quiet=args.json) as bar:
         r = run_soak(sim_s, args.out, seed=args.seed, bus=args.bus, mem_every_ticks=args.mem_every_ticks, progress=bar)

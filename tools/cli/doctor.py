@@ -12,8 +12,9 @@ from __future__ import annotations
 import argparse
 import json
 
-from .busopts import add_bus_args, with_bus_options
-from .errors import UsageError
+from ..busopts import add_bus_args, with_bus_options
+from ..errors import UsageError
+from .options import add_robot_file_arg
 
 
 def _positive(text: str) -> float:
@@ -27,7 +28,7 @@ def _positive(text: str) -> float:
 
 
 def add_subparser(sub) -> None:
-    from .doctor import DEFAULT_LISTEN_S, TOLERANCE
+    from ..doctor import DEFAULT_LISTEN_S, TOLERANCE
 
     p = sub.add_parser(
         "doctor",
@@ -42,7 +43,7 @@ def add_subparser(sub) -> None:
         "bus that cannot be opened. The bus options override the file's [bus] (e.g. --interface udp_multicast "
         "--channel GROUP --port PORT: a twip-sim started with the same file).",
     )
-    p.add_argument("--config", required=True, metavar="ROBOT.TOML", help="the robot file (docs/robot-file.md)")
+    add_robot_file_arg(p, required=True, metavar="ROBOT.TOML", help="the robot file (docs/robot-file.md)")
     add_bus_args(p)
     p.add_argument(
         "--listen",
@@ -59,7 +60,7 @@ def _do_doctor(args) -> int:
     from hal.bus import BusOpenError
     from hal.robotfile import RobotFileError, load
 
-    from .doctor import diagnose, format_text, open_listener
+    from ..doctor import diagnose, format_text, open_listener
 
     try:
         rf = load(args.config)

@@ -4,8 +4,10 @@ WebSocket protocol (:mod:`tools.live`, docs/visualize.md)."""
 from __future__ import annotations
 
 import argparse
+import sys
 
-from .errors import UsageError
+from ..errors import UsageError
+from .options import add_robot_file_arg
 
 
 def _port(text: str) -> int:
@@ -28,6 +30,18 @@ def _nonneg(text: str) -> float:
     return v
 
 
+class _DeprecatedBus(argparse.Action):
+    """``twip live --bus IFACE``: the interface, as --interface, with a one-line warning."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        print(
+            "twip live: warning: --bus is deprecated here, give --interface (--bus names a transport in "
+            "twip run, compare and faults)",
+            file=sys.stderr,
+        )
+        setattr(namespace, self.dest, values)
+
+
 def add_subparser(sub) -> None:
     p = sub.add_parser(
         "live",
@@ -43,17 +57,15 @@ def add_subparser(sub) -> None:
     )
     b = p.add_argument_group("the bus (listened to, never sent on)")
     b.add_argument(
-        "--bus",
-        "--interface",
-        dest="interface",
-        metavar="INTERFACE",
-        help="python-can interface: socketcan, udp_multicast, virtual, slcan, ...",
+        "--interface", metavar="INTERFACE", help="python-can interface: socketcan, udp_multicast, virtual, slcan, ..."
     )
+    # --bus is the transport of twip run, compare and faults: here it was the interface (kept, deprecated)
+    b.add_argument("--bus", dest="interface", action=_DeprecatedBus, help=argparse.SUPPRESS)
     b.add_argument("--channel", help="can0 / vcan0 (socketcan), a multicast group (udp_multicast), a serial port")
     b.add_argument("--bus-port", type=_port, metavar="PORT", help="UDP port of a udp_multicast bus (twip-fw's --port)")
     b.add_argument("--bitrate", type=int, metavar="BPS", help="bit rate in bit/s (hardware interfaces)")
-    b.add_argument(
-        "--config",
+    add_robot_file_arg(
+        b,
         metavar="ROBOT.TOML",
         help="the robot file: its [bus] (the options above override it) and its drives (which DBC messages)",
     )
@@ -98,8 +110,8 @@ def add_subparser(sub) -> None:
 def _do_live(args) -> int:
     from hal.bus import BusOpenError
 
-    from .export import bus_signals
-    from .live import serve
+    from ..export import bus_signals
+    from ..live import serve
 
     kw: dict = {}
     drives = None

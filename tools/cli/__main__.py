@@ -1,0 +1,7 @@
+"""``python -m tools.cli``: the ``twip`` command."""
+
+import sys
+
+from . import main
+
+sys.exit(main())
