@@ -123,7 +123,7 @@ from .protocol import DriveState
 
 if TYPE_CHECKING:
     from hal.catalogue import DeviceSpec, Judgement
-    from hal.drives import DoctorContext, DriveConfig
+    from hal.drives import DoctorContext, DriveConfig, DriveEnv
 
 __all__ = [
     "AkModel",
@@ -1057,16 +1057,8 @@ class CubeMarsProfile(BaseProfile):
     default_bitrate = DEFAULT_BITRATE
     models = tuple(MODELS)
 
-    def make_drive(
-        self,
-        side: str,
-        config: DriveConfig,
-        codecs: Any,
-        counts_per_rev: int,
-        max_wheel_rate_rps: float,
-        rate_hz: float,
-    ) -> CubeMarsWheel:
-        return make_drive(side, config, max_wheel_rate_rps, rate_hz)
+    def make_drive(self, side: str, config: DriveConfig, env: DriveEnv) -> CubeMarsWheel:
+        return make_drive(side, config, env.max_wheel_rate_rps, env.rate_hz)
 
     def bus_ids(self, config: DriveConfig) -> tuple[int, int]:
         return bus_ids(config)

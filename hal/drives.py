@@ -35,6 +35,7 @@ __all__ = [
     "DriveProfile",
     "DriveConfig",
     "DoctorContext",
+    "DriveEnv",
     "get_profile",
     "drive_configs",
     "drive_models",
@@ -97,6 +98,17 @@ class Drive(Protocol):
     def rate_hint(self, period_ms: float) -> str: ...
 
 
+@dataclass(frozen=True)
+class DriveEnv:
+    """What building a drive needs besides its configuration: the twip DBC's codecs, the twip
+    drive's encoder counts per revolution, the plausible wheel rate [rad/s] and the control rate [Hz]."""
+
+    codecs: Any
+    counts_per_rev: int = 16384
+    max_wheel_rate_rps: float = 300.0
+    rate_hz: float = 500.0
+
+
 class DoctorContext(Protocol):
     """What ``twip doctor``'s catalogue gives a profile that describes its drive (:meth:`DriveProfile.doctor_device`):
     the firmware's device (the commands it sends are listed there), ``add(device, message)`` and
@@ -140,15 +152,7 @@ class DriveProfile(Protocol):
     def check(self, config: DriveConfig) -> None:
         """Refuse (ValueError, one line) what this profile cannot be configured as."""
 
-    def make_drive(
-        self,
-        side: str,
-        config: DriveConfig,
-        codecs: Any,
-        counts_per_rev: int,
-        max_wheel_rate_rps: float,
-        rate_hz: float,
-    ) -> Drive: ...
+    def make_drive(self, side: str, config: DriveConfig, env: DriveEnv) -> Drive: ...
 
     def bus_ids(self, config: DriveConfig) -> Iterable[int]:
         """Every ID this drive uses that the twip DBC does not define for it."""
@@ -523,10 +527,8 @@ def make_drives(
 ) -> tuple[Drive, ...]:
     """The firmware's two drive objects for ``configs`` (right, left)."""
     check_ids(configs, codecs)
-    return tuple(
-        get_profile(c.profile).make_drive(side, c, codecs, counts_per_rev, max_wheel_rate_rps, rate_hz)
-        for side, c in zip("RL", configs)
-    )
+    env = DriveEnv(codecs, counts_per_rev, max_wheel_rate_rps, rate_hz)
+    return tuple(get_profile(c.profile).make_drive(side, c, env) for side, c in zip("RL", configs))
 
 
 def record_commands(configs) -> dict:

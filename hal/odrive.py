@@ -69,7 +69,7 @@ if TYPE_CHECKING:
     from cantools.database.can import Database
 
     from hal.catalogue import DeviceSpec
-    from hal.drives import DoctorContext, DriveConfig
+    from hal.drives import DoctorContext, DriveConfig, DriveEnv
 
 __all__ = [
     "ODRIVE_DBC",
@@ -687,16 +687,8 @@ class ODriveProfile(BaseProfile):
                 f"got {ep!r} for {config.profile}"
             )
 
-    def make_drive(
-        self,
-        side: str,
-        config: DriveConfig,
-        codecs: Any,
-        counts_per_rev: int,
-        max_wheel_rate_rps: float,
-        rate_hz: float,
-    ) -> ODriveDrive:
-        return make_drive(side, config, max_wheel_rate_rps, rate_hz)
+    def make_drive(self, side: str, config: DriveConfig, env: DriveEnv) -> ODriveDrive:
+        return make_drive(side, config, env.max_wheel_rate_rps, env.rate_hz)
 
     def bus_ids(self, config: DriveConfig) -> range:
         return bus_ids(config)

@@ -8,13 +8,13 @@ twip nodes of the DBC (DRV_R, DRV_L); the simulator's twin is ``sim_bus.devices.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from .drives import BaseProfile
 
 if TYPE_CHECKING:
     from .devices import MotorDriver
-    from .drives import DriveConfig
+    from .drives import DriveConfig, DriveEnv
 
 __all__ = ["PROFILE", "TwipProfile"]
 
@@ -38,18 +38,10 @@ class TwipProfile(BaseProfile):
         if config.direction != 1 or config.gear_ratio != 1.0:
             raise ValueError("the twip drive reports the wheel itself: direction +1 and gear ratio 1 only")
 
-    def make_drive(
-        self,
-        side: str,
-        config: DriveConfig,
-        codecs: Any,
-        counts_per_rev: int,
-        max_wheel_rate_rps: float,
-        rate_hz: float,
-    ) -> MotorDriver:
+    def make_drive(self, side: str, config: DriveConfig, env: DriveEnv) -> MotorDriver:
         from .devices import MotorDriver
 
-        return MotorDriver(codecs, side, counts_per_rev, max_wheel_rate_rps)
+        return MotorDriver(env.codecs, side, env.counts_per_rev, env.max_wheel_rate_rps)
 
     def bus_ids(self, config: DriveConfig) -> tuple[int, ...]:
         return ()  # every ID it uses is the twip DBC's own

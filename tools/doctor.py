@@ -39,19 +39,8 @@ from __future__ import annotations
 import time
 from typing import Any, Callable
 
-from hal.catalogue import (  # noqa: F401 - the catalogue's types, re-exported (twip doctor's API)
-    CLOCK_DEVICE,
-    CLOCK_DEVICE_HB,
-    CLOCK_REPLY,
-    CLOCK_SYNC,
-    CLOCK_WALL,
-    MIN_EXPECTED_FRAMES,
-    TOLERANCE,
-    DeviceSpec,
-    Expect,
-    MsgSpec,
-    bit_names,
-)
+# the catalogue's types, re-exported (twip doctor's API)
+from hal.catalogue import TOLERANCE, DeviceSpec, Expect, MsgSpec, bit_names  # noqa: F401
 from hal.link import (  # noqa: F401 - re-exported
     bus_state_problems,
     error_frame_text,
