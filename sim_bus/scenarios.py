@@ -423,6 +423,13 @@ CONTACT_SCENARIOS = tuple(CONTACT_BUILDERS)
 ALL_BUILDERS: dict[str, Callable[..., Scenario]] = {**BUILDERS, **CONTACT_BUILDERS}
 
 
+def worlds_of(name: str) -> tuple:
+    """The worlds scenario ``name`` runs in (``sim_bus.world.WORLDS``): a contact scenario the MuJoCo one only."""
+    if name not in ALL_BUILDERS:
+        raise ScenarioError(f"unknown scenario {name!r}; known: {', '.join(ALL_BUILDERS)}")
+    return ("mujoco",) if name in CONTACT_BUILDERS else ("analytic", "mujoco")
+
+
 class ScenarioError(ValueError):
     pass
 

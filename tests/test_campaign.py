@@ -353,7 +353,7 @@ def test_the_report_tables_csv_json_and_figures(tmp_path, capsys):
     with open(out / "runs.csv", newline="") as f:
         reader = csv.DictReader(f)
         csv_rows = list(reader)
-    assert tuple(reader.fieldnames) == C.ROW_KEYS
+    assert tuple(reader.fieldnames) == C.ROW_KEYS + ("error",)  # error: empty but in an error row
     rows = json.loads((out / "runs.json").read_text())
     assert len(csv_rows) == len(rows) == 18
     assert [t["controller"] for t in rep["table"]] == ["pid", "ndob", "ndob-pitchref"]
@@ -471,3 +471,152 @@ def test_a_wheel_radius_error_is_judged_against_the_speed_the_controller_measure
     assert M.compute(rec, sc)["recovered"] is False  # against v_cmd itself
     row = C.run_task(spec, 0, "ndob-pitchref")
     assert row["recovered"] is True and row["success"] is True
+
+
+# ------------------------------------------------------------------------------ error rows
+
+
+def test_a_task_that_raises_is_an_error_row_and_the_campaign_goes_on(tmp_path, capsys, monkeypatch):
+    """The test hook makes task (1, pid) raise: the campaign runs the others, the error row has the
+    traceback's last line and its re-run command, the report counts it, exit 1; --resume does not run it
+    again, --resume --retry-errors does (and, the hook gone, the campaign is whole: exit 0)."""
+    from tools import cli
+
+    spec_path = short_spec(tmp_path, runs=3, controllers=("pid",), duration=1.0)
+    out = tmp_path / "out"
+    monkeypatch.setenv(C.RAISE_ENV, "1:pid")
+    rc = cli.main(["campaign", str(spec_path), "--workers", "1", "--out", str(out), "--json"])
+    rep = json.loads(capsys.readouterr().out)
+    assert rc == 1
+    rows = json.loads((out / "runs.json").read_text())
+    assert [r["index"] for r in rows] == [0, 1, 2]
+    (err,) = [r for r in rows if C.is_error(r)]
+    assert err["index"] == 1 and err["controller"] == "pid" and err["success"] is False and err["fell"] is None
+    assert err["error"] == f"RuntimeError: {C.RAISE_ENV}=1:pid: the test hook made task 1 pid raise"
+    assert err["rerun"] == f"twip campaign {spec_path} --seed 11 --only 1 --controllers pid"
+    assert rep["errors"] == 1 and rep["rows"] == 3
+    assert rep["error_rows"] == [{k: err[k] for k in ("index", "controller", "error", "rerun")}]
+    assert sum(t["runs"] for t in rep["table"]) == 2  # the tables are of the runs that ran
+    assert err["sensor_seed"] == C.draw_case(C.load_spec(spec_path), 1)["sensor_seed"]  # the case, as drawn
+    text = C.format_report(rep)
+    assert "errors: 1 of 3 runs raised" in text and err["rerun"] in text
+    # --resume: the error row counts as done (the hook still set, it would raise again: it is not run)
+    res = C.run_campaign(C.load_spec(spec_path), out, resume=True)
+    assert res["ran"] == 0 and res["errors"] == 1
+    monkeypatch.delenv(C.RAISE_ENV)
+    rc = cli.main(["campaign", str(spec_path), "--workers", "1", "--out", str(out), "--resume", "--json"])
+    assert rc == 1 and json.loads(capsys.readouterr().out)["errors"] == 1
+    rc = cli.main(
+        ["campaign", str(spec_path), "--workers", "1", "--out", str(out), "--resume", "--retry-errors", "--json"]
+    )
+    rep = json.loads(capsys.readouterr().out)
+    assert rc == 0 and rep["errors"] == 0 and rep["timing"]["runs_this_call"] == 1
+    rows = json.loads((out / "runs.json").read_text())
+    assert [r["index"] for r in rows] == [0, 1, 2] and not any(C.is_error(r) for r in rows)
+    assert rows[1] == C.run_task(C.load_spec(spec_path), 1, "pid")
+    assert len(_lines(out / "runs.jsonl")) == 3  # the error row replaced, not kept beside
+    assert cli.main(["campaign", str(spec_path), "--out", str(out), "--retry-errors"]) == 2  # needs --resume
+
+
+def test_on_the_process_pool_an_error_row_too_and_exit_1(tmp_path):
+    """The real command, two workers: the task raising in a worker is an error row, the others run."""
+    spec_path = short_spec(tmp_path, runs=3, controllers=("pid",), duration=1.0)
+    out = tmp_path / "out"
+    env = twip_env()
+    env[C.RAISE_ENV] = "2"
+    p = subprocess.run(
+        [*TWIP, "campaign", str(spec_path), "--workers", "2", "--out", str(out)],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert p.returncode == 1, p.stderr
+    assert "1 of 3 runs raised" in p.stderr and "--retry-errors" in p.stderr
+    assert "errors: 1 of 3 runs raised" in p.stdout
+    rows = json.loads((out / "runs.json").read_text())
+    assert [(r["index"], C.is_error(r)) for r in rows] == [(0, False), (1, False), (2, True)]
+    with open(out / "runs.csv", newline="") as f:
+        csv_rows = list(csv.DictReader(f))
+    assert [r["error"] for r in csv_rows if r["index"] == "2"] == [rows[2]["error"]]
+
+
+# ----------------------------------------------------------------- scenarios and contact keys
+
+
+def test_every_scenario_is_a_campaign_scenario_and_contact_ones_need_mujoco():
+    from sim_bus.scenarios import ALL_BUILDERS, CONTACT_BUILDERS
+
+    for name in ALL_BUILDERS:
+        spec = C.parse_spec(f"[campaign]\nscenario = '{name}'\n", "s.toml")
+        assert spec.world == ("mujoco" if name in CONTACT_BUILDERS else "analytic")
+    with pytest.raises(C.SpecError, match=r"\[campaign\] world.*world = mujoco"):
+        C.parse_spec("[campaign]\nscenario = 'kerb'\nworld = 'analytic'\n", "k.toml")
+    spec = C.parse_spec("[campaign]\nscenario = 'kerb'\n", "k.toml")
+    with pytest.raises(C.SpecError, match="world = mujoco"):
+        C.with_overrides(spec, world="analytic")
+    with pytest.raises(C.SpecError, match=r"\[vary\] patch_mu.*no FrictionPatch.*ice-patch"):
+        C.parse_spec("[campaign]\nscenario = 'ramp-climb'\nworld = 'mujoco'\n[vary]\npatch_mu = 0.3\n", "p.toml")
+    with pytest.raises(C.SpecError, match=r"\[vary\] kerb_height_m.*no Kerb"):
+        C.parse_spec("[campaign]\nscenario = 'ice-patch'\n[vary]\nkerb_height_m = 0.03\n", "p.toml")
+
+
+def test_the_patch_keys_move_and_change_the_scenarios_patch():
+    from sim_bus.scenarios import FrictionPatch, Kerb, build
+
+    text = (
+        "[campaign]\nscenario = 'ice-patch'\n[vary]\nramp_start_m = 5.0\npatch_mu = 0.35\n"
+        "patch_start_m = 2.0\npatch_length_m = 1.5\nfriction = 0.8\n"
+    )
+    spec = C.parse_spec(text, "p.toml")
+    sc = C.case_scenario(spec, C.draw_case(spec, 0))
+    assert sc.ramp_start_m == 5.0
+    whole, patch = sc.ground  # the case's ground friction first, the scenario's patch after it (it wins there)
+    assert whole.mu == 0.8 and whole.start_m < 0.0 < 100.0 < whole.end_m
+    assert patch == FrictionPatch(7.0, 8.5, 0.35)
+    # the ramp moved alone: the patch moves with it (4 m after entry, 3 m long, mu 0.2)
+    spec = C.parse_spec("[campaign]\nscenario = 'ice-patch'\n[vary]\nramp_start_m = 5.0\n", "p.toml")
+    assert C.case_scenario(spec, C.draw_case(spec, 0)).ground == (FrictionPatch(9.0, 12.0, 0.2),)
+    spec = C.parse_spec("[campaign]\nscenario = 'kerb'\n[vary]\nkerb_height_m = 0.05\n", "k.toml")
+    assert C.case_scenario(spec, C.draw_case(spec, 0)).ground == (Kerb(build("kerb").ground[0].at_m, 0.05),)
+
+
+def test_the_slip_hold_is_a_campaign_key_that_reaches_the_controller(tmp_path, monkeypatch):
+    text = "[campaign]\nruns = 2\nduration_s = 0.2\ncontrollers = ['ndob']\n[vary]\nslip_threshold_mps = {}\n"
+    seen = []
+    real = C.simulate
+
+    def spy(*a, **k):
+        seen.append(a[6].slip_threshold_mps)
+        return real(*a, **k)
+
+    monkeypatch.setattr(C, "simulate", spy)
+    spec = C.parse_spec(text.format("{ choice = [0.0, 0.1] }"), "s.toml")
+    rows = [C.run_task(spec, i, "ndob") for i in range(2)]
+    assert [r["slip_threshold_mps"] for r in rows] == seen and set(seen) <= {0.0, 0.1}
+    assert tuple(rows[0]) == C.row_keys(spec) and "slip_threshold_mps" in C.row_keys(spec)
+    # a spec that does not vary it: the rows keep their keys of before, and the hold is off
+    plain = C.parse_spec("[campaign]\nruns = 1\nduration_s = 0.2\n", "p.toml")
+    assert tuple(C.run_task(plain, 0, "pid")) == C.ROW_KEYS and seen[-1] == 0.0
+
+
+def test_a_contact_campaign_row_has_the_slip_metrics(tmp_path):
+    pytest.importorskip("mujoco", reason="the mujoco package is not installed (the sim extra)")
+    text = "[campaign]\nscenario = 'ice-start'\nduration_s = 0.3\n[vary]\npatch_mu = 0.6\n"
+    spec = C.parse_spec(text, "ice.toml")
+    row = C.run_task(spec, 0, "pid")
+    assert row["patch_mu"] == 0.6 and row["fell"] is False
+    assert row["peak_slip_mps"] is not None and row["slip_time_s"] == 0.0
+    assert row["rerun"].endswith("--world mujoco")
+
+
+def test_twip_scenarios_lists_every_scenario_with_its_worlds(capsys):
+    from sim_bus.scenarios import ALL_BUILDERS, CONTACT_BUILDERS
+    from tools import cli
+
+    assert cli.main(["scenarios", "--json"]) == 0
+    rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)}
+    assert set(rows) == set(ALL_BUILDERS)
+    for n, r in rows.items():
+        assert r["worlds"] == (["mujoco"] if n in CONTACT_BUILDERS else ["analytic", "mujoco"]) and r["campaign"]

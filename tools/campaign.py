@@ -24,6 +24,7 @@ import math
 import os
 import sys
 import time
+import traceback
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -31,7 +32,7 @@ import numpy as np
 
 from firmware_py.params import CONTROLLER_NAMES, MODES, ControllerParams
 from sim_bus.plant import PlantParams
-from sim_bus.scenarios import BUILDERS, FrictionPatch, PayloadEvent, Scenario, build
+from sim_bus.scenarios import ALL_BUILDERS, CONTACT_BUILDERS, FrictionPatch, Kerb, PayloadEvent, Rough, Scenario, build
 from sim_bus.sensors import SensorParams
 
 from . import metrics as M
@@ -64,6 +65,31 @@ VARY_KEYS: dict[str, tuple] = {
     "sensor_noise_scale": (0.0, 100.0, "float", "the sensor noise std times this (1: defaults)"),
     "motor_lag_s": (0.0, 0.5, "float", "the drives' first-order torque lag, s"),
     "control_delay_s": (0.0, 0.1, "float", "the torque reaches the drives this late, s (whole ticks)"),
+    # appended (a case draws the keys above first, so adding keys here leaves every earlier case as it was);
+    # a row carries these only where the spec varies them (``row_keys``)
+    "slip_threshold_mps": (0.0, 1.0, "float", "the controller's slip hold threshold, m/s (0: off, the default)"),
+    "patch_mu": (0.05, 3.0, "float", "the friction of the scenario's own friction patch (MuJoCo world)"),
+    "patch_start_m": (-200.0, 200.0, "float", "where that patch begins, m after the ramp's start (or the start)"),
+    "patch_length_m": (0.1, 400.0, "float", "that patch's length, m"),
+    "kerb_height_m": (-0.08, 0.08, "float", "the kerb scenario's step height, m (MuJoCo world)"),
+    "rough_amplitude_m": (0.001, 0.08, "float", "the rough scenario's bump height, m (MuJoCo world)"),
+}
+#: keys a row carries only where the spec varies them (the rows of a campaign without them stay as they were)
+OPTIONAL_ROW_KEYS = (
+    "slip_threshold_mps",
+    "patch_mu",
+    "patch_start_m",
+    "patch_length_m",
+    "kerb_height_m",
+    "rough_amplitude_m",
+)
+#: the contact-scenario keys and the ground feature each needs in the base scenario
+FEATURE_KEYS = {
+    "patch_mu": FrictionPatch,
+    "patch_start_m": FrictionPatch,
+    "patch_length_m": FrictionPatch,
+    "kerb_height_m": Kerb,
+    "rough_amplitude_m": Rough,
 }
 MODEL_ERROR_KEYS = ("model_error_m_body_pct", "model_error_l_com_pct", "model_error_i2_pct", "model_error_r_wheel_pct")
 #: a case's value of each key when the spec leaves it out (None: the base scenario's own)
@@ -86,6 +112,12 @@ DEFAULTS = {
     "sensor_noise_scale": 1.0,
     "motor_lag_s": PlantParams().motor_lag_s,
     "control_delay_s": 0.0,
+    "slip_threshold_mps": 0.0,
+    "patch_mu": None,
+    "patch_start_m": None,
+    "patch_length_m": None,
+    "kerb_height_m": None,
+    "rough_amplitude_m": None,
 }
 CAMPAIGN_KEYS = ("scenario", "runs", "seed", "controllers", "world", "duration_s", "axle_friction")
 FRONTIER_KEYS = ("bin_deg", "success_pct", "min_runs")
@@ -107,16 +139,21 @@ TABLE_METRICS = (
     ("recovery_time_s", "recover s"),
     ("standstill_drift_m", "drift m"),
 )
+#: the MuJoCo world's slip metrics (tools.metrics), in a row of a campaign in that world
+SLIP_METRICS = ("peak_slip_mps", "slip_time_s")
+#: a row's keys where the spec varies none of OPTIONAL_ROW_KEYS, in the analytic world (``row_keys``)
 ROW_KEYS = (
     "index",
     "controller",
     "sensor_seed",
-    *VARY_KEYS,
+    *(k for k in VARY_KEYS if k not in OPTIONAL_ROW_KEYS),
     "max_model_error_pct",
     "success",
     *ROW_METRICS,
     "rerun",
 )
+#: the test hook: TWIP_CAMPAIGN_RAISE=INDEX or INDEX:CONTROLLER makes that task raise (tests/test_campaign.py)
+RAISE_ENV = "TWIP_CAMPAIGN_RAISE"
 
 
 class SpecError(ValueError):
@@ -225,8 +262,8 @@ def parse_spec(text: str, path="<spec>") -> Spec:
         if k not in CAMPAIGN_KEYS:
             raise _err(path, f"[campaign] {k}", f"unknown key; known: {', '.join(CAMPAIGN_KEYS)}")
     scenario = camp.get("scenario", "ramp-climb")
-    if scenario not in BUILDERS:
-        raise _err(path, "[campaign] scenario", f"unknown scenario {scenario!r}; known: {', '.join(BUILDERS)}")
+    if scenario not in ALL_BUILDERS:
+        raise _err(path, "[campaign] scenario", f"unknown scenario {scenario!r}; known: {', '.join(ALL_BUILDERS)}")
     runs = camp.get("runs", 100)
     if isinstance(runs, bool) or not isinstance(runs, int) or not 1 <= runs <= 10_000_000:
         raise _err(path, "[campaign] runs", f"an integer >= 1, got {runs!r}")
@@ -238,7 +275,8 @@ def parse_spec(text: str, path="<spec>") -> Spec:
         raise _err(path, "[campaign] controllers", f"a list of {', '.join(MODES)}; got {controllers!r}")
     if len(set(controllers)) != len(controllers):
         raise _err(path, "[campaign] controllers", f"a controller twice: {controllers!r}")
-    world = camp.get("world", "analytic")
+    # a contact scenario's world is the MuJoCo one unless the spec says otherwise (then check_world refuses)
+    world = camp.get("world", "mujoco" if scenario in CONTACT_BUILDERS else "analytic")
     if world not in WORLDS:
         raise _err(path, "[campaign] world", f"one of {', '.join(WORLDS)}, got {world!r}")
     duration = camp.get("duration_s")
@@ -284,11 +322,27 @@ def parse_spec(text: str, path="<spec>") -> Spec:
     base = build(scenario)
     if (spec.dist("ramp_start_m") or spec.dist("ramp_length_m")) and not _one_ramp(base):
         raise _err(path, "[vary] ramp_start_m", f"scenario {scenario!r} has no single ramp to move")
+    for key, kind in FEATURE_KEYS.items():
+        if spec.dist(key) is not None and not any(isinstance(g, kind) for g in base.ground):
+            have = [n for n in CONTACT_BUILDERS if any(isinstance(g, kind) for g in build(n).ground)]
+            raise _err(
+                path,
+                f"[vary] {key}",
+                f"scenario {scenario!r} has no {kind.__name__} to change; scenarios with one: {', '.join(have)}",
+            )
     return spec
 
 
 def check_world(spec: Spec) -> None:
-    """``friction`` is the MuJoCo world's ground friction; the analytic plant has none to vary."""
+    """A contact scenario runs in the MuJoCo world only; ``friction`` is the MuJoCo world's ground friction,
+    the analytic plant has none to vary."""
+    if spec.world != "mujoco" and spec.scenario in CONTACT_BUILDERS:
+        raise _err(
+            spec.path,
+            "[campaign] world",
+            f"scenario {spec.scenario!r} has ground only the MuJoCo world has (friction patches, kerbs, rough "
+            "ground): world = mujoco",
+        )
     if spec.world != "mujoco" and spec.dist("friction") is not None:
         raise _err(
             spec.path,
@@ -354,6 +408,7 @@ def case_scenario(spec: Spec, case: dict) -> Scenario:
         ch["duration_s"] = spec.duration_s
     if spec.axle_friction is not None:
         ch["friction"] = spec.axle_friction
+    ground = sc.ground
     if _one_ramp(sc) and (case["ramp_start_m"] is not None or case["ramp_length_m"] is not None):
         start = sc.ramp_start_m if case["ramp_start_m"] is None else case["ramp_start_m"]
         length = sc.ramp_end_m - sc.ramp_start_m if case["ramp_length_m"] is None else case["ramp_length_m"]
@@ -362,6 +417,10 @@ def case_scenario(spec: Spec, case: dict) -> Scenario:
             ramp_start_m=start,
             ramp_end_m=start + length,
         )
+        ground = _shifted(ground, start - sc.ramp_start_m)  # a contact scenario's ground moves with its ramp
+    ground = _case_ground(ground, case, ch.get("ramp_start_m", sc.ramp_start_m) or 0.0)
+    if ground != sc.ground:
+        ch["ground"] = ground
     if case["payload_kg"] > 0:
         ev = PayloadEvent(
             case["payload_t_s"],
@@ -375,8 +434,42 @@ def case_scenario(spec: Spec, case: dict) -> Scenario:
         # the MuJoCo world's ground friction: one patch over the whole profile (parse_spec allows
         # friction only with world = mujoco)
         reach_m = abs(sc.speed_mps) * sc.duration_s + 1000.0
-        ch["ground"] = (FrictionPatch(-reach_m, reach_m, case["friction"]), *sc.ground)
+        ch["ground"] = (FrictionPatch(-reach_m, reach_m, case["friction"]), *ground)
     return replace(sc, **ch) if ch else sc
+
+
+def _shifted(ground: tuple, d_m: float) -> tuple:
+    """The ground features moved ``d_m`` along the profile."""
+    if d_m == 0.0:
+        return ground
+    out = []
+    for g in ground:
+        if isinstance(g, Kerb):
+            out.append(replace(g, at_m=g.at_m + d_m))
+        else:  # FrictionPatch, Rough
+            out.append(replace(g, start_m=g.start_m + d_m, end_m=g.end_m + d_m))
+    return tuple(out)
+
+
+def _case_ground(ground: tuple, case: dict, ramp_start_m: float) -> tuple:
+    """The scenario's own ground features with the case's patch friction, start and length (``patch_start_m``
+    after ``ramp_start_m``), kerb height and bump height; the keys left None keep the scenario's."""
+    mu, ps, pl = case["patch_mu"], case["patch_start_m"], case["patch_length_m"]
+    kh, ra = case["kerb_height_m"], case["rough_amplitude_m"]
+    if mu is None and ps is None and pl is None and kh is None and ra is None:
+        return ground
+    out = []
+    for g in ground:
+        if isinstance(g, FrictionPatch):
+            start = g.start_m if ps is None else ramp_start_m + ps
+            length = g.end_m - g.start_m if pl is None else pl
+            g = replace(g, mu=g.mu if mu is None else mu, start_m=start, end_m=start + length)
+        elif isinstance(g, Kerb) and kh is not None:
+            g = replace(g, height_m=kh)
+        elif isinstance(g, Rough) and ra is not None:
+            g = replace(g, amplitude_m=ra)
+        out.append(g)
+    return tuple(out)
 
 
 def case_plant(case: dict) -> PlantParams:
@@ -415,12 +508,21 @@ def mujoco_available() -> bool:
     return available()[0]
 
 
-def simulate(sc: Scenario, mode: str, plant_params, sensor_params, delay_ticks: int = 0, world="analytic"):
+def simulate(sc: Scenario, mode: str, plant_params, sensor_params, delay_ticks: int = 0, world="analytic", params=None):
     """One run: :func:`tools.inprocess.run` (the same tick, the same order) with the case's true robot,
-    sensors and world, the torques reaching the plant ``delay_ticks`` ticks late."""
+    sensors and world, the torques reaching the plant ``delay_ticks`` ticks late; ``params``: the
+    controller's ControllerParams (None: the defaults)."""
     from .inprocess import run
 
-    return run(sc, mode, sensor_params=sensor_params, plant_params=plant_params, world=world, delay_ticks=delay_ticks)
+    return run(
+        sc,
+        mode,
+        params=params,
+        sensor_params=sensor_params,
+        plant_params=plant_params,
+        world=world,
+        delay_ticks=delay_ticks,
+    )
 
 
 def judged(rec: Record, case: dict) -> Record:
@@ -440,13 +542,36 @@ def _clean(v):
     return v
 
 
+def row_keys(spec: Spec) -> tuple:
+    """The keys of a row of ``spec``: ROW_KEYS, with the OPTIONAL_ROW_KEYS the spec varies after the other
+    [vary] keys and, in the MuJoCo world, the slip metrics after the others. An error row adds ``error``."""
+    extra = tuple(k for k in OPTIONAL_ROW_KEYS if spec.dist(k) is not None)
+    slip = SLIP_METRICS if spec.world == "mujoco" else ()
+    i = ROW_KEYS.index("max_model_error_pct")
+    j = ROW_KEYS.index("rerun")
+    return ROW_KEYS[:i] + extra + ROW_KEYS[i:j] + slip + ROW_KEYS[j:]
+
+
+def _test_hook(index: int, controller: str) -> None:
+    """Raise where ``TWIP_CAMPAIGN_RAISE`` names this task (INDEX, or INDEX:CONTROLLER): the test hook
+    that shows an error row (docs/campaign.md). Unset, as always outside the tests: nothing."""
+    want = os.environ.get(RAISE_ENV)
+    if not want:
+        return
+    i, _, c = want.partition(":")
+    if i.strip() == str(index) and (not c or c.strip() == controller):
+        raise RuntimeError(f"{RAISE_ENV}={want}: the test hook made task {index} {controller} raise")
+
+
 def run_task(spec: Spec, index: int, controller: str) -> dict:
-    """One row: case ``index`` run with ``controller``. What both backends run; a pure function of
-    its arguments."""
+    """One row: case ``index`` run with ``controller``. A pure function of its arguments; an exception
+    goes up (:func:`run_task_or_error`, what both backends run, makes it an error row)."""
+    _test_hook(index, controller)
     case = draw_case(spec, index)
     sc = case_scenario(spec, case)
     delay = int(round(case["control_delay_s"] / ControllerParams().dt_s))
-    rec = simulate(sc, controller, case_plant(case), case_sensors(case), delay, spec.world)
+    params = ControllerParams(slip_threshold_mps=case["slip_threshold_mps"])
+    rec = simulate(sc, controller, case_plant(case), case_sensors(case), delay, spec.world, params)
     m = M.compute(judged(rec, case), sc)
     row = {k: _clean(case[k]) for k in ("index", "sensor_seed", *VARY_KEYS)}
     row["controller"] = controller
@@ -456,17 +581,51 @@ def run_task(spec: Spec, index: int, controller: str) -> dict:
     row["ramp_start_m"] = sc.ramp_start_m
     row["ramp_length_m"] = None if sc.ramp_start_m is None else _clean(sc.ramp_end_m - sc.ramp_start_m)
     row["max_model_error_pct"] = _clean(max(abs(case[k]) for k in MODEL_ERROR_KEYS))
-    for k in ROW_METRICS:
+    for k in (*ROW_METRICS, *SLIP_METRICS):
         row[k] = m.get(k)
     # success: no fall and, where there is a ramp, v back within 5 % of the command on it
     row["success"] = bool(not row["fell"] and (sc.ramp_start_m is None or row["recovered"] is True))
     row["rerun"] = rerun_command(spec, index, controller)
-    return {k: row.get(k) for k in ROW_KEYS}
+    return {k: row.get(k) for k in row_keys(spec)}
+
+
+def error_row(spec: Spec, index: int, controller: str, error: str) -> dict:
+    """The row of a task that raised: its case's keys where they can be drawn, no metrics, ``success``
+    false, ``error`` the last line of the traceback and ``rerun`` the command that runs it alone."""
+    row: dict = {"index": index, "controller": controller}
+    try:
+        case = draw_case(spec, index)
+        row.update({k: _clean(case[k]) for k in ("sensor_seed", *VARY_KEYS)})
+    except Exception:  # noqa: BLE001 - the case itself would not draw: the row says what it can
+        pass
+    row["success"] = False
+    row["rerun"] = rerun_command(spec, index, controller)
+    out = {k: row.get(k) for k in row_keys(spec)}
+    out["error"] = error
+    return out
+
+
+def last_line(tb: str) -> str:
+    """The last non-empty line of a formatted traceback (the exception's type and message)."""
+    lines = [ln for ln in tb.strip().splitlines() if ln.strip()]
+    return lines[-1].strip() if lines else "unknown error"
+
+
+def run_task_or_error(spec: Spec, index: int, controller: str) -> dict:
+    """:func:`run_task`, or where it raises its error row (the campaign goes on)."""
+    try:
+        return run_task(spec, index, controller)
+    except Exception:  # noqa: BLE001 - any failure of one run is that run's row, not the campaign's end
+        return error_row(spec, index, controller, last_line(traceback.format_exc()))
+
+
+def is_error(row: dict) -> bool:
+    return bool(row.get("error"))
 
 
 def run_batch(spec: Spec, tasks: list) -> list:
     """Several tasks in one call (a Ray task carries a few runs: less scheduling per run)."""
-    return [run_task(spec, i, c) for i, c in tasks]
+    return [run_task_or_error(spec, i, c) for i, c in tasks]
 
 
 def rerun_command(spec: Spec, index: int, controller: str | None = None) -> str:
@@ -485,11 +644,12 @@ class Store:
     """The output directory: ``campaign.json`` (what is run), ``runs.jsonl`` and ``runs.csv`` (a row
     per finished task, appended and flushed), at the end ``runs.json`` and the report."""
 
-    def __init__(self, out_dir, spec: Spec, resume: bool) -> None:
+    def __init__(self, out_dir, spec: Spec, resume: bool, retry_errors: bool = False) -> None:
         self.dir = Path(out_dir)
         self.spec = spec
         self.jsonl = self.dir / "runs.jsonl"
         self.csv = self.dir / "runs.csv"
+        self.fields = csv_keys(spec)
         meta = self.meta(spec)
         self.rows: list[dict] = []
         if self.jsonl.exists() and not resume:
@@ -503,6 +663,8 @@ class Store:
                     f"({', '.join(f'{k}={old.get(k)!r}' for k in diff)}); choose another --out"
                 )
             self.rows = read_rows(self.jsonl)
+            if retry_errors:  # the error rows go: their tasks run again
+                self.rows = [r for r in self.rows if not is_error(r)]
             # rewrite both files from the whole lines: a line cut short by a kill is dropped
             self._rewrite()
         else:
@@ -512,7 +674,7 @@ class Store:
         (self.dir / "campaign.json").write_text(json.dumps(meta, indent=2) + "\n")
         self._fj = open(self.jsonl, "a")
         self._fc = open(self.csv, "a", newline="")
-        self._cw = csv.DictWriter(self._fc, fieldnames=ROW_KEYS)
+        self._cw = csv.DictWriter(self._fc, fieldnames=self.fields, extrasaction="ignore")
 
     @staticmethod
     def meta(spec: Spec) -> dict:
@@ -540,7 +702,7 @@ class Store:
         os.replace(tmp, self.jsonl)
         tmp = self.csv.with_suffix(".csv.tmp")
         with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=ROW_KEYS)
+            w = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
             w.writeheader()
             w.writerows(self.rows)
         os.replace(tmp, self.csv)
@@ -599,29 +761,37 @@ def run_local(spec: Spec, tasks: list, workers: int, on_row, pool: bool = False)
     ``on_row(row)`` per finished task, in completion order."""
     if workers <= 1 and not pool:
         for i, c in tasks:
-            on_row(run_task(spec, i, c))
+            on_row(run_task_or_error(spec, i, c))
         return
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
 
     ctx = mp.get_context("forkserver" if sys.platform != "win32" else "spawn")
     ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_quiet_worker)
     try:
-        pending = set()
+        pending: dict = {}  # future -> its task
         it = iter(tasks)
         limit = 4 * workers  # in flight: enough to keep the workers busy, few lost to a kill
         for _ in range(limit):
             t = next(it, None)
             if t is None:
                 break
-            pending.add(ex.submit(run_task, spec, *t))
+            pending[ex.submit(run_task_or_error, spec, *t)] = t
         while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished:
-                on_row(fut.result())
+                i, c = pending.pop(fut)
+                try:
+                    row = fut.result()
+                except BrokenProcessPool:
+                    raise  # a worker died (killed, out of memory): the pool is gone, the campaign with it
+                except Exception:  # noqa: BLE001 - the task's result did not come back (pickling): its error row
+                    row = error_row(spec, i, c, last_line(traceback.format_exc()))
+                on_row(row)
                 t = next(it, None)
                 if t is not None:
-                    pending.add(ex.submit(run_task, spec, *t))
+                    pending[ex.submit(run_task_or_error, spec, *t)] = t
     finally:
         ex.shutdown(wait=True, cancel_futures=True)
 
@@ -818,6 +988,16 @@ def format_report(rep: dict) -> str:
         "(slope: deg; kg: payload; err %: the largest |model error|; RMSE: speed error on the climb, m/s; "
         "re-run: the case alone)"
     )
+    n_err = rep.get("errors", 0)
+    if n_err:
+        out.append(
+            f"\nerrors: {n_err} of {rep['rows']} runs raised (error rows, left out of everything above; "
+            "--resume --retry-errors runs them again):"
+        )
+        body = [[e["index"], controller_name(e["controller"]), e["error"], e["rerun"]] for e in rep["error_rows"][:20]]
+        out.append(_table(["#", "controller", "error (the traceback's last line)", "re-run"], body))
+        if n_err > 20:
+            out.append(f"(and {n_err - 20} more: summary.json, error_rows)")
     return "\n".join(out)
 
 
@@ -841,12 +1021,19 @@ def outcome(row: dict) -> str:
 def report(rows: list[dict], spec: Spec, out_dir=None, plots: bool = True) -> dict:
     """The campaign's report from its rows; with ``out_dir``: summary.json, summary.txt, PNGs."""
     ctrls = [c for c in MODES if any(r["controller"] == c for r in rows)]
+    errors = [r for r in rows if is_error(r)]
+    rows = [r for r in rows if not is_error(r)]  # the tables, frontier and figures: the runs that ran
     rep = {
         "spec": spec.path,
         "scenario": spec.scenario,
         "seed": spec.seed,
         "world": spec.world,
-        "rows": len(rows),
+        "rows": len(rows) + len(errors),
+        "errors": len(errors),
+        "error_rows": [
+            {"index": r["index"], "controller": r["controller"], "error": r["error"], "rerun": r["rerun"]}
+            for r in sorted(errors, key=_row_order)
+        ],
         "table": controller_table(rows, ctrls),
         "frontier_rule": {
             "bin_deg": spec.frontier.bin_deg,
@@ -942,9 +1129,14 @@ def make_plots(rows, ctrls, spec: Spec, out_dir: Path, fr: list) -> list:
     return paths
 
 
-def rows_csv(rows: list[dict]) -> str:
+def csv_keys(spec: Spec) -> tuple:
+    """The columns of runs.csv: a row's keys and ``error`` (empty but in an error row)."""
+    return (*row_keys(spec), "error")
+
+
+def rows_csv(rows: list[dict], spec: Spec | None = None) -> str:
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=ROW_KEYS)
+    w = csv.DictWriter(buf, fieldnames=ROW_KEYS if spec is None else csv_keys(spec), extrasaction="ignore")
     w.writeheader()
     w.writerows(rows)
     return buf.getvalue()
@@ -954,11 +1146,21 @@ def rows_csv(rows: list[dict]) -> str:
 
 
 def run_campaign(
-    spec: Spec, out_dir, backend="local", workers=1, address=None, resume=False, progress=None, pool=False
+    spec: Spec,
+    out_dir,
+    backend="local",
+    workers=1,
+    address=None,
+    resume=False,
+    progress=None,
+    pool=False,
+    retry_errors=False,
 ) -> dict:
-    """Run the tasks not yet in ``out_dir``; returns {"done", "ran", "wall_s", "rows"}. A kill or
-    Ctrl-C leaves every finished row on disk (KeyboardInterrupt goes up after the store is closed)."""
-    store = Store(out_dir, spec, resume)
+    """Run the tasks not yet in ``out_dir``; returns {"done", "ran", "wall_s", "rows", "errors"}. A task
+    that raises is an error row (``error_row``) and the campaign goes on; ``resume`` counts an error row as
+    done unless ``retry_errors``. A kill or Ctrl-C leaves every finished row on disk (KeyboardInterrupt goes
+    up after the store is closed)."""
+    store = Store(out_dir, spec, resume, retry_errors)
     todo = tasks_of(spec, store.done())
     t0 = time.perf_counter()
     ran = 0
@@ -980,4 +1182,5 @@ def run_campaign(
     store.finish()
     want = {(i, c) for i in range(spec.runs) for c in spec.controllers}
     rows = [r for r in store.rows if (r["index"], r["controller"]) in want]
-    return {"todo": len(todo), "ran": ran, "wall_s": time.perf_counter() - t0, "rows": rows}
+    errors = sum(1 for r in rows if is_error(r))
+    return {"todo": len(todo), "ran": ran, "wall_s": time.perf_counter() - t0, "rows": rows, "errors": errors}

@@ -19,7 +19,9 @@ def add_subparser(sub) -> None:
         help="a robustness campaign: many seeded runs over terrain, payload and model error",
         description="Run the campaign of SPEC (TOML, docs/campaign.md): runs cases drawn from its distributions, "
         "each with every controller; writes a row per run as it finishes (runs.jsonl, runs.csv), then the "
-        "tables, the ten worst runs, the frontier and the figures into --out.",
+        "tables, the ten worst runs, the frontier and the figures into --out. A run that raises is an error "
+        "row (its traceback's last line and its re-run command), counted in the report; the campaign goes on "
+        "and exits 1 at the end if any row is an error.",
     )
     p.add_argument("spec", metavar="SPEC.toml", help="the campaign spec, e.g. campaigns/frontier.toml")
     p.add_argument("--runs", type=int, metavar="N", help="number of cases (default: the spec's runs)")
@@ -34,7 +36,16 @@ def add_subparser(sub) -> None:
     p.add_argument("--address", metavar="ADDR", help="Ray: an existing cluster's address (default: a local one)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, metavar="K", help="processes (Ray: CPUs)")
     p.add_argument("--out", metavar="DIR", help="output directory (default: campaign-out/SPEC_NAME)")
-    p.add_argument("--resume", action="store_true", help="continue the campaign in --out: only the runs not done")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the campaign in --out: only the runs not done (an error row counts as done)",
+    )
+    p.add_argument(
+        "--retry-errors",
+        action="store_true",
+        help="with --resume: run the error rows' tasks again (their rows replaced)",
+    )
     p.add_argument("--only", type=int, metavar="INDEX", help="run case INDEX alone and print its rows (no --out)")
     p.add_argument("--report", action="store_true", help="no runs: the report (tables, frontier, PNGs) of --out")
     p.add_argument(
@@ -66,6 +77,8 @@ def _spec(args):
         raise UsageError("--address: the address of a Ray cluster; it needs --backend ray")
     if args.workers < 1:
         raise UsageError(f"--workers: at least 1, got {args.workers}")
+    if args.retry_errors and not args.resume:
+        raise UsageError("--retry-errors: runs a campaign's error rows again; it needs --resume (and --out)")
     return spec
 
 
@@ -96,17 +109,31 @@ def _do_campaign(args) -> int:
         jsonl = os.path.join(out, "runs.jsonl")
         if args.resume and os.path.exists(jsonl):  # the bar counts the runs still to do
             want = {(i, c) for i in range(spec.runs) for c in spec.controllers}
-            total -= len({(r["index"], r["controller"]) for r in C.read_rows(jsonl)} & want)
+            old = C.read_rows(jsonl)
+            if args.retry_errors:
+                old = [r for r in old if not C.is_error(r)]
+            total -= len({(r["index"], r["controller"]) for r in old} & want)
         bar = Progress(total, desc=f"campaign {os.path.basename(spec.path)}", unit="run", quiet=args.json)
         fell = [0]
+        errors = [0]
 
         def progress(row):
             fell[0] += bool(row["fell"])
+            errors[0] += C.is_error(row)
             bar.update(1)
-            bar.note(f"fell {fell[0]}")
+            bar.note(f"fell {fell[0]}" + (f", errors {errors[0]}" if errors[0] else ""))
 
         with bar:
-            res = C.run_campaign(spec, out, args.backend, args.workers, args.address, args.resume, progress)
+            res = C.run_campaign(
+                spec,
+                out,
+                args.backend,
+                args.workers,
+                args.address,
+                args.resume,
+                progress,
+                retry_errors=args.retry_errors,
+            )
     except C.SpecError as e:
         raise UsageError(str(e)) from None
     except KeyboardInterrupt:
@@ -143,6 +170,13 @@ def _print_report(args, spec, rows, out, timing) -> int:
                 f"{timing['backend']}, {timing['workers']} workers); rows in {out}/runs.csv, runs.json; "
                 f"figures: {', '.join(os.path.basename(p) for p in rep.get('plots', []))}"
             )
+    if rep["errors"]:
+        print(
+            f"twip campaign: {rep['errors']} of {rep['rows']} runs raised (error rows in {out}/runs.jsonl; "
+            f"again: twip campaign {spec.path} --out {out} --resume --retry-errors)",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 
@@ -182,7 +216,9 @@ def _bench(args, spec) -> int:
     for i, c in tasks:
         case = C.draw_case(spec, i)
         sc = C.case_scenario(spec, case)
-        rec = inprocess.run(sc, c, plant_params=C.case_plant(case), sensor_params=C.case_sensors(case))
+        rec = inprocess.run(
+            sc, c, plant_params=C.case_plant(case), sensor_params=C.case_sensors(case), world=spec.world
+        )
         M.compute(rec, sc)
     t_inproc = time.perf_counter() - t0
     out["tasks"] = n_tasks
