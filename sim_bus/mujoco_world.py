@@ -276,13 +276,24 @@ class MujocoWorld:
         features: tuple = (),
         s_range_m: tuple[float, float] = (-30.0, 120.0),
         timestep_s: float | None = None,
+        jit: bool | None = None,
     ) -> None:
         params = PlantParams() if params is None else params
         if not isinstance(params, PlantParams):
             raise TypeError(f"MujocoWorld.params: must be a PlantParams, got {type(params).__name__}")
         self._mj = _import_mujoco()
         self.params = params
-        self.jit = False
+        from . import mujoco_truth
+
+        #: the truth per tick by sim_bus.mujoco_truth.truth, compiled (None: where numba is there); False:
+        #: the same arithmetic as plain Python here (_update_outputs_py), the same floats
+        if jit and not mujoco_truth.JIT:
+            raise ValueError("MujocoWorld.jit: the compiled kernel is not available (numba does not import)")
+        self.jit = mujoco_truth.JIT if jit is None else bool(jit)
+        self._truth = mujoco_truth.truth
+        self._friction_forces = mujoco_truth.friction_forces
+        self._sat = mujoco_truth.saturated
+        self._out = np.zeros(mujoco_truth.N_OUT)
         #: explicit friction re-evaluated every MuJoCo step (True) or once per advance and held (False)
         self.friction_per_step = True
         #: with friction_per_step: one evaluation per advance where every tanh is saturated (``_saturated``:
@@ -391,6 +402,12 @@ class MujocoWorld:
         )
         self._y0 = 0.0
         self._contact = self.data.contact
+        self._cgeom, self._cframe = self._contact.geom, self._contact.frame  # live views (mujoco 3.x, 4.x)
+        # the truth kernel's tables: the profile's X(s), the terrain (sim_bus.kernel's form)
+        self._xl_arr = np.ascontiguousarray(self._profile.x, dtype=np.float64)
+        self._sl_arr = np.ascontiguousarray(self._profile.s, dtype=np.float64)
+        self._edges_arr = np.ascontiguousarray(self.terrain.edges_m, dtype=np.float64)
+        self._slopes_arr = np.ascontiguousarray(self.terrain.slopes_rad, dtype=np.float64)
         self._apply_body(self.payload)
 
     def _set_timestep(self, h_s: float) -> None:
@@ -554,24 +571,50 @@ class MujocoWorld:
             tanh, step = math.tanh, mj.mj_step
             # saturated (every tanh at +-1 over the whole advance): one evaluation, n steps in one call
             # friction_per_step False: held over every advance (docs/worlds.md: 0.036 rad instead of 0.006)
-            hold = n > 1 and (
-                not self.friction_per_step or (self.hold_saturated_friction and self._saturated(ie, iv, dq, dt_s))
-            )
-            for _ in range(1 if hold else n):  # element writes: 0.07 us each, a slice write 0.5 to 0.9 us
-                q = qv.tolist()
-                v = q[0] * hx0 + q[1] * hx1 + q[2] * hx2
-                fr = -nr * tanh((v + dq) * iv)
-                fl = -nl * tanh((v - dq) * iv)
-                qa[0] = -tc * tanh(q[dr] * ie)
-                qa[1] = -tc * tanh(q[dl] * ie)
-                xf[0, 0] = fr * hx0
-                xf[0, 1] = fr * hx1
-                xf[0, 2] = fr * hx2
-                xf[1, 0] = fl * hx0
-                xf[1, 1] = fl * hx1
-                xf[1, 2] = fl * hx2
-                step(m, dd, n if hold else 1)
-            self.held_advances += hold
+            if self.jit:  # the same arithmetic compiled (sim_bus.mujoco_truth): the same forces, the same floats
+                ff = self._friction_forces
+                if n <= 1 or not self.friction_per_step:
+                    hold = n > 1
+                elif self.hold_saturated_friction:
+                    qa_ = self._qacc
+                    hold = self._sat(
+                        HOLD_TANH_ARG,
+                        self.wheel_rate_rel_r_rps,
+                        self.wheel_rate_rel_l_rps,
+                        qa_[dr],
+                        qa_[dl],
+                        self.v_mps,
+                        self.xdd_mps2,
+                        ie,
+                        iv,
+                        dq,
+                        dt_s,
+                    )
+                else:
+                    hold = False
+                for _ in range(1 if hold else n):
+                    ff(qv, qa, xf, dr, dl, hx0, hx1, hx2, nr, nl, dq, tc, ie, iv)
+                    step(m, dd, n if hold else 1)
+                self.held_advances += hold
+            else:
+                hold = n > 1 and (
+                    not self.friction_per_step or (self.hold_saturated_friction and self._saturated(ie, iv, dq, dt_s))
+                )
+                for _ in range(1 if hold else n):  # element writes: 0.07 us each, a slice write 0.5 to 0.9 us
+                    q = qv.tolist()
+                    v = q[0] * hx0 + q[1] * hx1 + q[2] * hx2
+                    fr = -nr * tanh((v + dq) * iv)
+                    fl = -nl * tanh((v - dq) * iv)
+                    qa[0] = -tc * tanh(q[dr] * ie)
+                    qa[1] = -tc * tanh(q[dl] * ie)
+                    xf[0, 0] = fr * hx0
+                    xf[0, 1] = fr * hx1
+                    xf[0, 2] = fr * hx2
+                    xf[1, 0] = fl * hx0
+                    xf[1, 1] = fl * hx1
+                    xf[1, 2] = fl * hx2
+                    step(m, dd, n if hold else 1)
+                self.held_advances += hold
         if self._lagged:
             self._tau_r, self._tau_l = self._act.tolist()
         else:
@@ -644,8 +687,9 @@ class MujocoWorld:
         return out[0], out[1]
 
     def _update_outputs(self, _unused: float = 0.0) -> None:
-        """Truth in the plant's terms from MuJoCo's state (see the module docstring). Scalar Python on
-        lists read once (a numpy scalar access costs about as much as ten float operations)."""
+        """Truth in the plant's terms from MuJoCo's state (see the module docstring): one call of the
+        compiled :func:`sim_bus.mujoco_truth.truth` (``jit``), else :meth:`_update_outputs_py`, the same
+        arithmetic in Python."""
         b = self._bad
         if self.unstable or b[0].number + b[1].number + b[2].number != self._bad_seen:
             # MuJoCo found a non-finite or huge position, velocity or acceleration and reset its data to the
@@ -654,6 +698,70 @@ class MujocoWorld:
             self.unstable = True
             self.theta_rad = self.v_mps = self.theta_rate_rps = math.nan
             return
+        if not self.jit:
+            self._update_outputs_py()
+            return
+        nc = self.data.ncon
+        if nc != len(self._cgeom):  # the views held are live but of the length they were made with
+            con = self._contact = self.data.contact
+            self._cgeom, self._cframe = con.geom, con.frame
+        out = self._out
+        self._truth(
+            out,
+            self._qpos,
+            self._qvel,
+            self._qacc,
+            self._cgeom,
+            self._cframe,
+            nc,
+            self._xl_arr,
+            self._sl_arr,
+            self._edges_arr,
+            self._slopes_arr,
+            self.terrain.transition_m,
+            self._r,
+            self._hd,
+            self.alpha_rad,
+            self.psi_rad,
+            self.theta_rad,
+            self._y0,
+            self._qr,
+            self._ql,
+            self._dof_r,
+            self._dof_l,
+            self._gid_r,
+            self._gid_l,
+        )
+        (
+            self.s_m,
+            self.alpha_rad,
+            self.psi_rad,
+            self.theta_rad,
+            self.v_mps,
+            self.theta_rate_rps,
+            self.yaw_rate_rps,
+            self.y_m,
+            self.phi_rel_r_rad,
+            self.phi_rel_l_rad,
+            self.wheel_rate_rel_r_rps,
+            self.wheel_rate_rel_l_rps,
+            self.slip_r_mps,
+            self.slip_l_mps,
+            xdd,
+            self.thetadd_rps2,
+            self.psidd_rps2,
+            hx0,
+            hx1,
+            hx2,
+        ) = out.tolist()
+        self.xdd_mps2 = self.axle_xdd_mps2 = xdd
+        self._hx = (hx0, hx1, hx2)
+        self.tau_r_applied_nm = self._tau_r
+        self.tau_l_applied_nm = self._tau_l
+
+    def _update_outputs_py(self) -> None:
+        """The truth as plain Python (``jit = False``): scalar Python on lists read once (a numpy scalar
+        access costs about as much as ten float operations); the arithmetic of the compiled kernel."""
         qp = self._qpos.tolist()
         qv = self._qvel.tolist()
         px, py = qp[0], qp[1]

@@ -439,3 +439,23 @@ def test_a_mujoco_blow_up_reads_as_a_fall_not_a_teleport():
     w.reset()
     w.advance(0.002)
     assert not w.unstable and math.isfinite(w.theta_rad)
+
+
+@pytest.mark.parametrize(("name", "duration_s"), [("kerb", 8.5), ("split-friction", 12.0)])
+def test_the_compiled_per_tick_python_gives_the_same_runs_to_the_last_bit(name, duration_s, monkeypatch):
+    """The world's per-tick Python (truth, slip, the friction per step and its hold test) compiled
+    (sim_bus/mujoco_truth.py) against the same arithmetic as plain Python (jit off): whole runs identical,
+    record and slip, over a kerb's impact (two contacts at its edge) and one wheel slipping on ice."""
+    from sim_bus import mujoco_truth
+
+    if not mujoco_truth.JIT:
+        pytest.skip(f"numba does not compile here: nothing to compare ({mujoco_truth.__name__} runs as Python)")
+    sc = replace(build(name), duration_s=duration_s)
+    fast = inprocess.run(sc, "ndob", world="mujoco")
+    monkeypatch.setattr(mujoco_truth, "JIT", False)  # the worlds built from here on take the Python path
+    slow = inprocess.run(sc, "ndob", world="mujoco")
+    assert fast.n == slow.n == int(round(duration_s / 0.002))
+    for k in fast.cols:
+        assert np.array_equal(fast[k], slow[k]), k
+    assert np.array_equal(fast.slip_r_mps, slow.slip_r_mps) and np.array_equal(fast.slip_l_mps, slow.slip_l_mps)
+    assert max(np.max(np.abs(fast.slip_r_mps)), np.max(np.abs(fast.slip_l_mps))) > 0.05  # it did slip
