@@ -620,3 +620,44 @@ def test_twip_scenarios_lists_every_scenario_with_its_worlds(capsys):
     assert set(rows) == set(ALL_BUILDERS)
     for n, r in rows.items():
         assert r["worlds"] == (["mujoco"] if n in CONTACT_BUILDERS else ["analytic", "mujoco"]) and r["campaign"]
+
+
+def test_the_friction_limit_table_and_figure(tmp_path):
+    """Runs placed by their friction margin mu / tan(slope) (mu: the least friction on the way); a controller
+    'climbs from' the lowest margin of the unbroken run of passing bins from the largest down; the figure
+    is written (the physics line drawn in is checked by eye: docs/campaign.md)."""
+    import math as m_
+
+    def row(c, mu, slope, ok, hold=0.0, patch=None):
+        return {
+            "index": len(rows),
+            "controller": c,
+            "friction": mu,
+            "patch_mu": patch,
+            "slope_deg": slope,
+            "success": ok,
+            "fell": not ok,
+            "slip_threshold_mps": hold,
+        }
+
+    rows: list = []
+    t10 = m_.tan(m_.radians(10.0))
+    for k in range(5):
+        rows.append(row("pid", 0.9 * t10, 10.0, False))  # below the limit: 0.8-1
+        rows.append(row("pid", 1.1 * t10, 10.0, k > 0))  # 1-1.25: 80 %
+        rows.append(row("pid", 1.6 * t10, 10.0, True))  # 1.5-2
+        rows.append(row("pid", 0.5, 0.0, True))  # flat: margin infinite
+        rows.append(row("pid", 1.1 * t10, 10.0, True, hold=0.1))
+    assert C.least_friction({"friction": None, "patch_mu": 0.3}) == 0.3  # a patch on dry ground
+    assert C.least_friction({"friction": 0.2, "patch_mu": 0.3}) == 0.2
+    assert C.friction_margin({"friction": 0.5, "slope_deg": 0.0}) == m_.inf
+    off, on = C.friction_limit(rows, ["pid"], 90.0)
+    assert (off["slip_hold"], on["slip_hold"]) == ("off", "on 0.1")
+    assert [b["runs"] for b in off["bins"]] == [0, 5, 5, 0, 5, 0, 5]
+    assert [b["success"] for b in off["bins"]] == [0, 0, 4, 0, 5, 0, 5]
+    assert off["needs_margin"] == 1.5 and on["needs_margin"] == 1.0
+    text = C.format_friction_limit([off, on], 90.0)
+    assert "mu >= 1.5 tan(slope)" in text and "80% of 5" in text
+    spec = C.parse_spec("[campaign]\nworld = 'mujoco'\n[vary]\nfriction = 0.5\n", "f.toml")
+    p = C.friction_slope_figure(rows, ["pid"], spec, tmp_path / "f.png")
+    assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -915,6 +915,99 @@ def frontier(rows: list[dict], controllers, fr: Frontier) -> list[dict]:
     return out
 
 
+#: bins of a run's friction margin, mu / tan(slope) (the least friction on its way against what standing on
+#: its slope needs): (lower edge, upper edge); slope 0 needs none, so its margin is infinite (the last bin)
+MARGIN_BINS = ((0.0, 0.8), (0.8, 1.0), (1.0, 1.25), (1.25, 1.5), (1.5, 2.0), (2.0, 3.0), (3.0, math.inf))
+
+
+def least_friction(row: dict) -> float | None:
+    """The least sliding friction on a run's way: its ground's (``friction``) and its patch's (``patch_mu``),
+    where the row has them (the ground outside a patch is dry, ``sim_bus.mujoco_world.DRY_FRICTION``)."""
+    vals = [v for v in (row.get("friction"), row.get("patch_mu")) if v is not None]
+    if not vals:
+        return None
+    if row.get("friction") is None:  # a patch on dry ground
+        vals.append(1.0)
+    return min(vals)
+
+
+def friction_margin(row: dict) -> float | None:
+    """mu / tan(slope): 1 is the physical limit (below it the robot cannot even stand on its slope)."""
+    mu = least_friction(row)
+    if mu is None or row.get("slope_deg") is None:
+        return None
+    t = math.tan(math.radians(abs(row["slope_deg"])))
+    return math.inf if t <= 0.0 else mu / t
+
+
+def _hold_label(row: dict) -> str:
+    th = row.get("slip_threshold_mps")
+    return "-" if th is None else ("off" if th == 0.0 else f"on {th:g}")
+
+
+def friction_limit(rows: list[dict], controllers, success_pct: float) -> list[dict]:
+    """Per controller (and slip hold, where the spec varies it): runs, falls, successes and the success per
+    friction-margin bin (MARGIN_BINS); ``needs_margin``: the lower edge of the unbroken run of bins, from
+    the largest margin down, each with >= ``success_pct`` % success (None: the largest fails) -- the
+    controller climbs where mu >= needs_margin * tan(slope); the physics allows 1 (standing) and a little
+    more (accelerating)."""
+    out = []
+    for c in controllers:
+        rs = [r for r in rows if r["controller"] == c and friction_margin(r) is not None]
+        for hold in sorted({_hold_label(r) for r in rs}):
+            hs = [r for r in rs if _hold_label(r) == hold]
+            bins = []
+            for lo, hi in MARGIN_BINS:
+                inside = [r for r in hs if lo <= friction_margin(r) < hi or friction_margin(r) == hi == math.inf]
+                bins.append({"margin": [lo, hi], "runs": len(inside), "success": sum(r["success"] for r in inside)})
+            need = None
+            for b in reversed(bins):
+                if b["runs"] and 100.0 * b["success"] / b["runs"] >= success_pct:
+                    need = b["margin"][0]
+                elif b["runs"]:
+                    break
+            out.append(
+                {
+                    "controller": c,
+                    "slip_hold": hold,
+                    "runs": len(hs),
+                    "fell": sum(bool(r["fell"]) for r in hs),
+                    "success": sum(bool(r["success"]) for r in hs),
+                    "bins": bins,
+                    "needs_margin": need,
+                }
+            )
+    return out
+
+
+def format_friction_limit(fl: list[dict], success_pct: float) -> str:
+    from .legend import controller_name
+
+    def cell(b):
+        return "-" if not b["runs"] else f"{100.0 * b['success'] / b['runs']:.0f}% of {b['runs']}"
+
+    def edge(v):
+        return "inf" if v == math.inf else f"{v:g}"
+
+    head = ["controller", "slip hold", "runs", "fell", "success"]
+    head += [f"{edge(lo)}-{edge(hi)}" for lo, hi in MARGIN_BINS] + ["climbs from"]
+    body = []
+    for e in fl:
+        need = e["needs_margin"]
+        body.append(
+            [controller_name(e["controller"]), e["slip_hold"], e["runs"], e["fell"], e["success"]]
+            + [cell(b) for b in e["bins"]]
+            + ["never" if need is None else f"mu >= {need:g} tan(slope)"]
+        )
+    return (
+        "against the physical limit: success by friction margin mu / tan(slope) (mu: the least friction on the "
+        "way; 1 is the least on which the robot can stand on its slope):\n"
+        + _table(head, body)
+        + f"\n(climbs from: the lowest margin of the unbroken run of bins, from the largest down, each with >= "
+        f"{success_pct:g} % success)"
+    )
+
+
 def _fmt(v, f="{:.3f}"):
     return "-" if v is None else f.format(v)
 
@@ -988,6 +1081,8 @@ def format_report(rep: dict) -> str:
         "(slope: deg; kg: payload; err %: the largest |model error|; RMSE: speed error on the climb, m/s; "
         "re-run: the case alone)"
     )
+    if rep.get("friction_limit"):
+        out.append("\n" + format_friction_limit(rep["friction_limit"], rep["frontier_rule"]["success_pct"]))
     n_err = rep.get("errors", 0)
     if n_err:
         out.append(
@@ -1043,6 +1138,8 @@ def report(rows: list[dict], spec: Spec, out_dir=None, plots: bool = True) -> di
         "frontier": frontier(rows, ctrls, spec.frontier) if spec.dist("slope_deg") else [],
         "worst": worst_runs(rows, spec),
     }
+    if any(friction_margin(r) is not None for r in rows):  # the MuJoCo world's friction varies
+        rep["friction_limit"] = friction_limit(rows, ctrls, spec.frontier.success_pct)
     if out_dir is not None:
         d = Path(out_dir)
         if plots and rows:
@@ -1106,6 +1203,8 @@ def make_plots(rows, ctrls, spec: Spec, out_dir: Path, fr: list) -> list:
     success_against("max_model_error_pct", "largest |model error|, %", "success_vs_model_error.png", 2.5)
     if any(r["friction"] is not None for r in rows):  # the MuJoCo world's ground friction
         success_against("friction", "ground sliding friction", "success_vs_friction.png", 0.1)
+    if any(friction_margin(r) is not None for r in rows):
+        paths.append(friction_slope_figure(rows, ctrls, spec, out_dir / "success_vs_friction_slope.png"))
     keys = [k for k, _ in TABLE_METRICS] + ["peak_torque_nm"]
     keys = [k for k in keys if any(r[k] is not None for r in rows)]
     if keys:
@@ -1132,6 +1231,45 @@ def make_plots(rows, ctrls, spec: Spec, out_dir: Path, fr: list) -> list:
 def csv_keys(spec: Spec) -> tuple:
     """The columns of runs.csv: a row's keys and ``error`` (empty but in an error row)."""
     return (*row_keys(spec), "error")
+
+
+def friction_slope_figure(rows, ctrls, spec: Spec, path: Path) -> Path:
+    """Each run at (least friction, slope): a success or a failure, one panel per controller and slip hold,
+    with the physical limit mu = tan(slope) drawn in (below it the robot cannot stand on its slope)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    holds = sorted({_hold_label(r) for r in rows if friction_margin(r) is not None})
+    fig, axes = plt.subplots(
+        len(holds), len(ctrls), figsize=(4.2 * len(ctrls), 3.6 * len(holds)), squeeze=False, sharex=True, sharey=True
+    )
+    mus = [least_friction(r) for r in rows if friction_margin(r) is not None]
+    mu_line = np.linspace(0.0, max(mus) * 1.05, 200)
+    for i, hold in enumerate(holds):
+        for j, c in enumerate(ctrls):
+            ax = axes[i][j]
+            rs = [r for r in rows if r["controller"] == c and _hold_label(r) == hold and friction_margin(r) is not None]
+            for ok, mk, col, lab in ((True, "o", "tab:green", "success"), (False, "x", "tab:red", "failure")):
+                pts = [(least_friction(r), r["slope_deg"]) for r in rs if bool(r["success"]) == ok]
+                if pts:
+                    ax.scatter(*zip(*pts), marker=mk, s=12, color=col, label=f"{lab} ({len(pts)})", lw=1)
+            ax.plot(mu_line, np.degrees(np.arctan(mu_line)), "k--", lw=1.2, label="mu = tan(slope): the physical limit")
+            ax.set_title(f"{CONTROLLER_NAMES.get(c, c)}, slip hold {hold}", fontsize=9)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=6, loc="lower right")
+            if i == len(holds) - 1:
+                ax.set_xlabel("least ground friction on the way (mu)")
+            if j == 0:
+                ax.set_ylabel("slope, deg")
+    slopes = [r["slope_deg"] for r in rows if friction_margin(r) is not None]
+    axes[0][0].set_ylim(min(0.0, min(slopes)), max(slopes) * 1.05)
+    fig.suptitle(f"{Path(spec.path).stem}: {len({r['index'] for r in rows})} cases, seed {spec.seed}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def rows_csv(rows: list[dict], spec: Spec | None = None) -> str:
