@@ -459,3 +459,15 @@ def test_the_compiled_per_tick_python_gives_the_same_runs_to_the_last_bit(name, 
         assert np.array_equal(fast[k], slow[k]), k
     assert np.array_equal(fast.slip_r_mps, slow.slip_r_mps) and np.array_equal(fast.slip_l_mps, slow.slip_l_mps)
     assert max(np.max(np.abs(fast.slip_r_mps)), np.max(np.abs(fast.slip_l_mps))) > 0.05  # it did slip
+
+
+def test_rtf_repeat_reports_the_best_run_of_each_world():
+    """twip worlds --rtf --repeat N: each world's best of N alternating runs, the CPU-time figure beside
+    (timing is printed, never asserted: only how the figures are made)."""
+    r = W.rtf(repeat=2)
+    for world in ("analytic", "mujoco"):
+        w = r[world]
+        assert len(w["rtf_runs"]) == len(w["rtf_cpu_runs"]) == 2 and w["rtf"] == max(w["rtf_runs"])
+        assert w["sim_s"] == pytest.approx(22.0) and w["wall_s"] == pytest.approx(w["sim_s"] / w["rtf"])
+    assert r["ratio"] == pytest.approx(r["mujoco"]["rtf"] / r["analytic"]["rtf"])
+    print(f"\nrtf: analytic {r['analytic']['rtf']:.1f}x, mujoco {r['mujoco']['rtf']:.1f}x, ratio {r['ratio']:.2f}")

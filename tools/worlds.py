@@ -275,20 +275,34 @@ def slip_figure(sc, records: dict, out_dir):
     return path
 
 
-def rtf(name: str = "ramp-climb", mode: str = "ndob") -> dict:
+def rtf(name: str = "ramp-climb", mode: str = "ndob", repeat: int = 1) -> dict:
     """Simulated s per wall s of ``name`` with ``mode`` in one process, each world (same run, one after
-    the other; the controller's, sensors' and record's cost included)."""
+    the other; the controller's, sensors' and record's cost included). ``repeat``: the pair that many
+    times, alternating; each world's best (highest) run is reported, with all of them (``rtf_runs``) and
+    its CPU time's real-time factor (``rtf_cpu``: on a shared machine the process's own time); ``ratio``:
+    mujoco's best against analytic's."""
     from sim_bus.scenarios import build
 
     from . import inprocess
 
     sc = build(name)
-    out = {"scenario": name, "controller": mode}
+    out: dict = {"scenario": name, "controller": mode, "repeat": repeat}
+    for _ in range(max(1, repeat)):
+        for world in ("analytic", "mujoco"):
+            t0, c0 = time.perf_counter(), time.process_time()
+            rec = inprocess.run(sc, mode, world=world)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            sim = float(rec.n * 0.002)
+            w = out.setdefault(world, {"sim_s": sim, "rtf_runs": [], "rtf_cpu_runs": []})
+            w["rtf_runs"].append(sim / wall)
+            w["rtf_cpu_runs"].append(sim / cpu if cpu > 0 else math.inf)
     for world in ("analytic", "mujoco"):
-        t0 = time.perf_counter()
-        rec = inprocess.run(sc, mode, world=world)
-        wall = time.perf_counter() - t0
-        out[world] = {"sim_s": float(rec.n * 0.002), "wall_s": wall, "rtf": rec.n * 0.002 / wall}
+        w = out[world]
+        w["rtf"] = max(w["rtf_runs"])
+        w["wall_s"] = w["sim_s"] / w["rtf"]
+        w["rtf_cpu"] = max(w["rtf_cpu_runs"])
+    out["ratio"] = out["mujoco"]["rtf"] / out["analytic"]["rtf"]
+    out["ratio_cpu"] = out["mujoco"]["rtf_cpu"] / out["analytic"]["rtf_cpu"]
     return out
 
 

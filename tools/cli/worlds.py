@@ -21,6 +21,7 @@ Needs the ``mujoco`` package (the sim extra). ``tests/test_mujoco_world.py`` run
 from __future__ import annotations
 
 import json
+import os
 import time
 
 from ..errors import UsageError, plain
@@ -51,6 +52,13 @@ def add_subparser(sub) -> None:
     p.add_argument("--crosscheck", action="store_true", help="open- and closed-loop cross-check, static pitch")
     p.add_argument("--scenarios", action="store_true", help="the contact scenarios, three controllers")
     p.add_argument("--rtf", action="store_true", help="real-time factor of ramp-climb in each world")
+    p.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        metavar="N",
+        help="--rtf: the two runs N times, alternating; the best of each world (default 1)",
+    )
     p.add_argument("--determinism", action="store_true", help="one seed twice in the MuJoCo world")
     p.add_argument(
         "--sweep", action="store_true", help="the contact scenarios' friction and kerb height stepped: where each falls"
@@ -96,11 +104,17 @@ def _do_worlds(args) -> int:
             res["scenarios"] = rows = scenario_table(names, seed=args.seed, plot_dir=args.plot)
             text = format_scenarios(rows) + (f"\nfigures in {args.plot}/" if args.plot else "")
         elif part == "rtf":
-            res["rtf"] = r = rtf()
+            if args.repeat < 1:
+                raise UsageError(f"--repeat: at least 1, got {args.repeat}")
+            res["rtf"] = r = rtf(repeat=args.repeat)
+            best = f"best of {args.repeat}, " if args.repeat > 1 else ""
             text = (
                 f"real-time factor, {r['scenario']} {r['controller']} in one process (controller included): "
                 f"analytic {r['analytic']['rtf']:.1f}x ({r['analytic']['wall_s']:.2f} s), "
-                f"mujoco {r['mujoco']['rtf']:.1f}x ({r['mujoco']['wall_s']:.2f} s)"
+                f"mujoco {r['mujoco']['rtf']:.1f}x ({r['mujoco']['wall_s']:.2f} s); mujoco / analytic "
+                f"{r['ratio']:.2f} ({best}wall time; CPU time: analytic {r['analytic']['rtf_cpu']:.1f}x, "
+                f"mujoco {r['mujoco']['rtf_cpu']:.1f}x, {r['ratio_cpu']:.2f}; load average "
+                f"{os.getloadavg()[0]:.2f})"
             )
         elif part == "sweep":
             res["sweep"] = sw = sweep()
