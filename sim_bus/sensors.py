@@ -180,14 +180,21 @@ class Sensors:
         acc_z = xdd * s - h * (w * w + s * s * q * q) + g * (sa * cp * s + ca * c)
         pitch = th if sa == 0.0 else ths - math.atan2(sa * cp, ca)
         if p.enabled:
-            n = self._normal
-            pitch += self.pitch_bias_rad + p.imu_pitch_noise_rad * n()
-            w += self.gyro_pitch_bias_rps + p.gyro_noise_rps * n()
-            q += self.gyro_yaw_bias_rps + p.gyro_noise_rps * n()
-            acc_x += p.acc_noise_mps2 * n()
-            acc_z += p.acc_noise_mps2 * n()
-            vr = plant.wheel_rate_rel_r_rps + p.wheel_vel_noise_rps * n()
-            vl = plant.wheel_rate_rel_l_rps + p.wheel_vel_noise_rps * n()
+            i = self._i
+            buf = self._buf
+            if i + 7 <= len(buf):  # the seven draws from the block at once (the same numbers as seven calls)
+                n0, n1, n2, n3, n4, n5, n6 = buf[i : i + 7]
+                self._i = i + 7
+            else:
+                n = self._normal
+                n0, n1, n2, n3, n4, n5, n6 = n(), n(), n(), n(), n(), n(), n()
+            pitch += self.pitch_bias_rad + p.imu_pitch_noise_rad * n0
+            w += self.gyro_pitch_bias_rps + p.gyro_noise_rps * n1
+            q += self.gyro_yaw_bias_rps + p.gyro_noise_rps * n2
+            acc_x += p.acc_noise_mps2 * n3
+            acc_z += p.acc_noise_mps2 * n4
+            vr = plant.wheel_rate_rel_r_rps + p.wheel_vel_noise_rps * n5
+            vl = plant.wheel_rate_rel_l_rps + p.wheel_vel_noise_rps * n6
         else:
             vr = plant.wheel_rate_rel_r_rps
             vl = plant.wheel_rate_rel_l_rps
