@@ -61,6 +61,10 @@ relative to the body, + forward), accelerations from MuJoCo's last step. Extra: 
 the contact's tangent plane (0 for a rolling wheel on any ground shape, 0 for a tyre in the air; the
 analytic plant never slips).
 
+The per-tick Python (the truth and slip above, the explicit friction of each step and the test for holding
+it) runs compiled by numba (:mod:`sim_bus.mujoco_truth`, the same arithmetic as the Python kept here for
+``jit=False``: the same floats).
+
 ``mujoco`` is imported lazily here only (the simulator's ``mujoco`` extra; the firmware never needs
 it). Never imports ``firmware_py``.
 """
