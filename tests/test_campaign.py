@@ -656,8 +656,9 @@ def test_the_friction_limit_table_and_figure(tmp_path):
     assert [b["runs"] for b in off["bins"]] == [0, 5, 5, 0, 5, 0, 5]
     assert [b["success"] for b in off["bins"]] == [0, 0, 4, 0, 5, 0, 5]
     assert off["needs_margin"] == 1.5 and on["needs_margin"] == 1.0
+    assert off["stays_up_margin"] == 1.5 and [b["up"] for b in off["bins"]] == [0, 0, 4, 0, 5, 0, 5]
     text = C.format_friction_limit([off, on], 90.0)
-    assert "mu >= 1.5 tan(slope)" in text and "80% of 5" in text
+    assert "mu >= 1.5 tan" in text and "80/80% of 5" in text
     spec = C.parse_spec("[campaign]\nworld = 'mujoco'\n[vary]\nfriction = 0.5\n", "f.toml")
     p = C.friction_slope_figure(rows, ["pid"], spec, tmp_path / "f.png")
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

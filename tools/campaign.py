@@ -959,13 +959,14 @@ def friction_limit(rows: list[dict], controllers, success_pct: float) -> list[di
             bins = []
             for lo, hi in MARGIN_BINS:
                 inside = [r for r in hs if lo <= friction_margin(r) < hi or friction_margin(r) == hi == math.inf]
-                bins.append({"margin": [lo, hi], "runs": len(inside), "success": sum(r["success"] for r in inside)})
-            need = None
-            for b in reversed(bins):
-                if b["runs"] and 100.0 * b["success"] / b["runs"] >= success_pct:
-                    need = b["margin"][0]
-                elif b["runs"]:
-                    break
+                bins.append(
+                    {
+                        "margin": [lo, hi],
+                        "runs": len(inside),
+                        "success": sum(bool(r["success"]) for r in inside),
+                        "up": sum(not r["fell"] for r in inside),
+                    }
+                )
             out.append(
                 {
                     "controller": c,
@@ -974,37 +975,53 @@ def friction_limit(rows: list[dict], controllers, success_pct: float) -> list[di
                     "fell": sum(bool(r["fell"]) for r in hs),
                     "success": sum(bool(r["success"]) for r in hs),
                     "bins": bins,
-                    "needs_margin": need,
+                    "needs_margin": _lowest_passing(bins, "success", success_pct),
+                    "stays_up_margin": _lowest_passing(bins, "up", success_pct),
                 }
             )
     return out
+
+
+def _lowest_passing(bins: list, key: str, pct: float):
+    """The lower edge of the unbroken run of bins, from the largest margin down (empty bins passed over),
+    each with >= ``pct`` % of its runs ``key``; None where the largest fails."""
+    need = None
+    for b in reversed(bins):
+        if b["runs"] and 100.0 * b[key] / b["runs"] >= pct:
+            need = b["margin"][0]
+        elif b["runs"]:
+            break
+    return need
 
 
 def format_friction_limit(fl: list[dict], success_pct: float) -> str:
     from .legend import controller_name
 
     def cell(b):
-        return "-" if not b["runs"] else f"{100.0 * b['success'] / b['runs']:.0f}% of {b['runs']}"
+        n = b["runs"]
+        return "-" if not n else f"{100.0 * b['success'] / n:.0f}/{100.0 * b['up'] / n:.0f}% of {n}"
+
+    def frm(v):
+        return "never" if v is None else f"mu >= {v:g} tan"
 
     def edge(v):
         return "inf" if v == math.inf else f"{v:g}"
 
     head = ["controller", "slip hold", "runs", "fell", "success"]
-    head += [f"{edge(lo)}-{edge(hi)}" for lo, hi in MARGIN_BINS] + ["climbs from"]
+    head += [f"{edge(lo)}-{edge(hi)}" for lo, hi in MARGIN_BINS] + ["succeeds from", "stays up from"]
     body = []
     for e in fl:
-        need = e["needs_margin"]
         body.append(
             [controller_name(e["controller"]), e["slip_hold"], e["runs"], e["fell"], e["success"]]
             + [cell(b) for b in e["bins"]]
-            + ["never" if need is None else f"mu >= {need:g} tan(slope)"]
+            + [frm(e["needs_margin"]), frm(e.get("stays_up_margin"))]
         )
     return (
-        "against the physical limit: success by friction margin mu / tan(slope) (mu: the least friction on the "
-        "way; 1 is the least on which the robot can stand on its slope):\n"
+        "against the physical limit: success / no fall, % of the runs, by friction margin mu / tan(slope) (mu: the "
+        "least friction on the way; 1 is the least on which the robot can stand on its slope):\n"
         + _table(head, body)
-        + f"\n(climbs from: the lowest margin of the unbroken run of bins, from the largest down, each with >= "
-        f"{success_pct:g} % success)"
+        + f"\n(succeeds / stays up from: the lowest margin of the unbroken run of bins, from the largest down, "
+        f"each with >= {success_pct:g} % of its runs successful / not fallen; x tan: times tan(slope))"
     )
 
 
