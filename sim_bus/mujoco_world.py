@@ -516,8 +516,8 @@ class MujocoWorld:
         tau_l_nm = float(tau_l_nm)
         if not (math.isfinite(tau_r_nm) and math.isfinite(tau_l_nm)):
             raise ValueError(f"MujocoWorld.command_torque: torques must be finite, got {tau_r_nm!r}, {tau_l_nm!r}")
-        self._cmd_r = tau_r_nm
-        self._cmd_l = tau_l_nm
+        self._cmd_r = tau_r_nm * self.params.torque_scale_r
+        self._cmd_l = tau_l_nm * self.params.torque_scale_l
 
     def advance(self, dt_s: float) -> None:
         """Step MuJoCo ``n = max(1, ceil(dt_s / timestep_s))`` times, each step ``dt_s / n`` long (as the

@@ -83,6 +83,10 @@ class PlantParams:
     # motor drivers
     motor_torque_limit_nm: float = 12.0  # saturation of each wheel torque [N m]
     motor_lag_s: float = 0.002  # first-order lag, command -> applied torque [s]; 0 = none
+    # the torque a drive really applies per N m commanded (a gear ratio or torque constant that
+    # differs from the file's): the command is multiplied by it before the saturation [-]
+    torque_scale_r: float = 1.0
+    torque_scale_l: float = 1.0
     # integration
     physics_rate_hz: float = 2000.0  # RK4 substep rate [Hz]
 
@@ -101,6 +105,8 @@ class PlantParams:
             "rolling_smoothing_mps",
             "motor_torque_limit_nm",
             "physics_rate_hz",
+            "torque_scale_r",
+            "torque_scale_l",
         )
         non_negative = (
             "k_wheel_kgm2",
@@ -470,8 +476,8 @@ class Plant:
         tau_l_nm = float(tau_l_nm)
         if not (math.isfinite(tau_r_nm) and math.isfinite(tau_l_nm)):
             raise ValueError(f"Plant.command_torque: torques must be finite, got {tau_r_nm!r}, {tau_l_nm!r}")
-        self._cmd_r = tau_r_nm
-        self._cmd_l = tau_l_nm
+        self._cmd_r = tau_r_nm * self.params.torque_scale_r
+        self._cmd_l = tau_l_nm * self.params.torque_scale_l
 
     # -- integration ----------------------------------------------------------------------------
     def advance(self, dt_s: float) -> None:

@@ -204,8 +204,8 @@ class StandWorld:
         tau_l_nm = float(tau_l_nm)
         if not (math.isfinite(tau_r_nm) and math.isfinite(tau_l_nm)):
             raise ValueError(f"StandWorld.command_torque: torques must be finite, got {tau_r_nm!r}, {tau_l_nm!r}")
-        self._cmd_r = tau_r_nm
-        self._cmd_l = tau_l_nm
+        self._cmd_r = tau_r_nm * self.params.torque_scale_r
+        self._cmd_l = tau_l_nm * self.params.torque_scale_l
 
     # -- integration --------------------------------------------------------------------------
     def _acc(self, tm: float, w: float, thdd: float) -> float:
