@@ -55,6 +55,9 @@ ROW_EVERY = 5
 TRIM_S = 1.0
 #: wheels up: rows this close to a step of the commanded torque are left out, in s
 STEP_GUARD_S = 0.3
+#: the least a ground run must move to be fitted: peak speed (m/s), RMS forward acceleration (m/s^2)
+MIN_SPEED_MPS = 0.05
+MIN_ACCEL_MPS2 = 0.02
 #: z of the two-sided 95 % interval
 Z95 = 1.959964
 
@@ -376,6 +379,13 @@ def fit_ground(
         fsum = np.zeros_like(u)
     n = len(u)
     one, zero = np.ones(n), np.zeros(n)
+    peak = float(np.max(np.abs(r_guess_m * ww))) if n else 0.0
+    if peak < MIN_SPEED_MPS or float(np.std(aw)) * r_guess_m < MIN_ACCEL_MPS2:
+        src = ", ".join(s.source for s in runs)
+        raise IdentifyError(
+            f"{src}: no excitation: the robot stood still (peak speed {peak:.3f} m/s): the body, wheel radius and "
+            "torque scale need the ground manoeuvres (twip identify --plan stand and --plan floor)"
+        )
     lags = _lags(1.0 / (runs[0].dt_s * ROW_EVERY))
     # 1. the wheel radius from the accelerometer: f_x + g sin(theta) - h theta'' = r cos(theta) a_w + c
     xa = np.column_stack([c_ * aw, one])
@@ -415,7 +425,7 @@ def fit_ground(
     dr = 1e-4 * r
     gq = (stage2(r + dr)[0] - stage2(r - dr)[0]) / (2.0 * dr)  # how the rest moves with r
     m = len(q)
-    cov = np.zeros((m + 3, m + 3))
+    cov = np.zeros((m + 2, m + 2))
     # order: r, p_mbl, p_m22, p_a, p_crr, c_theta, c_x, c_acc, (p_b, p_tc)
     idx = [1, 2, 3, 4, 5, 6] + ([8, 9] if wheels is None else [])
     cov[0, 0] = vr
@@ -427,8 +437,6 @@ def fit_ground(
         for j, b_ in enumerate(idx):
             cov[a_, b_] = cov_q[i, j] + gq[i] * gq[j] * vr
     vals = [r, q[0], q[1], q[2], q[3], q[4], q[5], float(pa_[1])] + ([q[6], q[7]] if wheels is None else [])
-    if wheels is not None:
-        cov = cov[:8, :8]
     p = np.asarray(vals, dtype=float)
     es = (et, ex, ea)
     exc = {
@@ -627,6 +635,12 @@ def identify(
     if ex["moving_fraction"] < 0.2:
         flags.append("rolling resistance: the robot hardly drove (record --plan floor)")
         est[-2].weak = "record --plan floor"
+    for nm, kv in (("R", k_r), ("L", k_l)):
+        if abs(kv - 1.0) > 0.02:
+            flags.append(
+                f"torque scale k_{nm} = {kv:.3f}: the {nm} drive applies {100 * (kv - 1):+.1f} % of its command: "
+                "check its gear / torque constant (not a [robot] key)"
+            )
     for e in est:
         if e.half95 > 0 and e.rel95 > 0.25 and not e.weak and e.unit != "rad" and "resistance" not in e.name:
             e.weak = "interval above 25 %: longer or larger excitation"

@@ -118,7 +118,9 @@ def read_log(path: os.PathLike | str, counts_per_rev: int = 16384, wheels_up: bo
     except IdentifyError:
         raise
     except Exception as exc:  # noqa: BLE001 - python-can's readers raise many types on a bad file
-        raise IdentifyError(f"{p}: not a readable bus log after {frames} frames ({type(exc).__name__}: {exc}): truncated or not a log") from None
+        raise IdentifyError(
+            f"{p}: unreadable after frame {frames} ({type(exc).__name__}): a truncated log (it ends inside a frame) or not a bus log"
+        ) from None
     if frames == 0:
         raise IdentifyError(f"{p}: no frames: an empty or truncated log")
     missing = [n for n in NEEDED if seen[n] == 0]
@@ -171,7 +173,7 @@ def read_log(path: os.PathLike | str, counts_per_rev: int = 16384, wheels_up: bo
     )
     if wheels_up is None:
         spin = max(np.ptp(samples.enc_r_rad), np.ptp(samples.enc_l_rad))
-        wheels_up = bool(np.std(pr) < 0.005 and spin > 20.0 and np.std(samples.acc_x_mps2 if len(ak) else [0.0]) < 0.3)
+        wheels_up = bool(np.std(pr) < 0.008 and spin > 5.0)
     samples.wheels_up = wheels_up
     return samples
 

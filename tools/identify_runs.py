@@ -295,3 +295,60 @@ def seeded_table(n: int = 10, seed: int = 2026) -> tuple[list[str], dict]:
                 f"{i:>5} {e.name:44} {t:10.5g} {fv:>10} {e.value:10.5g} [{e.low:10.5g}, {e.high:10.5g}] {100 * err:7.2f} {'y' if inside else 'N'}"
             )
     return lines, summary
+
+
+def record_logs(config, out_dir, seed: int = 0, mode: str = "pid") -> list:
+    """Record the three manoeuvres on the true robot of the robot file ``config`` (its [sim] over its
+    [robot]) in one process, the controller with the file's model, and write them as bus logs in
+    ``out_dir`` (wheels-up.log, stand.log, floor.log). Returns the paths."""
+    from pathlib import Path
+
+    from hal.plan import check_limits
+
+    from .identify_log import write_log
+    from .robotfile import check
+
+    c = check(config)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    vmax = float(c.rf.host.get("max_speed_mps", 2.0))
+    wmax = float(c.rf.host.get("max_yaw_rate_rps", 2.0))
+    paths = [write_log(record_wheels(c.plant, seed=seed * 3 + 1, rate_hz=c.rf.rate_hz), out / "wheels-up.log")]
+    for i, kind in enumerate(PLANS):
+        pl = plan(kind, vmax, wmax)
+        check_limits(pl, vmax, wmax)
+        s = record_ground(c.plant, c.fw.robot, pl, seed=seed * 3 + 2 + i, mode=mode, controller_params=c.fw.controller)
+        paths.append(write_log(s, out / f"{kind}.log"))
+    return paths
+
+
+def _main(argv=None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m tools.identify_runs", description="identification in simulation")
+    sub = p.add_subparsers(dest="what", required=True)
+    t = sub.add_parser("table", help="the seeded-robots table (truth, file, fitted, interval)")
+    t.add_argument("--robots", type=int, default=10, help="how many seeded robots (default 10)")
+    t.add_argument("--seed", type=int, default=2026, help="the first robot's seed (default 2026)")
+    lg = sub.add_parser("logs", help="record the manoeuvres of a robot file's [sim] robot as bus logs")
+    lg.add_argument("--config", required=True, help="robot file ([sim]: the true robot)")
+    lg.add_argument("--out", required=True, help="directory for the logs")
+    lg.add_argument("--seed", type=int, default=0, help="sensor noise seed (default 0)")
+    a = p.parse_args(argv)
+    if a.what == "table":
+        lines, summary = seeded_table(a.robots, a.seed)
+        print("\n".join(lines))
+        print()
+        for k, v in summary.items():
+            print(
+                f"{k:44} within {v['goal_pct']:.0f} %: {v['within_goal']}/{v['n']}   truth inside the interval: "
+                f"{v['inside']}/{v['n']}   worst error {v['worst_pct']:.2f} %"
+            )
+        return 0
+    for path in record_logs(a.config, a.out, a.seed):
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())

@@ -33,6 +33,7 @@ COMMANDS = (
     "gains",
     "doctor",
     "bringup",
+    "identify",
     "live",
     "export",
     "busload",
@@ -43,7 +44,7 @@ COMMANDS = (
 #: ``twip --help``'s groups of commands: every command in one (tests/test_help_paths.py)
 GROUPS = (
     ("on the simulator", ("scenarios", "run", "compare", "demo", "campaign", "faults", "worlds")),
-    ("on a robot", ("check", "gains", "doctor", "bringup", "live")),
+    ("on a robot", ("check", "gains", "doctor", "bringup", "identify", "live")),
     ("analysis of recorded runs and of the bus", ("export", "busload")),
     ("developer (timing, endurance)", ("bench", "soak")),
 )
