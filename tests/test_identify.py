@@ -46,7 +46,11 @@ torque_scale_l = 1.05
 
 def _twip(*args, cwd=None):
     return subprocess.run(
-        [sys.executable, "-m", "tools.cli", *map(str, args)], capture_output=True, text=True, cwd=cwd or ROOT, timeout=300
+        [sys.executable, "-m", "tools.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd or ROOT,
+        timeout=300,
     )
 
 
@@ -65,7 +69,13 @@ def test_wheels_up_fit_recovers_inertia_over_torque_scale():
 def test_one_robot_within_goal_and_interval():
     res, _, _ = runs.identify_simulated(TRUTH, seed=5)
     tv = runs.truth_of(TRUTH)
-    for name in ("wheel radius r", "mB l", "pitch inertia about the axle I2 + mB l^2", "torque scale k_R", "torque scale k_L"):
+    for name in (
+        "wheel radius r",
+        "mB l",
+        "pitch inertia about the axle I2 + mB l^2",
+        "torque scale k_R",
+        "torque scale k_L",
+    ):
         e = res.get(name)
         assert abs(e.value / tv[name] - 1) < runs.GOAL.get(name, 0.03), (name, e.value, tv[name])
         # the interval is a 95 % one: whether it holds the truth is counted over ten robots (full tier)

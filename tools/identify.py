@@ -415,7 +415,10 @@ def fit_ground(
             ys = np.concatenate([wts[0] * yt, wts[1] * yx])
             q, *_ = np.linalg.lstsq(xs, ys, rcond=None)
             et, ex = yt - xt_ @ q, yx - xx_ @ q
-            wts = [1.0 / max(1e-12, float(np.sqrt(np.mean(et * et)))), 1.0 / max(1e-12, float(np.sqrt(np.mean(ex * ex))))]
+            wts = [
+                1.0 / max(1e-12, float(np.sqrt(np.mean(et * et)))),
+                1.0 / max(1e-12, float(np.sqrt(np.mean(ex * ex)))),
+            ]
         return q, (xt_, xx_), (et, ex), wts
 
     q, (xt_, xx_), (et, ex), wts = stage2(r)
@@ -533,7 +536,9 @@ def identify(
                         combination="over the torque scale k (a ground run with the scale's mass separates k)",
                     )
                 )
-        flags.append("no ground run: body, wheel radius and torque scale not fitted (record --plan stand and --plan floor)")
+        flags.append(
+            "no ground run: body, wheel radius and torque scale not fitted (record --plan stand and --plan floor)"
+        )
         return Identification(est, residual, flags, wf, None, {})
     gf = fit_ground(ground_runs, mt, g, imu_height_m, wf, robot["r_wheel_m"], lag_s, limit_nm)
     residual.update(gf.residual)
@@ -587,25 +592,72 @@ def identify(
     sep = "with the scale's total mass and the file's wheel mass"
     est += [
         Estimate("wheel radius r", r, Z95 * math.sqrt(vr), "m", robot["r_wheel_m"], key="r_wheel_m"),
-        Estimate("body mass mB", mb, 0.0, "kg", mb_file, combination="the scale's total mass - 2 wheel masses (not fitted)", key="m_body_kg"),
+        Estimate(
+            "body mass mB",
+            mb,
+            0.0,
+            "kg",
+            mb_file,
+            combination="the scale's total mass - 2 wheel masses (not fitted)",
+            key="m_body_kg",
+        ),
         Estimate("mB l", mbl, Z95 * math.sqrt(v_mbl), "kg m", file_mbl),
-        Estimate("COM height l", l_com, Z95 * math.sqrt(v_mbl) / mb, "m", robot["l_com_m"], combination=f"mB l / mB, {sep}", key="l_com_m"),
+        Estimate(
+            "COM height l",
+            l_com,
+            Z95 * math.sqrt(v_mbl) / mb,
+            "m",
+            robot["l_com_m"],
+            combination=f"mB l / mB, {sep}",
+            key="l_com_m",
+        ),
         Estimate("pitch inertia about the axle I2 + mB l^2", m22, Z95 * math.sqrt(v_m22), "kg m^2", file_m22),
-        Estimate("pitch inertia about the COM I2", i2, Z95 * math.sqrt(max(v_i2, 0.0)), "kg m^2", robot["i2_kgm2"], combination=f"the axle's minus mB l^2, {sep}", key="i2_kgm2"),
+        Estimate(
+            "pitch inertia about the COM I2",
+            i2,
+            Z95 * math.sqrt(max(v_i2, 0.0)),
+            "kg m^2",
+            robot["i2_kgm2"],
+            combination=f"the axle's minus mB l^2, {sep}",
+            key="i2_kgm2",
+        ),
         Estimate("torque scale k_R", k_r, Z95 * math.sqrt(v_kr), "", 1.0, combination="from the scale's total mass"),
-        Estimate("torque scale k_L", k_l, Z95 * math.sqrt(v_kr) * kappa, "", 1.0, combination="from the scale's total mass and the wheels' J alike" if wf else "assumed equal to k_R (no wheels-up run)"),
+        Estimate(
+            "torque scale k_L",
+            k_l,
+            Z95 * math.sqrt(v_kr) * kappa,
+            "",
+            1.0,
+            combination="from the scale's total mass and the wheels' J alike"
+            if wf
+            else "assumed equal to k_R (no wheels-up run)",
+        ),
     ]
     if wf is not None:
         jv = k_r * jk
         est.append(
-            Estimate("wheel spin inertia J", jv, Z95 * math.sqrt(k_r**2 * vjk + jk**2 * v_kr), "kg m^2", robot["j_wheel_kgm2"], combination="wheel and rotor, both wheels alike", key="j_wheel_kgm2")
+            Estimate(
+                "wheel spin inertia J",
+                jv,
+                Z95 * math.sqrt(k_r**2 * vjk + jk**2 * v_kr),
+                "kg m^2",
+                robot["j_wheel_kgm2"],
+                combination="wheel and rotor, both wheels alike",
+                key="j_wheel_kgm2",
+            )
         )
         for side, nm, ks in ((0, "R", k_r), (1, "L", k_l)):
             cw = wf.cov[side]
-            est.append(Estimate(f"axle viscous b_{nm}", ks * wf.b_over_k[side], Z95 * ks * math.sqrt(cw[1, 1]), "N m s/rad"))
-            est.append(Estimate(f"axle Coulomb Tc_{nm}", ks * wf.tc_over_k[side], Z95 * ks * math.sqrt(cw[2, 2]), "N m"))
+            est.append(
+                Estimate(f"axle viscous b_{nm}", ks * wf.b_over_k[side], Z95 * ks * math.sqrt(cw[1, 1]), "N m s/rad")
+            )
+            est.append(
+                Estimate(f"axle Coulomb Tc_{nm}", ks * wf.tc_over_k[side], Z95 * ks * math.sqrt(cw[2, 2]), "N m")
+            )
     else:
-        flags.append("J, b, Tc: no wheels-up run (twip bringup --identify): the file's J used, friction fitted on the ground")
+        flags.append(
+            "J, b, Tc: no wheels-up run (twip bringup --identify): the file's J used, friction fitted on the ground"
+        )
         est.append(Estimate("axle viscous b", k_r * p["p_b"], Z95 * k_r * math.sqrt(gf.var("p_b")), "N m s/rad"))
         est.append(Estimate("axle Coulomb Tc", k_r * p["p_tc"], Z95 * k_r * math.sqrt(gf.var("p_tc")), "N m"))
     est.append(Estimate("rolling resistance Crr", k_r * p["p_crr"], Z95 * k_r * math.sqrt(gf.var("p_crr")), ""))
@@ -623,7 +675,9 @@ def identify(
     # excitation flags
     ex = gf.excitation
     if ex["pitch_accel_rms_radps2"] < 0.05:
-        flags.append("pitch inertia: pitch acceleration too small (record --plan stand: quick speed reversals in place)")
+        flags.append(
+            "pitch inertia: pitch acceleration too small (record --plan stand: quick speed reversals in place)"
+        )
         for e in est:
             if "pitch inertia" in e.name:
                 e.weak = "record --plan stand"

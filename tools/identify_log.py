@@ -119,7 +119,8 @@ def read_log(path: os.PathLike | str, counts_per_rev: int = 16384, wheels_up: bo
         raise
     except Exception as exc:  # noqa: BLE001 - python-can's readers raise many types on a bad file
         raise IdentifyError(
-            f"{p}: unreadable after frame {frames} ({type(exc).__name__}): a truncated log (it ends inside a frame) or not a bus log"
+            f"{p}: unreadable after frame {frames} ({type(exc).__name__}): a truncated log "
+            "(it ends inside a frame) or not a bus log"
         ) from None
     if frames == 0:
         raise IdentifyError(f"{p}: no frames: an empty or truncated log")
@@ -135,12 +136,14 @@ def read_log(path: os.PathLike | str, counts_per_rev: int = 16384, wheels_up: bo
     n = k1 - k0 + 1
     have = np.zeros(n, dtype=bool)
     have[np.asarray(ticks) - k0] = True
-    have &= np.isin(np.arange(k0, k1 + 1), np.fromiter(cmd_r, int)) & np.isin(np.arange(k0, k1 + 1), np.fromiter(cmd_l, int))
+    have &= np.isin(np.arange(k0, k1 + 1), np.fromiter(cmd_r, int)) & np.isin(
+        np.arange(k0, k1 + 1), np.fromiter(cmd_l, int)
+    )
     if not have.all():
         gaps = np.flatnonzero(~have)
         raise IdentifyError(
-            f"{p}: {len(gaps)} of {n} ticks lack their IMU, encoder or command frames (first at tick {k0 + int(gaps[0])}): "
-            "a cut or lossy log"
+            f"{p}: {len(gaps)} of {n} ticks lack their IMU, encoder or command frames "
+            f"(first at tick {k0 + int(gaps[0])}): a cut or lossy log"
         )
     dt = (period_us or 2000) * 1e-6
     ks = np.arange(k0, k1 + 1)
@@ -203,13 +206,18 @@ def write_log(s: Samples, path: os.PathLike | str, counts_per_rev: int = 16384, 
             t = float(s.t_s[i])
 
             def put(name: str, data: bytes, t=t) -> None:
-                log.on_message_received(can.Message(timestamp=t, arbitration_id=m[name].frame_id, data=data, is_extended_id=False))
+                log.on_message_received(
+                    can.Message(timestamp=t, arbitration_id=m[name].frame_id, data=data, is_extended_id=False)
+                )
 
             put("Sync", enc("Sync", Sync_Tick=k, Sync_PeriodUs=int(round(s.dt_s * 1e6))))
             for side, e in (("R", s.enc_r_rad[i]), ("L", s.enc_l_rad[i])):
                 c = int(math.floor(e / per))
                 c = (c + lim + 1) % (1 << 24) - (lim + 1)
-                put(f"MotorFb_{side}", enc(f"MotorFb_{side}", **{f"MotorFb_{side}_Position": c, f"MotorFb_{side}_Tick": k % 256}))
+                put(
+                    f"MotorFb_{side}",
+                    enc(f"MotorFb_{side}", **{f"MotorFb_{side}_Position": c, f"MotorFb_{side}_Tick": k % 256}),
+                )
             yaw = 0.0 if s.yaw_rate_rps is None else float(s.yaw_rate_rps[i])
             put(
                 "ImuMotion",
@@ -224,5 +232,11 @@ def write_log(s: Samples, path: os.PathLike | str, counts_per_rev: int = 16384, 
             if i in acc_at:
                 put("ImuAccel", enc("ImuAccel", ImuAccel_AccX=acc_at[i]))
             for side, tq in (("R", s.tau_r_nm[i]), ("L", s.tau_l_nm[i])):
-                put(f"MotorCmd_{side}", enc(f"MotorCmd_{side}", **{f"MotorCmd_{side}_TorqueCmd": float(tq), f"MotorCmd_{side}_Tick": k % 65536}))
+                put(
+                    f"MotorCmd_{side}",
+                    enc(
+                        f"MotorCmd_{side}",
+                        **{f"MotorCmd_{side}_TorqueCmd": float(tq), f"MotorCmd_{side}_Tick": k % 65536},
+                    ),
+                )
     return p

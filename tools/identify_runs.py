@@ -80,7 +80,20 @@ def plan(kind: str, max_speed_mps: float = 2.0, max_yaw_rate_rps: float = 2.0) -
         return Plan(tuple(steps), t, "identify-stand", "balancing in place: small quick speed reversals")
     v1 = min(0.4, 0.5 * max_speed_mps)
     v2 = min(0.8, 0.8 * max_speed_mps)
-    for hold, v in ((3.0, v1), (2.0, 0.0), (3.0, -v1), (2.0, 0.0), (3.0, v2), (1.5, v1), (2.0, 0.0), (3.0, -v2), (1.5, -v1), (2.0, 0.0), (2.0, v1), (2.0, -v1)):
+    for hold, v in (
+        (3.0, v1),
+        (2.0, 0.0),
+        (3.0, -v1),
+        (2.0, 0.0),
+        (3.0, v2),
+        (1.5, v1),
+        (2.0, 0.0),
+        (3.0, -v2),
+        (1.5, -v1),
+        (2.0, 0.0),
+        (2.0, v1),
+        (2.0, -v1),
+    ):
         steps.append(PlanStep(t, v))
         t += hold
     steps.append(PlanStep(t, 0.0))
@@ -131,7 +144,15 @@ def record_ground(
             ctrl.accel_sample(m.imu_acc_x_mps2)
             acc_k.append(k)
             acc_x.append(m.imu_acc_x_mps2)
-        ctrl.step(m.imu_pitch_rad, m.imu_pitch_rate_rps, m.imu_yaw_rate_rps, m.enc_r_rad, m.enc_l_rad, cmds[ci].v_ref_mps, cmds[ci].yaw_rate_ref_rps)
+        ctrl.step(
+            m.imu_pitch_rad,
+            m.imu_pitch_rate_rps,
+            m.imu_yaw_rate_rps,
+            m.enc_r_rad,
+            m.enc_l_rad,
+            cmds[ci].v_ref_mps,
+            cmds[ci].yaw_rate_ref_rps,
+        )
         d["t"][k] = t
         d["pitch"][k] = m.imu_pitch_rad
         d["rate"][k] = m.imu_pitch_rate_rps
@@ -163,16 +184,18 @@ def record_ground(
 
 def record_wheels(plant_params, seed: int = 0, sensor_params=None, rate_hz: float = 500.0) -> Samples:
     """The wheels-up spins (:data:`SPIN_SCRIPT`) on the stand, in one process."""
+
     from sim_bus.devices import IMU_ACCEL_DECIMATION
     from sim_bus.scenarios import build
     from sim_bus.stand import StandScript
     from sim_bus.world import make_world
-    from dataclasses import replace
 
     # the operator neither tilts the stand nor turns a wheel meanwhile
     script = StandScript(tilt_at_s=1e6, turn_at_s=1e6)
     sc = build("flat-accel", seed=seed)
-    plant, sensors = make_world(sc, 2000.0, sensor_params, plant_params=plant_params, wheels_up=True, stand_script=script)
+    plant, sensors = make_world(
+        sc, 2000.0, sensor_params, plant_params=plant_params, wheels_up=True, stand_script=script
+    )
     dt = 1.0 / rate_hz
     total = 2.0 * spin_duration_s() + 1.0
     n = int(round(total / dt))
@@ -196,7 +219,19 @@ def record_wheels(plant_params, seed: int = 0, sensor_params=None, rate_hz: floa
         plant.command_torque(tr, tl)
         plant.advance(dt)
     return Samples(
-        dt, d["t"], d["pitch"], d["rate"], d["er"], d["el"], d["tr"], d["tl"], np.asarray(acc_k, dtype=int), np.asarray(acc_x), True, d["yaw"], "in-process wheels-up"
+        dt,
+        d["t"],
+        d["pitch"],
+        d["rate"],
+        d["er"],
+        d["el"],
+        d["tr"],
+        d["tl"],
+        np.asarray(acc_k, dtype=int),
+        np.asarray(acc_x),
+        True,
+        d["yaw"],
+        "in-process wheels-up",
     )
 
 
@@ -273,7 +308,9 @@ def identify_simulated(truth, robot_params=None, seed: int = 0, mode: str = "pid
 def seeded_table(n: int = 10, seed: int = 2026) -> tuple[list[str], dict]:
     """The seeded-robots table: per robot and estimate, truth, file, fitted, interval, error; and the
     summary (per estimate: robots within the goal, truth inside the interval)."""
-    lines = [f"{'robot':>5} {'parameter':44} {'truth':>10} {'file':>10} {'fitted':>10} {'95 % interval':>23} {'err %':>7} in"]
+    lines = [
+        f"{'robot':>5} {'parameter':44} {'truth':>10} {'file':>10} {'fitted':>10} {'95 % interval':>23} {'err %':>7} in"
+    ]
     summary: dict = {}
     for i in range(n):
         truth = seeded_robot(seed + i)
@@ -285,14 +322,18 @@ def seeded_table(n: int = 10, seed: int = 2026) -> tuple[list[str], dict]:
                 continue
             err = e.value / t - 1.0
             inside = e.low <= t <= e.high
-            s = summary.setdefault(e.name, {"within_goal": 0, "inside": 0, "n": 0, "worst_pct": 0.0, "goal_pct": 100 * GOAL.get(e.name, 0.03)})
+            s = summary.setdefault(
+                e.name,
+                {"within_goal": 0, "inside": 0, "n": 0, "worst_pct": 0.0, "goal_pct": 100 * GOAL.get(e.name, 0.03)},
+            )
             s["n"] += 1
             s["within_goal"] += abs(err) <= GOAL.get(e.name, 0.03)
             s["inside"] += inside
             s["worst_pct"] = max(s["worst_pct"], 100 * abs(err))
             fv = "" if e.file_value is None else f"{e.file_value:10.5g}"
             lines.append(
-                f"{i:>5} {e.name:44} {t:10.5g} {fv:>10} {e.value:10.5g} [{e.low:10.5g}, {e.high:10.5g}] {100 * err:7.2f} {'y' if inside else 'N'}"
+                f"{i:>5} {e.name:44} {t:10.5g} {fv:>10} {e.value:10.5g} [{e.low:10.5g}, {e.high:10.5g}] "
+                f"{100 * err:7.2f} {'y' if inside else 'N'}"
             )
     return lines, summary
 

@@ -106,7 +106,10 @@ def table_lines(res) -> list[str]:
         iv = "(not fitted)" if e.half95 == 0 else f"[{e.low:.5g}, {e.high:.5g}]"
         note = "; ".join(x for x in (f"WEAK: {e.weak}" if e.weak else "", e.combination) if x)
         out.append(f"{e.name:44} {fv:>10} {e.value:10.5g} {iv:>25}  {note}")
-    out.append("residuals: " + ", ".join(f"{k} {v if not isinstance(v, list) else max(v):.3g}" for k, v in res.residual.items()))
+    out.append(
+        "residuals: "
+        + ", ".join(f"{k} {v if not isinstance(v, list) else max(v):.3g}" for k, v in res.residual.items())
+    )
     for f in res.flags:
         out.append(f"flag: {f}")
     return out
