@@ -109,6 +109,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--payload", type=float, metavar="KG", help="payload mass [kg], 0..20")
     g.add_argument("--no-friction", action="store_true", help="disable axle friction and rolling resistance")
     g.add_argument("--seed", type=int, metavar="N", help="sensor noise seed (integer)")
+    g.add_argument(
+        "--plan",
+        metavar="FILE",
+        help="a plan file (hal.plan): the HOST sends its commands instead of the scenario's, and the run "
+        "lasts the plan's duration (sim_bus.scenarios.with_plan)",
+    )
     s = p.add_argument_group("simulation")
     s.add_argument(
         "--world",
@@ -437,6 +443,17 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as exc:
         print(f"twip-sim: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if args.plan:
+        from hal.plan import PlanError
+        from hal.plan import load as load_plan
+
+        from .scenarios import with_plan
+
+        try:
+            sc = with_plan(sc, load_plan(args.plan))
+        except PlanError as exc:
+            print(f"twip-sim: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     if args.world == "mujoco" and not args.wheels_up:
         from .mujoco_world import mujoco_available
 

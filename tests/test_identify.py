@@ -196,3 +196,27 @@ def test_ten_seeded_robots():
         s = summary[name]
         assert s["within_goal"] == 10, (name, s)
         assert s["inside"] >= 9, (name, s)
+
+
+@pytest.mark.full
+def test_over_the_bus_same_fit_as_in_process(tmp_path):
+    """The ground manoeuvres through twip run's machinery (udp_multicast, lockstep, the plan played by
+    twip-sim's host) fit as in process, same seed: every estimate within its in-process interval."""
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text(ROBOT_TOML)
+    over_bus, in_process, _ = runs.bus_and_inprocess(cfg, tmp_path / "runs", seed=7)
+    for e in in_process.estimates:
+        if e.half95 > 0:
+            assert abs(over_bus.get(e.name).value - e.value) <= e.half95, e.name
+
+
+def test_twip_run_takes_a_plan(tmp_path):
+    """twip run --plan: a plan beyond the robot file's [host] limits is refused before anything starts."""
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text("[host]\nmax_speed_mps = 0.1\n")
+    pl = tmp_path / "floor.toml"
+    from hal.plan import dumps
+
+    pl.write_text(dumps(runs.plan("floor")))
+    r = _twip("run", "flat-accel", "--controller", "pid", "--config", cfg, "--plan", pl)
+    assert r.returncode == 2 and "above the [host] limit" in r.stderr, r.stderr

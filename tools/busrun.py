@@ -227,6 +227,7 @@ def run_over_bus(
     fw_command=None,
     jitter: str | None = None,
     fixed_dt: bool = False,
+    plan=None,
 ) -> tuple:
     """Run ``scenario`` (a Scenario or a name) with controller ``mode`` over the bus.
 
@@ -253,10 +254,21 @@ def run_over_bus(
     ``config``: a robot file both programs read (docs/robot-file.md); ``fw_command``: the firmware
     program's argv prefix (default this Python's ``-m firmware_py.main``: e.g. another install's
     ``twip-fw``).
+    ``plan`` (a ``hal.plan.Plan``): twip-sim's host sends the plan's commands instead of the
+    scenario's (``twip-sim --plan``, the plan written to the run directory as plan.toml), for the
+    plan's duration.
     ``ignore_ids`` (socketcan): IDs the recorder keeps out in the kernel (tools/capture.py
     ``--ignore-id``): a flood that would swamp the recorder of a slow machine.
     """
     sc = scenario if isinstance(scenario, Scenario) else build(str(scenario))
+    plan_path = None
+    base = sc  # what twip-sim builds by name; the plan goes to it as a file
+    if plan is not None:
+        # a plan (hal.plan.Plan) drives the simulator's host instead of the scenario's commands: the
+        # scenario's world, the plan's commands and duration (sim_bus.scenarios.with_plan)
+        from sim_bus.scenarios import with_plan
+
+        sc = with_plan(sc, plan)
     if config is not None:
         # both programs read the robot file (its drives, IMU, rate, robot); the run's bus and
         # clock are this run's: the bus options below beat the file's [bus], and lockstep is
@@ -292,6 +304,12 @@ def run_over_bus(
     timeout = default_timeout(sc.duration_s, realtime) if timeout is None else float(timeout)
     out = Path(out_dir) if out_dir is not None else default_out_dir(sc.name, mode)
     out.mkdir(parents=True, exist_ok=True)
+    if plan is not None:
+        from hal.plan import dumps
+
+        plan_path = out / "plan.toml"
+        plan_path.write_text(dumps(plan))
+        sim_args = [*sim_args, "--plan", str(plan_path)]
     _start_partial(out)
     py = sys.executable
     bargs = bus_args(cfg)
@@ -300,7 +318,7 @@ def run_over_bus(
         py,
         "-m",
         "sim_bus.main",
-        *scenario_args(sc),
+        *scenario_args(base),
         *rt,
         *bargs,
         *sim_args,

@@ -363,6 +363,48 @@ def record_logs(config, out_dir, seed: int = 0, mode: str = "pid") -> list:
     return paths
 
 
+def bus_and_inprocess(config, out_dir, seed: int = 7, mode: str = "pid"):
+    """The ground manoeuvres of the robot file ``config`` recorded twice with the same sensor seed: over
+    the bus (``tools.busrun.run_over_bus``, udp_multicast, lockstep: what ``twip run --plan`` does) and in
+    one process; both fitted with the same in-process wheels-up log. Returns (bus Identification,
+    in-process Identification, the bus logs)."""
+    from pathlib import Path
+
+    from hal.robotfile import ROBOT_KEYS
+
+    from .busrun import run_over_bus
+    from .identify import identify
+    from .identify_log import read_log, write_log
+    from .robotfile import check
+
+    c = check(config)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    vmax = float(c.rf.host.get("max_speed_mps", 2.0))
+    wmax = float(c.rf.host.get("max_yaw_rate_rps", 2.0))
+    wheels = read_log(write_log(record_wheels(c.plant, seed=seed, rate_hz=c.rf.rate_hz), out / "wheels-up.log"))
+    bus_logs, local = [], []
+    for kind in PLANS:
+        pl = plan(kind, vmax, wmax)
+        _, info = run_over_bus(
+            "flat-accel",
+            mode,
+            bus="udp",
+            out_dir=out / f"bus-{kind}",
+            config=config,
+            plan=pl,
+            sim_args=["--seed", str(seed)],
+        )
+        bus_logs.append(Path(info["log"]["candump"]))
+        s = record_ground(c.plant, c.fw.robot, pl, seed=seed, mode=mode, controller_params=c.fw.controller)
+        local.append(read_log(write_log(s, out / f"inprocess-{kind}.log")))
+    robot = {k: getattr(c.fw.robot, k) for k in ROBOT_KEYS}
+    kw = dict(imu_height_m=c.fw.controller.slip_imu_height_m)
+    over_bus = identify([read_log(p) for p in bus_logs], [wheels], robot, **kw)
+    in_process = identify(local, [wheels], robot, **kw)
+    return over_bus, in_process, bus_logs
+
+
 def _main(argv=None) -> int:
     import argparse
 
@@ -375,7 +417,24 @@ def _main(argv=None) -> int:
     lg.add_argument("--config", required=True, help="robot file ([sim]: the true robot)")
     lg.add_argument("--out", required=True, help="directory for the logs")
     lg.add_argument("--seed", type=int, default=0, help="sensor noise seed (default 0)")
+    b = sub.add_parser("bus", help="the ground manoeuvres over the bus (twip run, udp lockstep) against in process")
+    b.add_argument("--config", required=True, help="robot file ([sim]: the true robot)")
+    b.add_argument("--out", required=True, help="directory for the runs and logs")
+    b.add_argument("--seed", type=int, default=7, help="sensor noise seed of both (default 7)")
     a = p.parse_args(argv)
+    if a.what == "bus":
+        over_bus, in_process, _ = bus_and_inprocess(a.config, a.out, a.seed)
+        print(f"{'parameter':44} {'over the bus':>12} {'in process':>12} {'95 % half-width':>16}  within")
+        worst = 0.0
+        for e in in_process.estimates:
+            if e.half95 == 0:
+                continue
+            eb = over_bus.get(e.name)
+            d = abs(eb.value - e.value) / e.half95
+            worst = max(worst, d)
+            print(f"{e.name:44} {eb.value:12.5g} {e.value:12.5g} {e.half95:16.3g}  {'y' if d <= 1 else 'N'} ({d:.2f})")
+        print(f"largest difference: {worst:.2f} of the in-process interval's half-width")
+        return 0
     if a.what == "table":
         lines, summary = seeded_table(a.robots, a.seed)
         print("\n".join(lines))

@@ -125,6 +125,12 @@ def add_subparser(sub) -> None:
         "(docs/realtime.md)",
     )
     p.add_argument(
+        "--plan",
+        metavar="FILE",
+        help="a plan file (hal.plan; e.g. twip identify --plan): the simulator's host sends its commands "
+        "instead of the scenario's, for the plan's duration (checked against the robot file's [host] limits)",
+    )
+    p.add_argument(
         "--fixed-dt",
         action="store_true",
         help="the firmware differences the wheel angles over the nominal period (the behaviour before the "
@@ -231,6 +237,24 @@ def _do_run(args) -> int:
         seed=args.seed,
     )
     check_world(args.world, sc)
+    plan = None
+    if args.plan:
+        from hal.plan import check_limits
+        from hal.plan import load as load_plan
+
+        plan = load_plan(args.plan)  # PlanError: one line, exit 2
+        if args.config:
+            from hal.robotfile import load as load_robot
+
+            host = load_robot(args.config).host
+            check_limits(
+                plan, float(host.get("max_speed_mps", 2.0)), float(host.get("max_yaw_rate_rps", 2.0)), args.plan
+            )
+    run_sc = sc  # the scenario twip-sim builds; with a plan, its commands and duration are the plan's
+    if plan is not None:
+        from sim_bus.scenarios import with_plan
+
+        sc = with_plan(sc, plan)
     if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
         raise UsageError(f"--timeout: must be a positive number of seconds, got {args.timeout}")
     try:
@@ -293,7 +317,7 @@ def _do_run(args) -> int:
         live = _start_live(args, cfg)
         try:
             rec, info = run_over_bus(
-                sc,
+                run_sc,
                 args.controller,
                 bus=cfg,
                 realtime=args.realtime,
@@ -308,6 +332,7 @@ def _do_run(args) -> int:
                 fw_command=fw_cmd,
                 jitter=args.lockstep_jitter,
                 fixed_dt=args.fixed_dt,
+                plan=plan,
             )
         finally:
             if live is not None:
