@@ -220,3 +220,42 @@ def test_twip_run_takes_a_plan(tmp_path):
     pl.write_text(dumps(runs.plan("floor")))
     r = _twip("run", "flat-accel", "--controller", "pid", "--config", cfg, "--plan", pl)
     assert r.returncode == 2 and "above the [host] limit" in r.stderr, r.stderr
+
+
+@pytest.mark.bus
+@pytest.mark.slow
+@pytest.mark.full
+def test_bringup_identify_records_the_wheels_up_part(tmp_path):
+    """twip bringup --identify against twip-sim --wheels-up (udp, lockstep): the log it writes gives each
+    wheel's J / k within 1 % of the [sim] truth."""
+    from conftest import bus_config
+
+    from tools.identify_log import read_log
+    from tools.procs import ProcessGroup
+
+    cfg = bus_config("udp")
+    robot = tmp_path / "robot.toml"
+    robot.write_text(
+        f'[bus]\ninterface = "udp_multicast"\nchannel = "{cfg.channel}"\nport = {cfg.kwargs["port"]}\n\n' + ROBOT_TOML
+    )
+    log = tmp_path / "wheels-up.log"
+    py = sys.executable
+    with ProcessGroup(grace_s=2.0) as pg:
+        pg.start(
+            "sim",
+            [py, "-m", "sim_bus.main", "flat-accel", "--wheels-up", "--config", str(robot), "--seed", "3"]
+            + ["--idle-timeout", "5", "--max-wall", "240"],
+        )
+        assert pg.wait_line("sim", '{"ready"', 300.0)
+        bu = pg.start(
+            "bringup", [py, "-m", "tools.cli", "bringup", "--config", str(robot), "--yes", "--identify", str(log)]
+        )
+        pg.wait("bringup", 200.0)
+        pg.wait("sim", 20.0)
+    assert bu.returncode == 0, bu.stdout + bu.stderr
+    assert "ok    identify:" in bu.stdout
+    s = read_log(log)
+    assert s.wheels_up
+    f = ident.fit_wheels([s])
+    for side, k in ((0, TRUTH.torque_scale_r), (1, TRUTH.torque_scale_l)):
+        assert f.j_over_k[side] == pytest.approx(TRUTH.j_wheel_kgm2 / k, rel=0.01)

@@ -470,6 +470,7 @@ class Bringup:
         say: Callable[[str], Any] = print,
         device_timeout_s: float = 10.0,
         lockstep_timeout_s: float = 1.0,
+        identify: str | None = None,
     ) -> None:
         from firmware_py.controller import Controller
         from firmware_py.loop import FirmwareLoop
@@ -485,6 +486,7 @@ class Bringup:
         self.spin_s = float(spin_s)
         self.realtime = bool(realtime)
         self.device_timeout_s = float(device_timeout_s)
+        self.identify = identify  # the log the identification spins go to (None: not run)
         self.robot = build(rf, "robot", RobotParams, rf.robot)
         rate = rf.rate_hz
         params = build(rf, "controller", ControllerParams, {"rate_hz": rate})
@@ -637,6 +639,8 @@ class Bringup:
             self._step(self.tilt)
             for i in (0, 1):
                 self._step(self.turn, i)
+            if self.identify is not None:
+                self._step(self.identify_spins)
         except BringupAbort as exc:
             self.checks.append(Check("abort", False, str(exc)))
             self.say(self.checks[-1].line())
@@ -688,6 +692,58 @@ class Bringup:
             ([t for t, _ in spin_s], [p for _, p in spin_s]),
             ([t for t, _ in coast_s], [p for _, p in coast_s]),
             tuple(list(c) for c in zip(*spin_v)) if spin_v else None,
+        )
+
+    def identify_spins(self) -> Check:
+        """The wheels-up identification (docs/identify.md): each wheel in turn armed and driven through
+        ``tools.identify_runs.SPIN_SCRIPT`` (torques scaled to this bring-up's spin torque where the
+        drive's limit is smaller), every tick recorded (IMU pitch and rate, both wheels' positions, the
+        commands) and written to ``self.identify`` as a bus log of the twip frames (``twip identify``
+        reads it, whatever the drives' profile)."""
+        import numpy as np
+
+        from .identify import Samples
+        from .identify_log import write_log
+        from .identify_runs import SPIN_SCRIPT
+
+        rows: list[tuple] = []
+        imu = self.serial if self.serial is not None else self.loop.imu
+        peak = max(abs(tq) for _d, tq in SPIN_SCRIPT)
+        for i in (0, 1):
+            d, scale = self.drives[i], min(1.0, self.rf.drives[i].torque_limit_nm * 0.5 / peak)
+            t_end = self.t + ARM_TIMEOUT_S
+            while not d.armed:
+                self.tick(i, 0.0, False, True)
+                if self.t > t_end:
+                    return Check("identify", False, f"the {SIDES[i]} drive did not arm within {ARM_TIMEOUT_S:g} s")
+            for dur, tq in ((SETTLE_S, 0.0),) + SPIN_SCRIPT:
+                for _ in range(self.ticks_for(dur)):
+                    cmd = tq * scale
+                    self.tick(i, cmd, True, True)
+                    pos = (self.drives[0].position_rad, self.drives[1].position_rad)
+                    tau = (cmd, 0.0) if i == 0 else (0.0, cmd)
+                    rows.append((self.t, imu.pitch_rad, imu.pitch_rate_rps, *pos, *tau))
+            t_dis = self.t + DISARM_S
+            while d.armed and self.t < t_dis:
+                self.tick(i, 0.0, False, False)
+        a = np.asarray(rows, dtype=float)
+        empty = np.zeros(0)
+        s = Samples(
+            self.period,
+            a[:, 0] - a[0, 0],
+            a[:, 1],
+            a[:, 2],
+            a[:, 3],
+            a[:, 4],
+            a[:, 5],
+            a[:, 6],
+            empty.astype(int),
+            empty,
+            True,
+        )
+        path = write_log(s, self.identify)
+        return Check(
+            "identify", True, f"{len(rows)} ticks of wheels-up spins recorded to {path} (twip identify reads it)"
         )
 
     @staticmethod

@@ -54,6 +54,14 @@ def add_subparser(sub) -> None:
         metavar="S",
         help="seconds to wait for the devices' heartbeats (default 10)",
     )
+    p.add_argument(
+        "--identify",
+        nargs="?",
+        const="wheels-up.log",
+        metavar="LOG",
+        help="after the checks, drive each wheel through the identification's torque steps and record them to "
+        "LOG (default wheels-up.log), for twip identify (docs/identify.md)",
+    )
     p.set_defaults(func=_do_bringup)
 
 
@@ -107,6 +115,7 @@ def _do_bringup(args) -> int:
                 ask=None if args.yes else B.stdin_prompt(),
                 say=say,
                 device_timeout_s=args.device_timeout,
+                identify=args.identify,
             )
         except RobotFileError as exc:
             raise UsageError(str(exc)) from None
