@@ -259,3 +259,21 @@ def test_bringup_identify_records_the_wheels_up_part(tmp_path):
     f = ident.fit_wheels([s])
     for side, k in ((0, TRUTH.torque_scale_r), (1, TRUTH.torque_scale_l)):
         assert f.j_over_k[side] == pytest.approx(TRUTH.j_wheel_kgm2 / k, rel=0.01)
+
+
+def test_campaign_model_identified_replaces_the_cases_model():
+    """[campaign] model = "identified": the case's controller model is fitted from the case's own
+    manoeuvres (its radius within 1 % of the case's true one, where the nominal is up to 20 % off)."""
+    from tools import campaign as C
+
+    text = (ROOT / "campaigns" / "frontier-identified.toml").read_text()
+    spec = C.parse_spec(text, "frontier-identified.toml")
+    assert spec.model == "identified"
+    case = C.draw_case(spec, 7)  # wheel radius 11.7 % below the nominal
+    truth = C.case_plant(case)
+    robot = C.identified_robot(spec, case)
+    assert robot.r_wheel_m == pytest.approx(truth.r_wheel_m, rel=0.01)
+    assert robot.l_com_m == pytest.approx(truth.l_com_m, rel=0.03)
+    assert abs(truth.r_wheel_m / 0.127 - 1) > 0.05  # the nominal model is far off here
+    with pytest.raises(C.SpecError, match="model"):
+        C.parse_spec(text.replace('model = "identified"', 'model = "guessed"'), "x.toml")

@@ -87,7 +87,10 @@ DEFAULTS = {
     "motor_lag_s": PlantParams().motor_lag_s,
     "control_delay_s": 0.0,
 }
-CAMPAIGN_KEYS = ("scenario", "runs", "seed", "controllers", "world", "duration_s", "axle_friction")
+CAMPAIGN_KEYS = ("scenario", "runs", "seed", "controllers", "world", "duration_s", "axle_friction", "model")
+#: [campaign] model: the controller's model of each case: the nominal RobotParams, or the one
+#: ``twip identify`` fits from the case's own simulated manoeuvres (tools.identify_runs, docs/identify.md)
+MODELS = ("nominal", "identified")
 FRONTIER_KEYS = ("bin_deg", "success_pct", "min_runs")
 #: metrics kept in a row (tools.metrics), and those the tables summarise (median, p95)
 ROW_METRICS = (
@@ -166,6 +169,7 @@ class Spec:
     vary: tuple  # ((key, Dist), ...) in VARY_KEYS order
     frontier: Frontier = field(default_factory=Frontier)
     digest: str = ""  # sha256 of the spec file's text
+    model: str = "nominal"  # MODELS
 
     def dist(self, key: str) -> Dist | None:
         for k, d in self.vary:
@@ -244,6 +248,9 @@ def parse_spec(text: str, path="<spec>") -> Spec:
     duration = camp.get("duration_s")
     if duration is not None and (not _number(duration) or not 0.1 <= duration <= 3600.0):
         raise _err(path, "[campaign] duration_s", f"a number of seconds in [0.1, 3600], got {duration!r}")
+    model = camp.get("model", "nominal")
+    if model not in MODELS:
+        raise _err(path, "[campaign] model", f"one of {', '.join(MODELS)}, got {model!r}")
     axle = camp.get("axle_friction")
     if axle is not None and not isinstance(axle, bool):
         raise _err(path, "[campaign] axle_friction", f"true or false, got {axle!r}")
@@ -279,6 +286,7 @@ def parse_spec(text: str, path="<spec>") -> Spec:
         vary=vary,
         frontier=fr,
         digest=hashlib.sha256(text.encode()).hexdigest(),
+        model=model,
     )
     check_world(spec)
     base = build(scenario)
@@ -415,20 +423,53 @@ def mujoco_available() -> bool:
     return available()[0]
 
 
-def simulate(sc: Scenario, mode: str, plant_params, sensor_params, delay_ticks: int = 0, world="analytic"):
+def simulate(sc: Scenario, mode: str, plant_params, sensor_params, delay_ticks: int = 0, world="analytic", robot=None):
     """One run: :func:`tools.inprocess.run` (the same tick, the same order) with the case's true robot,
-    sensors and world, the torques reaching the plant ``delay_ticks`` ticks late."""
+    sensors and world, the torques reaching the plant ``delay_ticks`` ticks late; ``robot``: the
+    controller's model (None: the nominal RobotParams)."""
     from .inprocess import run
 
-    return run(sc, mode, sensor_params=sensor_params, plant_params=plant_params, world=world, delay_ticks=delay_ticks)
+    return run(
+        sc,
+        mode,
+        sensor_params=sensor_params,
+        plant_params=plant_params,
+        world=world,
+        delay_ticks=delay_ticks,
+        robot=robot,
+    )
 
 
-def judged(rec: Record, case: dict) -> Record:
+_IDENTIFIED: dict = {}
+
+
+def identified_robot(spec: Spec, case: dict):
+    """The controller's model identified from the case's own simulated manoeuvres (wheels up, stand,
+    floor; the case's true robot and sensors, its sensor seed, no payload: the robot identified before
+    the run), the scale's true total mass. Kept per process for the case's other controllers."""
+    key = (spec.digest, case["index"])
+    if key not in _IDENTIFIED:
+        from firmware_py.params import RobotParams
+
+        from .identify_runs import identify_simulated
+
+        res, _, _ = identify_simulated(
+            case_plant(case), seed=int(case["sensor_seed"]), sensor_params=case_sensors(case)
+        )
+        _IDENTIFIED.clear()
+        _IDENTIFIED[key] = RobotParams(**res.robot)
+    return _IDENTIFIED[key]
+
+
+def judged(rec: Record, case: dict, r_model_m: float | None = None) -> Record:
     """The record the metrics judge: with a wheel-radius error the encoders mis-measure the speed by
     r_true / r_model, so the speed the controller drives at, as it measures it, is v_cmd * r_true /
     r_model; the command column is scaled by that (no controller can see the error without another
-    speed sensor; judged against v_cmd itself, |error| > 5 % could never recover)."""
+    speed sensor; judged against v_cmd itself, |error| > 5 % could never recover). ``r_model_m``: the
+    controller's radius (None: the nominal one, whose error the case states)."""
     f = 1.0 + case["model_error_r_wheel_pct"] / 100.0
+    if r_model_m is not None:
+        f = case_plant(case).r_wheel_m / r_model_m
     if f != 1.0:
         rec.cols["v_cmd_mps"][: rec.n] *= f
     return rec
@@ -446,8 +487,9 @@ def run_task(spec: Spec, index: int, controller: str) -> dict:
     case = draw_case(spec, index)
     sc = case_scenario(spec, case)
     delay = int(round(case["control_delay_s"] / ControllerParams().dt_s))
-    rec = simulate(sc, controller, case_plant(case), case_sensors(case), delay, spec.world)
-    m = M.compute(judged(rec, case), sc)
+    robot = identified_robot(spec, case) if spec.model == "identified" else None
+    rec = simulate(sc, controller, case_plant(case), case_sensors(case), delay, spec.world, robot)
+    m = M.compute(judged(rec, case, None if robot is None else robot.r_wheel_m), sc)
     row = {k: _clean(case[k]) for k in ("index", "sensor_seed", *VARY_KEYS)}
     row["controller"] = controller
     # the case as run: the base scenario's own slope and speed where the spec leaves them
@@ -524,6 +566,7 @@ class Store:
             "runs": spec.runs,
             "controllers": list(spec.controllers),
             "world": spec.world,
+            "model": spec.model,
         }
 
     def done_controllers(self):

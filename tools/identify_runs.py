@@ -285,7 +285,7 @@ def seeded_robot(seed: int, spread: float = 0.2):
     )
 
 
-def identify_simulated(truth, robot_params=None, seed: int = 0, mode: str = "pid"):
+def identify_simulated(truth, robot_params=None, seed: int = 0, mode: str = "pid", sensor_params=None):
     """Record the three manoeuvres on ``truth`` (in one process) and identify with the file
     ``robot_params`` (default: the defaults) and the scale's true total mass. Returns the
     :class:`tools.identify.Identification` and the runs."""
@@ -295,10 +295,10 @@ def identify_simulated(truth, robot_params=None, seed: int = 0, mode: str = "pid
     from .identify import identify
 
     rp = robot_params or RobotParams()
-    wheels = record_wheels(truth, seed=seed * 3 + 1)
+    wheels = record_wheels(truth, seed=seed * 3 + 1, sensor_params=sensor_params)
     ground = [
-        record_ground(truth, rp, plan("stand"), seed=seed * 3 + 2, mode=mode),
-        record_ground(truth, rp, plan("floor"), seed=seed * 3 + 3, mode=mode),
+        record_ground(truth, rp, plan("stand"), seed=seed * 3 + 2, mode=mode, sensor_params=sensor_params),
+        record_ground(truth, rp, plan("floor"), seed=seed * 3 + 3, mode=mode, sensor_params=sensor_params),
     ]
     robot = {k: getattr(rp, k) for k in ROBOT_KEYS}
     res = identify(ground, [wheels], robot, mass_kg=truth.m_body_kg + 2.0 * truth.m_wheel_kg)
