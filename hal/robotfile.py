@@ -195,6 +195,10 @@ SCHEMA: dict[str, dict[str, Any]] = {
         "timeout_s": _number(0.01, 60.0, "s"),
         "max_speed_mps": _number(0.0, 20.0, "m/s"),
         "max_yaw_rate_rps": _number(0.0, 20.0, "rad/s"),
+        # twip host's own ramps (tools/host/logic.py); the firmware does not read them
+        "max_accel_mps2": _number(0.01, 50.0, "m/s^2"),
+        "max_decel_mps2": _number(0.01, 50.0, "m/s^2"),
+        "max_yaw_accel_rps2": _number(0.01, 200.0, "rad/s^2"),
     },
     "loop": {
         "realtime": _flag,

@@ -21,6 +21,8 @@ from typing import Any, Callable
 
 from hal.codec import CodecSet
 from hal.dbc import default_database
+from hal.drivecmd import DRIVE_PERIOD_S as _DRIVE_PERIOD_S
+from hal.drivecmd import DriveCmdTx
 from hal.e2e import VALID, E2EChecker, E2EProtector, E2EStatus
 from hal.protocol import ControlMode, DriveMode, DriveState, ImuStatus, NmtState
 
@@ -59,7 +61,7 @@ MOTOR_CMD_FIELDS = ("Crc", "Alive", "Mode", "TorqueCmd", "Tick")  # a MotorCmd a
 FAULT_WATCHDOG = 1 << 5  # bit 5: command watchdog (dbc/twip.dbc, MotorStatus_*_Faults)
 
 IMU_ACCEL_DECIMATION = 5  # ImuAccel every 5th tick
-DRIVE_PERIOD_S = default_database().get_message_by_name("DriveCmd").cycle_time * 1e-3  # its GenMsgCycleTime, s
+DRIVE_PERIOD_S = _DRIVE_PERIOD_S  # DriveCmd's GenMsgCycleTime, s (hal.drivecmd)
 _TWO_PI = 2.0 * math.pi
 
 #: Every frame the simulator sends (its TX IDs are registered in the NodeBus to drop the echo).
@@ -332,7 +334,6 @@ class ScenarioNode:
         "v_ref_mps",
         "yaw_rate_ref_rps",
         "_drive",
-        "_drive_tx",
         "mode",
         "_sent_v",
         "_sent_q",
@@ -361,8 +362,7 @@ class ScenarioNode:
         self.cmds = tuple(scenario.commands)
         if not self.cmds:
             raise ValueError(f"scenario {scenario.name!r} has no commands")
-        self._drive = codecs["DriveCmd"]
-        self._drive_tx = E2EProtector(self._drive)
+        self._drive = DriveCmdTx(codecs)  # the one DriveCmd encoder (twip host uses it too)
         self.mode = _MODE_PID
         self.reset()
 
@@ -406,9 +406,7 @@ class ScenarioNode:
             self._edge_pending = False
             enable = 0
             self._next_drive_s = -math.inf
-        msg = self._drive.encode(0, 0, self.mode, enable, 0, v, q, 0)
-        self._drive_tx.protect(msg.data)
-        send(msg)
+        send(self._drive.encode(self.mode, enable, False, v, q))
 
 
 class TruthNode:

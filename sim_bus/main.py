@@ -205,6 +205,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="--wheels-up: sim time the operator turns the right wheel forward a quarter turn by hand "
         "(0.5 s), the left 2 s later (default: 1 s after the tilt is over, 9.0 with --tilt-at 4)",
     )
+    h = p.add_argument_group("host (DriveCmd)")
+    h.add_argument(
+        "--host",
+        choices=("scenario", "external"),
+        default="scenario",
+        help="who sends DriveCmd and Heartbeat_HOST: scenario (default: the scenario's commander) or "
+        "external (another program on the bus: twip host; the scenario's payload events still apply)",
+    )
     # --- fault injection hook ---
     p.add_argument_group("fault injection").add_argument(
         "--fault",
@@ -543,6 +551,7 @@ def main(argv: list[str] | None = None) -> int:
             wheels_up=args.wheels_up,
             stand_script=stand_script(args),
             world=args.world,
+            host_external=args.host == "external",
         )
         if args.soak_s is not None:
             from .soak import Soak

@@ -222,6 +222,7 @@ class SimServer:
         "_next_status",
         "lockstep_poll_s",
         "faults",  # fault injection hook
+        "host_external",
     )
 
     def __init__(
@@ -251,6 +252,7 @@ class SimServer:
         wheels_up: bool = False,
         stand_script=None,
         world: str = "analytic",
+        host_external: bool = False,
     ) -> None:
         if not (idle_timeout_s > 0.0):
             raise ValueError(f"SimServer.idle_timeout_s: must be > 0 s, got {idle_timeout_s!r}")
@@ -298,6 +300,9 @@ class SimServer:
         self.drv_r, self.drv_l = make_drive_nodes(drives or default_configs(), codecs, watchdog_s, odrive_options)
         self.imu = ImuNode(codecs)
         self.host = ScenarioNode(scenario, codecs, drive_period_s, enable_edge)
+        #: DriveCmd and Heartbeat_HOST left to another program (twip host); the scenario node still
+        #: applies the payload events
+        self.host_external = bool(host_external)
         self.truth = TruthNode(params, codecs)
         twip_drives = [d.twip_node for d in (self.drv_r, self.drv_l) if d.twip_node is not None]
         #: a serial IMU (sim_bus.serial_imu) instead of ImuMotion on CAN: bytes on a pty
@@ -308,7 +313,9 @@ class SimServer:
             self.serial_imu = SerialImuNode(imu_profile, imu_rate_hz, imu_mount)
         self._sim_serial = codecs["SimSerial"]
         imu_hb = ("IMU",) if self.serial_imu is None else ()
-        self.heartbeat = HeartbeatNode(codecs, (*twip_drives, *imu_hb, "SIM", "HOST"))
+        self.heartbeat = HeartbeatNode(
+            codecs, (*twip_drives, *imu_hb, "SIM", *(() if self.host_external else ("HOST",)))
+        )
         #: drives with a heartbeat of their own (an ODrive's), sent on the wall clock too
         self._own_hb = tuple(d for d in (self.drv_r, self.drv_l) if d.twip_node is None)
         for d in self._own_hb:
@@ -422,7 +429,8 @@ class SimServer:
             self.faults.begin_answer(tick, self._t_s, r)
         self.drv_r.sync_tick = tick
         self.drv_l.sync_tick = tick
-        self.host.send_drive(send, self._t_s)
+        if not self.host_external:
+            self.host.send_drive(send, self._t_s)
         self.drv_r.answer(send, r, tick, self._t_s)
         self.drv_l.answer(send, r, tick, self._t_s)
         si = self.serial_imu

@@ -83,3 +83,13 @@ def test_the_device_docs_state_the_default_ids():
     assert f"| right | {r} | {master_id_for(r)} |" in text and f"| left | {l} | {master_id_for(l)} |" in text
     assert f"motors {r} and {l}" in text
     assert f"Prefer motor IDs {r} and {l}" in (DOCS / "deploy.md").read_text()
+
+
+def test_robot_file_doc_states_the_host_limits_defaults():
+    from tools.host.logic import LIMIT_KEYS, HostLimits
+
+    text = (DOCS / "robot-file.md").read_text().splitlines()
+    for key, default in LIMIT_KEYS.items():
+        assert getattr(HostLimits(), key) == default, key
+        row = next(x for x in text if x.startswith(f"| `{key}` |"))
+        assert float(row.rstrip(" |").rsplit("|", 1)[1].strip()) == default, (key, row)

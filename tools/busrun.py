@@ -228,6 +228,7 @@ def run_over_bus(
     jitter: str | None = None,
     fixed_dt: bool = False,
     plan=None,
+    host: str = "scenario",
 ) -> tuple:
     """Run ``scenario`` (a Scenario or a name) with controller ``mode`` over the bus.
 
@@ -259,8 +260,14 @@ def run_over_bus(
     plan's duration.
     ``ignore_ids`` (socketcan): IDs the recorder keeps out in the kernel (tools/capture.py
     ``--ignore-id``): a flood that would swamp the recorder of a slow machine.
+    ``host``: who plays the plan, "scenario" (twip-sim's commander) or "external" (``twip host
+    --input plan``, a process of its own; twip-sim ``--host external``).
     """
     sc = scenario if isinstance(scenario, Scenario) else build(str(scenario))
+    if host not in ("scenario", "external"):
+        raise ValueError(f"host: scenario or external, got {host!r}")
+    if host == "external" and plan is None:
+        raise ValueError("host external: give the plan that twip host drives")
     plan_path = None
     base = sc  # what twip-sim builds by name; the plan goes to it as a file
     if plan is not None:
@@ -309,11 +316,36 @@ def run_over_bus(
 
         plan_path = out / "plan.toml"
         plan_path.write_text(dumps(plan))
-        sim_args = [*sim_args, "--plan", str(plan_path)]
+        if host == "scenario":
+            sim_args = [*sim_args, "--plan", str(plan_path)]
     _start_partial(out)
     py = sys.executable
     bargs = bus_args(cfg)
     rt = ["--realtime"] if realtime else []
+    host_argv = None
+    if host == "external":
+        sim_args = [*sim_args, "--host", "external"]
+        host_cfg = config
+        if host_cfg is None:  # the host needs a robot file for its limits: the defaults'
+            host_cfg = out / "host.toml"
+            host_cfg.write_text("# twip run: twip host's robot file (the [host] defaults)\n[host]\n")
+        host_argv = [
+            py,
+            "-m",
+            "tools.cli",
+            "host",
+            "--config",
+            str(host_cfg),
+            "--input",
+            "plan",
+            str(plan_path),
+            "--clock",
+            "wall" if realtime else "sync",
+            "--no-view",
+            "--json",
+            *bargs,
+        ]
+        foreign_ids = (*foreign_ids, *_host_ids())
     sim_argv = [
         py,
         "-m",
@@ -352,7 +384,7 @@ def run_over_bus(
         "realtime": realtime,
         "ticks": ticks,
         "out_dir": str(out),
-        "argv": {"sim": sim_argv, "fw": fw_argv},
+        "argv": {"sim": sim_argv, "fw": fw_argv, **({"host": host_argv} if host_argv else {})},
         "errors": [],
     }
     errors: list[str] = info["errors"]
@@ -387,6 +419,10 @@ def run_over_bus(
                 if not port:
                     raise RunError(f"twip-sim --imu {imu} gave no imu_port in its ready line", info)
                 fw_argv = [*fw_argv, "--imu-port", port]
+            if host_argv is not None:
+                # twip host is up (its bus open, listening for Sync) before the firmware's first tick
+                procs["host"] = pg.start("host", host_argv)
+                time.sleep(1.5)
             procs["fw"] = pg.start("fw", fw_argv)
             try:
                 pg.wait("fw", timeout)
@@ -394,6 +430,8 @@ def run_over_bus(
                 errors.append(f"twip-fw did not finish within --timeout {timeout:g} s (stopped)")
             if not pg.wait("sim", SIM_IDLE_TIMEOUT_S + 5.0, raise_on_timeout=False):
                 errors.append("twip-sim did not exit after the firmware ended (stopped)")
+            if host_argv is not None and not pg.wait("host", 5.0, raise_on_timeout=False):
+                pass  # a host whose plan outlasts the firmware's ticks is stopped here (SIGTERM)
         time.sleep(0.05)  # the notifier's last reads
     info["wall_s"] = round(time.monotonic() - t0, 3)
     if logger is not None:
@@ -422,7 +460,7 @@ def run_over_bus(
     for n, p in procs.items():
         rc = p.returncode
         if rc not in (0, None) and not p.stopped_by_us:
-            what = "twip-fw" if n == "fw" else "twip-sim"
+            what = {"fw": "twip-fw", "sim": "twip-sim", "host": "twip host"}[n]
             errors.append(f"{what} exited with code {rc}: {_tail(p.stderr, 3) or '(no stderr)'}")
     if fw.returncode == 0 and status is None:
         errors.append("twip-fw printed no status line")
@@ -442,6 +480,13 @@ def run_over_bus(
     # the record against the nodes' own transmit counters (and the ticks, without faults)
     faults = "--fault" in sim_args
     comp = check_record(logger, procs, rec, faults=faults, foreign_ids=foreign_ids)
+    if host_argv is not None and "DriveCmd" in comp.tick_gaps:
+        # an external host's DriveCmd runs on its own clock (lockstep: a thread following the
+        # Syncs), not in the simulator's answer: a late cycle is its jitter, not a lost frame.
+        # Its frames are all counted (foreign, against its own counter) and kept in the info
+        info["host_drive_gaps"] = comp.tick_gaps.pop("DriveCmd")
+        bad = bool(comp.lost or comp.extra or comp.kernel_drops or comp.tick_gaps)
+        comp.complete = False if bad else (None if comp.unverified else True)
     if rec is not None and not faults and 0 < rec.n < done:
         comp.tick_gaps["ticks"] = done - rec.n
         comp.complete = False
@@ -455,6 +500,14 @@ def run_over_bus(
         # no metrics from a record that is missing or may be incomplete (docs/record.md)
         raise RunError("; ".join(errors), info)
     return rec, info
+
+
+def _host_ids() -> tuple:
+    """The IDs twip host sends (DriveCmd, Heartbeat_HOST): foreign to the record's node counters."""
+    from hal.dbc import default_database
+
+    db = default_database()
+    return tuple(db.get_message_by_name(n).frame_id for n in ("DriveCmd", "Heartbeat_HOST"))
 
 
 def speed_args(poll_us: float = 0.0, cpus: str | None = None, qos_us: int | None = None) -> tuple:

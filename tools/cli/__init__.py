@@ -34,6 +34,7 @@ COMMANDS = (
     "doctor",
     "bringup",
     "identify",
+    "host",  # twip host, the operator's program
     "live",
     "export",
     "busload",
@@ -44,7 +45,7 @@ COMMANDS = (
 #: ``twip --help``'s groups of commands: every command in one (tests/test_help_paths.py)
 GROUPS = (
     ("on the simulator", ("scenarios", "run", "compare", "demo", "campaign", "faults", "worlds")),
-    ("on a robot", ("check", "gains", "doctor", "bringup", "identify", "live")),
+    ("on a robot", ("check", "gains", "doctor", "bringup", "identify", "host", "live")),
     ("analysis of recorded runs and of the bus", ("export", "busload")),
     ("developer (timing, endurance)", ("bench", "soak")),
 )

@@ -96,6 +96,13 @@ def add_subparser(sub) -> None:
         help="twip-fw holds this PM QoS CPU wake-up latency limit while it runs (0: idle "
         "CPUs poll instead of halting; needs root, a warning otherwise)",
     )
+    p.add_argument(
+        "--host",
+        choices=("scenario", "external"),
+        default="scenario",
+        help="with --plan, who plays it: scenario (default: twip-sim's commander) or external (twip host "
+        "--input plan, a process of its own; twip-sim --host external)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument(
         "--mcap",
@@ -237,6 +244,8 @@ def _do_run(args) -> int:
         seed=args.seed,
     )
     check_world(args.world, sc)
+    if args.host == "external" and not args.plan:
+        raise UsageError("--host external: give the --plan that twip host drives")
     plan = None
     if args.plan:
         from hal.plan import check_limits
@@ -333,6 +342,7 @@ def _do_run(args) -> int:
                 jitter=args.lockstep_jitter,
                 fixed_dt=args.fixed_dt,
                 plan=plan,
+                host=args.host,
             )
         finally:
             if live is not None:

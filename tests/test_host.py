@@ -1,0 +1,180 @@
+"""twip host on a bus: the sender (tools/host/node.py) with the plan and keyboard inputs, and the
+command's refusals of bad input (exit 2, one line, nothing sent)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+
+from hal.bus import unique_udp_channel
+from hal.codec import CodecSet
+from hal.dbc import default_database
+from hal.e2e import VALID, E2EChecker
+from hal.plan import loads
+from tools.host.inputs import KeyboardInput, PlanInput
+from tools.host.logic import HostLimits, HostLogic
+from tools.host.node import HostNode
+
+ROOT = Path(__file__).resolve().parents[1]
+CODECS = CodecSet(default_database())
+DRIVE = CODECS["DriveCmd"]
+HB = CODECS["Heartbeat_HOST"]
+
+
+def _pair():
+    ch = f"twip-host-{uuid.uuid4().hex}"
+    return can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+
+
+def _drain(bus, seconds: float) -> list:
+    out, end = [], time.monotonic() + seconds
+    while time.monotonic() < end:
+        m = bus.recv(0.05)
+        if m is not None:
+            out.append(m)
+    return out
+
+
+def _drives(frames) -> list:
+    return [tuple(DRIVE.decode(m.data)) for m in frames if m.arbitration_id == DRIVE.frame_id]  # decode reuses its list
+
+
+def test_GIVEN_a_plan_THEN_the_host_sends_protected_DriveCmds_with_the_edge_and_zero_at_the_end():
+    plan = loads(
+        "[plan]\nduration_s = 0.6\n[[step]]\nt_s = 0.0\nspeed_mps = 0.5\nyaw_rate_rps = -0.3\n",
+        "t.toml",
+    )
+    tx, rx = _pair()
+    node = HostNode(tx, HostLogic(HostLimits(max_accel_mps2=5.0, max_decel_mps2=5.0, max_yaw_accel_rps2=5.0)))
+    pi = PlanInput(plan)
+    node.polls.append(pi)
+    node.start()
+    try:
+        frames = _drain(rx, 1.4)
+    finally:
+        node.stop()
+        tx.shutdown()
+        rx.shutdown()
+    chk = E2EChecker(DRIVE)
+    statuses = [chk.check(m.data) for m in frames if m.arbitration_id == DRIVE.frame_id]
+    assert statuses and all(s in VALID for s in statuses), statuses  # CRC and alive counter: each +1
+    d = _drives(frames)
+    # _crc, _alive, mode, enable, estop, v, yaw, reset
+    assert d[0][3] == 0 and d[1][3] == 1  # Enable 0, then 1: the edge
+    assert max(x[5] for x in d) == pytest.approx(0.5, abs=1e-3) and min(x[6] for x in d) == pytest.approx(
+        -0.3, abs=1e-3
+    )
+    assert d[-1][5] == 0.0 and d[-1][6] == 0.0 and d[-1][3] == 1  # the plan ended: zero, still enabled
+    assert pi.done.is_set()
+    assert any(m.arbitration_id == HB.frame_id for m in frames)  # Heartbeat_HOST
+    assert not any(x[4] for x in d)  # no E-stop
+
+
+def test_GIVEN_an_input_that_stalls_THEN_the_cycle_goes_on_and_the_references_go_to_zero():
+    tx, rx = _pair()
+    node = HostNode(tx, HostLogic(HostLimits(max_accel_mps2=50.0, max_decel_mps2=50.0)))
+    stall = threading.Event()
+
+    def feeder():  # an input thread that feeds, then hangs (never returns while the test runs)
+        while not stall.is_set():
+            node.feed(1.0, 0.0, True)
+            time.sleep(0.01)
+        stall.wait()
+        time.sleep(5.0)
+
+    with node.lock:
+        node.logic.enable_now()
+    threading.Thread(target=feeder, daemon=True).start()
+    node.start()
+    try:
+        before = _drives(_drain(rx, 0.5))
+        stall.set()
+        after = _drives(_drain(rx, 1.0))
+    finally:
+        node.stop()
+        tx.shutdown()
+        rx.shutdown()
+    assert before[-1][5] == pytest.approx(1.0, abs=1e-3)
+    assert len(after) >= 10  # the sender kept its cycle (20 ms) with the input hung
+    assert after[-1][5] == 0.0 and after[-1][3] == 1
+
+
+def test_GIVEN_the_keyboard_THEN_space_estops_at_once_and_a_held_key_drives_until_let_go():
+    tx, rx = _pair()
+    node = HostNode(tx, HostLogic(HostLimits(max_accel_mps2=50.0, max_decel_mps2=50.0)))
+    r, w = os.pipe()
+    kb = KeyboardInput(node, 2.0, 2.0, fd=r)
+    threading.Thread(target=kb.run, daemon=True).start()
+    node.start()
+    try:
+        os.write(w, b"E")
+        time.sleep(0.1)
+        os.write(w, b"y5")
+        for _ in range(20):  # a held key: its autorepeat, 25 a second
+            os.write(w, b"w")
+            time.sleep(0.04)
+        held = _drives(_drain(rx, 0.05))
+        let_go = _drives(_drain(rx, 1.2))
+        os.write(w, b" ")
+        estop = _drives(_drain(rx, 0.3))
+        os.close(w)
+        time.sleep(0.2)
+    finally:
+        kb.quit.set()
+        node.stop()
+        tx.shutdown()
+        rx.shutdown()
+    assert held and held[-1][3] == 1 and held[-1][5] == pytest.approx(1.0, abs=1e-3)  # 50 % of 2 m/s
+    assert let_go[-1][5] == 0.0 and let_go[-1][3] == 1  # let go: dead-man released, still balancing
+    assert estop[-1][4] == 1 and estop[-1][3] == 0
+    assert kb.closed.is_set()  # the pipe closed: the terminal is gone
+
+
+def _host(tmp_path, *args, plan: str | None = None, listen: bool = True):
+    """twip host with args on a fresh udp group; (returncode, stderr, frames heard on the group)."""
+    cfg = unique_udp_channel()
+    port = dict(cfg.extra)["port"]
+    rf = tmp_path / "robot.toml"
+    rf.write_text('[host]\nenable = "edge"\nmax_speed_mps = 1.0\n')
+    argv = [sys.executable, "-m", "tools.cli", "host", "--config", str(rf), "--no-view", "--duration", "1"]
+    argv += ["--interface", "udp_multicast", "--channel", str(cfg.channel), "--port", str(port), *args]
+    if plan is not None:
+        p = tmp_path / "plan.toml"
+        p.write_text(plan)
+        argv += ["--input", "plan", str(p)]
+    bus = can.Bus(interface="udp_multicast", channel=cfg.channel, port=port, hop_limit=0) if listen else None
+    try:
+        proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=60)
+        heard = _drain(bus, 0.3) if bus is not None else []
+    finally:
+        if bus is not None:
+            bus.shutdown()
+    return proc.returncode, proc.stderr.strip(), heard
+
+
+@pytest.mark.parametrize(
+    "plan, args, says",
+    [
+        (
+            "[plan]\nduration_s = 5\n[[step]]\nt_s = 0\nspeed_mps = 1.5\n",
+            (),
+            "step 1.speed_mps: 1.5 m/s at t = 0 s is above the [host] limit max_speed_mps = 1 m/s",
+        ),
+        ("[plan]\nduration_s = 5\n[[step]]\nt_s = 0\nspeed = 0.5\n", (), "unknown key 'speed' (did you mean"),
+        (None, ("--input", "plan"), "--input plan: give the plan file"),
+        (None, ("--input", "joystick"), "--input: unknown input 'joystick'"),
+    ],
+)
+def test_GIVEN_bad_input_THEN_one_line_exit_2_and_nothing_sent(tmp_path, plan, args, says):
+    rc, err, heard = _host(tmp_path, *args, plan=plan)
+    assert rc == 2, err
+    assert len(err.splitlines()) == 1 and says in err, err
+    assert heard == []

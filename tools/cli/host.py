@@ -1,0 +1,63 @@
+"""``twip host``: the operator's program. Sends DriveCmd (E2E protected) and Heartbeat_HOST at the
+DBC's cycle from an input (keyboard, a plan; docs/host.md), with E-stop, dead-man and the robot
+file's [host] limits; shows the firmware's state. The body is :mod:`tools.host.run`."""
+
+from __future__ import annotations
+
+from ..busopts import add_bus_args
+
+
+def _positive(text: str) -> float:
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not v > 0.0:
+        raise argparse.ArgumentTypeError(f"must be > 0 s, got {text}")
+    return v
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser(
+        "host",
+        help="drive the robot: DriveCmd from the keyboard or a plan, with E-stop, dead-man and limits",
+        description="The operator's program: sends DriveCmd (CRC, alive counter) and the HOST heartbeat "
+        "at the DBC's cycle time, with the robot file's [host] limits and ramps, a latched E-stop, "
+        "enable as a deliberate action (the 0 -> 1 edge), FaultReset with Enable 0, a dead-man, "
+        "and references to zero when the input is lost. docs/host.md.",
+    )
+    p.add_argument("--config", required=True, metavar="ROBOT.TOML", help="the robot file (docs/robot-file.md)")
+    p.add_argument(
+        "--input",
+        nargs="+",
+        default=["keyboard"],
+        metavar="KIND",
+        help="keyboard (default: this terminal's keys), or plan FILE (a plan file of timed commands, "
+        "hal/plan.py); gamepad and foxglove are not built yet",
+    )
+    p.add_argument(
+        "--clock",
+        choices=("wall", "sync"),
+        default="wall",
+        help="the sender's clock: wall (default: real time, a robot) or sync (the bus's Sync ticks: a "
+        "simulator in lockstep, where sim time is not wall time)",
+    )
+    p.add_argument("--no-view", action="store_true", help="no terminal view (the view redraws 5 times a second)")
+    p.add_argument("--duration", type=_positive, metavar="S", help="end after S seconds of the host's clock")
+    p.add_argument(
+        "--event-log",
+        metavar="PATH",
+        help="append the operator's actions (keys) and the host's start and stop, one JSON line each, "
+        "with their time.time() (for latency measurements against a bus log)",
+    )
+    p.add_argument("--json", action="store_true", help="at the end print the host's counters as one JSON object")
+    add_bus_args(p)
+    p.set_defaults(func=_do_host)
+
+
+def _do_host(args) -> int:
+    from ..host.run import run_host
+
+    return run_host(args)

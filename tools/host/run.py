@@ -1,0 +1,151 @@
+"""``twip host``'s body: the robot file, the input, the bus, the node, the view; until the input
+ends (a plan's end), the operator quits, or a signal."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+import time
+from typing import Any
+
+from tools.errors import UsageError
+
+INPUTS = ("keyboard", "plan", "gamepad", "foxglove")
+
+
+def parse_input(words: list[str]) -> tuple[str, str | None]:
+    """``--input KIND [FILE]`` -> (kind, file); UsageError on a bad one."""
+    if not words:
+        raise UsageError("--input: give one of " + ", ".join(INPUTS))
+    kind, rest = words[0], words[1:]
+    if kind not in INPUTS:
+        raise UsageError(f"--input: unknown input {kind!r}; choose from {', '.join(INPUTS)}")
+    if kind == "plan":
+        if len(rest) != 1:
+            raise UsageError("--input plan: give the plan file: --input plan FILE")
+        return kind, rest[0]
+    if rest:
+        raise UsageError(f"--input {kind}: takes no file (got {' '.join(rest)})")
+    return kind, None
+
+
+def _bus_kwargs(rf: Any) -> dict:
+    kw = dict(rf.bus.kwargs())
+    if (kw.get("interface") or "") == "udp_multicast":
+        kw.setdefault("hop_limit", 0)  # kept on this host, as every twip program does
+    return kw
+
+
+def run_host(args) -> int:
+    from hal.bus import BusOpenError, open_bus
+    from hal.plan import PlanError, check_limits
+    from hal.plan import load as load_plan
+    from hal.robotfile import RobotFileError, load
+
+    from ..busopts import with_bus_options
+    from .logic import HostLimits, HostLogic
+    from .node import HostNode
+
+    kind, path = parse_input(args.input)
+    try:
+        rf = load(args.config)
+    except RobotFileError as exc:
+        raise UsageError(str(exc)) from None
+    rf = with_bus_options(rf, args)
+    limits = HostLimits.from_host_table(rf.host)
+    # every check of the input before the bus is opened: a bad input sends nothing
+    plan = None
+    if kind == "plan":
+        try:
+            plan = load_plan(path)
+            check_limits(plan, limits.max_speed_mps, limits.max_yaw_rate_rps, path)
+        except PlanError as exc:
+            raise UsageError(str(exc)) from None
+    elif kind in ("gamepad", "foxglove"):
+        raise UsageError(f"--input {kind}: not built yet (docs/host.md); use keyboard or plan")
+    try:
+        bus = open_bus(None, **_bus_kwargs(rf))
+    except BusOpenError as exc:
+        raise UsageError(str(exc)) from None
+    events: list[dict] = []
+    log_f = open(args.event_log, "a", encoding="utf-8") if args.event_log else None  # noqa: SIM115
+
+    def note(what: str, **kw) -> None:
+        rec = {"t": time.time(), "event": what, **kw}
+        events.append(rec)
+        if log_f is not None:
+            log_f.write(json.dumps(rec) + "\n")
+            log_f.flush()
+
+    node = HostNode(bus, HostLogic(limits), clock=args.clock)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        note("signal", signum=int(signum))
+        stop.set()
+
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, on_signal)
+    note("start", input=kind, clock=args.clock, limits=limits.__dict__)
+    kb = plan_in = view = None
+    try:
+        if plan is not None:
+            from .inputs import PlanInput
+
+            plan_in = PlanInput(plan)
+            node.polls.append(plan_in)
+        node.start()
+        if kind == "keyboard":
+            from .inputs import KEYS, KeyboardInput
+
+            kb = KeyboardInput(node, limits.max_speed_mps, limits.max_yaw_rate_rps)
+            orig_act = node.act
+
+            def act(what: str) -> None:
+                note("key", action=what)
+                orig_act(what)
+
+            node.act = act  # type: ignore[method-assign]
+            kb.__enter__()
+            threading.Thread(target=kb.run, name="host-keyboard", daemon=True).start()
+            if not args.no_view:
+                from .view import TerminalView
+
+                view = TerminalView(node, footer="keys: " + KEYS)
+                view.start()
+        elif not args.no_view:
+            from .view import TerminalView
+
+            view = TerminalView(node, stream=sys.stderr)
+            view.start()
+        while not stop.wait(0.05):
+            if plan_in is not None and plan_in.done.is_set():
+                note("plan ended")
+                break
+            if kb is not None and kb.quit.is_set():
+                note("quit")
+                break
+            if kb is not None and kb.closed.is_set():
+                # the terminal is gone: an input loss; once the references are zero, the host ends
+                lg = node.logic
+                if lg.input_lost and lg.v_ref_mps == 0.0 and lg.yaw_rate_ref_rps == 0.0:
+                    note("terminal closed")
+                    break
+            if args.duration and node.now() >= args.duration:
+                note("duration")
+                break
+    finally:
+        if view is not None:
+            view.stop()
+        node.stop()
+        if kb is not None:
+            kb.__exit__(None, None, None)
+        bus.shutdown()
+        note("stop", sent=node.sent, send_errors=node.send_errors)
+        if log_f is not None:
+            log_f.close()
+    if args.json:
+        print(json.dumps({"host": {"sent": node.sent, "send_errors": node.send_errors, "rx_frames": node.rx_frames}}))
+    return 0
