@@ -54,6 +54,7 @@ def test_GIVEN_a_plan_THEN_the_host_sends_protected_DriveCmds_with_the_edge_and_
     )
     tx, rx = _pair()
     node = HostNode(tx, HostLogic(HostLimits(max_accel_mps2=5.0, max_decel_mps2=5.0, max_yaw_accel_rps2=5.0)))
+    node.firmware_up = lambda: True  # no firmware on this bus: the plan starts at once
     pi = PlanInput(plan)
     node.polls.append(pi)
     node.start()

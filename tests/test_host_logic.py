@@ -159,3 +159,22 @@ def test_GIVEN_a_stalled_cycle_THEN_the_next_step_is_at_most_MAX_STEP_S_of_ramp(
     v0 = lg.v_ref_mps
     lg.feed(1.0, 2.0, 0.0, True)
     assert lg.step(1.0).v_ref_mps - v0 == pytest.approx(lim.max_accel_mps2 * MAX_STEP_S)
+
+
+def test_GIVEN_a_balancing_firmware_adopted_THEN_nothing_is_sent_until_the_operator_enables():
+    lg = HostLogic()
+    lg.adopt()
+    assert not any(c.send for c in run(lg, 0.0, 1.0, (1.0, 0.0, True)))
+    lg.request_enable(1.0)
+    lg.confirm(1.1)
+    c = lg.step(1.1)
+    assert c.send and c.enable  # Enable 1 at once: no Enable 0 that would drop a balancing robot
+
+
+def test_GIVEN_a_balancing_firmware_adopted_WHEN_estop_THEN_it_is_sent():
+    lg = HostLogic()
+    lg.adopt()
+    lg.step(0.0)
+    lg.estop()
+    c = lg.step(T)
+    assert c.send and c.estop

@@ -50,9 +50,11 @@ KEYS = (
 
 
 class PlanInput:
-    """A plan, run on the host's clock from the first cycle: enables at once (running a plan is the
-    deliberate action), feeds each step, and stops feeding at the plan's end (an input loss:
-    references to zero). ``done`` is set once the plan has ended and the references are zero."""
+    """A plan, run on the host's clock from the firmware's start (:meth:`HostNode.firmware_up`:
+    READY or BALANCING heard; on the sync clock its first Sync): enables at once (running a plan
+    is the deliberate action), feeds each step, and stops feeding at the plan's end (an input
+    loss: references to zero). ``done`` is set once the plan has ended and the references are
+    zero. Before the firmware is up the host sends Enable 0 (the edge's first half)."""
 
     def __init__(self, plan: Plan) -> None:
         self.plan = plan
@@ -62,6 +64,8 @@ class PlanInput:
 
     def __call__(self, node, now_s: float) -> None:
         if self.t0 is None:
+            if not node.firmware_up():
+                return
             self.t0 = now_s
             with node.lock:
                 node.logic.enable_now()

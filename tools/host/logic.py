@@ -111,6 +111,7 @@ class HostCommand:
     fault_reset: bool
     v_ref_mps: float
     yaw_rate_ref_rps: float
+    send: bool = True  # False: this cycle sends nothing (adopting a balancing firmware)
 
 
 def _toward(x: float, target: float, up: float, down: float) -> float:
@@ -144,6 +145,7 @@ class HostLogic:
         "input_lost",
         "events",
         "now_s",
+        "adopting",
     )
 
     def __init__(self, limits: HostLimits | None = None) -> None:
@@ -162,6 +164,7 @@ class HostLogic:
         self.input_lost = True
         self.events: list[str] = []  # what happened, for the operator's view (newest last)
         self.now_s = 0.0
+        self.adopting = False
 
     # -- input and events ------------------------------------------------------------------
     def feed(self, now_s: float, speed_mps: float, yaw_rate_rps: float, deadman: bool) -> None:
@@ -176,8 +179,17 @@ class HostLogic:
         self.events.append(what)
         del self.events[:-20]
 
+    def adopt(self) -> None:
+        """A firmware already BALANCING when this host starts (an earlier host died; the firmware's
+        host timeout keeps it standing): send nothing, so its torque does not change, until the
+        operator enables (then Enable 1 at once: the firmware balances already, its edge was seen)
+        or E-stops."""
+        self.adopting = True
+        self._note("firmware balancing: waiting for the operator's enable")
+
     def estop(self) -> None:
         """E-stop: latched until :meth:`request_release` + :meth:`confirm`."""
+        self.adopting = False
         if not self.estopped:
             self._note("E-STOP latched")
         self.estopped = True
@@ -223,6 +235,9 @@ class HostLogic:
         if self.estopped:
             self._note("enable refused: E-stop latched")
             return
+        if self.adopting:
+            self.adopting = False
+            self.low_sent = True  # the firmware is balancing: it has seen its edge
         if not self.enabled:
             self.enabled = True
             self.reset_left = 0
@@ -240,6 +255,7 @@ class HostLogic:
         if self.estopped:
             self._note("reset refused: E-stop latched")
             return
+        self.adopting = False
         self.enabled = False
         self.reset_left = self.limits.reset_cycles
         self._note("fault reset")
@@ -256,6 +272,8 @@ class HostLogic:
             self._note(f"{self.pending} not confirmed in time")
             self.pending = ""
         self.input_lost = now_s - self.last_input_s > lim.input_timeout_s
+        if self.adopting:
+            return HostCommand(False, False, False, 0.0, 0.0, send=False)
         if self.estopped:
             self.v_ref_mps = self.yaw_rate_ref_rps = 0.0
             self.low_sent = True

@@ -49,6 +49,14 @@ HEARD_TIMEOUT_S = 0.5
 
 _LOG = logging.getLogger("twip.host")
 
+#: the frames the monitor reads (the view's), besides Sync on the sync clock
+VIEW_NAMES = ("FwStatus", "FwCounters", "TelemRef", "TelemTorque", *(f"Heartbeat_{n}" for n in HEARD_NODES))
+
+
+def read_names(clock: str) -> tuple:
+    """The messages the host reads: the view's, and Sync when the sync clock follows it."""
+    return (*VIEW_NAMES, "Sync") if clock == "sync" else VIEW_NAMES
+
 
 class HostNode:
     """DriveCmd + Heartbeat_HOST on ``bus`` from ``logic``; ``polls``: callables ``(node, now_s)``
@@ -100,6 +108,18 @@ class HostNode:
             return self.sync_t_s if self.sync_t_s is not None else 0.0
         return time.monotonic() - self.t0
 
+    def firmware_up(self) -> bool:
+        """The firmware runs: its Syncs (sync clock), or a fresh FwStatus READY or BALANCING (wall)."""
+        if self.clock == "sync":
+            return self.sync_t_s is not None
+        fw = self.fw
+        t = fw.get("status_t")
+        return (
+            t is not None
+            and time.monotonic() - t < HEARD_TIMEOUT_S
+            and fw.get("state") in (int(FwState.READY), int(FwState.BALANCING))
+        )
+
     # -- for the inputs ------------------------------------------------------------------
     def feed(self, speed_mps: float, yaw_rate_rps: float, deadman: bool) -> None:
         with self.lock:
@@ -136,9 +156,11 @@ class HostNode:
             p(self, now_s)
         with self.lock:
             cmd = self.logic.step(now_s)
+        self.last_cmd = cmd
+        if not cmd.send:
+            return cmd
         msg = self._drive.encode(self.mode, cmd.enable, cmd.estop, cmd.v_ref_mps, cmd.yaw_rate_ref_rps, cmd.fault_reset)
         self._send(msg)
-        self.last_cmd = cmd
         self.cycle_times.append(now_s)
         del self.cycle_times[:-3000]
         if self.on_sent is not None:
@@ -306,12 +328,22 @@ class HostNode:
         }
 
     # -- life ----------------------------------------------------------------------------
-    def start(self) -> None:
+    def start(self, listen_s: float = 0.3) -> None:
+        """Start the threads. First ``listen_s`` of listening: a firmware heard BALANCING is
+        adopted (:meth:`HostLogic.adopt`: nothing sent until the operator enables)."""
         sender = self._sender_sync if self.clock == "sync" else self._sender_wall
-        for fn, name in ((self._monitor, "host-monitor"), (sender, "host-sender")):
-            t = threading.Thread(target=fn, name=name, daemon=True)
-            t.start()
-            self._threads.append(t)
+        mon = threading.Thread(target=self._monitor, name="host-monitor", daemon=True)
+        mon.start()
+        self._threads.append(mon)
+        end = time.monotonic() + listen_s
+        while time.monotonic() < end and "state" not in self.fw:
+            time.sleep(0.01)
+        if self.fw.get("state") == int(FwState.BALANCING):
+            with self.lock:
+                self.logic.adopt()
+        t = threading.Thread(target=sender, name="host-sender", daemon=True)
+        t.start()
+        self._threads.append(t)
 
     def stop(self) -> None:
         """Stop the threads (the firmware's host timeout takes over when DriveCmd stops)."""

@@ -38,8 +38,24 @@ def _bus_kwargs(rf: Any) -> dict:
     return kw
 
 
+def open_host_bus(rf: Any, clock: str) -> Any:
+    """The robot file's bus as the host's node: its own frames and everything it does not read are
+    dropped in the kernel where the transport can (socketcan filters, udp_multicast BPF), so the
+    host's Python sees a few hundred frames a second, not the control loop's thousands."""
+    from hal.bus import open_node_bus
+    from hal.dbc import default_database
+
+    from .node import read_names
+
+    db = default_database()
+    ids = {m.name: m.frame_id for m in db.messages}
+    read = {ids[n] for n in read_names(clock)}
+    own = {ids["DriveCmd"], ids["Heartbeat_HOST"]}
+    return open_node_bus(None, own, ignore_ids=set(ids.values()) - read - own, read_ids=read, **_bus_kwargs(rf))
+
+
 def run_host(args) -> int:
-    from hal.bus import BusOpenError, open_bus
+    from hal.bus import BusOpenError
     from hal.plan import PlanError, check_limits
     from hal.plan import load as load_plan
     from hal.robotfile import RobotFileError, load
@@ -66,7 +82,7 @@ def run_host(args) -> int:
     elif kind in ("gamepad", "foxglove"):
         raise UsageError(f"--input {kind}: not built yet (docs/host.md); use keyboard or plan")
     try:
-        bus = open_bus(None, **_bus_kwargs(rf))
+        bus = open_host_bus(rf, args.clock)
     except BusOpenError as exc:
         raise UsageError(str(exc)) from None
     events: list[dict] = []
