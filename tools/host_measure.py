@@ -61,7 +61,8 @@ def decode(name: str, data: bytes) -> tuple:
 
 def deadman(run_dir: Path) -> dict:
     """From the first DriveCmd whose VelRef falls after its peak: truth distance and time to stop
-    (|v| < 0.02 m/s for good), the largest |pitch| after it, the firmware states seen."""
+    (|v| < 0.02 m/s for good), the largest |pitch| after it, the firmware states seen. Times are
+    the firmware's ticks (Sync_Tick x 2 ms: lockstep or real time alike)."""
     peak = 0.0
     release_t = None
     x_rel = v_rel = None
@@ -69,8 +70,11 @@ def deadman(run_dir: Path) -> dict:
     max_pitch = 0.0
     states = set()
     x = v = None
-    for t, i, d in frames(run_dir / "bus.log"):
-        if i == ID["TruthPose"]:
+    t = 0.0
+    for _tw, i, d in frames(run_dir / "bus.log"):
+        if i == ID["Sync"]:
+            t = decode("Sync", d)[0] * PERIOD_S  # sim time (a lockstep run is not real time)
+        elif i == ID["TruthPose"]:
             x, pitch = decode("TruthPose", d)[:2]
             if release_t is not None:
                 max_pitch = max(max_pitch, abs(pitch))

@@ -36,8 +36,9 @@ def format_view(s: dict) -> list[str]:
         f"pitch {_n(m['pitch_rad'] * 57.29577951308232 if m['pitch_rad'] is not None else None, '+6.2f')} deg  "
         f"torque R {_n(m['torque_r_nm'], '+6.2f')} L {_n(m['torque_l_nm'], '+6.2f')} N m",
         f"devices {nodes}",
-        f"loop overruns {_n(lp['overruns'], 'd')}  missed feedback {_n(lp['missed_fb'], 'd')}  "
-        f"E2E crc {_n(lp['crc_errors'], 'd')} seq {_n(lp['seq_errors'], 'd')}  host timeouts {_n(lp['timeouts'], 'd')}",
+        f"loop Overruns {_n(lp['overruns'], 'd')}  MissedFb {_n(lp['missed_fb'], 'd')}  "
+        f"E2E CrcErrors {_n(lp['crc_errors'], 'd')} SeqErrors {_n(lp['seq_errors'], 'd')} "
+        f"Timeouts {_n(lp['timeouts'], 'd')}",
         "last: " + (" | ".join(h["events"]) or "-"),
     ]
 
@@ -56,9 +57,14 @@ class TerminalView:
         self._t: threading.Thread | None = None
 
     def draw(self) -> None:
+        import shutil
+        import textwrap
+
+        cols = max(40, shutil.get_terminal_size((100, 24)).columns - 1)
         lines = format_view(self.node.snapshot())
         if self.footer:
-            lines.append(self.footer)
+            lines += textwrap.wrap(self.footer, cols)
+        lines = [ln[:cols] for ln in lines]  # one screen line each: the redraw moves up by their count
         out = ""
         if self._lines:
             out += f"\x1b[{self._lines}F"  # back to the view's first line
