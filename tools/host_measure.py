@@ -298,18 +298,27 @@ def kill_restart(out: Path) -> dict:
     h1.send_signal(signal.SIGKILL)
     h1.wait()
     time.sleep(6.0)
+    # a second host, the keyboard in a real terminal: it hears the firmware BALANCING and stays
+    # silent until the operator enables (E, y)
+    session = f"twiphost{os.getpid()}"
     t_h2 = time.time()
-    h2 = subprocess.Popen(
-        rig.host_argv("--input", "plan", str(_plan(out / "stand.toml", 0.0, 600.0)), "--no-view"),
-        cwd=ROOT,
-        stderr=open(out / "host2.stderr.log", "w"),  # noqa: SIM115
-    )
-    time.sleep(5.0)
-    h2.send_signal(signal.SIGTERM)
-    h2.wait()
+    cmd = " ".join(rig.host_argv("--input", "keyboard")) + f" 2>{out}/host2.stderr.log"
+    subprocess.run(["tmux", "new-session", "-d", "-s", session, "-x", "150", "-y", "20", cmd], check=True)
+    time.sleep(4.0)
+    t_enable = time.time()
+    subprocess.run(["tmux", "send-keys", "-t", session, "E"], check=True)
+    time.sleep(0.05)
+    subprocess.run(["tmux", "send-keys", "-t", session, "y"], check=True)
+    time.sleep(3.0)
+    subprocess.run(["tmux", "send-keys", "-t", session, "C-c"])
+    time.sleep(1.0)
+    subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True)
     rig.procs["fw"].send_signal(signal.SIGTERM)
     rig.stop()
-    return {"kill": kill_report(out / "bus.log", t_kill), "restart": restart_report(out / "bus.log", t_h2)}
+    return {
+        "kill": kill_report(out / "bus.log", t_kill),
+        "restart": restart_report(out / "bus.log", t_h2, t_enable),
+    }
 
 
 def kill_report(log: Path, t_kill: float) -> dict:
@@ -350,32 +359,40 @@ def kill_report(log: Path, t_kill: float) -> dict:
     }
 
 
-def restart_report(log: Path, t_start: float) -> dict:
-    """After the second host started (it stays silent: the firmware balances): DriveCmds sent,
-    the torque commands' largest step and the states, before and after."""
-    drives = 0
+def restart_report(log: Path, t_start: float, t_enable: float) -> dict:
+    """The second host, started at ``t_start``, enabled by the operator at ``t_enable``: the
+    DriveCmds it sent before the enable (none: it adopts the balancing firmware silently), the
+    first one after, the firmware's states, the torque commands' largest tick-to-tick step before
+    the second host, while it waited and after the enable."""
+    before_enable = 0
+    first_after = None
     states = set()
     prev = None
-    steps_before, steps_after = [], []
+    steps = {"before_start": [], "waiting": [], "after_enable": []}
     for t, i, d in frames(log):
         if t < t_start - 3.0:
             continue
         if i == ID["DriveCmd"] and t >= t_start:
-            drives += 1
+            if t < t_enable:
+                before_enable += 1
+            elif first_after is None:
+                c = decode("DriveCmd", d)
+                first_after = {"after_enable_s": round(t - t_enable, 3), "Enable": c[3], "EStop": c[4]}
         elif i == ID["FwStatus"] and t >= t_start:
             states.add(decode("FwStatus", d)[0])
         elif i == ID["MotorCmd_R"]:
             tq = decode("MotorCmd_R", d)[3]
             if prev is not None:
-                (steps_after if t >= t_start else steps_before).append(abs(tq - prev))
+                w = "before_start" if t < t_start else ("waiting" if t < t_enable else "after_enable")
+                steps[w].append(abs(tq - prev))
             prev = tq
     from hal.protocol import FwState
 
     return {
-        "drivecmds_from_second_host": drives,
+        "drivecmds_before_enable": before_enable,
+        "first_drivecmd_after_enable": first_after,
         "states_after_start": sorted(FwState(s).name for s in states),
-        "largest_torque_step_3s_before_nm": round(max(steps_before, default=0.0), 4),
-        "largest_torque_step_after_nm": round(max(steps_after, default=0.0), 4),
+        "largest_torque_step_nm": {k: round(max(v, default=0.0), 4) for k, v in steps.items()},
     }
 
 
