@@ -179,3 +179,97 @@ def test_GIVEN_bad_input_THEN_one_line_exit_2_and_nothing_sent(tmp_path, plan, a
     assert rc == 2, err
     assert len(err.splitlines()) == 1 and says in err, err
     assert heard == []
+
+
+def _fox(token):
+    """A HostNode on a virtual bus with the Foxglove input on loopback, any free port."""
+    pytest.importorskip("foxglove")
+    pytest.importorskip("websockets")
+    from tools.host.foxglove_input import INPUT_TIMEOUT_S, FoxgloveInput
+
+    tx, rx = _pair()
+    node = HostNode(
+        tx, HostLogic(HostLimits(max_accel_mps2=50.0, max_decel_mps2=50.0, input_timeout_s=INPUT_TIMEOUT_S))
+    )
+    fox = FoxgloveInput(node, "127.0.0.1", 0, token)
+    port = fox.start()
+    node.start()
+    return node, fox, tx, rx, f"ws://127.0.0.1:{port}"
+
+
+def _close(node, fox, tx, rx):
+    fox.stop()
+    node.stop()
+    tx.shutdown()
+    rx.shutdown()
+
+
+def test_GIVEN_foxglove_THEN_teleop_and_services_drive_through_the_host_logic_and_silence_is_an_input_loss():
+    import asyncio
+
+    from tools.host.wsclient import FoxgloveClient
+
+    node, fox, tx, rx, url = _fox(None)
+
+    async def session():
+        async with FoxgloveClient(url) as c:
+            assert {"/host/enable", "/host/confirm", "/host/estop", "/host/reset"} <= set(c.services)
+            await c.call("/host/enable")
+            a = await c.call("/host/confirm")
+            assert a["ok"] and a["host"]["enabled"]
+            await c.advertise()
+            for _ in range(15):  # the Teleop panel at 10 Hz, a button held
+                await c.twist(5.0, 0.4)  # asks for more than the limit
+                await asyncio.sleep(0.1)
+            return await c.call("/host/estop")
+
+    try:
+        driving = []
+        t = threading.Thread(target=lambda: driving.extend(_drives(_drain(rx, 1.3))))
+        t.start()
+        estop = asyncio.run(session())
+        t.join()
+        after = _drives(_drain(rx, 0.3))
+    finally:
+        _close(node, fox, tx, rx)
+    assert max(d[5] for d in driving) == pytest.approx(2.0, abs=1e-3)  # the [host] limit, not 5 m/s
+    assert estop["ok"] and estop["host"]["estop_latched"]
+    assert after[-1][4] == 1 and after[-1][3] == 0
+
+
+def test_GIVEN_a_token_WHEN_a_client_has_not_logged_in_THEN_it_gets_no_control_and_the_refusal_is_logged(caplog):
+    import asyncio
+
+    from tools.host.wsclient import FoxgloveClient
+
+    node, fox, tx, rx, url = _fox("s3cret")
+
+    async def session():
+        async with FoxgloveClient(url) as c:
+            refused = await c.call("/host/enable")
+            await c.advertise()
+            for _ in range(5):
+                await c.twist(1.0, 0.0)
+                await asyncio.sleep(0.05)
+            wrong = await c.call("/host/login", {"token": "guess"})
+            ok = await c.call("/host/login", {"token": "s3cret"})
+            await c.call("/host/estop")
+            return refused, wrong, ok
+
+    try:
+        with caplog.at_level("WARNING", logger="twip.host"):
+            refused, wrong, ok = asyncio.run(session())
+        frames = _drives(_drain(rx, 0.3))
+    finally:
+        _close(node, fox, tx, rx)
+    assert not refused["ok"] and not wrong["ok"] and ok["ok"]
+    assert fox.teleop_messages == 0 and not node.logic.enabled
+    assert {r["refused"] for r in fox.refusals} >= {"/host/enable", "teleop", "login with a wrong token"}
+    assert any("refused" in r.message for r in caplog.records)
+    assert frames[-1][4] == 1  # after the login, the E-stop was taken
+
+
+def test_GIVEN_a_network_bind_without_token_THEN_twip_host_refuses_in_one_line(tmp_path):
+    rc, err, heard = _host(tmp_path, "--input", "foxglove", "--foxglove-bind", "0.0.0.0")
+    assert rc == 2 and len(err.splitlines()) == 1 and "needs --token" in err, err
+    assert heard == []

@@ -34,8 +34,29 @@ def add_subparser(sub) -> None:
         nargs="+",
         default=["keyboard"],
         metavar="KIND",
-        help="keyboard (default: this terminal's keys), or plan FILE (a plan file of timed commands, "
-        "hal/plan.py); gamepad and foxglove are not built yet",
+        help="keyboard (default: this terminal's keys), foxglove (a Foxglove WebSocket server: the Teleop "
+        "panel on /cmd_vel, services /host/*), or plan FILE (a plan file of timed commands, hal/plan.py); "
+        "gamepad is not built yet",
+    )
+    f = p.add_argument_group("--input foxglove (docs/host.md)")
+    f.add_argument(
+        "--foxglove-bind",
+        default="127.0.0.1",
+        metavar="ADDR",
+        help="the address the server listens on (default 127.0.0.1: this computer only; another address needs --token)",
+    )
+    f.add_argument(
+        "--foxglove-port",
+        type=int,
+        default=8765,
+        metavar="PORT",
+        help="the server's TCP port (default 8765; 0: any free)",
+    )
+    f.add_argument(
+        "--token",
+        metavar="TOKEN",
+        help="the secret a client gives to /host/login before it gets control (default: TWIP_HOST_TOKEN from "
+        "the environment); required with a --foxglove-bind other than loopback",
     )
     p.add_argument(
         "--clock",

@@ -70,7 +70,12 @@ def run_host(args) -> int:
     except RobotFileError as exc:
         raise UsageError(str(exc)) from None
     rf = with_bus_options(rf, args)
-    limits = HostLimits.from_host_table(rf.host)
+    extra = {}
+    if kind == "foxglove":
+        from .foxglove_input import INPUT_TIMEOUT_S
+
+        extra["input_timeout_s"] = INPUT_TIMEOUT_S  # the Teleop panel at 10 Hz: a message every 0.1 s
+    limits = HostLimits.from_host_table(rf.host, **extra)
     # every check of the input before the bus is opened: a bad input sends nothing
     plan = None
     if kind == "plan":
@@ -79,8 +84,24 @@ def run_host(args) -> int:
             check_limits(plan, limits.max_speed_mps, limits.max_yaw_rate_rps, path)
         except PlanError as exc:
             raise UsageError(str(exc)) from None
-    elif kind in ("gamepad", "foxglove"):
-        raise UsageError(f"--input {kind}: not built yet (docs/host.md); use keyboard or plan")
+    elif kind == "gamepad":
+        raise UsageError("--input gamepad: not built yet (docs/host.md); use keyboard, foxglove or plan")
+    fox = None
+    if kind == "foxglove":
+        import os
+
+        from .foxglove_input import is_loopback
+
+        token = args.token or os.environ.get("TWIP_HOST_TOKEN") or None
+        if not is_loopback(args.foxglove_bind) and not token:
+            raise UsageError(
+                f"--foxglove-bind {args.foxglove_bind}: a server reachable from the network needs --token "
+                "(or TWIP_HOST_TOKEN); or keep 127.0.0.1 and forward the port over SSH (docs/deploy.md)"
+            )
+        try:
+            import foxglove  # noqa: F401 - the extra, before anything is opened
+        except ImportError as exc:
+            raise UsageError(f'--input foxglove needs foxglove-sdk ({exc.name}): pip install "twip[tools]"') from None
     try:
         bus = open_host_bus(rf, args.clock)
     except BusOpenError as exc:
@@ -106,6 +127,7 @@ def run_host(args) -> int:
         signal.signal(sig, on_signal)
     note("start", input=kind, clock=args.clock, limits=limits.__dict__)
     kb = plan_in = view = None
+    token = None
     try:
         if plan is not None:
             from .inputs import PlanInput
@@ -113,6 +135,14 @@ def run_host(args) -> int:
             plan_in = PlanInput(plan)
             node.polls.append(plan_in)
         node.start()
+        if kind == "foxglove":
+            from .foxglove_input import FoxgloveInput
+
+            fox = FoxgloveInput(node, args.foxglove_bind, args.foxglove_port, token)
+            port = fox.start()
+            url = f"ws://{args.foxglove_bind}:{port}"
+            print(json.dumps({"ready": {"ws": url, "port": port, "token": bool(token)}}), flush=True)
+            note("foxglove", ws=url, token=bool(token))
         if kind == "keyboard":
             from .inputs import KEYS, KeyboardInput
 
@@ -153,6 +183,12 @@ def run_host(args) -> int:
                 note("duration")
                 break
     finally:
+        if fox is not None:
+            fox.stop()
+            for r in fox.refusals:
+                note("refused", **{k: v for k, v in r.items() if k != "t"})
+            for t, svc in fox.calls:
+                note("service", service=svc, at=t)
         if view is not None:
             view.stop()
         node.stop()
