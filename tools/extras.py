@@ -29,6 +29,7 @@ OPTIONAL: dict[str, tuple[str, str, str]] = {
     "mujoco": ("mujoco", "mujoco", "sim"),
     "ray": ("ray", "ray", "ray"),
     "websockets": ("websockets", "websockets", "test"),
+    "evdev": ("evdev", "evdev", "host"),
 }
 
 

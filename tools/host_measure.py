@@ -276,6 +276,62 @@ def _med(xs: list):
 
 
 # --------------------------------------------------------------------------------------------------
+# E-stop latency, Foxglove through a WebSocket client
+
+
+def estop_foxglove(out: Path, presses: int) -> dict:
+    import asyncio
+
+    from tools.host.wsclient import FoxgloveClient
+
+    rig = Rig(out, ticks=int((presses * 3.0 + 20) / PERIOD_S))
+    rig.start()
+    host = subprocess.Popen(
+        rig.host_argv(
+            "--input", "foxglove", "--foxglove-port", "0", "--no-view", "--event-log", str(out / "host.events.jsonl")
+        ),
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=open(out / "host.stderr.log", "w"),  # noqa: SIM115
+        text=True,
+    )
+    url = json.loads(host.stdout.readline())["ready"]["ws"]
+    sent: list[float] = []
+
+    async def session():
+        async with FoxgloveClient(url) as c:
+            await asyncio.sleep(6.0)  # the firmware's devices wait, READY
+            await c.call("/host/enable")
+            await c.call("/host/confirm")
+            await asyncio.sleep(2.0)
+            for _ in range(presses):
+                sent.append(time.time())
+                await c.call("/host/estop")
+                await asyncio.sleep(0.06)
+                await c.call("/host/release")
+                await c.call("/host/confirm")
+                await asyncio.sleep(0.05)
+                await c.call("/host/enable")
+                await c.call("/host/confirm")
+                await asyncio.sleep(2.5)
+
+    try:
+        asyncio.run(session())
+    finally:
+        host.send_signal(signal.SIGTERM)
+        host.wait(timeout=10)
+        rig.procs["fw"].send_signal(signal.SIGTERM)
+        rig.stop()
+    pairs = _torque_zero_after(out / "bus.log", sent)
+    lat = sorted((z - t) / PERIOD_S for t, z in pairs)
+    return {
+        "presses": presses,
+        "measured": len(lat),
+        "from_service_call_ticks": {"median": _med(lat), "max": max(lat) if lat else None},
+    }
+
+
+# --------------------------------------------------------------------------------------------------
 # SIGKILL of the host, restart
 
 
@@ -457,6 +513,9 @@ def main(argv=None) -> int:
     s = sub.add_parser("estop-keyboard", help="E-stop latency through a real terminal (tmux send-keys)")
     s.add_argument("out", type=Path, help="output directory")
     s.add_argument("--presses", type=int, default=20, help="E-stop presses (default 20)")
+    s = sub.add_parser("estop-foxglove", help="E-stop latency through a Foxglove WebSocket client")
+    s.add_argument("out", type=Path, help="output directory")
+    s.add_argument("--presses", type=int, default=20, help="E-stop presses (default 20)")
     s = sub.add_parser("kill", help="SIGKILL of twip host while driving, then a second host started")
     s.add_argument("out", type=Path, help="output directory")
     s = sub.add_parser("drive", help="a long real-time plan drive: E2E counters, DriveCmd jitter")
@@ -469,6 +528,8 @@ def main(argv=None) -> int:
         r = deadman(a.run_dir)
     elif a.what == "estop-keyboard":
         r = estop_keyboard(a.out, a.presses)
+    elif a.what == "estop-foxglove":
+        r = estop_foxglove(a.out, a.presses)
     elif a.what == "kill":
         r = kill_restart(a.out)
     elif a.what == "drive":

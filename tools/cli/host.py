@@ -35,8 +35,24 @@ def add_subparser(sub) -> None:
         default=["keyboard"],
         metavar="KIND",
         help="keyboard (default: this terminal's keys), foxglove (a Foxglove WebSocket server: the Teleop "
-        "panel on /cmd_vel, services /host/*), or plan FILE (a plan file of timed commands, hal/plan.py); "
-        "gamepad is not built yet",
+        "panel on /cmd_vel, services /host/*), gamepad (a pad through evdev), or plan FILE (a plan file of "
+        "timed commands, hal/plan.py)",
+    )
+    g = p.add_argument_group("--input gamepad (docs/host.md)")
+    g.add_argument(
+        "--mapping",
+        metavar="NAME|FILE",
+        help="the pad's mapping: xbox, dualshock, 8bitdo (tools/host/pads/) or a mapping file "
+        "(default: the one whose names match the pad's, else xbox)",
+    )
+    g.add_argument(
+        "--pad", metavar="DEVICE", help="the pad's event device, e.g. /dev/input/event5 (default: the first pad)"
+    )
+    g.add_argument(
+        "--list",
+        action="store_true",
+        help="list the pads connected with their axes and buttons, then print their events live (to make a "
+        "mapping; Ctrl-C ends, or --duration)",
     )
     f = p.add_argument_group("--input foxglove (docs/host.md)")
     f.add_argument(

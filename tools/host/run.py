@@ -84,8 +84,20 @@ def run_host(args) -> int:
             check_limits(plan, limits.max_speed_mps, limits.max_yaw_rate_rps, path)
         except PlanError as exc:
             raise UsageError(str(exc)) from None
-    elif kind == "gamepad":
-        raise UsageError("--input gamepad: not built yet (docs/host.md); use keyboard, foxglove or plan")
+    pad = mapping = None
+    if kind == "gamepad":
+        try:
+            from . import gamepad as gp
+        except ImportError as exc:
+            raise UsageError(f'--input gamepad needs evdev ({exc.name}): pip install "twip[host]"') from None
+        try:
+            if args.list:
+                return gp.list_pads(args.duration)
+            pad, mapping = gp.choose(gp.find_pads() if args.pad is None else [], args.mapping, args.pad)
+        except gp.MappingError as exc:
+            raise UsageError(str(exc)) from None
+    elif args.list:
+        raise UsageError("--list: with --input gamepad (the pads connected, their axes and buttons)")
     fox = None
     if kind == "foxglove":
         import os
@@ -126,7 +138,8 @@ def run_host(args) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, on_signal)
     note("start", input=kind, clock=args.clock, limits=limits.__dict__)
-    kb = plan_in = view = None
+    kb = plan_in = view = gpi = None
+    pad_gone = False
     token = None
     try:
         if plan is not None:
@@ -143,6 +156,26 @@ def run_host(args) -> int:
             url = f"ws://{args.foxglove_bind}:{port}"
             print(json.dumps({"ready": {"ws": url, "port": port, "token": bool(token)}}), flush=True)
             note("foxglove", ws=url, token=bool(token))
+        if pad is not None:
+            from .gamepad import GamepadInput
+
+            gpi = GamepadInput(node, pad, mapping, limits.max_speed_mps, limits.max_yaw_rate_rps)
+            orig = node.act
+
+            def pad_act(what: str) -> None:
+                note("button", action=what)
+                orig(what)
+
+            node.act = pad_act  # type: ignore[method-assign]
+            threading.Thread(target=gpi.run, name="host-gamepad", daemon=True).start()
+            note("gamepad", pad=pad.name, path=pad.path, mapping=mapping.name)
+            if not args.no_view:
+                from .view import TerminalView
+
+                view = TerminalView(
+                    node, stream=sys.stderr, footer=f"pad {pad.name} ({pad.path}), mapping {mapping.name}"
+                )
+                view.start()
         if kind == "keyboard":
             from .inputs import KEYS, KeyboardInput
 
@@ -161,7 +194,7 @@ def run_host(args) -> int:
 
                 view = TerminalView(node, footer="keys: " + KEYS)
                 view.start()
-        elif not args.no_view:
+        elif not args.no_view and view is None:
             from .view import TerminalView
 
             view = TerminalView(node, stream=sys.stderr)
@@ -170,6 +203,9 @@ def run_host(args) -> int:
             if plan_in is not None and plan_in.done.is_set():
                 note("plan ended")
                 break
+            if gpi is not None and gpi.closed.is_set() and not pad_gone:
+                pad_gone = True
+                note("gamepad gone")  # an input loss: the references ramp to zero, the host goes on
             if kb is not None and kb.quit.is_set():
                 note("quit")
                 break
