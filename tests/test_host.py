@@ -273,3 +273,27 @@ def test_GIVEN_a_network_bind_without_token_THEN_twip_host_refuses_in_one_line(t
     rc, err, heard = _host(tmp_path, "--input", "foxglove", "--foxglove-bind", "0.0.0.0")
     assert rc == 2 and len(err.splitlines()) == 1 and "needs --token" in err, err
     assert heard == []
+
+
+@pytest.mark.full
+@pytest.mark.slow
+@pytest.mark.bus
+def test_twip_host_replaying_ramp_climb_in_lockstep_gives_the_commanders_climb_rmse_within_1_percent(tmp_path):
+    """twip host --input plan (sync clock) against twip-sim --host external: the climb's velocity
+    RMSE against the scenario's own commander, same world, same seed (measured: -0.43 %)."""
+    from sim_bus.scenarios import build
+    from tools import metrics as M
+    from tools.busrun import run_over_bus
+
+    plan = tmp_path / "climb.toml"
+    plan.write_text("[plan]\nduration_s = 22.0\n[[step]]\nt_s = 0.0\nspeed_mps = 1.5\n")
+    sc = build("ramp-climb")
+    base, _ = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "base")
+    ext, info = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "ext", plan=str(plan), host="external")
+    from hal.plan import load
+    from sim_bus.scenarios import with_plan
+
+    m0 = M.compute(base, sc)["velocity_rmse_mps"]
+    m1 = M.compute(ext, with_plan(sc, load(plan)))["velocity_rmse_mps"]
+    assert info["status"]["e2e"]["host"]["rejected"] == 0
+    assert abs(m1 / m0 - 1.0) <= 0.01, (m0, m1)
