@@ -297,3 +297,24 @@ def test_twip_host_replaying_ramp_climb_in_lockstep_gives_the_commanders_climb_r
     m1 = M.compute(ext, with_plan(sc, load(plan)))["velocity_rmse_mps"]
     assert info["status"]["e2e"]["host"]["rejected"] == 0
     assert abs(m1 / m0 - 1.0) <= 0.01, (m0, m1)
+
+
+def test_twip_compare_drives_a_plan_instead_of_the_scenarios_commands(tmp_path):
+    import json as _json
+
+    from tools.cli import main
+
+    plan = tmp_path / "p.toml"
+    plan.write_text("[plan]\nname = 'short'\nduration_s = 2.0\n[[step]]\nt_s = 0.0\nspeed_mps = 0.4\n")
+    out = tmp_path / "out.json"
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(
+            ["compare", "flat-accel", "--plan", str(plan), "--bus", "inprocess", "--controllers", "pid", "--json"]
+        )
+    out.write_text(buf.getvalue())
+    res = _json.loads(buf.getvalue())
+    assert rc == 0 and res["scenario"] == "flat-accel+plan:short", res.get("scenario")

@@ -40,6 +40,12 @@ def add_subparser(sub) -> None:
     add_scenario_options(p)
     add_world_arg(p)
     p.add_argument("--controllers", default=",".join(MODES), help="comma-separated subset of " + ",".join(MODES))
+    p.add_argument(
+        "--plan",
+        metavar="FILE",
+        help="drive a plan file (hal/plan.py, docs/host.md) instead of the scenario's commands (the scenario's "
+        "world stays; the simulator's commander plays it)",
+    )
     p.add_argument("--plot", metavar="DIR", help="write the scenario's figure (PNG) into DIR")
     add_transport_arg(
         p,
@@ -189,6 +195,16 @@ def _do_compare(args) -> int:
         seed=args.seed,
     )
     check_world(args.world, sc)
+    base_sc = sc
+    if args.plan:
+        from hal.plan import PlanError
+        from hal.plan import load as load_plan
+        from sim_bus.scenarios import with_plan
+
+        try:
+            sc = with_plan(sc, load_plan(args.plan))
+        except PlanError as e:
+            raise UsageError(str(e)) from None
     runs_dir = args.runs or (os.path.join(args.plot, "runs") if args.plot else "runs")
     from hal.drives import DRIVE_DESTS, configs_from_args
 
@@ -218,9 +234,13 @@ def _do_compare(args) -> int:
     if args.mcap and len(configs) > 1:
         raise UsageError("--mcap: with one --config at a time")
     if len(configs) > 1:
+        if args.plan:
+            raise UsageError("--plan: with one --config at a time")
         return _compare_sets(args, sc, sets, runs_dir, timing)
     runner = make_runner(args.bus, runs_dir, drives, args.imu, checked, timing, args.world)
     robot = None if checked is None else checked.fw.robot
+    if args.plan and isinstance(runner, BusRunner):
+        runner.plan, runner.base_sc = args.plan, base_sc
     if args.mcap:
         if not isinstance(runner, BusRunner):
             raise UsageError("--mcap: the MCAP is written from a run's bus log: choose --bus udp or socketcan")
