@@ -318,3 +318,12 @@ def test_twip_compare_drives_a_plan_instead_of_the_scenarios_commands(tmp_path):
     out.write_text(buf.getvalue())
     res = _json.loads(buf.getvalue())
     assert rc == 0 and res["scenario"] == "flat-accel+plan:short", res.get("scenario")
+
+
+def test_the_checked_in_host_layout_is_what_host_layout_builds():
+    import json as _json
+
+    pytest.importorskip("foxglove")
+    from tools.host.foxglove_input import host_layout
+
+    assert _json.loads((ROOT / "docs" / "foxglove-host-layout.json").read_text()) == host_layout()

@@ -185,3 +185,50 @@ class FoxgloveInput:
         if self._server is not None:
             self._server.stop()
             self._server = None
+
+
+def host_layout() -> dict:
+    """The Foxglove layout for twip host's server (docs/foxglove-host-layout.json): the Teleop panel
+    on /cmd_vel at 10 Hz, a button per service (the E-stop red), /host/status."""
+    import foxglove.layouts as fl
+
+    def b(field: str, value: float):
+        return fl.TeleopButton(field=field, value=value)
+
+    teleop = fl.TeleopPanel(
+        title="drive (hold a button)",
+        config=fl.TeleopConfig(
+            topic=TELEOP_TOPIC,
+            publish_rate=10.0,
+            up_button=b("linear-x", 0.5),
+            down_button=b("linear-x", -0.5),
+            left_button=b("angular-z", 0.5),
+            right_button=b("angular-z", -0.5),
+            stop_button=b("linear-x", 0.0),
+            auto_send_stop_on_release=True,
+        ),
+    )
+
+    def call(service: str, text: str, color: str | None = None):
+        return fl.ServiceCallPanel(
+            title=text,
+            config=fl.ServiceCallConfig(
+                service_name=f"/host/{service}", request_payload="{}", button_text=text, button_color=color
+            ),
+        )
+
+    buttons = [
+        call("estop", "E-STOP", "#d32f2f"),
+        call("enable", "enable (then confirm)"),
+        call("confirm", "confirm"),
+        call("release", "release E-stop (then confirm)"),
+        call("reset", "fault reset"),
+        call("disable", "disable"),
+    ]
+    status = fl.RawMessagesPanel(title="host status", config=fl.RawMessagesConfig(topic_path=STATUS_TOPIC))
+
+    def split(direction, *items):
+        return fl.SplitContainer(direction=direction, items=[fl.SplitItem(content=x) for x in items])
+
+    content = split("row", split("column", teleop, *buttons), status)
+    return json.loads(fl.Layout(content=content).to_json())
