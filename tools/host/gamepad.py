@@ -258,6 +258,8 @@ class GamepadInput:
             try:
                 r, _, _ = select.select([self.pad.fd], [], [], 0.02)
                 events = list(self.pad.read()) if r else []
+            except BlockingIOError:  # readable, yet nothing to read: not a loss
+                events = []
             except (OSError, ValueError):  # ENODEV: unplugged (ValueError: its fd closed)
                 self.closed.set()
                 return
