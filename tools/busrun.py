@@ -477,13 +477,16 @@ def run_over_bus(
         info["missing"] = {k: v for k, v in getattr(rec, "missing", {}).items() if v}
         if 0 < rec.n < done:
             info["missing"]["ticks"] = done - rec.n
+    if "host" in procs:
+        info["host"] = last_json(procs["host"].stdout, "host")  # frames sent (DriveCmd + heartbeat)
     # the record against the nodes' own transmit counters (and the ticks, without faults)
     faults = "--fault" in sim_args
     comp = check_record(logger, procs, rec, faults=faults, foreign_ids=foreign_ids)
     if host_argv is not None and "DriveCmd" in comp.tick_gaps:
         # an external host's DriveCmd runs on its own clock (lockstep: a thread following the
         # Syncs), not in the simulator's answer: a late cycle is its jitter, not a lost frame.
-        # Its frames are all counted (foreign, against its own counter) and kept in the info
+        # Its frames are counted as foreign (the record's check covers twip-sim's and twip-fw's
+        # counters); the gaps are kept in the info, and the host's own count (info["host"])
         info["host_drive_gaps"] = comp.tick_gaps.pop("DriveCmd")
         bad = bool(comp.lost or comp.extra or comp.kernel_drops or comp.tick_gaps)
         comp.complete = False if bad else (None if comp.unverified else True)
