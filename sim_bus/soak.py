@@ -90,9 +90,7 @@ class SoakHost(ScenarioNode):
                 if self.reset_left == 0:
                     self._next_drive_s = -math.inf  # Enable 1 on the next answer
                     self._sent_v = math.nan
-            msg = self._drive.encode(0, 0, self.mode, 0, 0, 0.0, 0.0, reset)
-            self._drive_tx.protect(msg.data)
-            send(msg)
+            send(self._drive.encode(self.mode, False, False, 0.0, 0.0, bool(reset)))  # Enable 0
             return
         super().send_drive(send, t_s, always)
 
