@@ -289,10 +289,10 @@ def test_twip_host_replaying_ramp_climb_in_lockstep_gives_the_commanders_climb_r
     plan.write_text("[plan]\nduration_s = 22.0\n[[step]]\nt_s = 0.0\nspeed_mps = 1.5\n")
     sc = build("ramp-climb")
     base, _ = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "base")
-    ext, info = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "ext", plan=str(plan), host="external")
     from hal.plan import load
     from sim_bus.scenarios import with_plan
 
+    ext, info = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "ext", plan=load(plan), host="external")
     m0 = M.compute(base, sc)["velocity_rmse_mps"]
     m1 = M.compute(ext, with_plan(sc, load(plan)))["velocity_rmse_mps"]
     assert info["status"]["e2e"]["host"]["rejected"] == 0

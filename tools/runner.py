@@ -51,9 +51,9 @@ class BusRunner:
         self.out_dirs: list[str] = []  # every run's folder, in order (listed at the end)
         self.mcap = False  # also write each run's MCAP (twip export) into its run directory
         self.mcaps: list[str] = []
-        #: a plan file driving the runs (twip-sim --plan), and the scenario it was applied to (the
-        #: simulator rebuilds that one by name)
-        self.plan: str | None = None
+        #: a plan (hal.plan.Plan) driving the runs (twip-sim --plan), and the scenario it was applied
+        #: to (the simulator rebuilds that one by name)
+        self.plan = None
         self.base_sc = None
 
     def __call__(self, sc, mode):
@@ -62,7 +62,7 @@ class BusRunner:
         out_dir = default_out_dir(sc.name, mode, self.runs_dir)
         self.out_dirs.append(str(out_dir))
         rec, info = run_over_bus(
-            self.base_sc if self.plan else sc,
+            self.base_sc if self.plan is not None else sc,
             mode,
             bus=self.bus,
             out_dir=out_dir,

@@ -202,7 +202,8 @@ def _do_compare(args) -> int:
         from sim_bus.scenarios import with_plan
 
         try:
-            sc = with_plan(sc, load_plan(args.plan))
+            plan = load_plan(args.plan)
+            sc = with_plan(sc, plan)
         except PlanError as e:
             raise UsageError(str(e)) from None
     runs_dir = args.runs or (os.path.join(args.plot, "runs") if args.plot else "runs")
@@ -240,7 +241,7 @@ def _do_compare(args) -> int:
     runner = make_runner(args.bus, runs_dir, drives, args.imu, checked, timing, args.world)
     robot = None if checked is None else checked.fw.robot
     if args.plan and isinstance(runner, BusRunner):
-        runner.plan, runner.base_sc = args.plan, base_sc
+        runner.plan, runner.base_sc = plan, base_sc
     if args.mcap:
         if not isinstance(runner, BusRunner):
             raise UsageError("--mcap: the MCAP is written from a run's bus log: choose --bus udp or socketcan")
