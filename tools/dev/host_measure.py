@@ -1,14 +1,14 @@
 """Measurements of twip host against the simulator (docs/host.md), read from the bus log.
 
-``python -m tools.host_measure deadman RUN_DIR``: a run of ``twip run ... --plan FILE --host
+``python -m tools.dev.host_measure deadman RUN_DIR``: a run of ``twip run ... --plan FILE --host
 external`` whose plan releases the dead-man: distance and time to stop, pitch, states.
-``python -m tools.host_measure estop-keyboard OUT_DIR [--presses 20]``: twip-sim, twip-fw (real
+``python -m tools.dev.host_measure estop-keyboard OUT_DIR [--presses 20]``: twip-sim, twip-fw (real
 time) and twip host --input keyboard in a tmux session, E-stops typed with ``tmux send-keys``;
 latency from each key to the first zero-torque MotorCmd, in ticks.
-``python -m tools.host_measure kill OUT_DIR``: SIGKILL of twip host while it drives a plan at
+``python -m tools.dev.host_measure kill OUT_DIR``: SIGKILL of twip host while it drives a plan at
 1.5 m/s, then a second twip host started while the firmware runs (no torque change until it
 enables).
-``python -m tools.host_measure drive OUT_DIR --minutes 10``: a real-time plan drive; the
+``python -m tools.dev.host_measure drive OUT_DIR --minutes 10``: a real-time plan drive; the
 firmware's E2E counters of the host's frames and the DriveCmd cycle's jitter from the recorder's
 timestamps.
 
@@ -506,7 +506,7 @@ def jitter(log: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.host_measure", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m tools.dev.host_measure", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="what", required=True)
     s = sub.add_parser("deadman", help="dead-man release figures of a twip run directory")
     s.add_argument("run_dir", type=Path, help="the run directory (its bus.log)")
