@@ -662,3 +662,33 @@ def test_the_friction_limit_table_and_figure(tmp_path):
     spec = C.parse_spec("[campaign]\nworld = 'mujoco'\n[vary]\nfriction = 0.5\n", "f.toml")
     p = C.friction_slope_figure(rows, ["pid"], spec, tmp_path / "f.png")
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_small_wheel_spec_draws_the_sign_that_hurts():
+    sw = C.load_spec(REPO / "campaigns" / "frontier-small-wheel.toml")
+    assert sw.dist("model_error_r_wheel_pct") == C.Dist("uniform", (-20.0, 0.0))
+    assert sw.dist("model_error_l_com_pct") == C.Dist("uniform", (0.0, 20.0))
+    case = C.draw_case(sw, 3)
+    assert -20.0 <= case["model_error_r_wheel_pct"] <= 0.0 <= case["model_error_l_com_pct"] <= 20.0
+
+
+def test_the_report_gives_success_per_model_error_bin_beside_the_slope_bins():
+    spec = C.parse_spec(
+        "[campaign]\nruns = 4\n[vary]\nslope_deg = { uniform = [0.0, 4.0] }\n"
+        "model_error_r_wheel_pct = { uniform = [-20.0, 20.0] }\n[frontier]\nbin_deg = 2.0\n"
+    )
+    rows = []
+    for c in ("pid", "ndob-pitchref"):
+        for i, (slope, err) in enumerate([(1.0, -15.0), (1.5, -12.0), (3.0, 5.0), (3.5, 15.0)]):
+            ok = c == "pid" or err > -10.0  # the proposed one fails where the wheel is smaller
+            row = _row(c, slope, ok)
+            row.update(index=i, model_error_r_wheel_pct=err, max_model_error_pct=abs(err), payload_kg=0.0)
+            row.update(velocity_rmse_mps=0.1, rerun="")
+            rows.append(row)
+    sb = C.success_by_bin(rows, ["pid", "ndob-pitchref"], spec)
+    assert list(sb) == ["slope_deg", "model_error_r_wheel_pct"]  # the keys the spec varies, slope first
+    wheel = {b["bin"][0]: (b["success"], b["runs"]) for b in sb["model_error_r_wheel_pct"]["ndob-pitchref"]}
+    assert wheel == {-20.0: (2 - 2, 2), -10.0: (0, 0), 0.0: (1, 1), 10.0: (1, 1)}
+    assert {b["bin"][0]: b["success"] for b in sb["slope_deg"]["ndob-pitchref"]} == {0.0: 0, 2.0: 2}
+    text = C.format_bins(sb)
+    assert "wheel radius error, %" in text and "-20..-10" in text and "0/2" in text

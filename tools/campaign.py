@@ -911,25 +911,76 @@ def worst_runs(rows: list[dict], spec: Spec, n: int = 10) -> list[dict]:
 
 def slope_bins(rows: list[dict], controllers, bin_deg: float) -> dict:
     """controller -> [(lo, hi, runs, successes)] over the slopes' bins of width bin_deg."""
-    slopes = [r["slope_deg"] for r in rows if r["slope_deg"] is not None]
-    if not slopes:
+    return value_bins(rows, controllers, "slope_deg", bin_deg)
+
+
+#: the model-error bins of the report's success tables, in %
+ERROR_BIN_PCT = 10.0
+#: the report's success-per-bin tables: the key, its bin width, its label (the slope's bin is the frontier's)
+BIN_LABELS = {
+    "slope_deg": "slope, deg",
+    "model_error_m_body_pct": "body mass error, %",
+    "model_error_l_com_pct": "COM height error, %",
+    "model_error_i2_pct": "pitch inertia error, %",
+    "model_error_r_wheel_pct": "wheel radius error, %",
+}
+
+
+def value_bins(rows: list[dict], controllers, key: str, width: float) -> dict:
+    """controller -> [(lo, hi, runs, successes)] over the bins of width ``width`` of ``key``'s
+    values (a bin is [lo, hi); the edges are multiples of the width, from the smallest value's bin
+    to the largest's)."""
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    if not vals:
         return {}
-    lo = math.floor(min(slopes) / bin_deg) * bin_deg
-    hi = max(slopes)
+    lo = math.floor(min(vals) / width) * width
+    hi = max(vals)
     edges = []
     b = lo
     while b <= hi + 1e-12:
         edges.append(b)
-        b = round(b + bin_deg, 9)
+        b = round(b + width, 9)
     out = {}
     for c in controllers:
-        rs = [r for r in rows if r["controller"] == c and r["slope_deg"] is not None]
+        rs = [r for r in rows if r["controller"] == c and r.get(key) is not None]
         bins = []
         for e in edges:
-            inside = [r for r in rs if e <= r["slope_deg"] < e + bin_deg]
-            bins.append((e, round(e + bin_deg, 9), len(inside), sum(1 for r in inside if r["success"])))
+            inside = [r for r in rs if e <= r[key] < e + width]
+            bins.append((e, round(e + width, 9), len(inside), sum(1 for r in inside if r["success"])))
         out[c] = bins
     return out
+
+
+def success_by_bin(rows: list[dict], controllers, spec: Spec) -> dict:
+    """key -> controller -> [{"bin": [lo, hi], "runs", "success"}], for the slope (the frontier's
+    bins) and each model-error key the spec varies (bins of ERROR_BIN_PCT): where each controller
+    fails, against the terrain and against the robot."""
+    keys = [("slope_deg", spec.frontier.bin_deg)] if spec.dist("slope_deg") else []
+    keys += [(k, ERROR_BIN_PCT) for k in MODEL_ERROR_KEYS if spec.dist(k) is not None]
+    out = {}
+    for key, width in keys:
+        by = value_bins(rows, controllers, key, width)
+        if by:
+            out[key] = {
+                c: [{"bin": [lo, hi], "runs": n, "success": ok} for lo, hi, n, ok in bins] for c, bins in by.items()
+            }
+    return out
+
+
+def format_bins(sb: dict) -> str:
+    """The success-per-bin tables: one per key, a row per controller, a column per bin ("ok/runs")."""
+    from .legend import controller_name
+
+    out = []
+    for key, by in sb.items():
+        cols = next(iter(by.values()))
+        head = [BIN_LABELS.get(key, key)] + [f"{b['bin'][0]:g}..{b['bin'][1]:g}" for b in cols]
+        body = [
+            [controller_name(c)] + [f"{b['success']}/{b['runs']}" if b["runs"] else "-" for b in bins]
+            for c, bins in by.items()
+        ]
+        out.append(_table(head, body))
+    return "\n\n".join(out)
 
 
 def frontier(rows: list[dict], controllers, fr: Frontier) -> list[dict]:
@@ -1124,6 +1175,10 @@ def format_report(rep: dict) -> str:
                 f"(too few runs: a bin with fewer than {p['min_runs']} runs ends the frontier, however they went; "
                 "more --runs move it on)"
             )
+    if rep.get("success_by_bin"):
+        out.append("\nsuccessful runs of the runs in each bin, per controller: against the slope and against each model error")
+        out.append("(model error: the true robot against the controller's model, %; a bin is [lo, hi))")
+        out.append(format_bins(rep["success_by_bin"]))
     out.append("\nten worst runs (fallen first, then never recovered, then the largest v RMSE):")
     body = [
         [
@@ -1198,6 +1253,7 @@ def report(rows: list[dict], spec: Spec, out_dir=None, plots: bool = True) -> di
             "min_runs": spec.frontier.min_runs,
         },
         "frontier": frontier(rows, ctrls, spec.frontier) if spec.dist("slope_deg") else [],
+        "success_by_bin": success_by_bin(rows, ctrls, spec),
         "worst": worst_runs(rows, spec),
     }
     if any(friction_margin(r) is not None for r in rows):  # the MuJoCo world's friction varies
