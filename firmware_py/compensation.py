@@ -9,6 +9,8 @@ cancels D is u = u_nom - (its preimage of D^):
   input, B~ = [[1/r, 1/r, 0], [-1, -1, 1], [d/(2r), -d/(2r), 0]] is square, and
   -B~^-1 D^ = -[r d1/2 + r d3/d,  r d1/2 - r d3/d,  r d1 + d2]: two wheel torques and a gravity
   moment mB g l sin(theta_ref) = -(r d1 + d2), i.e. the real-time pitch reference of Eq. 12.
+  With ``pitch_row_tau_s`` > 0 the d2^ of that reference is low-passed first (docs/model.md 7.6:
+  d2^ is the pitch row's own model error, in the balance loop's band; its static value is kept).
   Worked check (docs/model.md): an uphill 10 deg ramp gives d1 = -Mt g sin(alpha) = -37.48 N, so
   +2.38 N m per wheel and theta_ref = +10.59 deg, Eq. 3's equilibrium.
 """
@@ -63,9 +65,18 @@ class ModulatedCompensation:
         "theta_ref_target",
         "theta_ref",
         "clamp_count",
+        "d2_gain",
+        "d2_slow",
     )
 
-    def __init__(self, robot: RobotParams, theta_ref_limit_rad: float, rate_limit_rps: float, dt_s: float) -> None:
+    def __init__(
+        self,
+        robot: RobotParams,
+        theta_ref_limit_rad: float,
+        rate_limit_rps: float,
+        dt_s: float,
+        pitch_row_tau_s: float = 0.0,
+    ) -> None:
         self.r = robot.r_wheel_m
         self.half_r = 0.5 * robot.r_wheel_m
         self.r_over_d = robot.r_wheel_m / robot.d_track_m
@@ -73,9 +84,14 @@ class ModulatedCompensation:
         self.sin_max = math.sin(theta_ref_limit_rad)
         self.limiter = RateLimiter(rate_limit_rps, dt_s)
         self.clamp_count = 0
+        #: the pitch row's estimate d2^ enters the lean reference through a first-order low-pass of
+        #: time constant pitch_row_tau_s (docs/model.md 7.6): per tick d2s += d2_gain (d2^ - d2s),
+        #: d2_gain = 1 - exp(-dt / tau); 0 (tau = 0): unfiltered, Eq. 12 as the paper states it
+        self.d2_gain = 1.0 - math.exp(-dt_s / pitch_row_tau_s) if pitch_row_tau_s > 0.0 else 0.0
         self.reset()
 
     def reset(self) -> None:
+        self.d2_slow = 0.0
         self.tau_r = self.tau_l = 0.0
         self.theta_ref_target = 0.0
         self.theta_ref = 0.0
@@ -87,6 +103,10 @@ class ModulatedCompensation:
         b = self.r_over_d * d3
         self.tau_r = -(a + b)
         self.tau_l = -(a - b)
+        k = self.d2_gain
+        if k > 0.0:
+            d2 = self.d2_slow + k * (d2 - self.d2_slow)
+            self.d2_slow = d2
         arg = -(self.r * d1 + d2) * self.inv_mbgl
         sm = self.sin_max
         if arg > sm:

@@ -84,7 +84,13 @@ class Controller:
         else:
             self.observer = FilteredNdob(self.model, params.observer_bandwidth_radps, params.accel_cutoff_hz, dt)
         self.conventional = ConventionalCompensation(robot)
-        self.modulated = ModulatedCompensation(robot, params.theta_ref_limit_rad, params.theta_ref_rate_limit_rps, dt)
+        self.modulated = ModulatedCompensation(
+            robot,
+            params.theta_ref_limit_rad,
+            params.theta_ref_rate_limit_rps,
+            dt,
+            params.theta_ref_pitch_row_tau_s,
+        )
         self.v_ref_limiter = RateLimiter(params.accel_limit_mps2, dt)
         fc = params.derivative_cutoff_hz
         self.pid_vel = Pid(

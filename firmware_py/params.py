@@ -153,6 +153,15 @@ class ControllerParams:
     # Real-time pitch reference (Eq. 12)
     theta_ref_rate_limit_rps: float = 3.0  # in rad/s
     theta_ref_limit_rad: float = 0.6  # |theta_ref| bound; the asin argument is clamped to sin of it, in rad
+    # The pitch row's estimate d2^ enters theta_ref (Eq. 12) through a first-order low-pass of this
+    # time constant (docs/model.md 7.6). d2^ is the pitch row's own model error (COM height, mass,
+    # pitch inertia, the wheel radius in the encoders' speed) times the balance motion: unfiltered,
+    # it feeds that motion back into the pitch reference inside the balance loop's band, and with a
+    # smaller true wheel radius and a higher COM than the model's the loop oscillates and falls on
+    # flat ground. Its static part (the COM error on a slope, matched axle friction) is kept. On the
+    # nominal model d2^ is about zero and the paper's figures do not move. 0: unfiltered (Eq. 12 as
+    # the paper states it). Chosen by the campaign sweep of docs/campaign.md "Model error".
+    theta_ref_pitch_row_tau_s: float = 0.0  # in s
 
     # Slip hold (firmware_py/slip.py, docs/worlds.md "Slip hold"): while the encoders' forward velocity
     # has gained on the accelerometer's by more than slip_threshold_mps, the wheels slip and the
@@ -199,6 +208,7 @@ class ControllerParams:
                 "accel_cutoff_hz": (0.1, None, "Hz"),
                 "theta_ref_rate_limit_rps": (0.001, 100.0, "rad/s"),
                 "theta_ref_limit_rad": (0.0, 1.3, "rad"),
+                "theta_ref_pitch_row_tau_s": (0.0, 60.0, "s"),
                 "slip_threshold_mps": (0.0, 10.0, "m/s"),
                 "slip_hold_s": (0.0, 10.0, "s"),
                 "slip_leak_s": (0.01, 60.0, "s"),

@@ -86,3 +86,29 @@ def test_theta_ref_rate_limited():
     for _ in range(49):
         c.update(-37.48, 0.0, 0.0)
     assert c.theta_ref == pytest.approx(0.1)
+
+
+def test_pitch_row_low_pass_keeps_the_static_reference_and_slows_d2():
+    # GIVEN the lean reference with the pitch row's d2^ low-passed at 1 s (docs/model.md 7.6)
+    dt, tau = 0.002, 1.0
+    f = ModulatedCompensation(P, 0.6, 1000.0, dt, pitch_row_tau_s=tau)
+    e = ModulatedCompensation(P, 0.6, 1000.0, dt)  # Eq. 12 as the paper
+    mbgl = P.m_body_kg * P.g_mps2 * P.l_com_m
+    # WHEN a ramp's d1 arrives: the x row passes unfiltered, both give Eq. 3 at once
+    f.update(-37.48, 0.0, 0.0)
+    e.update(-37.48, 0.0, 0.0)
+    assert f.theta_ref_target == e.theta_ref_target == pytest.approx(math.radians(10.59), abs=1e-4)
+    assert (f.tau_r, f.tau_l) == (e.tau_r, e.tau_l)  # the wheel torques are not filtered
+    # WHEN a step of d2^ = -2 N m (the pitch row's model error) holds for one time constant
+    for _ in range(int(round(tau / dt))):
+        f.update(0.0, -2.0, 0.0)
+        e.update(0.0, -2.0, 0.0)
+    # THEN the paper's reference took all of it at once, the filtered one 1 - 1/e of it
+    assert math.sin(e.theta_ref_target) * mbgl == pytest.approx(2.0, rel=1e-9)
+    assert math.sin(f.theta_ref_target) * mbgl == pytest.approx(2.0 * (1.0 - math.exp(-1.0)), rel=2e-3)
+    # AND in the end the same static reference (the COM error's correction on a slope is kept)
+    for _ in range(int(round(10 * tau / dt))):
+        f.update(0.0, -2.0, 0.0)
+    assert f.theta_ref_target == pytest.approx(e.theta_ref_target, rel=1e-4)
+    f.reset()
+    assert f.d2_slow == 0.0
