@@ -93,3 +93,12 @@ def test_robot_file_doc_states_the_host_limits_defaults():
         assert getattr(HostLimits(), key) == default, key
         row = next(x for x in text if x.startswith(f"| `{key}` |"))
         assert float(row.rstrip(" |").rsplit("|", 1)[1].strip()) == default, (key, row)
+
+
+def test_the_robot_file_doc_states_the_lean_reference_filters_default_and_range():
+    text = " ".join((DOCS / "robot-file.md").read_text().split())
+    tau = ControllerParams().theta_ref_pitch_row_tau_s
+    assert f"`theta_ref_pitch_row_tau_s` (s, default {_g(tau)}, 0 .. 60," in text
+    with pytest.raises(ValueError, match="theta_ref_pitch_row_tau_s"):
+        ControllerParams(theta_ref_pitch_row_tau_s=61.0)
+    ControllerParams(theta_ref_pitch_row_tau_s=60.0)

@@ -1176,7 +1176,7 @@ def format_report(rep: dict) -> str:
                 "more --runs move it on)"
             )
     if rep.get("success_by_bin"):
-        out.append("\nsuccessful runs of the runs in each bin, per controller: against the slope and against each model error")
+        out.append("\nsuccessful runs of the runs in each bin, per controller: against the slope and each model error")
         out.append("(model error: the true robot against the controller's model, %; a bin is [lo, hi))")
         out.append(format_bins(rep["success_by_bin"]))
     out.append("\nten worst runs (fallen first, then never recovered, then the largest v RMSE):")
