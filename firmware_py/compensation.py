@@ -97,15 +97,17 @@ class ModulatedCompensation:
         self.theta_ref = 0.0
         self.limiter.reset(0.0)
 
-    def update(self, d1: float, d2: float, d3: float) -> None:
-        """Wheel compensation torques (N m) and the rate-limited pitch reference (rad)."""
+    def update(self, d1: float, d2: float, d3: float, standing: bool = False) -> None:
+        """Wheel compensation torques (N m) and the rate-limited pitch reference (rad). ``standing``:
+        the host commands zero speed; the pitch row then passes unfiltered (docs/model.md 7.6)."""
         a = self.half_r * d1
         b = self.r_over_d * d3
         self.tau_r = -(a + b)
         self.tau_l = -(a - b)
         k = self.d2_gain
         if k > 0.0:
-            d2 = self.d2_slow + k * (d2 - self.d2_slow)
+            if not standing:
+                d2 = self.d2_slow + k * (d2 - self.d2_slow)
             self.d2_slow = d2
         arg = -(self.r * d1 + d2) * self.inv_mbgl
         sm = self.sin_max

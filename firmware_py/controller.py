@@ -250,10 +250,11 @@ class Controller:
         self.d1, self.d2, self.d3 = d1, d2, d3
 
         mode = self.mode_id
+        standing = STOP_CMD_NEG_MPS < v_ref_mps < STOP_CMD_MPS
         comp: ModulatedCompensation | ConventionalCompensation
         if mode == MODE_PITCHREF:
             comp = self.modulated
-            comp.update(d1, d2, d3)
+            comp.update(d1, d2, d3, standing)
             comp_r, comp_l, theta_ref = comp.tau_r, comp.tau_l, comp.theta_ref
         elif mode == MODE_NDOB:
             comp = self.conventional
@@ -274,7 +275,7 @@ class Controller:
         pv, pp, py = self.pid_vel, self.pid_pitch, self.pid_yaw
         # Standstill bleed (ControllerParams.standstill_bleed_tau_s): while the host commands
         # zero, the velocity integral (a position error) decays; the observer holds the slope.
-        keep = self.bleed_keep if mode == MODE_PITCHREF and STOP_CMD_NEG_MPS < v_ref_mps < STOP_CMD_MPS else 1.0
+        keep = self.bleed_keep if mode == MODE_PITCHREF and standing else 1.0
         iv, ip, iy = pv.integral, pp.integral, py.integral
         u_long = pv.update(e_v, slipping, keep) + pp.update_with_rate(e_th, thd)
         u_psi = py.update(e_psi)

@@ -162,9 +162,10 @@ class ControllerParams:
     # pitch inertia, the wheel radius in the encoders' speed) times the balance motion: unfiltered,
     # it feeds that motion back into the pitch reference inside the balance loop's band, and with a
     # smaller true wheel radius and a higher COM than the model's the loop oscillates and falls on
-    # flat ground. Its static part (the COM error on a slope, matched axle friction) is kept. On the
-    # nominal model d2^ is about zero and the paper's figures do not move. 0: unfiltered (Eq. 12 as
-    # the paper states it). Chosen by the campaign sweep of docs/campaign.md "Model error".
+    # flat ground. Its static part (the COM error on a slope, matched axle friction) is kept. While
+    # the host commands zero speed it passes unfiltered (a payload put on standing: the paper's
+    # Fig. 12). 0: unfiltered (Eq. 12 as the paper states it). Chosen by the campaign sweep of
+    # docs/campaign.md "Model error".
     theta_ref_pitch_row_tau_s: float = 0.5  # in s
 
     # Slip hold (firmware_py/slip.py, docs/worlds.md "Slip hold"): while the encoders' forward velocity

@@ -112,3 +112,17 @@ def test_pitch_row_low_pass_keeps_the_static_reference_and_slows_d2():
     assert f.theta_ref_target == pytest.approx(e.theta_ref_target, rel=1e-4)
     f.reset()
     assert f.d2_slow == 0.0
+
+
+def test_standing_the_pitch_row_passes_unfiltered_and_the_filter_follows():
+    # GIVEN the filtered lean reference, a pitch-row step while the host commands zero speed
+    f = ModulatedCompensation(P, 0.6, 1000.0, 0.002, pitch_row_tau_s=0.5)
+    e = ModulatedCompensation(P, 0.6, 1000.0, 0.002)
+    f.update(-10.0, -2.0, 0.0, standing=True)
+    e.update(-10.0, -2.0, 0.0)
+    # THEN it is Eq. 12 at once (a payload put on while standing: the lean follows it as the paper's)
+    assert f.theta_ref_target == e.theta_ref_target
+    # AND the filter's state is that value, so driving off goes on from it without a jump
+    assert f.d2_slow == -2.0
+    f.update(-10.0, -2.0, 0.0)
+    assert f.theta_ref_target == pytest.approx(e.theta_ref_target, rel=1e-12)
