@@ -80,8 +80,13 @@ class NumpyModulatedCompensation(ModulatedCompensation):
         super().__init__(robot, *a)
         self.d_track = robot.d_track_m
 
-    def update(self, d1, d2, d3) -> None:
+    def update(self, d1, d2, d3, standing=False) -> None:
         r, d = self.r, self.d_track
+        k = self.d2_gain  # the pitch row's low-pass of the lean reference (docs/model.md 7.6)
+        if k > 0.0:
+            if not standing:
+                d2 = self.d2_slow + k * (d2 - self.d2_slow)
+            self.d2_slow = d2
         Bt = np.array([[1.0 / r, 1.0 / r, 0.0], [-1.0, -1.0, 1.0], [d / (2 * r), -d / (2 * r), 0.0]])
         u = -(np.linalg.inv(Bt) @ np.array([d1, d2, d3]))
         self.tau_r, self.tau_l = float(u[0]), float(u[1])
@@ -212,6 +217,8 @@ class NaiveTick(FastTick):
         p, robot = c.params, c.robot
         if isinstance(c.observer, AuxNdob):
             c.observer = NumpyAuxNdob(robot, p.observer_bandwidth_radps, p.dt_s)
-        c.modulated = NumpyModulatedCompensation(robot, p.theta_ref_limit_rad, p.theta_ref_rate_limit_rps, p.dt_s)
+        c.modulated = NumpyModulatedCompensation(
+            robot, p.theta_ref_limit_rad, p.theta_ref_rate_limit_rps, p.dt_s, p.theta_ref_pitch_row_tau_s
+        )
         c.conventional = NumpyConventionalCompensation(robot)
         c.reset()
