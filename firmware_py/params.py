@@ -152,21 +152,15 @@ class ControllerParams:
 
     # Real-time pitch reference (Eq. 12)
     theta_ref_rate_limit_rps: float = 3.0  # in rad/s
-    # |theta_ref| bound; the asin argument is clamped to sin of it. 0.45 rad (25.8 deg; the paper's robot
-    # needs 10.6 deg on 10 deg, 32 deg on 30 deg, where the velocity integral holds the rest): chosen
-    # by the campaign sweep of docs/campaign.md "Model error" (0.6 let a heavy, high payload lean the
-    # robot past what 12 N m a wheel can hold on ramp entries above 18 deg), in rad
-    theta_ref_limit_rad: float = 0.45
+    theta_ref_limit_rad: float = 0.6  # |theta_ref| bound; the asin argument is clamped to sin of it, in rad
     # The pitch row's estimate d2^ enters theta_ref (Eq. 12) through a first-order low-pass of this
-    # time constant (docs/model.md 7.6). d2^ is the pitch row's own model error (COM height, mass,
-    # pitch inertia, the wheel radius in the encoders' speed) times the balance motion: unfiltered,
-    # it feeds that motion back into the pitch reference inside the balance loop's band, and with a
-    # smaller true wheel radius and a higher COM than the model's the loop oscillates and falls on
-    # flat ground. Its static part (the COM error on a slope, matched axle friction) is kept. While
-    # the host commands zero speed it passes unfiltered (a payload put on standing: the paper's
-    # Fig. 12). 0: unfiltered (Eq. 12 as the paper states it). Chosen by the campaign sweep of
-    # docs/campaign.md "Model error".
-    theta_ref_pitch_row_tau_s: float = 0.5  # in s
+    # time constant (docs/model.md 7.6). 0 (the default): unfiltered, Eq. 12 as the paper states it.
+    # Opt-in for a robot whose model is uncertain (a smaller true wheel radius, a higher COM):
+    # 0.5 s with theta_ref_limit_rad = 0.45 halved the proposed controller's falls in the
+    # model-error campaign (docs/campaign.md "Model error"), but it moves the paper's figures
+    # (ramp-climb RMSE 0.039 -> 0.033 m/s) and the MuJoCo cross-check out of its 10 %. While the
+    # host commands zero speed it passes unfiltered.
+    theta_ref_pitch_row_tau_s: float = 0.0  # in s
 
     # Slip hold (firmware_py/slip.py, docs/worlds.md "Slip hold"): while the encoders' forward velocity
     # has gained on the accelerometer's by more than slip_threshold_mps, the wheels slip and the

@@ -692,3 +692,35 @@ def test_the_report_gives_success_per_model_error_bin_beside_the_slope_bins():
     assert {b["bin"][0]: b["success"] for b in sb["slope_deg"]["ndob-pitchref"]} == {0.0: 0, 2.0: 2}
     text = C.format_bins(sb)
     assert "wheel radius error, %" in text and "-20..-10" in text and "0/2" in text
+
+
+def test_a_spec_sets_the_controllers_parameters(monkeypatch):
+    # GIVEN the opt-in lean reference's spec: frontier.toml's cases with a [controller] table
+    fr = C.load_spec(REPO / "campaigns" / "frontier.toml")
+    rl = C.load_spec(REPO / "campaigns" / "frontier-robust-lean.toml")
+    assert fr.controller == () and fr.controller_params() == C.ControllerParams()
+    p = rl.controller_params()
+    assert (p.theta_ref_pitch_row_tau_s, p.theta_ref_limit_rad) == (0.5, 0.45)
+    assert rl.vary == fr.vary and rl.seed == fr.seed and rl.controllers == ("ndob-pitchref",)
+    assert all(C.draw_case(rl, i) == C.draw_case(fr, i) for i in (0, 616))  # the same cases
+    # WHEN a case runs THEN the controller gets those parameters
+    seen = []
+
+    def fake(sc, mode, plant_params, sensor_params, delay_ticks=0, world="analytic", params=None, robot=None):
+        seen.append(params)
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr(C, "simulate", fake)
+    with pytest.raises(RuntimeError):
+        C.run_task(rl, 616, "ndob-pitchref")
+    assert seen == [p]
+    # AND a bad table is a one-line error naming the key
+    for text, where in [
+        ("[controller]\nmode = 'pid'\n", "[controller] mode"),
+        ("[controller]\nno_such_gain = 1.0\n", "[controller] no_such_gain"),
+        ("[controller]\ntheta_ref_pitch_row_tau_s = 99.0\n", "theta_ref_pitch_row_tau_s"),
+        ("[controller]\nslip_threshold_mps = 0.1\n", "[controller] slip_threshold_mps"),  # a [vary] key
+    ]:
+        with pytest.raises(C.SpecError, match=r"\[controller\]") as e:
+            C.parse_spec(text, "bad.toml")
+        assert where in str(e.value) and "\n" not in str(e.value), e.value

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from firmware_py.compensation import ConventionalCompensation, ModulatedCompensation
-from firmware_py.params import RobotParams
+from firmware_py.controller import Controller
+from firmware_py.params import ControllerParams, RobotParams
 
 P = RobotParams()
 MT = P.m_body_kg + 2 * P.m_wheel_kg
@@ -126,3 +127,19 @@ def test_standing_the_pitch_row_passes_unfiltered_and_the_filter_follows():
     assert f.d2_slow == -2.0
     f.update(-10.0, -2.0, 0.0)
     assert f.theta_ref_target == pytest.approx(e.theta_ref_target, rel=1e-12)
+
+
+def test_the_default_lean_reference_is_eq_12():
+    # GIVEN the controller as shipped: the defaults are the paper's law (docs/model.md 7.6: the
+    # low-passed pitch row and the 0.45 rad bound are an opt-in)
+    params = ControllerParams()
+    assert params.theta_ref_pitch_row_tau_s == 0.0 and params.theta_ref_limit_rad == 0.6
+    comp = Controller(params, P).modulated
+    mbgl = P.m_body_kg * P.g_mps2 * P.l_com_m
+    # WHEN the estimate swings, driving and standing (the pitch row's d2^ as under model error)
+    for i in range(500):
+        d1, d2 = -37.48 + 5.0 * math.sin(0.05 * i), 3.0 * math.sin(0.3 * i)
+        comp.update(d1, d2, 0.0, standing=i % 2 == 0)
+        # THEN theta_ref's target is Eq. 12 at every tick, the pitch row unfiltered
+        assert comp.theta_ref_target == pytest.approx(math.asin(-(P.r_wheel_m * d1 + d2) / mbgl), abs=1e-12), i
+    assert comp.clamp_count == 0

@@ -1,7 +1,7 @@
 """The proposed controller under model error (docs/model.md 7.6, docs/campaign.md "Model error"):
 a robot whose true wheel radius is smaller and whose COM is higher than the controller's model
-balanced on flat ground, with the lean reference of Eq. 12 as the paper states it and with its
-pitch row low-passed (the default)."""
+balanced on flat ground, with the lean reference of Eq. 12 as the paper states it (the default)
+and with the opt-in for model error (the pitch row low-passed 0.5 s, |theta_ref| <= 0.45 rad)."""
 
 from dataclasses import replace
 
@@ -35,9 +35,12 @@ def _worst_case_robot():
     return sc, plant
 
 
-def _pitch_swing_deg(tau_s: float) -> tuple[bool, float]:
+#: the opt-in of docs/model.md 7.6 (the defaults are the paper's law: 0 s, 0.6 rad)
+ROBUST_LEAN = ControllerParams(theta_ref_pitch_row_tau_s=0.5, theta_ref_limit_rad=0.45)
+
+
+def _pitch_swing_deg(params: ControllerParams) -> tuple[bool, float]:
     sc, plant = _worst_case_robot()
-    params = ControllerParams(theta_ref_pitch_row_tau_s=tau_s)
     rec = inprocess.run(sc, "ndob-pitchref", params=params, plant_params=plant)
     t, th = rec["t_s"], rec["theta_rad"]
     late = t > 3.0
@@ -45,12 +48,13 @@ def _pitch_swing_deg(tau_s: float) -> tuple[bool, float]:
 
 
 def test_the_papers_lean_reference_oscillates_with_a_small_wheel_and_a_high_com():
-    fell, swing = _pitch_swing_deg(0.0)
+    # the defaults: Eq. 12 as the paper states it
+    assert ControllerParams().theta_ref_pitch_row_tau_s == 0.0
+    fell, swing = _pitch_swing_deg(ControllerParams())
     # the growing oscillation of docs/campaign.md "Model error" (+-40 deg by 5 s, a fall at 10.9 s)
     assert fell or swing > 10.0, swing
 
 
-def test_the_default_low_passed_pitch_row_holds_the_same_robot_steady():
-    assert ControllerParams().theta_ref_pitch_row_tau_s > 0.0
-    fell, swing = _pitch_swing_deg(ControllerParams().theta_ref_pitch_row_tau_s)
+def test_the_opt_in_low_passed_pitch_row_holds_the_same_robot_steady():
+    fell, swing = _pitch_swing_deg(ROBUST_LEAN)
     assert not fell and swing < 2.0, swing

@@ -25,7 +25,7 @@ import os
 import sys
 import time
 import traceback
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -207,6 +207,11 @@ class Spec:
     frontier: Frontier = field(default_factory=Frontier)
     digest: str = ""  # sha256 of the spec file's text
     model: str = "nominal"  # MODELS
+    controller: tuple = ()  # ((key, value), ...): ControllerParams fields set for every controller
+
+    def controller_params(self) -> ControllerParams:
+        """The controllers' parameters: the defaults with the spec's [controller] table."""
+        return ControllerParams(**dict(self.controller))
 
     def dist(self, key: str) -> Dist | None:
         for k, d in self.vary:
@@ -256,9 +261,11 @@ def parse_spec(text: str, path="<spec>") -> Spec:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SpecError(f"{path}: not TOML: {e}") from None
-    unknown = sorted(set(raw) - {"campaign", "vary", "frontier"})
+    unknown = sorted(set(raw) - {"campaign", "vary", "frontier", "controller"})
     if unknown:
-        raise _err(path, f"[{unknown[0]}]", "unknown table; the tables are [campaign], [vary], [frontier]")
+        raise _err(
+            path, f"[{unknown[0]}]", "unknown table; the tables are [campaign], [vary], [frontier], [controller]"
+        )
     camp = raw.get("campaign", {})
     if not isinstance(camp, dict):
         raise _err(path, "campaign", "must be a table")
@@ -312,6 +319,7 @@ def parse_spec(text: str, path="<spec>") -> Spec:
         raise _err(path, "[frontier] success_pct", f"a number in (0, 100], got {fr.success_pct!r}")
     if isinstance(fr.min_runs, bool) or not isinstance(fr.min_runs, int) or fr.min_runs < 1:
         raise _err(path, "[frontier] min_runs", f"an integer >= 1, got {fr.min_runs!r}")
+    controller = _parse_controller(path, raw.get("controller", {}))
     spec = Spec(
         path=str(path),
         scenario=scenario,
@@ -325,6 +333,7 @@ def parse_spec(text: str, path="<spec>") -> Spec:
         frontier=fr,
         digest=hashlib.sha256(text.encode()).hexdigest(),
         model=model,
+        controller=controller,
     )
     check_world(spec)
     base = build(scenario)
@@ -339,6 +348,28 @@ def parse_spec(text: str, path="<spec>") -> Spec:
                 f"scenario {scenario!r} has no {kind.__name__} to change; scenarios with one: {', '.join(have)}",
             )
     return spec
+
+
+def _parse_controller(path, ctl) -> tuple:
+    """[controller]: ControllerParams fields (a robot file's [controller] keys) for every controller
+    of the campaign; checked by ControllerParams itself."""
+    if not isinstance(ctl, dict):
+        raise _err(path, "controller", "must be a table")
+    known = {f.name for f in fields(ControllerParams)}
+    for k in ctl:
+        if k == "mode":
+            raise _err(path, "[controller] mode", "the controllers are [campaign] controllers")
+        if k in VARY_KEYS:
+            raise _err(path, f"[controller] {k}", "a [vary] key: set it there")
+        if k not in known:
+            raise _err(
+                path, f"[controller] {k}", "unknown key; the keys are firmware_py.params.ControllerParams' fields"
+            )
+    try:
+        ControllerParams(**ctl)
+    except (TypeError, ValueError) as e:
+        raise _err(path, "[controller]", str(e)) from None
+    return tuple(sorted(ctl.items()))
 
 
 def check_world(spec: Spec) -> None:
@@ -612,8 +643,9 @@ def run_task(spec: Spec, index: int, controller: str) -> dict:
     _test_hook(index, controller)
     case = draw_case(spec, index)
     sc = case_scenario(spec, case)
-    delay = int(round(case["control_delay_s"] / ControllerParams().dt_s))
-    params = ControllerParams(slip_threshold_mps=case["slip_threshold_mps"])
+    # the spec's [controller] table, with the case's slip hold threshold (a [vary] key)
+    params = replace(spec.controller_params(), slip_threshold_mps=case["slip_threshold_mps"])
+    delay = int(round(case["control_delay_s"] / params.dt_s))
     robot = identified_robot(spec, case) if spec.model == "identified" else None
     rec = simulate(sc, controller, case_plant(case), case_sensors(case), delay, spec.world, params, robot)
     m = M.compute(judged(rec, case, None if robot is None else robot.r_wheel_m), sc)
@@ -1145,6 +1177,9 @@ def format_report(rep: dict) -> str:
             line += [_fmt(e[f"{k}_median"]), _fmt(e[f"{k}_p95"])]
         body.append(line)
     out = [f"== campaign {rep['spec']} ({rep['scenario']}, seed {rep['seed']}, {rep['world']} world)"]
+    if rep.get("controller_params"):
+        out.append("controllers' parameters beside the defaults: ")
+        out[-1] += ", ".join(f"{k} = {v!r}" for k, v in rep["controller_params"].items())
     out.append(_table(head, body))
     out.append("(fell: |pitch| beyond the tip-over limit; recovered: v back within 5 % of the command on the ramp; ")
     out[-1] += "success: no fall and, on a ramp, recovered; medians and p95 over the runs that did not fall)"
@@ -1240,6 +1275,7 @@ def report(rows: list[dict], spec: Spec, out_dir=None, plots: bool = True) -> di
         "scenario": spec.scenario,
         "seed": spec.seed,
         "world": spec.world,
+        "controller_params": dict(spec.controller),
         "rows": len(rows) + len(errors),
         "errors": len(errors),
         "error_rows": [
