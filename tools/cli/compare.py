@@ -22,6 +22,8 @@ from .options import (
     add_transport_arg,
     add_world_arg,
     check_world,
+    plan_from_args,
+    scenario_from_args,
 )
 
 
@@ -186,23 +188,15 @@ def _modes(text: str) -> tuple:
 def _do_compare(args) -> int:
     from ..compare import compare, format_table
 
-    sc = build(
-        args.scenario,
-        slope_deg=args.slope,
-        speed_mps=args.speed,
-        payload_kg=args.payload,
-        friction=False if args.no_friction else None,
-        seed=args.seed,
-    )
+    sc = scenario_from_args(args)
     check_world(args.world, sc)
     base_sc = sc
     if args.plan:
         from hal.plan import PlanError
-        from hal.plan import load as load_plan
         from sim_bus.scenarios import with_plan
 
         try:
-            plan = load_plan(args.plan)
+            plan = plan_from_args(args.plan, (args.config or [None])[0])
             sc = with_plan(sc, plan)
         except PlanError as e:
             raise UsageError(str(e)) from None

@@ -16,6 +16,8 @@ __all__ = [
     "WORLDS",
     "WHERE_CHOICES",
     "add_scenario_options",
+    "scenario_from_args",
+    "plan_from_args",
     "add_world_arg",
     "check_world",
     "add_runs_arg",
@@ -39,6 +41,35 @@ def add_scenario_options(p) -> None:
         help="switch the plant's axle friction and rolling resistance off (point contact)",
     )
     p.add_argument("--seed", type=int, metavar="N", help="seed of the sensor noise (default: 0)")
+
+
+def scenario_from_args(args):
+    """The scenario ``args.scenario`` with the overrides of :func:`add_scenario_options`."""
+    from sim_bus.scenarios import build
+
+    return build(
+        args.scenario,
+        slope_deg=args.slope,
+        speed_mps=args.speed,
+        payload_kg=args.payload,
+        friction=False if args.no_friction else None,
+        seed=args.seed,
+    )
+
+
+def plan_from_args(plan_path: str, config: str | None):
+    """``--plan FILE``: the plan, refused (PlanError: one line, exit 2) when it asks for more than the
+    robot file's ``[host]`` limits (``config``; without one, the firmware's own limits are the check)."""
+    from hal.plan import check_limits
+    from hal.plan import load as load_plan
+
+    plan = load_plan(plan_path)
+    if config:
+        from hal.robotfile import load as load_robot
+
+        host = load_robot(config).host
+        check_limits(plan, float(host.get("max_speed_mps", 2.0)), float(host.get("max_yaw_rate_rps", 2.0)), plan_path)
+    return plan
 
 
 def add_world_arg(p) -> None:

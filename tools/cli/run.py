@@ -11,11 +11,19 @@ import sys
 
 from firmware_py.params import MODES
 from hal.imus import DEFAULT_IMU
-from sim_bus.scenarios import ALL_BUILDERS, BUILDERS, CONTACT_BUILDERS, build
+from sim_bus.scenarios import ALL_BUILDERS, BUILDERS, CONTACT_BUILDERS
 
 from ..busopts import RT_MAX_MISSED, SIM_START_TIMEOUT_S
 from ..errors import UsageError
-from .options import add_robot_file_arg, add_scenario_options, add_transport_arg, add_world_arg, check_world
+from .options import (
+    add_robot_file_arg,
+    add_scenario_options,
+    add_transport_arg,
+    add_world_arg,
+    check_world,
+    plan_from_args,
+    scenario_from_args,
+)
 
 
 def add_subparser(sub) -> None:
@@ -235,30 +243,11 @@ def _do_run(args) -> int:
     from ..busrun import BusUnavailable, RunError, resolve_bus, run_over_bus, speed_args
     from ..compare import format_table
 
-    sc = build(
-        args.scenario,
-        slope_deg=args.slope,
-        speed_mps=args.speed,
-        payload_kg=args.payload,
-        friction=False if args.no_friction else None,
-        seed=args.seed,
-    )
+    sc = scenario_from_args(args)
     check_world(args.world, sc)
     if args.host == "external" and not args.plan:
         raise UsageError("--host external: give the --plan that twip host drives")
-    plan = None
-    if args.plan:
-        from hal.plan import check_limits
-        from hal.plan import load as load_plan
-
-        plan = load_plan(args.plan)  # PlanError: one line, exit 2
-        if args.config:
-            from hal.robotfile import load as load_robot
-
-            host = load_robot(args.config).host
-            check_limits(
-                plan, float(host.get("max_speed_mps", 2.0)), float(host.get("max_yaw_rate_rps", 2.0)), args.plan
-            )
+    plan = plan_from_args(args.plan, args.config) if args.plan else None  # PlanError: one line, exit 2
     run_sc = sc  # the scenario twip-sim builds; with a plan, its commands and duration are the plan's
     if plan is not None:
         from sim_bus.scenarios import with_plan
