@@ -62,8 +62,14 @@ def test_wheels_up_fit_recovers_inertia_over_torque_scale():
         half = ident.Z95 * f.cov[side][0, 0] ** 0.5
         assert abs(f.j_over_k[side] / truth - 1) < 0.01
         assert abs(f.j_over_k[side] - truth) <= half
-        # the viscous friction: within 5 % (docs/identify.md: b and Tc trade against each other)
-        assert abs(f.b_over_k[side] * k / TRUTH.axle_viscous_nms_per_rad - 1) < 0.05
+        # the axle friction within 1 % (its regressor tanh(w / eps) formed before the filter: formed
+        # after it, the sign change at each reversal was smeared and b came out 1.5-2.5 % high, Tc low)
+        for i, est, true in (
+            (1, f.b_over_k[side], TRUTH.axle_viscous_nms_per_rad / k),
+            (2, f.tc_over_k[side], TRUTH.axle_coulomb_nm / k),
+        ):
+            assert abs(est / true - 1) < 0.01, (side, i, est, true)
+            assert abs(est - true) <= ident.Z95 * f.cov[side][i, i] ** 0.5, (side, i, est, true)
 
 
 def test_one_robot_within_goal_and_interval():
@@ -192,6 +198,11 @@ def test_ten_seeded_robots():
         "torque scale k_R",
         "torque scale k_L",
         "wheel spin inertia J",
+        "axle viscous b_R",
+        "axle Coulomb Tc_R",
+        "axle viscous b_L",
+        "axle Coulomb Tc_L",
+        "rolling resistance Crr",
     ):
         s = summary[name]
         assert s["within_goal"] == 10, (name, s)

@@ -47,6 +47,11 @@ COULOMB_EPS_RADPS = 0.05
 ROLLING_EPS_MPS = 0.01
 #: the zero-phase low-pass applied to every signal before differentiating, in Hz
 CUTOFF_HZ = 4.0
+#: the Coulomb regressor tanh(w / eps) is computed from wheel rates low-passed at this (light) cutoff,
+#: then filtered like every other signal: a nonlinear term does not commute with the filter, and
+#: tanh of the 4 Hz rate smears the sign change at each reversal (the fit's b 1-2.5 % high and Tc as
+#: much low, with the truth just outside their intervals), in Hz
+COULOMB_RATE_CUTOFF_HZ = 30.0
 #: below this the fit's pitch is the IMU's, above it the gyro's integral, in Hz
 PITCH_BLEND_HZ = 0.2
 #: rows are taken every this many control ticks (the filtered signals hold nothing above the cutoff)
@@ -184,10 +189,14 @@ class _Signals:
     w_l: np.ndarray
     wdd_r: np.ndarray  # relative wheel accelerations
     wdd_l: np.ndarray
+    sg_r: np.ndarray  # the Coulomb regressors: tanh(w / eps) of the lightly filtered rates, filtered
+    sg_l: np.ndarray
     tau_r: np.ndarray
     tau_l: np.ndarray
     acc: np.ndarray | None  # specific force at the rows (None: no accelerometer at these rows)
     rows: np.ndarray  # the tick indices
+    ww_light: np.ndarray  # the rolling rate (wheels + pitch) lightly filtered, at every tick
+    fs_hz: float  # the tick rate
 
 
 def _signals(s: Samples, lag_s: float, limit_nm: float) -> _Signals:
@@ -207,6 +216,13 @@ def _signals(s: Samples, lag_s: float, limit_nm: float) -> _Signals:
     pr, pl = lp(s.enc_r_rad), lp(s.enc_l_rad)
     w_r, w_l = _deriv(pr, dt), _deriv(pl, dt)
     wdd_r, wdd_l = _deriv(w_r, dt), _deriv(w_l, dt)
+    # filter the nonlinear regressor, not its argument (COULOMB_RATE_CUTOFF_HZ)
+    light = lambda x: _lowpass(np.asarray(x, dtype=float), fs, COULOMB_RATE_CUTOFF_HZ)  # noqa: E731
+    fw_r, fw_l = _deriv(light(s.enc_r_rad), dt), _deriv(light(s.enc_l_rad), dt)
+    sg_r, sg_l = lp(np.tanh(fw_r / COULOMB_EPS_RADPS)), lp(np.tanh(fw_l / COULOMB_EPS_RADPS))
+    # the rolling rate at that cutoff, every tick: the rolling resistance's tanh(r ww / eps) is formed
+    # from it once r is known (fit_ground), then filtered
+    ww_light = 0.5 * (fw_r + fw_l) + light(s.pitch_rate_rps)
     tr = lp(_applied(np.asarray(s.tau_r_nm, dtype=float), dt, lag_s))
     tl = lp(_applied(np.asarray(s.tau_l_nm, dtype=float), dt, lag_s))
     # rows: every ROW_EVERY-th tick away from the ends, not where a command was at its limit
@@ -235,10 +251,14 @@ def _signals(s: Samples, lag_s: float, limit_nm: float) -> _Signals:
         pick(w_l),
         pick(wdd_r),
         pick(wdd_l),
+        pick(sg_r),
+        pick(sg_l),
         pick(tr),
         pick(tl),
         acc,
         rows,
+        ww_light,
+        fs,
     )
 
 
@@ -268,13 +288,16 @@ def fit_wheels(runs: list[Samples], lag_s: float = 0.002, limit_nm: float = 12.0
         sig = _signals(s, lag_s, limit_nm)
         # away from the torque steps: there the filtered step and the drive's lag differ most
         away = int(round(STEP_GUARD_S / s.dt_s))
-        for side, (w, wdd, tau, raw) in enumerate(
-            ((sig.w_r, sig.wdd_r, sig.tau_r, s.tau_r_nm), (sig.w_l, sig.wdd_l, sig.tau_l, s.tau_l_nm))
+        for side, (w, wdd, sg, tau, raw) in enumerate(
+            (
+                (sig.w_r, sig.wdd_r, sig.sg_r, sig.tau_r, s.tau_r_nm),
+                (sig.w_l, sig.wdd_l, sig.sg_l, sig.tau_l, s.tau_l_nm),
+            )
         ):
             jump = np.abs(np.diff(np.asarray(raw, dtype=float), prepend=raw[0])) > 1e-6
             near = np.convolve(jump.astype(float), np.ones(2 * away + 1), mode="same")[sig.rows] > 0
             ok = ~near
-            x = np.column_stack([wdd + sig.thdd, w, np.tanh(w / COULOMB_EPS_RADPS)])[ok]
+            x = np.column_stack([wdd + sig.thdd, w, sg])[ok]
             blocks[side].append((x, tau[ok]))
             peak[side] = max(peak[side], float(np.max(np.abs(w))) if len(w) else 0.0)
     out_p, out_c, out_r = [], [], []
@@ -353,9 +376,9 @@ def fit_ground(
     if wheels is not None:
         kappa = wheels.j_over_k[0] / wheels.j_over_k[1]  # k_L / k_R (the wheels alike)
 
-        def fric(side: int, w: np.ndarray) -> np.ndarray:
+        def fric(side: int, w: np.ndarray, sg: np.ndarray) -> np.ndarray:
             ratio = 1.0 if side == 0 else kappa  # k_side / k_R
-            return ratio * (wheels.b_over_k[side] * w + wheels.tc_over_k[side] * np.tanh(w / COULOMB_EPS_RADPS))
+            return ratio * (wheels.b_over_k[side] * w + wheels.tc_over_k[side] * sg)
 
         fr, fl = fric, fric
     names = GROUND_PARAMS if wheels is None else GROUND_PARAMS[:-2]
@@ -368,13 +391,15 @@ def fit_ground(
     thdd = np.concatenate([q.thdd for q in sigs])
     w_r = np.concatenate([q.w_r for q in sigs])
     w_l = np.concatenate([q.w_l for q in sigs])
+    sg_r = np.concatenate([q.sg_r for q in sigs])
+    sg_l = np.concatenate([q.sg_l for q in sigs])
     aw = 0.5 * (np.concatenate([q.wdd_r for q in sigs]) + np.concatenate([q.wdd_l for q in sigs])) + thdd
     ww = 0.5 * (w_r + w_l) + thd  # the wheels' rolling rate (flat ground: ths = theta)
     u = np.concatenate([q.tau_r for q in sigs]) + kappa * np.concatenate([q.tau_l for q in sigs])
     acc = np.concatenate([q.acc for q in sigs])
     s_, c_ = np.sin(th), np.cos(th)
     if fr is not None and fl is not None:
-        fsum = fr(0, w_r) + fl(1, w_l)
+        fsum = fr(0, w_r, sg_r) + fl(1, w_l, sg_l)
     else:
         fsum = np.zeros_like(u)
     n = len(u)
@@ -398,14 +423,18 @@ def fit_ground(
 
     # 2. the pitch and forward rows, linear with r known
     def stage2(rr: float):
-        v = rr * ww
-        nrr = mass_kg * g_mps2 * np.tanh(v / ROLLING_EPS_MPS)
+        # sign of the rolling speed: tanh of the lightly filtered speed, then filtered like the rest
+        nrr = (
+            mass_kg
+            * g_mps2
+            * np.concatenate([_lowpass(np.tanh(rr * q.ww_light / ROLLING_EPS_MPS), q.fs_hz)[q.rows] for q in sigs])
+        )
         xt = [rr * c_ * aw - g_mps2 * s_, thdd, zero, zero, one, zero]
         xx = [rr * (c_ * thdd - s_ * thd * thd), zero, aw, rr * nrr, zero, one]
         yt, yx = -u + fsum, u - fsum
         if wheels is None:
             dfb = w_r + w_l
-            dftc = np.tanh(w_r / COULOMB_EPS_RADPS) + np.tanh(w_l / COULOMB_EPS_RADPS)
+            dftc = sg_r + sg_l
             xt += [-dfb, -dftc]
             xx += [dfb, dftc]
         xt_, xx_ = np.column_stack(xt), np.column_stack(xx)
@@ -646,21 +675,29 @@ def identify(
                 key="j_wheel_kgm2",
             )
         )
-        for side, nm, ks in ((0, "R", k_r), (1, "L", k_l)):
+        # b = k (b/k), Tc = k (Tc/k): the torque scale's variance counts as much as the wheel fit's
+        # (k_L = kappa k_R, kappa = (J/k_R) / (J/k_L) from the two wheel fits); the right wheel's b/k
+        # and Tc/k covary with its J/k, which k_R depends on
+        cw_r, cw_l = wf.cov
+        v_kappa = kappa**2 * (vjk / jk**2 + float(cw_l[0, 0]) / wf.j_over_k[1] ** 2)
+        v_kl = kappa**2 * v_kr + k_r**2 * v_kappa
+        for side, nm, ks, vks in ((0, "R", k_r, v_kr), (1, "L", k_l, v_kl)):
             cw = wf.cov[side]
-            est.append(
-                Estimate(f"axle viscous b_{nm}", ks * wf.b_over_k[side], Z95 * ks * math.sqrt(cw[1, 1]), "N m s/rad")
-            )
-            est.append(
-                Estimate(f"axle Coulomb Tc_{nm}", ks * wf.tc_over_k[side], Z95 * ks * math.sqrt(cw[2, 2]), "N m")
-            )
+            for i, label, unit, val in (
+                (1, "axle viscous b", "N m s/rad", wf.b_over_k[side]),
+                (2, "axle Coulomb Tc", "N m", wf.tc_over_k[side]),
+            ):
+                c_kv = dk_dj * float(cw[0, i]) if side == 0 else 0.0  # cov(k_R, b/k_R) through J/k_R
+                var = ks**2 * float(cw[i, i]) + val**2 * vks + 2.0 * ks * val * c_kv
+                est.append(Estimate(f"{label}_{nm}", ks * val, Z95 * math.sqrt(max(var, 0.0)), unit))
     else:
         flags.append(
             "J, b, Tc: no wheels-up run (twip bringup --identify): the file's J used, friction fitted on the ground"
         )
-        est.append(Estimate("axle viscous b", k_r * p["p_b"], Z95 * k_r * math.sqrt(gf.var("p_b")), "N m s/rad"))
-        est.append(Estimate("axle Coulomb Tc", k_r * p["p_tc"], Z95 * k_r * math.sqrt(gf.var("p_tc")), "N m"))
-    est.append(Estimate("rolling resistance Crr", k_r * p["p_crr"], Z95 * k_r * math.sqrt(gf.var("p_crr")), ""))
+        est.append(Estimate("axle viscous b", k_r * p["p_b"], Z95 * math.sqrt(var_product("p_b")), "N m s/rad"))
+        est.append(Estimate("axle Coulomb Tc", k_r * p["p_tc"], Z95 * math.sqrt(var_product("p_tc")), "N m"))
+    # k_R P_crr: k_R's variance (through r, P_a and J/k) counted as for mB l
+    est.append(Estimate("rolling resistance Crr", k_r * p["p_crr"], Z95 * math.sqrt(var_product("p_crr")), ""))
     # the pitch row's constant: mB l g (bias - beta) / k_R: the COM's forward offset with the IMU's pitch bias
     lean = -p["c_theta"] / (pm * g)
     est.append(
