@@ -1,5 +1,12 @@
-"""The firmware loop against fake devices on python-can's virtual bus (one process, a thread)."""
+"""The firmware loop against fake devices on python-can's virtual bus (one process, a thread).
 
+Nothing here depends on the machine's load: the fake ends each answer with the simulator's
+end-of-answer marker (TruthDist with the tick), so a withheld or corrupted frame is missing at once,
+as against twip-sim, and the wall-clock waits (the lockstep timeout, the heartbeat timeout) are long
+enough for a thread that a loaded machine starves for seconds. The heartbeat timeout's own behaviour
+is tested where it is the claim (test_safety_table, test_bus_faults)."""
+
+import dataclasses
 import threading
 import time
 import uuid
@@ -68,12 +75,14 @@ class FakeDevices(threading.Thread):
                 self.send("MotorFb_R", 0, 0, 1, 100 + k, 0.0, k & 0xFF)
                 self.send("MotorFb_L", 0, 0, 1, 100 + k, 0.0, k & 0xFF)
                 if k in self.drop:
+                    self.send("TruthDist", 0.0, 0.0, 0.0, k & 0xFFFF)  # the answer is complete without it
                     continue
                 if k in self.corrupt:
                     m = c["ImuMotion"].encode(0, 0, 0, 1.0, 0.0, 0.0, k & 0xFF)
                     self.prot["ImuMotion"].protect(m.data)
                     m.data[0] ^= 0x5A
                     self.bus.send(m)
+                    self.send("TruthDist", 0.0, 0.0, 0.0, k & 0xFFFF)
                     continue
                 # a real IMU's output is never frozen bit for bit: a little jitter (1e-4 rad)
                 m = self.codecs["ImuMotion"].encode(0, 0, 0, self.pitch + 1e-4 * (k % 3), 0.0, 0.0, k & 0xFF)
@@ -85,6 +94,7 @@ class FakeDevices(threading.Thread):
                     self.bus.send(
                         can.Message(arbitration_id=m.arbitration_id, data=self.sent_imu[k - 5], is_extended_id=False)
                     )
+                self.send("TruthDist", 0.0, 0.0, 0.0, k & 0xFFFF)
             elif aid in (c["MotorCmd_R"].frame_id, c["MotorCmd_L"].frame_id):
                 name = "MotorCmd_R" if aid == c["MotorCmd_R"].frame_id else "MotorCmd_L"
                 v = c[name].decode(msg.data)
@@ -104,8 +114,10 @@ def run_loop(n, safety=None, **fake_kw):
     fake.start()
     bus = can.Bus(interface="virtual", channel=ch)
     try:
+        # wall-clock waits a starved thread cannot run out (the marker ends each tick's wait)
+        safety = dataclasses.replace(safety or SafetyParams(), heartbeat_timeout_s=10.0)
         loop = FirmwareLoop(
-            bus, Controller(ControllerParams(mode="pid")), CODECS, lockstep_timeout_s=0.3, safety=safety
+            bus, Controller(ControllerParams(mode="pid")), CODECS, lockstep_timeout_s=10.0, safety=safety
         )
         assert loop.wait_devices(2.0)
         status = loop.run(n)
