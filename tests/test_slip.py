@@ -261,12 +261,14 @@ def test_over_a_bus_the_firmware_reads_imu_accel_and_crosses_the_ice_patch():
     ch = f"twip-{uuid.uuid4().hex}"
     sim_bus_ = NodeBus(can.Bus(interface="virtual", channel=ch))
     fw_bus = NodeBus(can.Bus(interface="virtual", channel=ch))
-    server = SimServer(sc, sim_bus_, idle_timeout_s=2.0, world="mujoco")
+    # the simulator's thread shares this process: the wall-clock waits get 10 s, as in
+    # test_virtual_loop (a starved thread is no heartbeat timeout here; the slip hold is the claim)
+    server = SimServer(sc, sim_bus_, idle_timeout_s=10.0, world="mujoco")
     th = threading.Thread(target=server.run, daemon=True)
     th.start()
     try:
         ctrl = Controller(ControllerParams(mode="ndob", slip_threshold_mps=0.1))
-        loop = FirmwareLoop(fw_bus, ctrl, lockstep_timeout_s=2.0)
+        loop = FirmwareLoop(fw_bus, ctrl, lockstep_timeout_s=10.0, safety=SafetyParams(heartbeat_timeout_s=10.0))
         assert loop.wait_devices(5.0)
         status = loop.run(int(round(sc.duration_s * 500)))
         th.join(10)

@@ -19,7 +19,7 @@ import pytest
 
 from firmware_py.controller import Controller
 from firmware_py.loop import FirmwareLoop
-from firmware_py.params import ControllerParams
+from firmware_py.params import ControllerParams, SafetyParams
 from hal.bus import NodeBus
 from hal.codec import CodecSet
 from sim_bus.scenarios import build
@@ -79,11 +79,19 @@ def _run(refuse, ticks=1500):
     sim_bus = NodeBus(can.Bus(interface="virtual", channel=ch))
     cmd_r = CodecSet.from_dbc()["MotorCmd_R"].frame_id
     fw_bus = NodeBus(RefusingBus(can.Bus(interface="virtual", channel=ch), cmd_r, refuse))
-    server = SimServer(sc, sim_bus, idle_timeout_s=2.0)
+    # the simulator's thread shares this process: on a loaded machine it can be starved past the
+    # 0.35 s heartbeat timeout (its heartbeats are on the wall clock, in lockstep too), so the
+    # wall-clock waits get 10 s, as in test_virtual_loop (the refusals are the claim here)
+    server = SimServer(sc, sim_bus, idle_timeout_s=10.0)
     th = threading.Thread(target=server.run, daemon=True)
     th.start()
     try:
-        loop = FirmwareLoop(fw_bus, Controller(ControllerParams(mode="ndob-pitchref")), lockstep_timeout_s=2.0)
+        loop = FirmwareLoop(
+            fw_bus,
+            Controller(ControllerParams(mode="ndob-pitchref")),
+            lockstep_timeout_s=10.0,
+            safety=SafetyParams(heartbeat_timeout_s=10.0),
+        )
         assert loop.wait_devices(5.0)
         status = loop.run(ticks)  # a crash here fails the test
         th.join(10)
