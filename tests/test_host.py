@@ -275,6 +275,25 @@ def test_GIVEN_a_network_bind_without_token_THEN_twip_host_refuses_in_one_line(t
     assert heard == []
 
 
+def test_GIVEN_a_network_bind_with_a_token_THEN_twip_host_serves_and_asks_for_it(tmp_path):
+    """The token given with --token reaches the server (it was dropped once: a bind other than
+    loopback then refused to start, and on loopback the token was ignored)."""
+    pytest.importorskip("foxglove")
+    rc, err, _ = _host(
+        tmp_path,
+        "--input",
+        "foxglove",
+        "--foxglove-bind",
+        "0.0.0.0",
+        "--foxglove-port",
+        "0",
+        "--token",
+        "s3cret",
+        listen=False,
+    )
+    assert rc == 0, err
+
+
 @pytest.mark.full
 @pytest.mark.slow
 @pytest.mark.bus

@@ -12,24 +12,26 @@ host logic, limits and dead-man (:class:`tools.host.node.HostNode`).
   ``/host/confirm`` (release the E-stop), ``/host/enable`` then ``/host/confirm``,
   ``/host/reset``, ``/host/disable``; each answers the host's state. ``/host/login`` takes
   ``{"token": "..."}``.
-* **Security:** the server listens on 127.0.0.1 unless ``--foxglove-bind`` says otherwise, and then
-  needs ``--token`` (or ``TWIP_HOST_TOKEN``): a client gets control (teleop, services) only after
-  ``/host/login`` with it; until then its messages and calls are refused, and each refusal is
-  logged (one line per client and kind). On 127.0.0.1 every local client has control. From a
-  laptop, forward the port over SSH (docs/deploy.md) rather than binding elsewhere.
+* **Security:** the rule of :mod:`tools.foxglove_access` (the same as ``twip live --tune``'s): the
+  server listens on 127.0.0.1 unless ``--foxglove-bind`` says otherwise, and then needs ``--token``
+  (or ``TWIP_HOST_TOKEN``): a client gets control (teleop, services) only after ``/host/login``
+  with it; until then its messages and calls are refused, and each refusal is logged (one line per
+  client and kind). On 127.0.0.1 without a token every local client has control. From a laptop,
+  forward the port over SSH (docs/deploy.md) rather than binding elsewhere.
 * **The view:** ``/host/status`` carries :meth:`HostNode.snapshot` 5 times a second (JSON).
 """
 
 from __future__ import annotations
 
-import hmac
 import json
 import logging
 import threading
 import time
 from typing import Any
 
-__all__ = ["FoxgloveInput", "TELEOP_TOPIC", "INPUT_TIMEOUT_S", "SERVICES", "is_loopback"]
+from ..foxglove_access import ClientGate, is_loopback, require_token  # noqa: F401 - is_loopback re-exported
+
+__all__ = ["FoxgloveInput", "TELEOP_TOPIC", "INPUT_TIMEOUT_S", "SERVICES", "is_loopback"]  # is_loopback: re-exported
 
 TELEOP_TOPIC = "/cmd_vel"
 STATUS_TOPIC = "/host/status"
@@ -39,35 +41,17 @@ SERVICES = ("login", "estop", "release", "enable", "confirm", "reset", "disable"
 _LOG = logging.getLogger("twip.host")
 
 
-def is_loopback(addr: str) -> bool:
-    import ipaddress
-
-    if addr == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(addr).is_loopback
-    except ValueError:
-        return False
-
-
 class FoxgloveInput:
     """The server; ``start()`` returns its port. ``token``: None on loopback (everyone local has
     control), required elsewhere (:class:`ValueError` otherwise)."""
 
     def __init__(self, node: Any, bind: str = "127.0.0.1", port: int = 8765, token: str | None = None) -> None:
-        if not is_loopback(bind) and not token:
-            raise ValueError(
-                f"--foxglove-bind {bind}: a server reachable from the network needs --token (or "
-                "TWIP_HOST_TOKEN); or keep 127.0.0.1 and forward the port over SSH (docs/deploy.md)"
-            )
+        require_token(bind, token, "--foxglove-bind")
         self.node = node
         self.bind = bind
         self.want_port = int(port)
-        self.token = token or None
-        self.authorized: set[int] = set()
+        self.gate = ClientGate(token, _LOG, "/host/login")
         self.channels: dict[tuple[int, int], str] = {}  # (client, client channel) -> topic
-        self.refusals: list[dict] = []
-        self._refused_once: set[tuple[int, str]] = set()
         self.teleop_messages = 0
         self.calls: list[tuple[float, str]] = []  # (time.time(), service) of accepted calls
         self._server = None
@@ -75,16 +59,17 @@ class FoxgloveInput:
         self._stop = threading.Event()
         self._t: threading.Thread | None = None
 
-    # -- access ----------------------------------------------------------------------------
+    # -- access (tools/foxglove_access.py) -------------------------------------------------
+    @property
+    def token(self) -> str | None:
+        return self.gate.token
+
+    @property
+    def refusals(self) -> list[dict]:
+        return self.gate.refusals
+
     def _allowed(self, client_id: int, what: str) -> bool:
-        if self.token is None or client_id in self.authorized:
-            return True
-        rec = {"t": time.time(), "client": client_id, "refused": what}
-        self.refusals.append(rec)
-        if (client_id, what) not in self._refused_once:
-            self._refused_once.add((client_id, what))
-            _LOG.warning("foxglove client %d: %s refused (no token: call /host/login first)", client_id, what)
-        return False
+        return self.gate.allowed(client_id, what)
 
     # -- the listener's callbacks (foxglove-sdk's threads) ---------------------------------------
     def on_client_advertise(self, client, channel) -> None:
@@ -113,15 +98,7 @@ class FoxgloveInput:
 
         def handle(req) -> bytes:
             if service == "login":
-                try:
-                    given = str(json.loads(req.payload or b"{}").get("token", ""))
-                except (ValueError, AttributeError):
-                    given = ""
-                if self.token is None or hmac.compare_digest(given.encode(), self.token.encode()):
-                    self.authorized.add(req.client_id)
-                    return json.dumps({"ok": True}).encode()
-                self._allowed(req.client_id, "login with a wrong token")
-                return json.dumps({"ok": False, "error": "wrong token"}).encode()
+                return self.gate.login(req.client_id, req.payload)
             if not self._allowed(req.client_id, f"/host/{service}"):
                 return json.dumps({"ok": False, "error": "no control without the token: /host/login"}).encode()
             self.calls.append((time.time(), service))

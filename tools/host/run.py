@@ -99,17 +99,15 @@ def run_host(args) -> int:
     elif args.list:
         raise UsageError("--list: with --input gamepad (the pads connected, their axes and buttons)")
     fox = None
+    token = None
     if kind == "foxglove":
-        import os
+        from ..foxglove_access import require_token, token_from
 
-        from .foxglove_input import is_loopback
-
-        token = args.token or os.environ.get("TWIP_HOST_TOKEN") or None
-        if not is_loopback(args.foxglove_bind) and not token:
-            raise UsageError(
-                f"--foxglove-bind {args.foxglove_bind}: a server reachable from the network needs --token "
-                "(or TWIP_HOST_TOKEN); or keep 127.0.0.1 and forward the port over SSH (docs/deploy.md)"
-            )
+        token = token_from(args.token)
+        try:
+            require_token(args.foxglove_bind, token, "--foxglove-bind")
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
         try:
             import foxglove  # noqa: F401 - the extra, before anything is opened
         except ImportError as exc:
@@ -140,7 +138,6 @@ def run_host(args) -> int:
     note("start", input=kind, clock=args.clock, limits=limits.__dict__)
     kb = plan_in = view = gpi = None
     pad_gone = False
-    token = None
     try:
         if plan is not None:
             from .inputs import PlanInput
