@@ -7,7 +7,11 @@ at start; a DBC message's channel when its first frame is heard (a bus carries t
 devices, not every message of the DBC), so each advertised channel has data.
 
 It never sends: the bus is held by :class:`ListenOnly`, which has no ``send``; the firmware and
-the simulator have no network code and do not know it is there. A frame is decoded only while a
+the simulator have no network code and do not know it is there. The one exception is opt-in:
+``twip live --tune`` also serves the firmware's parameters to Foxglove's Parameters panel
+(:mod:`tools.tune.foxglove`, docs/tune.md) through a client with a bus of its own that sends
+ParamReq only, under the rule of :mod:`tools.foxglove_access` (a token off loopback); the bus the
+view listens on stays :class:`ListenOnly`. A frame is decoded only while a
 client is subscribed to its channel (``Channel.has_sinks``); ``max_rate_hz`` thins each channel to
 at most that many messages per second (0: every frame). A live view shows now: a frame that waited
 in this process's socket longer than ``max_lag_s`` (its kernel receive time against the clock) is
@@ -104,6 +108,7 @@ class LiveServer:
         max_rate_hz: float = 0.0,
         name: str = "twip live",
         max_lag_s: float = 0.25,
+        tune: Any = None,
     ) -> None:
         import foxglove
 
@@ -121,6 +126,7 @@ class LiveServer:
         self._last: dict[str, int] = {}
         self._raw = None
         self._dumps = json.JSONEncoder(separators=(",", ":")).encode
+        self.tune = tune  # tools.tune.foxglove.TuneParameters (twip live --tune), or None: listen-only
 
     # ---------------------------------------------------------------- channels
 
@@ -142,7 +148,19 @@ class LiveServer:
         import foxglove
 
         self._raw = self._channel(RAW_TOPIC, RAW_SCHEMA_NAME, RAW_SCHEMA, {"description": "every frame heard"})
-        self._server = foxglove.start_server(name=self.name, host=self.host, port=self.want_port, context=self._ctx)
+        kw: dict[str, Any] = {}
+        if self.tune is not None:  # the parameters capability: the one way this server changes the robot
+            kw = {
+                "capabilities": self.tune.capabilities(),
+                "server_listener": self.tune,
+                "services": self.tune.services(),
+                "supported_encodings": ["json"],
+            }
+        self._server = foxglove.start_server(
+            name=self.name, host=self.host, port=self.want_port, context=self._ctx, **kw
+        )
+        if self.tune is not None:
+            self.tune.attach(self._server)
         return self.port
 
     @property
@@ -228,11 +246,13 @@ def serve(
     out=None,
     err=None,
     max_lag_s: float = 0.25,
+    tune: Any = None,
 ) -> LiveStats:
     """``twip live``: open the bus receive-only, serve until SIGINT/SIGTERM or ``duration_s``.
 
     Prints ``{"ready": {...}}`` (the URL, the bus) on ``out`` once the server listens, and
-    ``{"live": {...}}`` (:class:`LiveStats`) when it ends.
+    ``{"live": {...}}`` (:class:`LiveStats`) when it ends. ``tune``: the parameters
+    (:class:`tools.tune.foxglove.TuneParameters`, with its own bus to send on), or None.
     """
     import sys
 
@@ -250,17 +270,20 @@ def serve(
 
     try:
         buf = bus.rcvbuf()
-        server = LiveServer(bus, signals, host, port, max_rate_hz, max_lag_s=max_lag_s)
+        server = LiveServer(bus, signals, host, port, max_rate_hz, max_lag_s=max_lag_s, tune=tune)
         p = server.start()
         for s in (signal.SIGTERM, signal.SIGINT):
             old[s] = signal.signal(s, _stop)
         url = f"ws://{host}:{p}"
         where = " ".join(f"{k}={v}" for k, v in sorted(bus_kwargs.items())) or "python-can's configured bus"
         ready = {"ws": url, "port": p, "bus": where, "rcvbuf": buf, "dbc_messages": len(signals.entries)}
+        if tune is not None:
+            ready["tune"] = {"parameters": len(tune.cache), "token": tune.gate.token is not None}
         print(json.dumps({"ready": ready}), file=out, flush=True)
         print(
             f"twip live: serving {where} at {url} (Foxglove: Open connection, Foxglove WebSocket); "
-            "listening only; Ctrl-C stops",
+            + ("the firmware's parameters in the Parameters panel" if tune is not None else "listening only")
+            + "; Ctrl-C stops",
             file=err,
             flush=True,
         )
@@ -271,7 +294,10 @@ def serve(
         if server is not None:
             server.close()
         bus.shutdown()
-    print(json.dumps({"live": stats.as_dict()}), file=out, flush=True)
+    end = {"live": stats.as_dict()}
+    if tune is not None:
+        end["tune"] = tune.stats()
+    print(json.dumps(end), file=out, flush=True)
     return stats
 
 

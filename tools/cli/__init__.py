@@ -35,6 +35,7 @@ COMMANDS = (
     "bringup",
     "identify",
     "host",  # twip host, the operator's program
+    "tune",  # the firmware's parameters over the bus
     "live",
     "export",
     "busload",
@@ -45,7 +46,7 @@ COMMANDS = (
 #: ``twip --help``'s groups of commands: every command in one (tests/test_help_paths.py)
 GROUPS = (
     ("on the simulator", ("scenarios", "run", "compare", "demo", "campaign", "faults", "worlds")),
-    ("on a robot", ("check", "gains", "doctor", "bringup", "identify", "host", "live")),
+    ("on a robot", ("check", "gains", "doctor", "bringup", "identify", "host", "tune", "live")),
     ("analysis of recorded runs and of the bus", ("export", "busload")),
     ("developer (timing, endurance)", ("bench", "soak")),
 )

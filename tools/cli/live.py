@@ -1,5 +1,6 @@
 """``twip live``: listen on the bus (never sending) and serve the decoded signals over Foxglove's
-WebSocket protocol (:mod:`tools.live`, docs/visualize.md)."""
+WebSocket protocol (:mod:`tools.live`, docs/visualize.md); with ``--tune`` (opt-in) the firmware's
+parameters too, to Foxglove's Parameters panel (:mod:`tools.tune.foxglove`, docs/tune.md)."""
 
 from __future__ import annotations
 
@@ -104,6 +105,19 @@ def add_subparser(sub) -> None:
     s.add_argument(
         "--duration", type=_nonneg, metavar="S", help="stop after S seconds of wall time (default: until Ctrl-C)"
     )
+    t = p.add_argument_group("the firmware's parameters (opt-in: without --tune nothing is ever sent)")
+    t.add_argument(
+        "--tune",
+        action="store_true",
+        help="also serve the firmware's parameters to Foxglove's Parameters panel: get and set through the "
+        "requests of twip tune and the firmware's rules (docs/tune.md); this sends ParamReq frames",
+    )
+    t.add_argument(
+        "--token",
+        metavar="TOKEN",
+        help="--tune: the secret a client gives to /tune/login before its gets and sets are served (default: "
+        "TWIP_HOST_TOKEN from the environment); required with a --host other than loopback",
+    )
     p.set_defaults(func=_do_live)
 
 
@@ -146,13 +160,48 @@ def _do_live(args) -> int:
         raise UsageError(f"--bus-port: a udp_multicast option, the interface is {kw['interface']}")
     if not 0 <= args.nice <= 19:
         raise UsageError(f"--nice: must be in 0..19, got {args.nice}")
+    token = None
+    if args.token is not None and not args.tune:
+        raise UsageError("--token: with --tune (without it twip live changes nothing and asks for no token)")
+    if args.tune:
+        from ..foxglove_access import require_token, token_from
+
+        token = token_from(args.token)
+        try:
+            require_token(args.host, token, "--host")
+        except ValueError as exc:
+            raise UsageError(f"--tune: {exc}") from None
     if args.nice:
         import os
 
         os.nice(args.nice)
+    tune = None
+    if args.tune:
+        from ..tune.client import TuneError, open_client
+        from ..tune.foxglove import TuneParameters
+
+        try:
+            client = open_client(kw)
+        except BusOpenError as e:
+            raise UsageError(f"cannot open the bus: {e}") from None
+        try:
+            client.connect()
+            tune = TuneParameters(client, token)
+            tune.load()
+        except TuneError as e:
+            client.close()
+            print(f"twip live: error: --tune: {e}", file=sys.stderr)
+            return e.code
     try:
         stats = serve(
-            kw, bus_signals(drives), args.host, args.port, args.max_rate, args.duration, max_lag_s=args.max_lag
+            kw,
+            bus_signals(drives),
+            args.host,
+            args.port,
+            args.max_rate,
+            args.duration,
+            max_lag_s=args.max_lag,
+            tune=tune,
         )
     except BusOpenError as e:
         raise UsageError(f"cannot open the bus: {e}") from None
@@ -160,4 +209,7 @@ def _do_live(args) -> int:
         if "address" in str(e).lower() or "bind" in str(e).lower():
             raise UsageError(f"--port {args.port}: {e}") from None
         raise
+    finally:
+        if tune is not None:
+            tune.client.close()
     return 0 if stats is not None else 1
