@@ -208,7 +208,7 @@ def _watch(args, client) -> int:
 
     from hal.protocol_enums import ParamResult
 
-    from ..tune.client import PARAMS, Reply
+    from ..tune.client import PARAMS, Reply, wire_value
 
     for r in client.list():
         _print(args, r)
@@ -219,7 +219,7 @@ def _watch(args, client) -> int:
             return
         info = PARAMS[ans.id] if 0 <= ans.id < len(PARAMS) else None
         with lock:
-            _print(args, Reply(1, info, ans.id, ans.seq, ans.result, ans.value))
+            _print(args, Reply(1, info, ans.id, ans.seq, ans.result, wire_value(ans.value)))
 
     client.listeners.append(heard)
     last = None

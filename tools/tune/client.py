@@ -53,6 +53,7 @@ __all__ = [
     "resolve",
     "f32",
     "f32_text",
+    "wire_value",
     "EXIT_OK",
     "EXIT_REFUSED",
     "EXIT_BAD_INPUT",
@@ -131,6 +132,13 @@ def _aliases() -> dict[str, ParamInfo]:
 
 
 _ALIASES = _aliases()
+
+
+def wire_value(x: float) -> float:
+    """The value a float32 on the bus stands for: the shortest decimal that reads back as it (the
+    firmware applies a set's value that way, firmware_py/paramserver.py), so 8.6 is 8.6, not
+    8.600000381469727."""
+    return float(f32_text(x)) if math.isfinite(x) else x
 
 
 def resolve(name: str) -> ParamInfo:
@@ -402,7 +410,7 @@ class TuneClient:
                     ans.id,
                     seq,
                     ans.result,
-                    ans.value,
+                    wire_value(ans.value),
                     value if op == ParamOp.SET else None,
                     tries,
                     time.monotonic() - t0,

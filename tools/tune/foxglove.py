@@ -31,7 +31,7 @@ from hal.paramreq import ParamAnswer
 from hal.protocol_enums import ParamResult
 
 from ..foxglove_access import ClientGate
-from .client import NoAnswer, TuneClient, TuneError, resolve
+from .client import NoAnswer, TuneClient, TuneError, resolve, wire_value
 
 __all__ = ["TuneParameters", "LOGIN_SERVICE"]
 
@@ -159,7 +159,7 @@ class TuneParameters:
     def _param(name: str, value: float) -> Any:
         from foxglove import Parameter, ParameterType
 
-        return Parameter(name, value=float(value), type=ParameterType.Float64)
+        return Parameter(name, value=wire_value(float(value)), type=ParameterType.Float64)
 
     def _status(self, text: str, error: bool) -> None:
         _LOG.warning("%s", text)
