@@ -57,6 +57,8 @@ def test_the_robots_commands_run_without_the_optional_libraries():
         ["bringup", "--help"],
         ["gains", "--help"],
         ["gains"],
+        ["tune", "--help"],
+        ["tune", "--config", EXAMPLE, "--interface", "virtual", "--channel", "twip-plain", "get", "kp_vel_nms_per_m"],
     )
     assert got["loaded"] == []
     runs = {" ".join(r["argv"][:1] + [a for a in r["argv"][1:] if a.startswith("-")]): r for r in got["runs"]}
@@ -72,6 +74,9 @@ def test_the_robots_commands_run_without_the_optional_libraries():
     gains = runs["gains"]
     assert gains["rc"] == 2 and gains["out"] == ""
     assert gains["err"] == "twip gains: error: needs python-control: pip install 'twip[tools]'\n"
+    assert runs["tune --help"]["rc"] == 0 and "--interface" in runs["tune --help"]["out"]
+    tune = runs["tune --config --interface --channel"]  # the client and the robot file, no firmware there
+    assert tune["rc"] == 3 and "no FwParams from the firmware" in tune["err"], tune
 
 
 def test_a_robot_file_that_designs_by_lqr_names_the_extra_on_the_plain_install(tmp_path):

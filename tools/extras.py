@@ -1,7 +1,7 @@
 """Which extra of pyproject.toml brings each optional library, and the one line that names it.
 
-The robot's install (``pip install .``, no extras) has python-can, cantools, numpy, pyserial and
-tomli; every other library is imported where it is used, and a command that reaches one that is
+The robot's install (``pip install .``, no extras) has python-can, cantools, numpy, pyserial,
+tomli and tomlkit; every other library is imported where it is used, and a command that reaches one that is
 missing says which extra to install (``twip gains: error: needs python-control: pip install
 'twip[tools]'``, exit 2) instead of a traceback. :mod:`tools.cli` turns a ``ModuleNotFoundError``
 for a module of :data:`OPTIONAL` into that line; :func:`require` does it where a command wants to

@@ -12,7 +12,10 @@
 5. that ``twip doctor``, from the plain venv, against a twip-sim of this (full) install started from
    the same example file, both told one udp_multicast group and port on loopback (no robot file
    written for it): every device found, exit 0;
-6. that twip-fw balances ``ramp-climb`` against the simulator of this (full) install, lockstep over
+6. that ``twip tune`` of the plain venv reads every parameter of the plain venv's twip-fw (lockstep
+   against twip-sim of this install, udp_multicast on loopback) and saves them into a copy of the
+   robot file that ``twip check`` accepts (tomlkit is a base dependency);
+7. that twip-fw balances ``ramp-climb`` against the simulator of this (full) install, lockstep over
    udp_multicast on loopback (``twip run --fw-command``).
 
 Each command it ran is printed with ok or FAIL. Needs the package index (pip) and about a minute or
@@ -121,6 +124,7 @@ def main(argv=None) -> int:
     twip = venv / "bin" / "twip"
     robot_commands(twip, args.config, tmp, report)
     doctor_against_the_simulator(twip, args.config, tmp, report)
+    tune_against_the_simulator(twip, fw, args.config, tmp, report)
     env = dict(os.environ)
     r = _run(
         [
@@ -230,6 +234,49 @@ def doctor_against_the_simulator(twip: Path, config: str, cwd: str, report) -> N
         f"{_show(argv).replace(str(cfg.channel), 'GROUP')} against twip-sim (full install, same file): exit "
         f"{r.returncode}, healthy: {', '.join(healthy) or '-'}"
         + ("" if good else f"; problems {rep.get('problems')}; {r.stderr.strip()[-600:]}"),
+    )
+
+
+def tune_against_the_simulator(twip: Path, fw: Path, config: str, cwd: str, report) -> None:
+    """``twip tune list`` and ``save`` of the plain venv against its own twip-fw, in lockstep with
+    twip-sim of this (full) install (its host enables the robot), the same robot file with
+    ``realtime = false``; ``twip check`` of the saved copy."""
+    from hal.bus import unique_udp_channel
+
+    from ..busrun import bus_args
+    from ..procs import ProcessGroup
+
+    cfg = unique_udp_channel()
+    bus = bus_args(cfg)
+    robot = Path(cwd) / "tune-robot.toml"
+    robot.write_text(Path(config).read_text().replace("realtime = true ", "realtime = false"))
+    plan = Path(cwd) / "tune-plan.toml"
+    plan.write_text("[plan]\nduration_s = 600.0\n[[step]]\nt_s = 0.0\nspeed_mps = 0.0\n")
+    sim_argv = [sys.executable, "-m", "sim_bus.main", "ramp-standstill", "--config", str(robot), *bus]
+    sim_argv += ["--plan", str(plan), "--idle-timeout", "30", "--max-wall", "300"]
+    fw_argv = [str(fw), "--config", str(robot), *bus, "--no-realtime", "--ticks", "1000000"]
+    saved = Path(cwd) / "tune-saved.toml"
+    tune = [str(twip), "tune", "--config", str(robot), *bus]
+    with ProcessGroup(grace_s=2.0) as pg:
+        sim = pg.start("sim", sim_argv, cwd=str(ROOT))
+        if not pg.wait_line("sim", '{"ready"', 300):
+            report(False, f"twip-sim for twip tune did not start: {sim.stderr[-600:]}")
+            return
+        pg.start("fw", fw_argv, cwd=cwd)
+        for _ in range(60):  # the firmware's start-up (imports, its devices): exit 3 until it answers
+            listed = _run([*tune, "list"], cwd=cwd)
+            if listed.returncode != 3:
+                break
+            time.sleep(1.0)
+        save = _run([*tune, "save", str(saved)], cwd=cwd)
+    check = _run([str(twip), "check", str(saved)], cwd=cwd)
+    n = len(listed.stdout.splitlines())
+    good = listed.returncode == 0 and n > 0 and save.returncode == 0 and check.returncode == 0
+    report(
+        good,
+        f"twip tune --config {robot.name} GROUP list / save FILE (plain venv, against its twip-fw in lockstep): "
+        f"exit {listed.returncode}, {n} parameters; save exit {save.returncode}; twip check of the saved file exit "
+        f"{check.returncode}" + ("" if good else f": {(listed.stderr + save.stderr + check.stderr).strip()[-600:]}"),
     )
 
 
