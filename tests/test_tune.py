@@ -83,6 +83,12 @@ def test_GIVEN_a_firmware_THEN_get_set_and_list_print_one_line_each_and_exit_0(c
             "max_missed_ticks = 5 ticks NOT_ALLOWED_IN_STATE (asked 8: a safety limit: set it while the robot is "
             "not balancing)",
         ),
+        (  # a negative value is a value, not an option
+            ("set", "slip_imu_height_m", "-0.5"),
+            False,
+            "slip_imu_height_m = 0.1 m RESTART_REQUIRED (asked -0.5: read at start-up: edit the robot file and restart "
+            "twip-fw)",
+        ),
         (
             ("set", "rate_hz", "400"),
             False,

@@ -17,6 +17,8 @@ ACTIONS = ("list", "get", "set", "save", "watch")
 #: the words each action takes after it
 _WORDS = {"list": (0, 0), "get": (1, 1), "set": (2, 2), "save": (0, 1), "watch": (0, 0)}
 _USAGE = "list | get NAME | set NAME VALUE | save [FILE] | watch"
+#: watch: FwParams missing this long (its cycle is 100 ms) is said once, in s
+SILENT_S = 2.0
 
 
 def _positive(text: str) -> float:
@@ -223,12 +225,19 @@ def _watch(args, client) -> int:
 
     client.listeners.append(heard)
     last = None
+    silent = False
     t_end = None if args.duration is None else time.monotonic() + args.duration
     try:
         while t_end is None or time.monotonic() < t_end:
             fw = client.wait_fw(0.5)
             if fw is None:
+                if not silent and client.fw_t is not None and time.monotonic() - client.fw_t > SILENT_S:
+                    silent = True  # said once, until it is back
+                    print(f"twip tune: no FwParams for {SILENT_S:g} s: the firmware is gone or silent", file=sys.stderr)
                 continue
+            if silent:
+                silent = False
+                print("twip tune: FwParams again", file=sys.stderr)
             now = (fw.changes, fw.refused, fw.dropped)
             if now != last:
                 last = now
