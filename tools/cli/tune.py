@@ -208,7 +208,7 @@ def _watch(args, client) -> int:
     import threading
     import time
 
-    from hal.protocol_enums import ParamResult
+    from hal.protocol_enums import ParamOp, ParamResult
 
     from ..tune.client import PARAMS, Reply, wire_value
 
@@ -221,7 +221,7 @@ def _watch(args, client) -> int:
             return
         info = PARAMS[ans.id] if 0 <= ans.id < len(PARAMS) else None
         with lock:
-            _print(args, Reply(1, info, ans.id, ans.seq, ans.result, wire_value(ans.value)))
+            _print(args, Reply(int(ParamOp.SET), info, ans.id, ans.seq, ans.result, wire_value(ans.value)))
 
     client.listeners.append(heard)
     last = None
