@@ -106,6 +106,8 @@ def catalogue(rf: Any) -> Catalogue:
                     role = "command"
                     if twip_drive[m.name[-1]]:
                         exp = Expect(CLOCK_SYNC, period_ticks=1.0, why="every Sync")
+                elif m.name == "ParamAns":
+                    role = "answer"  # one per parameter request (twip tune): no rate of its own
                 elif m.cycle_time and m.name == "FwParams":
                     # sent with a status tick at its DBC cycle (firmware_py/loop.py params_every)
                     role = "status"
