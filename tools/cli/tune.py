@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 from ..busopts import add_bus_args
@@ -105,21 +106,16 @@ def _do_tune(args) -> int:
     from hal.robotfile import RobotFileError, load
 
     from ..busopts import with_bus_options
-    from ..tune.client import TuneError, open_client, resolve
+    from ..tune.client import TuneError, open_client
 
-    param = value = None
-    if args.action in ("get", "set"):
-        try:
-            param = resolve(args.words[0])
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
+    param = _param_named(args.words[0]) if args.action in ("get", "set") else None
+    value = 0.0
     if args.action == "set":
+        assert param is not None
         try:
             value = float(args.words[1])
         except ValueError:
             raise UsageError(f"set {param.name}: not a number: {args.words[1]!r}") from None
-        import math
-
         if not math.isfinite(value) or abs(value) > 3.4e38:
             raise UsageError(f"set {param.name}: not a finite number a float32 holds: {args.words[1]!r}")
     try:
@@ -141,10 +137,12 @@ def _do_tune(args) -> int:
                 _print(args, r)
             return 0 if all(r.ok for r in replies) else 1
         if args.action == "get":
+            assert param is not None
             r = client.get(param)
             _print(args, r)
             return 0 if r.ok else 1
         if args.action == "set":
+            assert param is not None
             r = client.set(param, value)
             _print(args, r)
             return 0 if r.ok else 1
@@ -156,6 +154,17 @@ def _do_tune(args) -> int:
         return exc.code
     finally:
         client.close()
+
+
+def _param_named(name: str):
+    """The parameter ``name`` names (tools.tune.client.resolve); UsageError with the nearest names."""
+    from ..errors import UsageError
+    from ..tune.client import resolve
+
+    try:
+        return resolve(name)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def _print(args, r) -> None:
