@@ -193,7 +193,12 @@ def raw_frames(draw):
     """A message and raw values within each signal's DBC range."""
     name = draw(st.sampled_from(NAMES))
     codec = CODECS[name]
-    raws = [draw(st.integers(s.raw_min, s.raw_max)) for s in codec.signals]
+    # a float32 signal's raw value is the float itself (ParamReq_Value): an integer above 2^24 is
+    # no float32 (16777217 reads back as 16777216), so draw float32 values for those
+    raws = [
+        draw(st.floats(s.raw_min, s.raw_max, width=32)) if s.is_float else draw(st.integers(s.raw_min, s.raw_max))
+        for s in codec.signals
+    ]
     return codec, raws
 
 
