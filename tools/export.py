@@ -708,6 +708,8 @@ def foxglove_layout(db=None) -> dict:
         ),
     )
     status = fl.RawMessagesPanel(title="FwStatus", config=fl.RawMessagesConfig(topic_path=f"{TOPIC_PREFIX}FwStatus"))
+    # the firmware's gains and limits, get and set (twip live --tune, docs/tune.md; empty without it)
+    params = fl.ParametersPanel(title="parameters (twip live --tune)")
 
     def row(*items):
         return fl.SplitContainer(direction="row", items=[fl.SplitItem(content=x) for x in items])
@@ -717,7 +719,7 @@ def foxglove_layout(db=None) -> dict:
         items=[
             fl.SplitItem(content=row(plots[0], plots[1])),
             fl.SplitItem(content=row(plots[2], plots[3])),
-            fl.SplitItem(content=row(states, plots[4], status)),
+            fl.SplitItem(content=row(states, plots[4], status, params)),
         ],
     )
     return json.loads(fl.Layout(content=content).to_json())
