@@ -46,6 +46,82 @@ def _check(obj, spec: dict) -> None:
             raise ParamError(f"{cls}.{f.name}: must be in {rng} {unit}, got {v!r}")
 
 
+#: RobotParams' fields: name -> (low, high, unit), inclusive; None: unbounded
+ROBOT_RANGES: dict[str, tuple[float | None, float | None, str]] = {
+    "m_body_kg": (0.1, 1000.0, "kg"),
+    "m_wheel_kg": (0.01, 100.0, "kg"),
+    "l_com_m": (0.001, 5.0, "m"),
+    "d_track_m": (0.01, 5.0, "m"),
+    "r_wheel_m": (0.005, 2.0, "m"),
+    "i1_kgm2": (1e-6, 1000.0, "kg m^2"),
+    "i2_kgm2": (1e-6, 1000.0, "kg m^2"),
+    "i3_kgm2": (1e-6, 1000.0, "kg m^2"),
+    "k_wheel_kgm2": (1e-7, 100.0, "kg m^2"),
+    "j_wheel_kgm2": (1e-7, 100.0, "kg m^2"),
+    "g_mps2": (0.1, 30.0, "m/s^2"),
+}
+
+#: ControllerParams' numeric fields: name -> (low, high, unit), inclusive; None: unbounded (the
+#: parameter table of live tuning, firmware_py/tuning.py, takes its ranges and units from here too)
+CONTROLLER_RANGES: dict[str, tuple[float | None, float | None, str]] = {
+    "rate_hz": (10.0, 10000.0, "Hz"),
+    "kp_vel_nms_per_m": (0.0, 1000.0, "N m s/m"),
+    "ki_vel_nm_per_m": (0.0, 1000.0, "N m/m"),
+    "kd_vel_nms2_per_m": (0.0, 100.0, "N m s^2/m"),
+    "i_vel_limit_nm": (0.0, 1000.0, "N m"),
+    "accel_limit_mps2": (0.01, 50.0, "m/s^2"),
+    "standstill_bleed_tau_s": (0.0, 60.0, "s"),
+    "kp_pitch_nm_per_rad": (0.0, 10000.0, "N m/rad"),
+    "kd_pitch_nms_per_rad": (0.0, 1000.0, "N m s/rad"),
+    "ki_pitch_nm_per_rads": (0.0, 10000.0, "N m/(rad s)"),
+    "i_pitch_limit_nm": (0.0, 1000.0, "N m"),
+    "kp_yaw_nms_per_rad": (0.0, 1000.0, "N m s/rad"),
+    "ki_yaw_nm_per_rad": (0.0, 1000.0, "N m/rad"),
+    "kd_yaw_nms2_per_rad": (0.0, 100.0, "N m s^2/rad"),
+    "i_yaw_limit_nm": (0.0, 1000.0, "N m"),
+    "derivative_cutoff_hz": (0.1, None, "Hz"),
+    "velocity_cutoff_hz": (0.1, None, "Hz"),
+    "torque_limit_nm": (0.01, 1000.0, "N m"),
+    "observer_bandwidth_radps": (0.1, 1000.0, "rad/s"),
+    "accel_cutoff_hz": (0.1, None, "Hz"),
+    "theta_ref_rate_limit_rps": (0.001, 100.0, "rad/s"),
+    "theta_ref_limit_rad": (0.0, 1.3, "rad"),
+    "theta_ref_pitch_row_tau_s": (0.0, 60.0, "s"),
+    "slip_threshold_mps": (0.0, 10.0, "m/s"),
+    "slip_hold_s": (0.0, 10.0, "s"),
+    "slip_leak_s": (0.01, 60.0, "s"),
+    "slip_imu_height_m": (-2.0, 2.0, "m"),
+    "slip_rollback_s": (0.0, 1.0, "s"),
+    "tip_over_rad": (0.05, 1.5, "rad"),
+    "encoder_counts_per_rev": (1, 1 << 24, "counts"),
+}
+
+#: SafetyParams' numeric fields: name -> (low, high, unit), inclusive (also the parameter table's)
+SAFETY_RANGES: dict[str, tuple[float | None, float | None, str]] = {
+    "max_missed_ticks": (0, 100000, "ticks"),
+    "heartbeat_timeout_s": (0.01, 60.0, "s"),
+    "host_timeout_s": (0.01, 60.0, "s"),
+    "max_speed_mps": (0.0, 20.0, "m/s"),
+    "max_yaw_rate_rps": (0.0, 20.0, "rad/s"),
+    "max_pitch_rad": (0.1, 3.2, "rad"),
+    "max_rate_rps": (0.1, 100.0, "rad/s"),
+    "max_wheel_rate_rps": (1.0, 10000.0, "rad/s"),
+    "imu_stuck_ticks": (2, 100000, "ticks"),
+    "imu_stuck_rad": (1e-6, 1.0, "rad"),
+    "imu_jump_rad": (1e-4, 1.0, "rad"),
+    "imu_jump_ticks": (1, 1000, "ticks"),
+    "imu_jump_window": (1, 100000, "ticks"),
+    "encoder_window_ticks": (2, 100000, "ticks"),
+    "encoder_mismatch_rad": (1e-4, 10.0, "rad"),
+    "encoder_slip_pause_s": (0.0, 60.0, "s"),
+    "driver_torque_min_nm": (0.0, 100.0, "N m"),
+    "driver_torque_frames": (1, 1000, "frames"),
+    "max_refused_ticks": (0, 100000, "ticks"),
+    "ride_through_s": (0.0, 0.1, "s"),
+    "imu_pitch_accel_max_radps2": (0.0, 10000.0, "rad/s^2"),
+}
+
+
 @dataclass(frozen=True)
 class RobotParams:
     """The controller's nominal model of the robot (seed Table 2). May differ from the truth."""
@@ -63,22 +139,7 @@ class RobotParams:
     g_mps2: float = 9.81  # gravitational acceleration, in m/s^2
 
     def __post_init__(self) -> None:
-        _check(
-            self,
-            {
-                "m_body_kg": (0.1, 1000.0, "kg"),
-                "m_wheel_kg": (0.01, 100.0, "kg"),
-                "l_com_m": (0.001, 5.0, "m"),
-                "d_track_m": (0.01, 5.0, "m"),
-                "r_wheel_m": (0.005, 2.0, "m"),
-                "i1_kgm2": (1e-6, 1000.0, "kg m^2"),
-                "i2_kgm2": (1e-6, 1000.0, "kg m^2"),
-                "i3_kgm2": (1e-6, 1000.0, "kg m^2"),
-                "k_wheel_kgm2": (1e-7, 100.0, "kg m^2"),
-                "j_wheel_kgm2": (1e-7, 100.0, "kg m^2"),
-                "g_mps2": (0.1, 30.0, "m/s^2"),
-            },
-        )
+        _check(self, ROBOT_RANGES)
 
     def theta_eq_rad(self, slope_rad: float) -> float:
         """Eq. 3: static equilibrium pitch from vertical on a slope (point contact)."""
@@ -182,41 +243,7 @@ class ControllerParams:
             raise ParamError(f"ControllerParams.mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.observer not in OBSERVERS:
             raise ParamError(f"ControllerParams.observer: must be one of {', '.join(OBSERVERS)}, got {self.observer!r}")
-        _check(
-            self,
-            {
-                "rate_hz": (10.0, 10000.0, "Hz"),
-                "kp_vel_nms_per_m": (0.0, 1000.0, "N m s/m"),
-                "ki_vel_nm_per_m": (0.0, 1000.0, "N m/m"),
-                "kd_vel_nms2_per_m": (0.0, 100.0, "N m s^2/m"),
-                "i_vel_limit_nm": (0.0, 1000.0, "N m"),
-                "accel_limit_mps2": (0.01, 50.0, "m/s^2"),
-                "standstill_bleed_tau_s": (0.0, 60.0, "s"),
-                "kp_pitch_nm_per_rad": (0.0, 10000.0, "N m/rad"),
-                "kd_pitch_nms_per_rad": (0.0, 1000.0, "N m s/rad"),
-                "ki_pitch_nm_per_rads": (0.0, 10000.0, "N m/(rad s)"),
-                "i_pitch_limit_nm": (0.0, 1000.0, "N m"),
-                "kp_yaw_nms_per_rad": (0.0, 1000.0, "N m s/rad"),
-                "ki_yaw_nm_per_rad": (0.0, 1000.0, "N m/rad"),
-                "kd_yaw_nms2_per_rad": (0.0, 100.0, "N m s^2/rad"),
-                "i_yaw_limit_nm": (0.0, 1000.0, "N m"),
-                "derivative_cutoff_hz": (0.1, None, "Hz"),
-                "velocity_cutoff_hz": (0.1, None, "Hz"),
-                "torque_limit_nm": (0.01, 1000.0, "N m"),
-                "observer_bandwidth_radps": (0.1, 1000.0, "rad/s"),
-                "accel_cutoff_hz": (0.1, None, "Hz"),
-                "theta_ref_rate_limit_rps": (0.001, 100.0, "rad/s"),
-                "theta_ref_limit_rad": (0.0, 1.3, "rad"),
-                "theta_ref_pitch_row_tau_s": (0.0, 60.0, "s"),
-                "slip_threshold_mps": (0.0, 10.0, "m/s"),
-                "slip_hold_s": (0.0, 10.0, "s"),
-                "slip_leak_s": (0.01, 60.0, "s"),
-                "slip_imu_height_m": (-2.0, 2.0, "m"),
-                "slip_rollback_s": (0.0, 1.0, "s"),
-                "tip_over_rad": (0.05, 1.5, "rad"),
-                "encoder_counts_per_rev": (1, 1 << 24, "counts"),
-            },
-        )
+        _check(self, CONTROLLER_RANGES)
         # Filters are discretised at the control rate: keep their cutoffs below Nyquist.
         nyq = self.rate_hz / 2.0
         for name in ("derivative_cutoff_hz", "velocity_cutoff_hz", "accel_cutoff_hz"):
@@ -280,31 +307,6 @@ class SafetyParams:
     enable_edge: bool = False
 
     def __post_init__(self) -> None:
-        _check(
-            self,
-            {
-                "max_missed_ticks": (0, 100000, "ticks"),
-                "heartbeat_timeout_s": (0.01, 60.0, "s"),
-                "host_timeout_s": (0.01, 60.0, "s"),
-                "max_speed_mps": (0.0, 20.0, "m/s"),
-                "max_yaw_rate_rps": (0.0, 20.0, "rad/s"),
-                "max_pitch_rad": (0.1, 3.2, "rad"),
-                "max_rate_rps": (0.1, 100.0, "rad/s"),
-                "max_wheel_rate_rps": (1.0, 10000.0, "rad/s"),
-                "imu_stuck_ticks": (2, 100000, "ticks"),
-                "imu_stuck_rad": (1e-6, 1.0, "rad"),
-                "imu_jump_rad": (1e-4, 1.0, "rad"),
-                "imu_jump_ticks": (1, 1000, "ticks"),
-                "imu_jump_window": (1, 100000, "ticks"),
-                "encoder_window_ticks": (2, 100000, "ticks"),
-                "encoder_mismatch_rad": (1e-4, 10.0, "rad"),
-                "encoder_slip_pause_s": (0.0, 60.0, "s"),
-                "driver_torque_min_nm": (0.0, 100.0, "N m"),
-                "driver_torque_frames": (1, 1000, "frames"),
-                "max_refused_ticks": (0, 100000, "ticks"),
-                "ride_through_s": (0.0, 0.1, "s"),
-                "imu_pitch_accel_max_radps2": (0.0, 10000.0, "rad/s^2"),
-            },
-        )
+        _check(self, SAFETY_RANGES)
         if not isinstance(self.enable_edge, bool):
             raise ParamError(f"SafetyParams.enable_edge: must be True or False, got {self.enable_edge!r}")

@@ -20,7 +20,17 @@ from __future__ import annotations
 
 from enum import IntFlag
 
-from .protocol_enums import ControlMode, DriveMode, DriveState, Fault, FwState, ImuStatus, NmtState
+from .protocol_enums import (
+    ControlMode,
+    DriveMode,
+    DriveState,
+    Fault,
+    FwState,
+    ImuStatus,
+    NmtState,
+    ParamOp,
+    ParamResult,
+)
 
 __all__ = [
     "FwState",
@@ -30,6 +40,8 @@ __all__ = [
     "ImuStatus",
     "ControlMode",
     "NmtState",
+    "ParamOp",
+    "ParamResult",
     "Feedback",
     "fault_text",
 ]

@@ -7,7 +7,17 @@ from __future__ import annotations
 
 from enum import IntEnum
 
-__all__ = ["FwState", "Fault", "DriveState", "DriveMode", "ImuStatus", "ControlMode", "NmtState"]
+__all__ = [
+    "FwState",
+    "Fault",
+    "DriveState",
+    "DriveMode",
+    "ImuStatus",
+    "ControlMode",
+    "ParamOp",
+    "ParamResult",
+    "NmtState",
+]
 
 
 class FwState(IntEnum):
@@ -73,6 +83,29 @@ class ControlMode(IntEnum):
     PID = 0
     NDOB = 1
     NDOB_PITCHREF = 2
+
+
+class ParamOp(IntEnum):
+    """What a parameter request asks (ParamReq_Op): GET, SET, LIST."""
+
+    GET = 0
+    SET = 1
+    LIST = 2
+
+
+class ParamResult(IntEnum):
+    """What became of a parameter request (ParamAns_Result)."""
+
+    OK = 0
+    APPLIED = 1
+    OUT_OF_RANGE = 2
+    NOT_ALLOWED_IN_STATE = 3
+    UNKNOWN = 4
+    E2E_REJECTED = 5
+    STEP_TOO_LARGE = 6
+    RESTART_REQUIRED = 7
+    BUSY = 8
+    END_OF_LIST = 9
 
 
 class NmtState(IntEnum):

@@ -42,6 +42,12 @@ ENUMS: tuple[tuple[str, str, tuple[tuple[str, str], ...]], ...] = (
         "The controller mode (DriveCmd_Mode and FwStatus_Mode).",
         (("DriveCmd", "DriveCmd_Mode"), ("FwStatus", "FwStatus_Mode")),
     ),
+    ("ParamOp", "What a parameter request asks (ParamReq_Op): GET, SET, LIST.", (("ParamReq", "ParamReq_Op"),)),
+    (
+        "ParamResult",
+        "What became of a parameter request (ParamAns_Result).",
+        (("ParamAns", "ParamAns_Result"),),
+    ),
     (
         "NmtState",
         "CANopen NMT state in every heartbeat (Heartbeat_*_State).",
@@ -80,8 +86,11 @@ def render(db: Any) -> str:
         "",
         "from enum import IntEnum",
         "",
-        "__all__ = [" + ", ".join(f'"{name}"' for name, _doc, _sigs in ENUMS) + "]",
     ]
+    names = [f'"{name}"' for name, _doc, _sigs in ENUMS]
+    line = "__all__ = [" + ", ".join(names) + "]"
+    # as ruff format writes it: one line when it fits in 120 characters, else one name a line
+    out += [line] if len(line) <= 120 else ["__all__ = [", *(f"    {n}," for n in names), "]"]
     for name, doc, sigs in ENUMS:
         table = same_table(db, sigs)
         out += ["", "", f"class {name}(IntEnum):", f'    """{doc}"""', ""]

@@ -17,6 +17,8 @@ DRIVE_HZ = 50.0  # DriveCmd at its DBC cycle time, 20 ms, whatever the control r
 EVERY_5 = ("ImuAccel", "MotorStatus_R", "MotorStatus_L")
 STATUS = ("FwStatus", "FwTiming", "FwCounters", "TelemRef", "TelemDist", "TelemTorque")
 TRUTH = ("TruthPose", "TruthVel", "TruthTerrain", "TruthTorque", "TruthDist")
+#: the firmware's frames at their DBC cycle time whatever the rate (FwParams: 100 ms)
+DBC_CYCLIC = {"FwParams": 10.0}
 HEARTBEATS = ("Heartbeat_FW", "Heartbeat_DRV_R", "Heartbeat_DRV_L", "Heartbeat_IMU", "Heartbeat_HOST")
 
 
@@ -26,7 +28,12 @@ def worst_bits(n: int) -> int:
 
 def expected_frames_per_s(rate: float, status_every: int = 5, sim: bool = False) -> float:
     per_tick = len(PER_TICK) + len(EVERY_5) / 5 + len(STATUS) / status_every + (len(TRUTH) + 1 if sim else 0)
-    return per_tick * rate + (0.0 if sim else DRIVE_HZ) + 10.0 * (len(HEARTBEATS) + (1 if sim else 0))
+    return (
+        per_tick * rate
+        + (0.0 if sim else DRIVE_HZ)
+        + 10.0 * (len(HEARTBEATS) + (1 if sim else 0))
+        + sum(DBC_CYCLIC.values())
+    )
 
 
 # --- bits per frame ---------------------------------------------------------------------------------
@@ -66,10 +73,12 @@ def test_frames_per_message(rate, status_every):
     for n in HEARTBEATS:
         assert f[n] == pytest.approx(10.0)
     assert f["DriveCmd"] == pytest.approx(DRIVE_HZ)
+    for n, hz in DBC_CYCLIC.items():
+        assert f[n] == pytest.approx(hz)
     for n in TRUTH + ("Heartbeat_SIM",):
         assert n not in f  # only on a simulator bus
     assert r["frames_per_s"] == pytest.approx(expected_frames_per_s(rate, status_every))
-    assert set(f) == set(PER_TICK + EVERY_5 + STATUS + HEARTBEATS + ("DriveCmd",))
+    assert set(f) == set(PER_TICK + EVERY_5 + STATUS + HEARTBEATS + ("DriveCmd", *DBC_CYCLIC))
 
 
 def test_sim_frames_only_with_include_sim():
@@ -118,7 +127,8 @@ def test_unknown_message_counts_at_its_dbc_cycle_time():
 @pytest.mark.parametrize("bitrate", BL.BITRATES)
 def test_max_rate_is_where_the_load_meets_the_limit(sim, limit, bitrate):
     m = BL.max_rate(bitrate, limit, include_sim=sim)
-    hb = 10.0 * (len(HEARTBEATS) + (1 if sim else 0)) + (0.0 if sim else DRIVE_HZ)  # independent of the rate
+    # independent of the rate
+    hb = 10.0 * (len(HEARTBEATS) + (1 if sim else 0)) + (0.0 if sim else DRIVE_HZ) + sum(DBC_CYCLIC.values())
     per_tick = expected_frames_per_s(1.0, sim=sim) - hb
     assert m == pytest.approx(max(0.0, (limit * bitrate / 135 - hb) / per_tick))
     if m > 1.0:
@@ -190,7 +200,8 @@ def test_cli_json(capsys):
         assert b["load"] == pytest.approx(d["bits_per_s"] / b["bitrate"])
         assert b["fits"] == (b["load"] <= 0.6)
         assert b["max_rate_hz"] == pytest.approx(BL.max_rate(b["bitrate"], 0.6))
-    assert {m["name"] for m in d["messages"]} == set(PER_TICK + EVERY_5 + STATUS + HEARTBEATS + ("DriveCmd",))
+    want = set(PER_TICK + EVERY_5 + STATUS + HEARTBEATS + ("DriveCmd", *DBC_CYCLIC))
+    assert {m["name"] for m in d["messages"]} == want
     for m in d["messages"]:
         assert {"name", "frame_id", "frames_per_s", "bits_per_frame", "bits_per_s"} <= set(m)
 

@@ -28,6 +28,19 @@ HYP = settings(max_examples=150, deadline=None, suppress_health_check=[HealthChe
 # -1234 = 0xFB2E little-endian | 4660 = 0x1234 little-endian).
 GOLDEN = [
     ("Sync", {"Tick": 123456789, "PeriodUs": 2000}, "15cd5b07d0070000"),
+    # ParamReq: 5a | alive 3 + op SET 1<<4 = 0x13 | id 0 | seq 7 | 1.5 as float32 LE = 0x3FC00000
+    (
+        "ParamReq",
+        {"Crc": 90, "Alive": 3, "Op": "SET", "Id": "KP_VEL_NMS_PER_M", "Seq": 7, "Value": 1.5},
+        "5a1300070000c03f",
+    ),
+    # ParamAns: 11 | alive 9 + APPLIED 1<<4 = 0x19 | id 1 | seq 200 | -2.25 = 0xC0100000
+    (
+        "ParamAns",
+        {"Crc": 17, "Alive": 9, "Result": "APPLIED", "Id": "KI_VEL_NM_PER_M", "Seq": 200, "Value": -2.25},
+        "111901c8000010c0",
+    ),
+    ("FwParams", {"Changes": 3, "Refused": 258, "Dropped": 65535, "TableCrc": 0x1234}, "03000201ffff3412"),
     ("MotorCmd_R", {"Crc": 165, "Alive": 7, "Mode": "TORQUE", "TorqueCmd": -1.234, "Tick": 4660}, "a5172efb34120000"),
     ("MotorCmd_L", {"Crc": 0, "Alive": 15, "Mode": "OFF", "TorqueCmd": 0.5, "Tick": 65535}, "000ff401ffff0000"),
     (
@@ -231,7 +244,10 @@ def test_rounding_matches_cantools(frame):
     ref = DB.encode_message(codec.name, dict(zip(codec.signal_names, vals)), scaling=True, strict=False)
     assert bytes(buf) == ref
     for i, v in enumerate(codec.decode(buf)):
-        assert abs(v - vals[i]) <= lsb(codec, i) / 2 * (1 + 1e-9)
+        if codec.signals[i].is_float:  # float32 rounds to the nearest: half an ulp, 2^-24 relative
+            assert abs(v - vals[i]) <= max(abs(vals[i]) * 2.0**-24, 2.0**-149)
+        else:
+            assert abs(v - vals[i]) <= lsb(codec, i) / 2 * (1 + 1e-9)
 
 
 @HYP

@@ -27,6 +27,9 @@ EXPECTED_IDS = {
     "TelemRef": 0x110,
     "TelemDist": 0x111,
     "TelemTorque": 0x112,
+    "ParamReq": 0x320,
+    "ParamAns": 0x321,
+    "FwParams": 0x322,
     "TruthPose": 0x600,
     "TruthVel": 0x601,
     "TruthTerrain": 0x602,
@@ -40,7 +43,21 @@ EXPECTED_IDS = {
     "Heartbeat_SIM": 0x731,
     "Heartbeat_HOST": 0x751,
 }
-E2E_MESSAGES = {"MotorCmd_R", "MotorCmd_L", "MotorFb_R", "MotorFb_L", "ImuMotion", "ImuAccel", "DriveCmd"}
+E2E_MESSAGES = {
+    "MotorCmd_R",
+    "MotorCmd_L",
+    "MotorFb_R",
+    "MotorFb_L",
+    "ImuMotion",
+    "ImuAccel",
+    "DriveCmd",
+    "ParamReq",
+    "ParamAns",
+}
+#: frames sent on an event, not on a cycle (no GenMsgCycleTime): the parameter request and answer
+EVENT_MESSAGES = {"ParamReq", "ParamAns"}
+#: IEEE float32 signals (SIG_VALTYPE_): a parameter's value in its own unit
+FLOAT_SIGNALS = {"ParamReq_Value", "ParamAns_Value"}
 ENUM_SIGNALS = {
     "MotorCmd_R_Mode",
     "MotorCmd_L_Mode",
@@ -51,6 +68,10 @@ ENUM_SIGNALS = {
     "FwStatus_State",
     "FwStatus_Fault",
     "FwStatus_Mode",
+    "ParamReq_Op",
+    "ParamReq_Id",
+    "ParamAns_Result",
+    "ParamAns_Id",
     *(f"Heartbeat_{n}_State" for n in NODES),
 }
 
@@ -77,7 +98,7 @@ def test_every_message_is_classic_8_byte_standard_id(db):
         assert not m.is_fd and not m.is_multiplexed(), m.name
         assert m.comment, f"{m.name} has no comment"
         assert m.senders and set(m.senders) <= NODES, m.name
-        assert m.cycle_time, f"{m.name} has no GenMsgCycleTime"
+        assert bool(m.cycle_time) == (m.name not in EVENT_MESSAGES), f"{m.name}: GenMsgCycleTime {m.cycle_time}"
 
 
 def test_every_signal_is_documented_and_intel(db):
@@ -86,7 +107,7 @@ def test_every_signal_is_documented_and_intel(db):
             where = f"{m.name}.{s.name}"
             assert s.name.startswith(m.name + "_"), where
             assert s.byte_order == "little_endian", where
-            assert not s.is_float, where
+            assert s.is_float == (s.name in FLOAT_SIGNALS), where
             assert s.comment, f"{where} has no comment"
             assert s.unit, f"{where} has no unit"
             assert s.minimum is not None and s.maximum is not None, where
