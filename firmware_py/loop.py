@@ -32,6 +32,7 @@ from hal.protocol import ControlMode, NmtState
 from . import safety as S
 from .controller import Controller
 from .params import MODES, SafetyParams
+from .paramserver import TRANSFER_BUMPLESS, ParamServer
 from .predictor import Predictor
 from .supervision import FB_ALL, FB_IMU, FB_L, FB_R, REFUSED_FEEDBACK_RATE, REFUSED_NONE, Supervisor
 from .timing import Histogram
@@ -78,6 +79,8 @@ class FirmwareLoop:
         imu_rate_hz: float = 100.0,
         jitter=None,
         sample_times: bool = True,
+        param_transfer: str = TRANSFER_BUMPLESS,
+        torque_ceiling_nm: float | None = None,
     ) -> None:
         self.bus = bus
         self.ctrl = controller
@@ -153,6 +156,13 @@ class FirmwareLoop:
         self.counter_masks = [(1 << s.length) - 1 for s in self.st_counters.signals]
         self.tm_ref, self.tm_dist, self.tm_torque = c["TelemRef"], c["TelemDist"], c["TelemTorque"]
         self.id_imu, self.id_drive = c["ImuMotion"].frame_id, c["DriveCmd"].frame_id
+        #: live tuning (firmware_py/paramserver.py): ParamReq frames are copied in take(), served
+        #: between ticks; FwParams goes out with the status at its DBC cycle time
+        self.id_param = c["ParamReq"].frame_id
+        self.params = ParamServer(self, c, transfer=param_transfer, torque_ceiling_nm=torque_ceiling_nm)
+        cycle_ms = c["FwParams"].cycle_time or 100
+        n = max(1, int(round(cycle_ms * 1e-3 * rate_hz / self.status_every)))
+        self.params_every = n * self.status_every  # ticks between FwParams frames (a status tick)
         #: ImuAccel is read only for the slip detector (ControllerParams.slip_threshold_mps > 0) and
         #: only from the CAN IMU (a serial IMU's accelerations are not wired to it); -1: not read
         self.id_accel = c["ImuAccel"].frame_id if controller.slip is not None and serial_imu is None else -1
@@ -174,6 +184,7 @@ class FirmwareLoop:
             self.id_imu if serial_imu is None else self.id_serial,
             *((self.id_accel,) if self.id_accel >= 0 else ()),
             self.id_drive,
+            self.id_param,
             self.id_marker,
             *self.hb_ids,
         }
@@ -301,6 +312,9 @@ class FirmwareLoop:
                 sup = self.sup  # the host is alive (Supervisor.host_seen, inline: every tick)
                 sup.host_seen_tick = self.tick
                 sup.host_lost = False
+            return 0
+        if aid == self.id_param:
+            self.params.take(data)  # a copy into the request ring; served between ticks
             return 0
         if aid == self.id_serial:
             nbytes, tick16 = self.sim_serial.decode(data)
@@ -621,6 +635,11 @@ class FirmwareLoop:
                     deadline = start + self.lockstep_timeout_s
                 got = step(k, deadline)
                 end = _perf()
+                ps = self.params
+                # live tuning between ticks: one request, after the tick's torques went out; in
+                # real time only while more than half a period is left before the next deadline
+                if ps.n_in != ps.n_out and (not self.realtime or t0 + (k + 1) * period - end > 0.5 * period):
+                    ps.serve(k)
                 if self.sup.refusal and not noticed:
                     noticed = True
                     text = self.refusal_text()
@@ -704,6 +723,8 @@ class FirmwareLoop:
         bus.send(self.tm_ref.encode(c.theta_ref_rad, c.v_ref_mps, c.v_est_mps, c.estimator.theta_rad))
         bus.send(self.tm_dist.encode(c.d1, c.d2, c.d3, k & 0xFFFF))
         bus.send(self.tm_torque.encode(self.torque_r, self.torque_l, c.comp_r_nm, c.comp_l_nm))
+        if k % self.params_every == 0:
+            bus.send(self.params.status_frame())
 
     def refusal_text(self) -> str | None:
         """Why the firmware refused to arm (FAULT BAD_CONFIG), in one line naming the figures and
@@ -806,6 +827,8 @@ class FirmwareLoop:
                 "encoder_check_skipped_ticks": self.sup.slip_skipped_ticks,
             },
             "e2e": e2e,
+            # live tuning: sets applied, refusals, requests dropped (ring full), the last changes
+            "params": self.params.status(),
             "rt": self.rt_applied,
             "wall_s": round(self.wall_s, 3),
             "rtf": round(sim_s / self.wall_s, 3) if self.wall_s > 0 else None,

@@ -127,6 +127,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="consecutive ticks a device's feedback may be missing (last torques held) before FAULT (default 5)",
     )
+    t.add_argument(
+        "--param-transfer",
+        choices=("bumpless", "plain", "reset"),
+        default="bumpless",
+        help="how a proportional gain set over the bus (live tuning, docs/tune.md) enters a loop with an "
+        "integrator: bumpless (default: the integrator absorbs the step), plain (the gain alone changes), "
+        "reset (the integrators restart at zero, as after a firmware restart: for measuring against)",
+    )
     r = p.add_argument_group("real-time options (each degrades to a warning where not permitted)")
     r.add_argument("--rt-priority", type=int, metavar="N", help="SCHED_FIFO priority 1..99")
     r.add_argument("--cpu", type=int, metavar="N", help="pin the process to CPU N")
@@ -389,6 +397,8 @@ def main(argv=None) -> int:
         bus.shutdown()
         print(f"twip-fw: error: {e}", file=sys.stderr)
         return 2
+    # the controller's torque limit may not be set above the drives' own (live tuning)
+    torque_ceiling = min(c.torque_limit_nm for c in drive_cfgs) if drive_cfgs else None
     loop = FirmwareLoop(
         bus,
         Controller(params, robot),
@@ -404,6 +414,8 @@ def main(argv=None) -> int:
         imu_rate_hz=imu_rate,
         jitter=jitter,
         sample_times=not args.fixed_dt,
+        param_transfer=args.param_transfer,
+        torque_ceiling_nm=torque_ceiling,
     )
 
     def stop(signum, frame):

@@ -14,7 +14,7 @@ class Pid:
     taken as a filtered difference of the error.
     """
 
-    __slots__ = ("kp", "ki", "kd", "dt", "i_limit", "integral", "deriv", "out", "p_term", "d_term")
+    __slots__ = ("kp", "ki", "kd", "dt", "i_limit", "integral", "deriv", "out", "p_term", "d_term", "error")
 
     def __init__(
         self, kp: float, ki: float, kd: float, dt_s: float, i_limit: float, derivative_cutoff_hz: float
@@ -29,6 +29,7 @@ class Pid:
         self.out = 0.0
         self.p_term = 0.0
         self.d_term = 0.0
+        self.error = 0.0  # the last step's error (a gain change's bumpless transfer needs it)
 
     def reset(self) -> None:
         self.integral = 0.0
@@ -36,6 +37,7 @@ class Pid:
         self.out = 0.0
         self.p_term = 0.0
         self.d_term = 0.0
+        self.error = 0.0
 
     def update(self, error: float, hold_integrator: bool = False, keep: float = 1.0) -> float:
         """One step with the derivative taken from the error itself."""
@@ -52,6 +54,7 @@ class Pid:
             i = self.integral * keep + self.ki * error * self.dt
             lim = self.i_limit
             self.integral = lim if i > lim else (-lim if i < -lim else i)
+        self.error = error
         self.p_term = self.kp * error
         self.d_term = self.kd * error_rate
         self.out = self.p_term + self.integral + self.d_term
