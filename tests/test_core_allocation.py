@@ -123,10 +123,11 @@ def test_prediction_path_allocation_free(observer):
     assert traced <= 10 * 24, f"traced growth in firmware_py: {traced} B"
 
 
-def full_tick_growth(controller, extra_frames, imu_every=None):
+def full_tick_growth(controller, extra_frames, imu_every=None, serve=False):
     """Whole firmware ticks (FirmwareLoop.step: collect, supervise, control, send) on prepared frames:
     DriveCmd, both MotorFb and ImuMotion (missing on the ticks where ``imu_every(k)`` is false), plus
-    ``extra_frames(frame, k)``'s. 6000 ticks of warm-up, then 3000 measured: returns (loop, ticks measured,
+    ``extra_frames(frame, k)``'s (``serve``: a waiting parameter request is served after each tick, as
+    FirmwareLoop.run does between ticks). 6000 ticks of warm-up, then 3000 measured: returns (loop, ticks measured,
     (blocks left behind, gc collections per generation, unreachable objects))."""
     import can
 
@@ -172,8 +173,11 @@ def full_tick_growth(controller, extra_frames, imu_every=None):
     loop.hb_seen.update({nm: 1e18 for nm in loop.hb_seen})
 
     def run(a, b):
+        ps = loop.params
         for i in range(a, b):
             loop.step(k0 + i, frames=ticks[i])
+            if serve and ps.n_in != ps.n_out:
+                ps.serve(k0 + i)
 
     run(0, 2 * warm)
     return loop, 2 * warm + n, _blocks_across(lambda: run(2 * warm, 2 * warm + n))
@@ -232,3 +236,39 @@ def test_full_tick_with_imu_accel_and_the_slip_hold_leaves_no_heap_growth():
     assert loop.imu.accel_updates >= ticks // 5 - 1 and c.slip.events >= 5
     assert loop.sup.slip_skipped_ticks > 0
     assert growth <= 0 and sum(counts) == 0 and unreachable == 0, (growth, counts, unreachable)
+
+
+def test_full_tick_with_parameter_requests_leaves_no_heap_growth():
+    """Live tuning's path: a ParamReq every tick (copied into the ring in the tick), served between
+    ticks (E2E check, decode, rules, ParamAns), a set of kp_vel every 50 ticks (the bumpless transfer,
+    the history of changes, full after the warm-up), and 8 requests in one tick every 100 (the ring
+    full: dropped and counted). No heap block left behind, no gc collection."""
+    from firmware_py import safety as S
+    from hal.codec import CodecSet
+    from hal.param_table import by_name
+    from hal.paramreq import ParamReqTx
+
+    tx = ParamReqTx(CodecSet.from_dbc())
+    kp = by_name("kp_vel_nms_per_m")
+
+    def copy(m):
+        import can
+
+        return can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False)
+
+    def requests(frame, k):
+        if k % 100 == 0:
+            return tuple(copy(tx.get(kp.id)) for _ in range(8))
+        if k % 50 == 0:
+            return (copy(tx.set(kp.id, kp.default * (1.1 if k % 100 else 1.0))),)
+        return (copy(tx.get(kp.id)),)
+
+    loop, ticks, (growth, counts, unreachable) = full_tick_growth(Controller(ControllerParams()), requests, serve=True)
+    assert loop.safety.state == S.BALANCING, S.FAULT_NAMES[loop.safety.fault]
+    ps = loop.params
+    assert ps.handled >= ticks - 100 and ps.changes >= ticks // 100 - 2 and ps.dropped > 0
+    # the tick's side (take: a copy into the ring) creates nothing; between ticks a set replaces the
+    # frozen ControllerParams (dataclasses.replace) and the history's oldest entry: the objects held
+    # stay as many, but which blocks hold them moves (13 blocks measured over the 3000 ticks). A leak of
+    # one object per set would read >= 60 here, one per request >= 3000
+    assert growth < 30 and sum(counts) == 0 and unreachable == 0, (growth, counts, unreachable)
