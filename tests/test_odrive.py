@@ -423,7 +423,7 @@ def test_zero_heap_growth_in_the_profiles_tick():
 
 def test_the_bus_budget_knows_the_odrive_frames_and_its_default_bit_rate(capsys):
     from firmware_py.main import main as fw_main
-    from hal.busload import bus_load
+    from hal.busload import bus_load, max_rate
     from hal.drives import bus_database
 
     db = bus_database(drive_configs("odrive-0.5"))
@@ -436,7 +436,9 @@ def test_the_bus_budget_knows_the_odrive_frames_and_its_default_bit_rate(capsys)
     # ODrive's default 250 kbit/s cannot carry 500 Hz: twip-fw says so and does not start
     assert fw_main(["--drives", "odrive-0.5", "--interface", "virtual", "--channel", "t"]) == 2
     err = capsys.readouterr().err
-    assert "250 kbit/s" in err and "at most 136.6 Hz fits" in err and "--bitrate 1000000" in err
+    # (136.6 Hz before FwParams' 10 Hz joined the fixed load: the figure is the budget's own)
+    fits = f"at most {max_rate(250_000, 0.6, db=db):.1f} Hz fits"
+    assert "250 kbit/s" in err and fits == "at most 135.3 Hz fits" and fits in err and "--bitrate 1000000" in err
     assert bus_load(500.0, 1_000_000, db=db)["load"] < 0.6
 
 

@@ -106,6 +106,11 @@ def catalogue(rf: Any) -> Catalogue:
                     role = "command"
                     if twip_drive[m.name[-1]]:
                         exp = Expect(CLOCK_SYNC, period_ticks=1.0, why="every Sync")
+                elif m.cycle_time and m.name == "FwParams":
+                    # sent with a status tick at its DBC cycle (firmware_py/loop.py params_every)
+                    role = "status"
+                    every = max(1, round(m.cycle_time * 1e-3 * float(rf.rate_hz) / status_every)) * status_every
+                    exp = Expect(CLOCK_SYNC, period_ticks=float(every), why=f"every {every} ticks (DBC cycle)")
                 else:  # FwStatus, FwTiming, FwCounters, TelemRef, TelemDist, TelemTorque
                     role = "status"
                     if m.name == "FwStatus":
