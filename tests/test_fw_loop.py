@@ -12,12 +12,16 @@ import time
 import uuid
 
 import can
+import pytest
 
 from firmware_py.controller import Controller
 from firmware_py.loop import FirmwareLoop
 from firmware_py.params import ControllerParams, SafetyParams
 from hal.codec import CodecSet
 from hal.e2e import E2EProtector
+from hal.param_table import by_name
+from hal.paramreq import ParamAnsRx, ParamReqTx
+from hal.protocol_enums import ParamResult
 
 CODECS = CodecSet.from_dbc()
 
@@ -29,7 +33,7 @@ class FakeDevices(threading.Thread):
     ``corrupt`` a set of ticks whose IMU frame gets a bad CRC (and a wild pitch).
     """
 
-    def __init__(self, channel, pitch_rad=0.02, drop=(), corrupt=(), replay=(), stop_after=None):
+    def __init__(self, channel, pitch_rad=0.02, drop=(), corrupt=(), replay=(), stop_after=None, params=None):
         super().__init__(daemon=True)
         self.codecs = CodecSet.from_dbc()
         self.bus = can.Bus(interface="virtual", channel=channel)
@@ -42,6 +46,12 @@ class FakeDevices(threading.Thread):
         self.running = True
         c = self.codecs
         self.prot = {n: E2EProtector(c[n]) for n in ("MotorFb_R", "MotorFb_L", "ImuMotion", "DriveCmd")}
+        #: live tuning: tick -> (op, id, value) of a ParamReq sent with that tick's answer; the answers
+        self.params = dict(params or {})
+        self.param_tx = ParamReqTx(c)
+        self.param_rx = ParamAnsRx(c)
+        self.param_answers = []  # (the Sync tick last seen, ParamAnswer)
+        self.last_sync = -1
 
     def send(self, name, *values):
         msg = self.codecs[name].encode(*values)
@@ -67,8 +77,13 @@ class FakeDevices(threading.Thread):
             if aid == c["Heartbeat_FW"].frame_id:
                 for n in ("DRV_R", "DRV_L", "IMU"):
                     self.send(f"Heartbeat_{n}", 5, 1)
+            elif aid == c["ParamAns"].frame_id:
+                self.param_answers.append((self.last_sync, self.param_rx.check(msg.data)))
             elif aid == c["Sync"].frame_id:
                 k = c["Sync"].decode(msg.data)[0]
+                self.last_sync = k
+                if k in self.params:
+                    self.bus.send(self.param_tx.encode(*self.params[k]))
                 if self.stop_after is not None and k >= self.stop_after:
                     continue
                 self.send("DriveCmd", 0, 0, 0, 1, 0, 0.0, 0.0, 0)
@@ -238,3 +253,18 @@ def test_fw_counters_roll_over_so_every_new_event_shows():
     assert [(v - base) % mods[4] for v in seen] == [254, 255, 0, 44, 255, 0]
     # differences modulo 256 between consecutive frames count the events between them
     assert [(b - a) % mods[4] for a, b in zip(seen, seen[1:])] == [1, 1, 44, 211, 1]
+
+
+def test_a_parameter_request_on_the_bus_is_answered_between_ticks():
+    """Lockstep run() on the virtual bus: a GET and a SET of kp_vel sent with a tick's feedback are
+    taken in that tick's collect and answered after its torques, before the next Sync; the gain is
+    in force for the next tick, and FwParams counts the change."""
+    kp = by_name("kp_vel_nms_per_m")
+    loop, status, fake = run_loop(120, params={10: (0, kp.id, 0.0), 30: (1, kp.id, 1.2 * kp.default)})
+    assert status["state"] == "BALANCING"
+    (k_get, get), (k_set, sset) = fake.param_answers
+    assert get.valid and get.result == ParamResult.OK and get.value == pytest.approx(kp.default, rel=1e-6)
+    assert sset.result == ParamResult.APPLIED and sset.value == pytest.approx(1.2 * kp.default, rel=1e-6)
+    assert (k_get, k_set) == (10, 30)  # answered before the next tick's Sync
+    assert loop.ctrl.pid_vel.kp == pytest.approx(1.2 * kp.default)
+    assert status["params"]["changes"] == 1 and status["params"]["last_changes"][0]["tick"] == 30
