@@ -145,7 +145,8 @@ def lsb(codec, i):
 
 
 def close(a, b, tol):
-    return a == b or abs(a - b) <= tol
+    # NaN == NaN here: a float32 signal decodes arbitrary bytes to NaN, in cantools as in ours
+    return a == b or abs(a - b) <= tol or (a != a and b != b)
 
 
 def test_golden_covers_every_message():
@@ -193,7 +194,11 @@ def raw_frames(draw):
     """A message and raw values within each signal's DBC range."""
     name = draw(st.sampled_from(NAMES))
     codec = CODECS[name]
-    raws = [draw(st.integers(s.raw_min, s.raw_max)) for s in codec.signals]
+    # a float32 signal's raw values are float32 numbers (an integer above 2^24 is not one)
+    raws = [
+        draw(st.floats(s.raw_min, s.raw_max, width=32) if s.is_float else st.integers(s.raw_min, s.raw_max))
+        for s in codec.signals
+    ]
     return codec, raws
 
 
@@ -260,7 +265,7 @@ def test_decode_equals_cantools(name, data):
     for i, sig in enumerate(codec.signal_names):
         assert close(vals[i], ref[sig], 1e-9 * max(1.0, abs(ref[sig]))), sig
         assert type(vals[i]) is type(ref[sig]), sig
-        assert raws[i] == DB.decode_message(name, data, decode_choices=False, scaling=False)[sig]
+        assert close(raws[i], DB.decode_message(name, data, decode_choices=False, scaling=False)[sig], 0.0)
 
 
 # --- range handling -----------------------------------------------------------------------------
