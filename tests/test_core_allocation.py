@@ -240,7 +240,7 @@ def test_full_tick_with_imu_accel_and_the_slip_hold_leaves_no_heap_growth():
 
 def test_full_tick_with_parameter_requests_leaves_no_heap_growth():
     """Live tuning's path: a ParamReq every tick (copied into the ring in the tick), served between
-    ticks (E2E check, decode, rules, ParamAns), a set of kp_vel every 50 ticks (the bumpless transfer,
+    ticks (E2E check, decode, rules, ParamAns), a set of kp_vel every 10 ticks (the bumpless transfer,
     the history of changes, full after the warm-up), and 8 requests in one tick every 100 (the ring
     full: dropped and counted). No heap block left behind, no gc collection."""
     from firmware_py import safety as S
@@ -259,16 +259,18 @@ def test_full_tick_with_parameter_requests_leaves_no_heap_growth():
     def requests(frame, k):
         if k % 100 == 0:
             return tuple(copy(tx.get(kp.id)) for _ in range(8))
-        if k % 50 == 0:
-            return (copy(tx.set(kp.id, kp.default * (1.1 if k % 100 else 1.0))),)
+        if k % 10 == 0:  # nine sets per 100 ticks: 540 in the warm-up, the history (64) full
+            return (copy(tx.set(kp.id, kp.default * (1.1 if k % 20 else 1.0))),)
         return (copy(tx.get(kp.id)),)
 
     loop, ticks, (growth, counts, unreachable) = full_tick_growth(Controller(ControllerParams()), requests, serve=True)
     assert loop.safety.state == S.BALANCING, S.FAULT_NAMES[loop.safety.fault]
     ps = loop.params
-    assert ps.handled >= ticks - 100 and ps.changes >= ticks // 100 - 2 and ps.dropped > 0
+    assert ps.handled >= ticks - 100 and ps.changes >= 9 * ticks // 100 - 2 and ps.dropped > 0
+    assert len(ps.history) == 64  # the bounded history was full before the measured ticks
     # the tick's side (take: a copy into the ring) creates nothing; between ticks a set replaces the
-    # frozen ControllerParams (dataclasses.replace) and the history's oldest entry: the objects held
-    # stay as many, but which blocks hold them moves (13 blocks measured over the 3000 ticks). A leak of
-    # one object per set would read >= 60 here, one per request >= 3000
-    assert growth < 30 and sum(counts) == 0 and unreachable == 0, (growth, counts, unreachable)
+    # frozen ControllerParams (dataclasses.replace) and the history's oldest entry: as many objects
+    # held after as before. (With one set per 100 ticks the history was still filling in the measured
+    # window: 13 blocks, its last four entries; with three per 100, 2 blocks that did not grow with
+    # the number of sets: which entries the window's two ends hold. A history kept unbounded grows.)
+    assert growth <= 0 and sum(counts) == 0 and unreachable == 0, (growth, counts, unreachable)
