@@ -211,7 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("scenario", "external"),
         default="scenario",
         help="who sends DriveCmd and Heartbeat_HOST: scenario (default: the scenario's commander) or "
-        "external (another program on the bus: twip host; the scenario's payload events still apply)",
+        "external (another program on the bus: twip host; the scenario's payload events still apply; "
+        "in lockstep each answer on its 20 ms DriveCmd grid waits up to 0.5 s for its DriveCmd: "
+        "twip host --clock sync, docs/bus-protocol.md)",
     )
     # --- fault injection hook ---
     p.add_argument_group("fault injection").add_argument(
@@ -346,6 +348,8 @@ def print_report(stats, bus, report_file: str | None = None) -> None:
             "handling_delay_mean_us": round(d["rx_delay_sum_us"] / n, 1) if n else None,
             "handling_delay_max_us": round(d["rx_delay_max_us"], 1),
         }
+    if d["host_gated"] or d["host_gate_timeouts"]:  # lockstep, --host external (sim_bus/server.py)
+        rep["host_gate"] = {"waited": d["host_gated"], "timed_out": d["host_gate_timeouts"]}
     rep["cpu_s"] = round(time.process_time(), 3)  # this process's CPU time (user + system), in s
     rep["tx_frames"] = bus.tx_report()
     line = json.dumps({"sim": rep})
@@ -514,7 +518,9 @@ def main(argv: list[str] | None = None) -> int:
         **emulated_drive_options(args, rf),
         **start_options,
     }
-    tx_ids = [codecs[n].frame_id for n in SIM_TX_NAMES]
+    # --host external: DriveCmd and Heartbeat_HOST are twip host's (read, for the lockstep gate)
+    host_names = ("DriveCmd", "Heartbeat_HOST") if args.host == "external" else ()
+    tx_ids = [codecs[n].frame_id for n in SIM_TX_NAMES if n not in host_names]
     try:
         bus = open_node_bus(bus_config(args), tx_ids)
     except BusOpenError as exc:

@@ -15,6 +15,13 @@ Two clocks:
   of ``tools/inprocess.py`` (events, command, sample; torques act over [t_k, t_k+1]), so a
   lockstep bus run reproduces the one-process run. A repeated ``Sync(k)`` is answered again (fresh
   E2E alive counters, same values) without advancing or re-sampling.
+  With ``host_external`` (``--host external``: twip host sends DriveCmd) a lockstep answer waits
+  for the host: the answer to a Sync on the DriveCmd grid (every 20 ms of sim time, ``tick % 10
+  == 0`` at 500 Hz) is sent once the host's DriveCmd for it has come (twip host on the sync clock
+  sends it on that grid, after the Sync), so its command reaches the firmware in the same tick
+  however late its process runs, as the scenario's commander's does: the run is deterministic.
+  A host that does not answer within ``HOST_GATE_S`` (it is gone, or stalled) releases the gate
+  until its next DriveCmd; a STOPPED ``Heartbeat_HOST`` (twip host ending) releases it too.
 * real time: physics follows ``time.perf_counter()`` from the first Sync on, advanced in whole
   physics substeps before each sample, before each torque change and on receive timeouts; a Sync
   makes the devices sample now.
@@ -69,6 +76,10 @@ RT_IDLE_LAG_S = 0.003
 #: the two reads of the server's clock around a wall-clock read must be this close for the
 #: offset between the clocks to be taken (a few us when nothing preempts the reads)
 WALL_OFFSET_MAX_SPREAD_S = 50e-6
+#: lockstep, external host: how long an answer on the DriveCmd grid waits for the host's DriveCmd,
+#: in s of wall time (less than the firmware's lockstep timeout, 1 s, so that a host gone is never
+#: the firmware's missing feedback; far above a vCPU stall, 50-140 ms here)
+HOST_GATE_S = 0.5
 LOCKSTEP_STALL_S = 1.0  # lockstep: wall time without a Sync before the drives' watchdog clock runs on
 
 HEARTBEAT_PERIOD_S = 0.1  # 10 Hz of wall time
@@ -103,6 +114,8 @@ class SimStats:
         "rx_delay_max_us",
         "rx_delay_sum_us",
         "serial_imu",
+        "host_gated",
+        "host_gate_timeouts",
         "faults",
     )  # fault injection hook: counts per fault (sim_bus/faults.py)
 
@@ -131,6 +144,10 @@ class SimStats:
         self.rx_delay_max_us = 0.0
         self.rx_delay_sum_us = 0.0
         self.serial_imu: dict | None = None  # an emulated serial IMU's samples and bytes
+        # lockstep with an external host: answers that waited for its DriveCmd, and waits that
+        # ended without it (HOST_GATE_S: the host stalled or gone; the run is then not deterministic)
+        self.host_gated = 0
+        self.host_gate_timeouts = 0
         self.faults: dict = {}  # fault injection hook: {spec text: counts} (live, sim_bus/faults.py)
 
     def as_dict(self) -> dict:
@@ -202,6 +219,14 @@ class SimServer:
         "serial_imu",
         "_sim_serial",
         "_id_hb_fw",
+        "_id_drive",
+        "_id_hb_host",
+        "_gate_wanted",
+        "_gate_armed",
+        "_gate_every",
+        "_gate_drive_s",
+        "_gate_tick",
+        "_gate_deadline",
         "_started",
         "_last_tick",
         "_period_us",
@@ -337,11 +362,25 @@ class SimServer:
                 twip_only |= {n for n in SIM_TX_NAMES if tuple(codecs[n].senders[:1]) == (f"DRV_{side}",)}
         if self.serial_imu is not None:
             twip_only |= {"ImuMotion", "ImuAccel", "Heartbeat_IMU"}
+        if self.host_external:  # another program's frames: read (the lockstep gate), not own echoes
+            twip_only |= {"DriveCmd", "Heartbeat_HOST"}
         tx_ids = [codecs[n].frame_id for n in SIM_TX_NAMES if n not in twip_only]
         tx_ids.append(self._sim_serial.frame_id)
         tx_ids += [*self.drv_r.tx_ids, *self.drv_l.tx_ids]
         # the simulator reads Sync, the drive commands and the firmware's heartbeat, nothing else
         read = {self._id_sync, *self._routes, self._id_hb_fw}
+        #: lockstep with an external host: the answers on the DriveCmd grid wait for its DriveCmd
+        #: (module docstring); armed until the host times out or stops, re-armed by its DriveCmd
+        self._id_drive = codecs["DriveCmd"].frame_id
+        self._id_hb_host = codecs["Heartbeat_HOST"].frame_id
+        self._gate_wanted = self.host_external and not self.realtime
+        self._gate_armed = self._gate_wanted
+        self._gate_every = max(1, round(drive_period_s / (DEFAULT_PERIOD_US * 1e-6)))
+        self._gate_drive_s = float(drive_period_s)
+        self._gate_tick = -1  # the tick whose answer waits, or -1
+        self._gate_deadline = math.inf
+        if self._gate_wanted:
+            read |= {self._id_drive, self._id_hb_host}
         ignored = [m.frame_id for m in codecs if m.frame_id not in read and m.frame_id not in tx_ids]
         if not isinstance(bus, NodeBus):
             bus = NodeBus(bus, tx_ids, ignored, read_ids=read)
@@ -606,10 +645,13 @@ class SimServer:
                 d.wall_heartbeat = self.realtime  # lockstep: the state changes at sim-clock instants only
             self._period_us = period_us
             self._rt_t0 = t_rx
+            self._gate_every = max(1, round(self._gate_drive_s / (period_us * 1e-6)))
             steps = 0
         elif tick == self._last_tick:
             st.repeats += 1
             self._last_sync_wall = now
+            if tick == self._gate_tick:
+                return  # its answer waits for the host's DriveCmd (it comes once)
             if self.realtime:
                 self._rt_advance(t_rx, exact=True)
                 if self.faults is not None:  # fault injection hook: sensor faults
@@ -645,6 +687,29 @@ class SimServer:
         self.sensors.sample(plant)
         st.ticks += 1
         st.last_tick = tick
+        if self._gate_armed and tick % self._gate_every == 0:
+            self._gate_tick = tick  # answered when the host's DriveCmd comes (_take), or at the deadline
+            self._gate_deadline = now + HOST_GATE_S
+            return
+        self._answer(tick)
+
+    def _gate_release(self, timed_out: bool) -> None:
+        """Answer the Sync that waited for the external host's DriveCmd."""
+        tick = self._gate_tick
+        self._gate_tick = -1
+        self._gate_deadline = math.inf
+        if timed_out:
+            self.stats.host_gate_timeouts += 1
+            if self.stats.host_gate_timeouts <= 3:
+                self.log.warning(
+                    "Sync %d: no DriveCmd from the external host within %g s: answered without it "
+                    "(the run is not deterministic from here; no more waiting until its next DriveCmd)",
+                    tick,
+                    HOST_GATE_S,
+                )
+            self._gate_armed = False  # until the host's next DriveCmd
+        else:
+            self.stats.host_gated += 1
         self._answer(tick)
 
     # -- main loop ----------------------------------------------------------------------------
@@ -714,6 +779,10 @@ class SimServer:
                     wake = wall_end
                 if self._started and self._last_sync_wall + idle < wake:
                     wake = self._last_sync_wall + idle
+                if now >= self._gate_deadline:
+                    self._gate_release(timed_out=True)
+                if self._gate_deadline < wake:
+                    wake = self._gate_deadline
                 timeout = wake - now
                 if timeout > poll_s:
                     timeout = poll_s
@@ -781,6 +850,16 @@ class SimServer:
         elif aid == self._id_hb_fw:
             if len(data) == 8 and data[0] == STATE_STOPPED:
                 return "fw-stopped"
+        elif aid == self._id_drive:
+            if self._gate_wanted:
+                self._gate_armed = True
+                if self._gate_tick >= 0:
+                    self._gate_release(timed_out=False)
+        elif aid == self._id_hb_host:
+            if self._gate_wanted and len(data) >= 1 and data[0] == STATE_STOPPED:
+                self._gate_armed = False  # twip host ended: no DriveCmd to wait for
+                if self._gate_tick >= 0:
+                    self._gate_release(timed_out=False)
         return ""
 
     def _finish(self, t_start: float, reason: str) -> None:

@@ -12,6 +12,7 @@ import uuid
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 from hal.bus import unique_udp_channel
@@ -299,7 +300,10 @@ def test_GIVEN_a_network_bind_with_a_token_THEN_twip_host_serves_and_asks_for_it
 @pytest.mark.bus
 def test_twip_host_replaying_ramp_climb_in_lockstep_gives_the_commanders_climb_rmse_within_1_percent(tmp_path):
     """twip host --input plan (sync clock) against twip-sim --host external: the climb's velocity
-    RMSE against the scenario's own commander, same world, same seed (measured: -0.43 %)."""
+    RMSE against the scenario's own commander, same world, same seed (measured: +0.07 %), and the
+    same record twice: the simulator waits for the host's DriveCmd on the grid (sim_bus/server.py),
+    so a host process that runs late changes nothing. Before that wait three runs gave 0.038296 to
+    0.038531 m/s on a quiet machine and CI saw -1.12 %."""
     from sim_bus.scenarios import build
     from tools import metrics as M
     from tools.busrun import run_over_bus
@@ -312,10 +316,19 @@ def test_twip_host_replaying_ramp_climb_in_lockstep_gives_the_commanders_climb_r
     from sim_bus.scenarios import with_plan
 
     ext, info = run_over_bus(sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "ext", plan=load(plan), host="external")
+    ext2, info2 = run_over_bus(
+        sc, "ndob-pitchref", bus="udp", out_dir=tmp_path / "ext2", plan=load(plan), host="external"
+    )
     m0 = M.compute(base, sc)["velocity_rmse_mps"]
     m1 = M.compute(ext, with_plan(sc, load(plan)))["velocity_rmse_mps"]
     assert info["status"]["e2e"]["host"]["rejected"] == 0
+    # every answer on the DriveCmd grid (each 10th of 11,000 ticks) waited for the host's DriveCmd
+    assert info["host_gate"] == {"waited": round(sc.duration_s / 0.02), "timed_out": 0}, info["host_gate"]
     assert abs(m1 / m0 - 1.0) <= 0.01, (m0, m1)
+    if info2["host_gate"]["timed_out"] == 0:  # (a host stalled past 0.5 s is said in the sim's log)
+        assert ext.n == ext2.n
+        for name in ("v_mps", "theta_rad", "x_m"):
+            assert np.array_equal(ext[name], ext2[name]), name
 
 
 def test_twip_compare_drives_a_plan_instead_of_the_scenarios_commands(tmp_path):

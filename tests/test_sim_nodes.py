@@ -441,6 +441,73 @@ def test_repeated_sync_is_answered_again_without_advancing(run_a):
                 assert d1 == d2, (k, C[aid].name)
 
 
+def test_GIVEN_an_external_host_in_lockstep_THEN_the_answers_on_its_grid_wait_for_its_DriveCmd():
+    """--host external, lockstep: the answer to a Sync on the DriveCmd grid (k % 10 == 0) comes
+    after the host's DriveCmd (so the firmware has it in that tick: deterministic runs), a Sync off
+    the grid at once; the host's STOPPED heartbeat ends the waiting, its next DriveCmd starts it
+    again, and a host silent for HOST_GATE_S is answered without (counted)."""
+    from hal.drivecmd import DriveCmdTx, HostHeartbeatTx
+    from sim_bus.server import HOST_GATE_S
+
+    cfg = virtual_cfg()
+    srv = ServerThread(SCENARIO, cfg, host_external=True)
+    host_bus = open_node_bus(cfg)
+    hc = CodecSet.from_dbc()
+    drive, hb = DriveCmdTx(hc), HostHeartbeatTx(hc)
+
+    def drive_cmd():
+        host_bus.send(drive.encode(1, False, False, 0.0, 0.0, False))
+
+    def held(k: int, wait_s: float = 0.3) -> bool:
+        """Sync(k) sent: True when its answer has not come within wait_s."""
+        fw.bus.send(C["Sync"].encode(k, PERIOD_US))
+        end = time.monotonic() + wait_s
+        while (m := fw.recv(max(0.0, end - time.monotonic()))) is not None:
+            if m.arbitration_id == ID["TruthDist"] and C["TruthDist"].decode(m.data)[3] == k:
+                return False
+        return True
+
+    def answered(k: int, timeout: float = 5.0) -> float:
+        """Wait for the answer to the Sync(k) already sent; the wall time it took, in s."""
+        t0 = time.monotonic()
+        end = t0 + timeout
+        while (m := fw.recv(max(0.0, end - time.monotonic()))) is not None:
+            if m.arbitration_id == ID["TruthDist"] and C["TruthDist"].decode(m.data)[3] == k:
+                return time.monotonic() - t0
+        raise AssertionError(f"no answer to Sync({k})")
+
+    try:
+        with open_node_bus(cfg, tx_ids=FW_TX) as bus:
+            fw = FakeFw(bus)
+            fw.wait_devices()
+            assert held(0), "Sync(0) on the grid was answered before the host's DriveCmd"
+            drive_cmd()
+            answered(0)
+            for k in range(1, DRIVE_TICKS):  # off the grid: answered at once, no DriveCmd needed
+                assert not held(k, 5.0)
+                fw.command(k, 0.0, 0.0)
+            assert held(DRIVE_TICKS)
+            host_bus.send(hb.encode(4))  # twip host ends: STOPPED
+            answered(DRIVE_TICKS)
+            assert not held(2 * DRIVE_TICKS, 5.0), "a stopped host is not waited for"
+            drive_cmd()  # back: waited for again
+            assert held(3 * DRIVE_TICKS)
+            drive_cmd()
+            answered(3 * DRIVE_TICKS)
+            # a host gone silent: answered without it after HOST_GATE_S (a lower bound: a loaded
+            # machine only answers later), then not waited for
+            fw.bus.send(C["Sync"].encode(4 * DRIVE_TICKS, PERIOD_US))
+            assert answered(4 * DRIVE_TICKS) >= HOST_GATE_S - 0.05
+            assert not held(5 * DRIVE_TICKS, 5.0)
+            fw.stop()
+            stats = srv.join()
+    finally:
+        host_bus.shutdown()
+        if srv.thread.is_alive():
+            srv.join()
+    assert (stats.host_gated, stats.host_gate_timeouts) == (3, 1)
+
+
 def test_truth_dist_is_zero_for_the_nominal_robot():
     """Flat ground, no payload, no friction: the plant is the nominal model; D is the motor lag's
     part only, which is zero with equal commanded and applied torques (here: no torque)."""

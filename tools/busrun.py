@@ -420,9 +420,18 @@ def run_over_bus(
                     raise RunError(f"twip-sim --imu {imu} gave no imu_port in its ready line", info)
                 fw_argv = [*fw_argv, "--imu-port", port]
             if host_argv is not None:
-                # twip host is up (its bus open, listening for Sync) before the firmware's first tick
+                # twip host is up (its bus open, listening for Sync: its ready line) before the
+                # firmware's first tick
                 procs["host"] = pg.start("host", host_argv)
-                time.sleep(1.5)
+                if pg.wait_line("host", '{"ready"', start_timeout) is None:
+                    host = procs["host"]
+                    why = f"twip host was not ready within {start_timeout:g} s (stopped)"
+                    if not host.running():
+                        tail = _tail(host.stderr, 3) or "(no stderr)"
+                        why = f"twip host exited with code {host.returncode}: {tail}"
+                    errors.append(why)
+                    _write_info(out, info)
+                    raise RunError(why, info)
             procs["fw"] = pg.start("fw", fw_argv)
             try:
                 pg.wait("fw", timeout)
@@ -479,12 +488,15 @@ def run_over_bus(
             info["missing"]["ticks"] = done - rec.n
     if "host" in procs:
         info["host"] = last_json(procs["host"].stdout, "host")  # frames sent (DriveCmd + heartbeat)
+        # lockstep: the answers that waited for its DriveCmd, and the waits that timed out
+        info["host_gate"] = (last_json(procs["sim"].stdout, "sim") or {}).get("host_gate")
     # the record against the nodes' own transmit counters (and the ticks, without faults)
     faults = "--fault" in sim_args
     comp = check_record(logger, procs, rec, faults=faults, foreign_ids=foreign_ids)
     if host_argv is not None and "DriveCmd" in comp.tick_gaps:
-        # an external host's DriveCmd runs on its own clock (lockstep: a thread following the
-        # Syncs), not in the simulator's answer: a late cycle is its jitter, not a lost frame.
+        # an external host's DriveCmd runs on its own clock, not in the simulator's answer (in
+        # lockstep the simulator waits for it on the grid, unless the host stalled past the gate's
+        # timeout, info["host_gate"]): a late cycle is its jitter, not a lost frame.
         # Its frames are counted as foreign (the record's check covers twip-sim's and twip-fw's
         # counters); the gaps are kept in the info, and the host's own count (info["host"])
         info["host_drive_gaps"] = comp.tick_gaps.pop("DriveCmd")

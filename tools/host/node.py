@@ -10,7 +10,9 @@ threads:
   schedule, which keeps its own time). Heartbeat_HOST goes out at its own cycle (100 ms).
   Clock ``wall``: time.monotonic, for a robot and for real-time simulation. Clock ``sync``:
   the bus's Sync frames (tick x period), for a simulator in lockstep, where sim time is not
-  wall time: the cycle then comes every 20 ms of sim time.
+  wall time: the cycle then comes every 20 ms of sim time, on the Sync ticks of the DriveCmd grid
+  (``tick % 10 == 0`` at 500 Hz), where a lockstep simulator waits for it: deterministic runs.
+  On stop, a STOPPED Heartbeat_HOST.
 * the **monitor** (the receive thread): the firmware's FwStatus, FwCounters, telemetry and the
   heartbeats of every node, for the operator's view (:meth:`HostNode.snapshot`).
 
@@ -41,8 +43,6 @@ HEARD_NODES = ("FW", "DRV_R", "DRV_L", "IMU")
 #: the enable edge: Enable 1 this long after the Enable 0 that precedes it (wall clock), in s; long
 #: enough for a firmware tick (2 ms at 500 Hz) to see the 0, much shorter than a cycle
 EDGE_GAP_S = 0.01
-#: the same on the sync clock, in Sync ticks (the firmware reads its host once per tick)
-EDGE_GAP_TICKS = 2
 
 #: a node is missing when its heartbeat is older than this (its cycle is 100 ms), in s
 HEARD_TIMEOUT_S = 0.5
@@ -97,6 +97,7 @@ class HostNode:
         self.sync_t_s: float | None = None
         self.sync_period_s = 0.002
         self._sync_tick0: int | None = None
+        self._sync_now: tuple[int, float] | None = None  # the last Sync: (its tick, sync_t_s)
         self._sync_cond = threading.Condition()
         self.rx_frames = 0
         self.t0 = time.monotonic()
@@ -209,7 +210,14 @@ class HostNode:
                     self.cycle(time.monotonic() - self.t0)  # the E-stop, at once
 
     def _sender_sync(self) -> None:
-        nxt = 0.0
+        """The sync clock: a DriveCmd on the Sync ticks of the DriveCmd grid, ``tick % every == 0``
+        in the Sync's own (absolute) tick numbers, ``every`` the cycle in ticks (10 at 500 Hz): the
+        grid on which a lockstep twip-sim --host external waits for this DriveCmd before it
+        answers the Sync (sim_bus/server.py), so the firmware has it in that very tick however
+        late this process runs. The enable edge's 1 comes at the next grid tick (10 ticks after
+        the 0, which the firmware has seen by then); an E-stop goes at once, off the grid."""
+        mask = 0xFFFFFFFF
+        next_tick: int | None = None
         next_hb = 0.0
         while not self._stop.is_set():
             with self._sync_cond:
@@ -218,16 +226,14 @@ class HostNode:
                 self._wake.clear()
                 if self.logic.estopped:
                     self.cycle(self.now())
-            t = self.sync_t_s
-            if t is None:
+            sync = self._sync_now
+            if sync is None:
                 continue
-            if t >= nxt - 1e-9:
-                cmd = self.cycle(t)
-                nxt = max(nxt + self.period_s, t + 1e-6)
-                if t - nxt > self.period_s:
-                    nxt = t + self.period_s
-                if self.edge_due(cmd):
-                    nxt = t + EDGE_GAP_TICKS * self.sync_period_s - 1e-7
+            tick, t = sync
+            every = max(1, round(self.period_s / self.sync_period_s))
+            if next_tick is None or ((tick - next_tick) & mask) < 0x80000000:
+                self.cycle(t)
+                next_tick = ((tick // every + 1) * every) & mask
             if t >= next_hb - 1e-9:
                 self.heartbeat()
                 next_hb = t + HOST_HEARTBEAT_PERIOD_S
@@ -272,6 +278,7 @@ class HostNode:
                     self._sync_tick0 = tick
                 self.sync_period_s = max(period_us, 1) * 1e-6
                 self.sync_t_s = ((tick - self._sync_tick0) & 0xFFFFFFFF) * self.sync_period_s
+                self._sync_now = (tick, self.sync_t_s)  # one object: the sender reads both at once
                 if self.clock == "sync":
                     with self._sync_cond:
                         self._sync_cond.notify()
@@ -353,3 +360,6 @@ class HostNode:
             self._sync_cond.notify_all()
         for t in self._threads:
             t.join(1.0)
+        # CANopen's word for a node that ends: Heartbeat_HOST STOPPED (a lockstep simulator stops
+        # waiting for this host's DriveCmd; the firmware's host timeout is what stops the robot)
+        self._send(self._hb.encode(int(NmtState.STOPPED)))

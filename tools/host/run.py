@@ -145,6 +145,8 @@ def run_host(args) -> int:
             plan_in = PlanInput(plan)
             node.polls.append(plan_in)
         node.start()
+        if kind != "foxglove" and args.json:  # listening: the firmware may start (twip run waits for it)
+            print(json.dumps({"ready": {"input": kind, "clock": args.clock}}), flush=True)
         if kind == "foxglove":
             from .foxglove_input import FoxgloveInput
 
