@@ -82,13 +82,15 @@ def _stick(ui, axis: str, value: int) -> None:
 
 
 def _wait_drive(rx, pred, timeout_s: float = 2.0):
+    """The first DriveCmd for which ``pred`` holds: (its send time, time.time() s, the virtual
+    bus's stamp: this receiver's own wake-up latency is not the host's), its fields."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         m = rx.recv(0.05)
         if m is not None and m.arbitration_id == DRIVE.frame_id:
             d = tuple(DRIVE.decode(m.data))
             if pred(d):
-                return time.monotonic(), d
+                return m.timestamp, d
     return None, None
 
 
@@ -122,7 +124,7 @@ def test_GIVEN_a_virtual_pad_THEN_the_estop_button_latches_at_once_20_times():
         for _ in range(20):
             while rx.recv(0) is not None:  # drain
                 pass
-            t0 = time.monotonic()
+            t0 = time.time()
             _press(ui, "BTN_EAST", 1)
             t1, d = _wait_drive(rx, lambda d: d[4] == 1)
             _press(ui, "BTN_EAST", 0)
@@ -154,7 +156,7 @@ def test_GIVEN_driving_with_the_deadman_WHEN_the_pad_is_unplugged_THEN_the_refer
         _stick(ui, "ABS_Y", -32768)  # full forward (up is negative)
         t, d = _wait_drive(rx, lambda d: d[5] >= 1.99, 5.0)
         assert t is not None, "never reached 2 m/s"
-        t_unplug = time.monotonic()
+        t_unplug = time.time()
         ui.close()  # the uinput device destroyed: the pad unplugged
         t0, d0 = _wait_drive(rx, lambda d: d[5] == 0.0, 5.0)
         assert t0 is not None and d0[3] == 1  # zero, still enabled: the robot keeps balancing
@@ -165,7 +167,11 @@ def test_GIVEN_driving_with_the_deadman_WHEN_the_pad_is_unplugged_THEN_the_refer
         tx.shutdown()
         rx.shutdown()
     bound = node.logic.limits.loss_bound_s()
-    print(f"\ngamepad unplugged at 2 m/s: references zero after {t0 - t_unplug:.3f} s (stated bound {bound:.2f} s)")
+    late = node.cycle_late_max_s
+    print(
+        f"\ngamepad unplugged at 2 m/s: references zero after {t0 - t_unplug:.3f} s (stated bound "
+        f"{bound:.2f} s from the last input, for cycles on time; the latest cycle was {late * 1e3:.1f} ms late)"
+    )
 
 
 def test_GIVEN_a_pad_without_the_mapped_axis_THEN_one_clear_line():

@@ -134,7 +134,10 @@ def test_GIVEN_driving_WHEN_the_input_stops_THEN_references_are_zero_within_the_
     last_input = 4.2 - T
     cs = run(lg, 4.2, 9.2)  # nothing fed: the input is lost
     zero_at = next(4.2 + i * T for i, c in enumerate(cs) if c.v_ref_mps == 0.0 and c.yaw_rate_ref_rps == 0.0)
-    assert zero_at - last_input <= lim.loss_bound_s() + T
+    # the stated bound, to the cycle: the loss seen at most one cycle after the timeout, the ramp in
+    # whole cycles from there (0.25 s + 67 x 20 ms = 1.59 s)
+    assert lim.loss_bound_s() == pytest.approx(1.59)
+    assert lim.loss_bound_s() - T < zero_at - last_input <= lim.loss_bound_s() + 1e-9
     assert lg.input_lost and all(c.enable for c in cs)
     assert cs[int(lim.input_timeout_s / T) - 2].v_ref_mps == pytest.approx(2.0)  # not before the timeout
 

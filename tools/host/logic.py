@@ -28,14 +28,16 @@ The rules, in the order :meth:`HostLogic.step` applies them:
   exceed these.
 * **Input loss:** no :meth:`feed` for ``input_timeout_s`` (a gamepad unplugged, a terminal
   closed, a Foxglove client gone, a plan ended) is a released dead-man. The references are zero
-  at most ``input_timeout_s + max_speed_mps / max_decel_mps2`` after the last input
-  (:meth:`HostLimits.loss_bound_s`).
+  at most ``input_timeout_s + max_speed_mps / max_decel_mps2`` after the last input, rounded up
+  to whole cycles (:meth:`HostLimits.loss_bound_s`).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+from hal.drivecmd import DRIVE_PERIOD_S
 
 __all__ = ["HostLimits", "HostInput", "HostCommand", "HostLogic", "LIMIT_KEYS"]
 
@@ -78,11 +80,14 @@ class HostLimits:
         if self.reset_cycles < 1:
             raise ValueError(f"HostLimits.reset_cycles: must be >= 1, got {self.reset_cycles!r}")
 
-    def loss_bound_s(self) -> float:
-        """The longest time from the last input to zero references (an input loss at full speed)."""
-        return self.input_timeout_s + max(
-            self.max_speed_mps / self.max_decel_mps2, self.max_yaw_rate_rps / self.max_yaw_accel_rps2
-        )
+    def loss_bound_s(self, period_s: float = DRIVE_PERIOD_S) -> float:
+        """The longest time from the last input to zero references (an input loss at full speed),
+        in s, for cycles of ``period_s`` on time: the loss is seen at the first cycle more than
+        ``input_timeout_s`` after the last input (at most one period later), and that cycle is
+        the ramp's first step of n = ceil(ramp / period): ``input_timeout_s + n * period_s``
+        (1.59 s with the defaults). A cycle that runs late on a loaded machine adds its lateness."""
+        ramp = max(self.max_speed_mps / self.max_decel_mps2, self.max_yaw_rate_rps / self.max_yaw_accel_rps2)
+        return self.input_timeout_s + math.ceil(ramp / period_s - 1e-9) * period_s
 
     @classmethod
     def from_host_table(cls, host: dict, **extra) -> HostLimits:

@@ -91,6 +91,7 @@ class HostNode:
         self.send_errors = 0
         self.last_cmd: HostCommand | None = None
         self.cycle_times: list[float] = []  # send times (s, the clock's), the last 3000
+        self.cycle_late_max_s = 0.0  # wall clock: the latest a cycle went out after its schedule, in s
         # what the monitor heard (the view's data), written by the monitor thread only
         self.heard: dict[str, float] = {}
         self.fw: dict[str, Any] = {}
@@ -192,6 +193,8 @@ class HostNode:
         while not self._stop.is_set():
             now = time.monotonic()
             if now >= nxt:
+                if now - nxt > self.cycle_late_max_s:
+                    self.cycle_late_max_s = now - nxt
                 cmd = self.cycle(now - self.t0)
                 nxt += period
                 if now - nxt > period:  # a stall of more than a cycle: restart the schedule from now
