@@ -485,7 +485,13 @@ def drive(out: Path, minutes: float) -> dict:
         if line.startswith("{"):
             fw = json.loads(line)
     st = fw.get("status", fw)
-    return {"host_rc": h.returncode, "e2e_host": (st.get("e2e") or {}).get("host"), **jitter(out / "bus.log")}
+    return {
+        "host_rc": h.returncode,
+        "e2e_host": (st.get("e2e") or {}).get("host"),
+        # how the firmware ended: the drive lasted only if it is still BALANCING
+        "fw_end": {k: st.get(k) for k in ("ticks", "state", "fault", "missed_feedback", "overruns", "host_timeouts")},
+        **jitter(out / "bus.log"),
+    }
 
 
 def jitter(log: Path) -> dict:
