@@ -212,13 +212,19 @@ def test_live_on_a_lockstep_run_leaves_it_untouched(tmp_path):
         readers.append(_reader(late, late_lines))
         th = threading.Thread(target=run)
         th.start()
-        # past tick 1000 (2 s simulated), the second client connects to the running simulation: the
-        # channels are there, and each has a message soon; both clients are killed mid-run
+        # past tick 200 (0.4 s simulated) the second client connects to the running simulation: the
+        # channels are there, and each has a message soon. The first client is killed mid-run (past
+        # tick 3000 of 6000, once it has had every channel), the second once it has had every
+        # channel. A lockstep run goes as fast as the machine lets it, and on a loaded machine the
+        # second client's connection and the 10 Hz wall-clock heartbeats once took the rest of the
+        # run (CI: connected at tick 2640 when told at 1000, its last channel at tick ~5500): if the
+        # run ends first, what it got by the end is what is judged (the run's frames stop there)
         told = False
-        killed_at = None
+        probe_killed_at = late_killed_at = None
         while th.is_alive():
-            ticks = [json.loads(x)["tick"] for x in list(lines) if x.startswith('{"tick"')]
-            if not told and ticks and max(ticks) >= 1000:
+            # the run's progress, as either client saw it (the first one's stops when it is killed)
+            ticks = [json.loads(x)["tick"] for x in [*lines, *late_lines] if x.startswith('{"tick"')]
+            if not told and ticks and max(ticks) >= 200:
                 late.stdin.write("connect\n")
                 late.stdin.flush()
                 told = True
@@ -227,16 +233,22 @@ def test_live_on_a_lockstep_run_leaves_it_untouched(tmp_path):
                 got2 = {json.loads(x)["first"] for x in list(late_lines) if x.startswith('{"first"')}
                 adv1 = {json.loads(x)["advertised"] for x in list(lines) if x.startswith('{"advertised"')}
                 got1 = {json.loads(x)["first"] for x in list(lines) if x.startswith('{"first"')}
-                # both clients have a message on every channel (the wall-clock heartbeats come last)
-                if adv2 and adv2 <= got2 and adv1 <= got1:
-                    os.kill(late.pid, signal.SIGKILL)
+                # each client has a message on every channel (the wall-clock heartbeats come last)
+                if probe_killed_at is None and max(ticks) >= 3000 and adv1 and adv1 <= got1:
                     os.kill(probe.pid, signal.SIGKILL)
-                    killed_at = max(ticks)
+                    probe_killed_at = max(ticks)
+                if late_killed_at is None and adv2 and adv2 <= got2:
+                    os.kill(late.pid, signal.SIGKILL)
+                    late_killed_at = max(ticks)
+                if probe_killed_at is not None and late_killed_at is not None:
                     break
             time.sleep(0.02)
         th.join(600)
         assert "error" not in res, res.get("error")
-        assert killed_at is not None, f"the second client did not get every channel: {late_lines}"
+        assert probe_killed_at is not None, f"the first client did not get every channel by tick 3000: {lines}"
+        if late_killed_at is None:  # the run ended first: the second client's lines are all it got
+            time.sleep(1.0)
+            late.kill()
         probe.wait(10)
         late.wait(10)
         for r in readers:  # what the clients printed before they were killed, to its end
@@ -280,7 +292,8 @@ def test_live_on_a_lockstep_run_leaves_it_untouched(tmp_path):
     print(
         f"\ntwip live: {len(adv)} channels advertised, each with a message; a client connecting mid-run had a "
         f"message on every channel within {worst:.3f} s of connecting (slowest {slowest}); latency of those "
-        f"messages median {lat[len(lat) // 2]:.1f} ms, max {lat[-1]:.1f} ms; clients killed at tick {killed_at}; "
+        f"messages median {lat[len(lat) // 2]:.1f} ms, max {lat[-1]:.1f} ms; "
+        f"clients killed at ticks {probe_killed_at} and {late_killed_at}; "
         f"live heard {stats['frames']} frames, published {stats['published']}, late {stats['late']}, "
         f"kernel drops {stats['kernel_drops']}; rtf with live "
         f"{sa.get('rtf')}, without {sb.get('rtf')}; figures identical"
